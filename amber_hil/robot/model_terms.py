@@ -1,0 +1,136 @@
+"""Model terms the controller and the plant share, as free functions over (description, data).
+
+Notation of the paper, eq. (2): D(q) q̈ + H(q, q̇) = B u + J_hᵀ F, with F = (F_x, F_z, τ_y) per foot in
+contact, the ground's reaction on the sole point under the ankle, in world-aligned axes. Positive
+τ_y is a moment about +y; the ZMP of one foot is x_sole − τ_y / F_z (paper eq. 1).
+
+Sagittal rows of a LOCAL_WORLD_ALIGNED 6-D frame quantity are [0, 2, 4]: x, z, pitch about y.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import pinocchio as pin
+
+from amber_hil.robot.description import RobotDescription
+
+SAGITTAL = np.array([0, 2, 4])
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+
+
+@dataclass
+class ModelTerms:
+    """Scratch for one evaluation of the model at (q, v); filled in place by `compute_terms`."""
+
+    D: np.ndarray  # (nv, nv) mass matrix, armature included
+    H: np.ndarray  # (nv,) C q̇ + G
+    sole_jacobian: dict[str, np.ndarray]  # side -> (3, nv)
+    sole_drift: dict[str, np.ndarray]  # side -> (3,) J̇ q̇ (classical acceleration at zero q̈)
+    sole_pose: dict[str, np.ndarray]  # side -> (3,) x, z, pitch of the sole frame
+    com: np.ndarray  # (2,) x, z
+    com_velocity: np.ndarray  # (2,)
+    com_jacobian: np.ndarray  # (2, nv)
+    com_drift: np.ndarray  # (2,) J̇_com q̇
+
+    @classmethod
+    def empty(cls, robot: RobotDescription) -> "ModelTerms":
+        nv = robot.nv
+        return cls(
+            D=np.zeros((nv, nv)),
+            H=np.zeros(nv),
+            sole_jacobian={s: np.zeros((3, nv)) for s in robot.sole_frame},
+            sole_drift={s: np.zeros(3) for s in robot.sole_frame},
+            sole_pose={s: np.zeros(3) for s in robot.sole_frame},
+            com=np.zeros(2),
+            com_velocity=np.zeros(2),
+            com_jacobian=np.zeros((2, nv)),
+            com_drift=np.zeros(2),
+        )
+
+
+def frame_pitch(data: pin.Data, frame_id: int) -> float:
+    """Pitch about +y of a frame (planar robot: the rotation is about y only)."""
+    R = data.oMf[frame_id].rotation
+    return float(np.arctan2(R[0, 2], R[0, 0]))
+
+
+def compute_terms(robot: RobotDescription, data: pin.Data, q: np.ndarray, v: np.ndarray, out: ModelTerms) -> ModelTerms:
+    """Fill `out` with D, H, sole Jacobians/drifts/poses and COM terms at (q, v)."""
+    model = robot.model
+    zero = np.zeros(model.nv)
+    # Kinematics at zero acceleration: classical accelerations are then the drifts J̇ q̇.
+    pin.forwardKinematics(model, data, q, v, zero)
+    pin.updateFramePlacements(model, data)
+    pin.computeJointJacobians(model, data, q)
+    out.D[:] = pin.crba(model, data, q)
+    out.H[:] = pin.nonLinearEffects(model, data, q, v)
+    for side, fid in robot.sole_frame.items():
+        out.sole_jacobian[side][:] = pin.getFrameJacobian(model, data, fid, _LWA)[SAGITTAL]
+        acc = pin.getFrameClassicalAcceleration(model, data, fid, _LWA)
+        out.sole_drift[side][0] = acc.linear[0]
+        out.sole_drift[side][1] = acc.linear[2]
+        out.sole_drift[side][2] = acc.angular[1]
+        t = data.oMf[fid].translation
+        out.sole_pose[side][0] = t[0]
+        out.sole_pose[side][1] = t[2]
+        out.sole_pose[side][2] = frame_pitch(data, fid)
+    pin.centerOfMass(model, data, q, v, zero)
+    out.com[0], out.com[1] = data.com[0][0], data.com[0][2]
+    out.com_velocity[0], out.com_velocity[1] = data.vcom[0][0], data.vcom[0][2]
+    out.com_drift[0], out.com_drift[1] = data.acom[0][0], data.acom[0][2]
+    Jcom = pin.jacobianCenterOfMass(model, data, q, False)
+    out.com_jacobian[0] = Jcom[0]
+    out.com_jacobian[1] = Jcom[2]
+    return out
+
+
+def contact_jacobian(terms: ModelTerms, contacts: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Stacked J_h (3k, nv) and J̇_h q̇ (3k,) of the feet in `contacts`, in that order."""
+    if not contacts:
+        nv = terms.D.shape[0]
+        return np.zeros((0, nv)), np.zeros(0)
+    J = np.vstack([terms.sole_jacobian[s] for s in contacts])
+    drift = np.concatenate([terms.sole_drift[s] for s in contacts])
+    return J, drift
+
+
+def constrained_dynamics(
+    robot: RobotDescription,
+    data: pin.Data,
+    q: np.ndarray,
+    v: np.ndarray,
+    tau: np.ndarray,
+    terms: ModelTerms,
+    contacts: Sequence[str],
+    stabilisation: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """q̈ and contact forces F (3 per foot in `contacts`) of eq. (2) with J_h q̈ + J̇_h q̇ = −stabilisation.
+
+    `terms` must have been computed at (q, v). `tau` are the six joint torques. `stabilisation`
+    (3k,) is the Baumgarte term the plant adds to hold drift (None: exact eq. 13).
+    """
+    u_full = robot.actuation @ tau
+    if not contacts:
+        qdd = np.linalg.solve(terms.D, u_full - terms.H)
+        return qdd, np.zeros(0)
+    J, drift = contact_jacobian(terms, contacts)
+    gamma = -drift if stabilisation is None else -(drift + stabilisation)
+    qdd = pin.forwardDynamics(robot.model, data, q, v, u_full, J, gamma, 0.0)
+    return np.array(qdd), np.array(data.lambda_c)
+
+
+def impact_map(
+    robot: RobotDescription,
+    data: pin.Data,
+    q: np.ndarray,
+    v_minus: np.ndarray,
+    terms: ModelTerms,
+    contacts: Sequence[str],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Plastic impact (restitution 0) onto the feet in `contacts`: v⁺ with J_h v⁺ = 0, and the impulse."""
+    J, _ = contact_jacobian(terms, contacts)
+    v_plus = pin.impulseDynamics(robot.model, data, q, v_minus, J, 0.0, 0.0)
+    return np.array(v_plus), np.array(data.impulse_c)
