@@ -117,7 +117,8 @@ def constrained_dynamics(
         qdd = np.linalg.solve(terms.D, u_full - terms.H)
         return qdd, np.zeros(0)
     J, drift = contact_jacobian(terms, contacts)
-    gamma = -drift if stabilisation is None else -(drift + stabilisation)
+    # Pinocchio's KKT forwardDynamics imposes J q̈ + γ = 0, so γ is the drift itself (checked in tests).
+    gamma = drift if stabilisation is None else drift + stabilisation
     qdd = pin.forwardDynamics(robot.model, data, q, v, u_full, J, gamma, 0.0)
     return np.array(qdd), np.array(data.lambda_c)
 

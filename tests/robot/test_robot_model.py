@@ -1,0 +1,160 @@
+"""AMBER 3 model: the numbers of DESIGN section 2 and the model terms against finite differences."""
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from amber_hil.robot import (
+    SOLE_HEEL_M,
+    SOLE_TOE_M,
+    ConfigError,
+    ModelTerms,
+    compute_terms,
+    constrained_dynamics,
+    impact_map,
+    load_robot,
+    read_robot_file,
+)
+from amber_hil.robot.description import merge_robot_files
+
+ROBOT = load_robot()
+RNG = np.random.default_rng(7)
+
+
+def random_state(rng=RNG):
+    q = ROBOT.squat_configuration()
+    q[2] += rng.uniform(-0.2, 0.2)
+    q[3:] += rng.uniform(-0.3, 0.3, 6)
+    v = rng.uniform(-1.0, 1.0, 9)
+    return q, v
+
+
+def terms_at(q, v):
+    data = ROBOT.new_data()
+    out = ModelTerms.empty(ROBOT)
+    compute_terms(ROBOT, data, q, v, out)
+    return data, out
+
+
+def test_total_mass_is_the_authors_28_181_kg():
+    assert ROBOT.total_mass == pytest.approx(28.181, abs=1e-6)
+
+
+def test_straight_leg_com_height():
+    q = np.zeros(9)
+    data = ROBOT.new_data()
+    pin.framesForwardKinematics(ROBOT.model, data, q)
+    q[1] = -data.oMf[ROBOT.sole_frame["left"]].translation[2]
+    _, t = terms_at(q, np.zeros(9))
+    # Hip at 2 * 0.4064 + 0.0508 = 0.8636 m; DESIGN section 2 quotes ~0.67 m for the COM.
+    assert q[1] == pytest.approx(0.8636, abs=1e-9)
+    assert t.com[1] == pytest.approx(0.6726, abs=5e-4)
+
+
+def test_armature_is_in_the_mass_matrix():
+    q, v = random_state()
+    _, t = terms_at(q, v)
+    model_no_arm = ROBOT.model.copy()
+    model_no_arm.armature[:] = 0.0
+    D0 = pin.crba(model_no_arm, model_no_arm.createData(), q)
+    np.testing.assert_allclose(np.diag(t.D - D0)[3:], 0.4195543, atol=1e-12)
+
+
+def test_squat_puts_both_soles_flat_on_the_ground():
+    _, t = terms_at(ROBOT.squat_configuration(), np.zeros(9))
+    for side in ("left", "right"):
+        np.testing.assert_allclose(t.sole_pose[side], 0.0, atol=1e-12)
+    assert 0.62 < t.com[1] < 0.67
+    # COM above the support polygon [-heel, toe].
+    assert -SOLE_HEEL_M < t.com[0] < SOLE_TOE_M
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_sole_jacobian_and_drift_against_finite_differences(seed):
+    rng = np.random.default_rng(seed)
+    q, v = random_state(rng)
+    h = 1e-6
+    _, t0 = terms_at(q, v)
+    for side in ("left", "right"):
+        _, tp = terms_at(q + h * v, v)
+        _, tm = terms_at(q - h * v, v)
+        pose_rate = (tp.sole_pose[side] - tm.sole_pose[side]) / (2 * h)
+        np.testing.assert_allclose(t0.sole_jacobian[side] @ v, pose_rate, atol=1e-6)
+        # d/dt (J v) at constant v along the motion = J̇ v.
+        jv_rate = (tp.sole_jacobian[side] @ v - tm.sole_jacobian[side] @ v) / (2 * h)
+        np.testing.assert_allclose(t0.sole_drift[side], jv_rate, atol=1e-5)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_com_jacobian_and_drift_against_finite_differences(seed):
+    rng = np.random.default_rng(10 + seed)
+    q, v = random_state(rng)
+    h = 1e-6
+    _, t0 = terms_at(q, v)
+    _, tp = terms_at(q + h * v, v)
+    _, tm = terms_at(q - h * v, v)
+    np.testing.assert_allclose(t0.com_jacobian @ v, (tp.com - tm.com) / (2 * h), atol=1e-6)
+    np.testing.assert_allclose(t0.com_velocity, t0.com_jacobian @ v, atol=1e-12)
+    np.testing.assert_allclose(
+        t0.com_drift, (tp.com_jacobian @ v - tm.com_jacobian @ v) / (2 * h), atol=1e-5
+    )
+
+
+@pytest.mark.parametrize("contacts", [("left",), ("right",), ("left", "right")])
+def test_constrained_dynamics_satisfies_eq2_and_eq13(contacts):
+    q, v = random_state()
+    data, t = terms_at(q, v)
+    tau = RNG.uniform(-30, 30, 6)
+    qdd, F = constrained_dynamics(ROBOT, data, q, v, tau, t, contacts)
+    J = np.vstack([t.sole_jacobian[s] for s in contacts])
+    drift = np.concatenate([t.sole_drift[s] for s in contacts])
+    np.testing.assert_allclose(J @ qdd + drift, 0.0, atol=1e-9)
+    np.testing.assert_allclose(t.D @ qdd + t.H, ROBOT.actuation @ tau + J.T @ F, atol=1e-9)
+
+
+def test_unconstrained_dynamics_is_free_fall_of_the_com():
+    q, v = random_state()
+    data, t = terms_at(q, v)
+    qdd, F = constrained_dynamics(ROBOT, data, q, v, np.zeros(6), t, ())
+    assert F.size == 0
+    com_acc = t.com_jacobian @ qdd + t.com_drift
+    np.testing.assert_allclose(com_acc, [0.0, -9.81], atol=1e-9)
+
+
+@pytest.mark.parametrize("contacts", [("left",), ("right",), ("left", "right")])
+def test_impact_map_zeroes_contact_velocity_and_matches_impulse(contacts):
+    q, v = random_state()
+    data, t = terms_at(q, v)
+    v_plus, impulse = impact_map(ROBOT, data, q, v, t, contacts)
+    J = np.vstack([t.sole_jacobian[s] for s in contacts])
+    np.testing.assert_allclose(J @ v_plus, 0.0, atol=1e-9)
+    np.testing.assert_allclose(t.D @ (v_plus - v), J.T @ impulse, atol=1e-9)
+
+
+def test_limits_are_overridable_and_validated(tmp_path):
+    override = tmp_path / "robot.toml"
+    override.write_text("[limits]\ntorque_nm = 20.0\n")
+    robot = load_robot(override)
+    assert np.all(robot.limits.torque_nm == 20.0)
+    assert np.all(robot.model.effortLimit[3:] == 20.0)
+    bad = merge_robot_files(read_robot_file(), {"limits": {"knee_rad": [1.0, 0.5]}})
+    with pytest.raises(ConfigError, match=r"\[limits\] knee_rad must be \[lower, upper\]"):
+        load_robot(raw=bad)
+    bad = merge_robot_files(read_robot_file(), {"limits": {"torque_nm": -1}})
+    with pytest.raises(ConfigError, match=r"torque_nm must be a positive number"):
+        load_robot(raw=bad)
+
+
+def test_bad_robot_files_name_the_problem(tmp_path):
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_robot(tmp_path / "nope.toml")
+    broken = tmp_path / "broken.toml"
+    broken.write_text("[limits\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_robot(broken)
+    wrong = merge_robot_files(read_robot_file(), {"robot": {"joints": ["left_hip"]}})
+    with pytest.raises(ConfigError, match=r"\[robot\] joints must name each of"):
+        load_robot(raw=wrong)
+    pose = merge_robot_files(read_robot_file(), {"initial_pose": {"knee_deg": -40.0}})
+    with pytest.raises(ConfigError, match=r"outside \[limits\]"):
+        load_robot(raw=pose)
