@@ -1,0 +1,193 @@
+"""controller.qp_solver: OSQP and DAQP behind one interface agree with clarabel, stay correct across
+value-only updates, report infeasibility honestly, and reject bad shapes/patterns with a clear error."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from controller.qp_solver import QpShapeError, make_solver
+
+BACKENDS = ["osqp", "daqp"]
+TIGHT = {"osqp": dict(eps_abs=1e-8, eps_rel=1e-8, max_iter=20000), "daqp": {}}
+
+
+def small_qp(rng):
+    """6 variables, 2 equality rows, 4 inequality rows, 6 box rows; P has a structural zero."""
+    n = 6
+    M = rng.normal(size=(n, n))
+    P = M @ M.T + 0.5 * np.eye(n)
+    P[0, 5] = P[5, 0] = 0.0  # kept as an explicit structural entry below
+    mask = np.abs(P) > 0
+    mask[0, 5] = mask[5, 0] = True
+    P = sp.csc_matrix((P.T[mask.T], np.nonzero(mask.T)[1],  # column-major data, explicit zero kept
+                       np.concatenate([[0], np.cumsum(mask.sum(axis=0))])), shape=(n, n))
+    q = rng.normal(size=n)
+    Aeq = rng.normal(size=(2, n))
+    Ain = rng.normal(size=(4, n))
+    A = sp.csc_matrix(np.vstack([Aeq, Ain, np.eye(n)]))
+    x_feas = rng.normal(size=n) * 0.3
+    beq = Aeq @ x_feas
+    l = np.concatenate([beq, np.full(4, -np.inf), np.full(n, -1.0)])
+    u = np.concatenate([beq, Ain @ x_feas + 0.05, np.full(n, 1.0)])
+    return P, q, A, l, u
+
+
+def explicit_zero_pattern_ok(P):
+    return P.nnz == 36 and P.has_canonical_format
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+def test_backends_match_clarabel_on_equality_and_inequality_qp(name, reference_qp):
+    rng = np.random.default_rng(1)
+    P, q, A, l, u = small_qp(rng)
+    assert explicit_zero_pattern_ok(P)
+    x_ref, status = reference_qp(P, q, A, l, u)
+    assert status == "Solved"
+    s = make_solver(name, **TIGHT[name])
+    s.setup(P, q, A, l, u)
+    sol = s.solve()
+    assert sol.solved and sol.status.startswith("solved")
+    assert sol.iterations > 0
+    np.testing.assert_allclose(sol.x, x_ref, atol=1e-6)
+    # the equalities hold and some inequality is active (so the test exercises the active set)
+    Ax = A @ sol.x
+    np.testing.assert_allclose(Ax[:2], u[:2], atol=1e-6)
+    assert np.any(np.abs(Ax[2:] - u[2:]) < 1e-6) or np.any(np.abs(Ax[2:] - l[2:]) < 1e-6)
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+def test_value_updates_without_setup_track_clarabel(name, reference_qp):
+    rng = np.random.default_rng(2)
+    P, q, A, l, u = small_qp(rng)
+    s = make_solver(name, **TIGHT[name])
+    s.setup(P, q, A, l, u)
+    s.solve()
+    for k in range(6):
+        P2 = P.copy()
+        P2.data *= 1.0 + 0.2 * k  # same pattern, new values (stays PD and symmetric)
+        A2 = A.copy()
+        A2.data[: 2 * 6] += 0.05 * rng.normal(size=2 * 6)  # perturb some entries
+        q2 = rng.normal(size=6)
+        l2, u2 = l.copy(), u.copy()
+        l2[:2] = u2[:2] = A2[:2].toarray() @ (0.2 * rng.normal(size=6))
+        which = k % 3
+        kwargs = dict(q=q2, l=l2, u=u2)
+        if which >= 1:
+            kwargs["P"] = P2
+        if which >= 2:
+            kwargs["A"] = A2
+        s.update(**kwargs)
+        Pk = P2 if which >= 1 else P
+        Ak = A2 if which >= 2 else A
+        x_ref, status = reference_qp(Pk, q2, Ak, l2, u2)
+        sol = s.solve()
+        if status == "Solved":
+            assert sol.solved, sol.status
+            np.testing.assert_allclose(sol.x, x_ref, atol=1e-5)
+        else:
+            assert not sol.solved
+        P, A = Pk, Ak
+
+
+def test_data_refilled_in_place_in_same_matrix_is_picked_up():
+    rng = np.random.default_rng(3)
+    P, q, A, l, u = small_qp(rng)
+    for name in BACKENDS:
+        s = make_solver(name, **TIGHT[name])
+        s.setup(P, q, A, l, u)
+        x0 = s.solve().x.copy()
+        P.data *= 3.0  # the caller's own matrix, refilled in place: the fast path
+        s.update(P=P)
+        x1 = s.solve().x.copy()
+        P.data /= 3.0
+        s.update(P=P)
+        x2 = s.solve().x.copy()
+        assert np.abs(x1 - x0).max() > 1e-3
+        np.testing.assert_allclose(x2, x0, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+def test_jointly_infeasible_rows_report_unsolved_with_nan(name):
+    P = sp.csc_matrix(np.eye(2))
+    q = np.array([-1.0, -1.0])
+    A = sp.csc_matrix(np.array([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]]))
+    l = np.array([-np.inf, 1.0, -1.0])
+    u = np.array([0.0, np.inf, 1.0])  # x0 <= 0 and x0 >= 1: infeasible, each row is consistent
+    s = make_solver(name)
+    s.setup(P, q, A, l, u)
+    sol = s.solve()
+    assert not sol.solved
+    assert "infeasible" in sol.status
+    assert np.all(np.isnan(sol.x))
+    # recovery: make it feasible by an update only
+    s.update(l=np.array([-np.inf, -1.0, -1.0]))
+    sol = s.solve()
+    assert sol.solved
+    np.testing.assert_allclose(sol.x, [0.0, 1.0], atol=1e-4)
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+def test_crossed_bounds_after_setup_are_reported_not_silently_ignored(name):
+    # OSQP 1.1.3 and DAQP 0.11 on their own accept l > u after setup and return a point marked solved.
+    P = sp.csc_matrix(np.eye(2))
+    A = sp.csc_matrix(np.array([[1.0, 1.0]]))
+    s = make_solver(name)
+    s.setup(P, np.array([-1.0, -1.0]), A, np.array([-np.inf]), np.array([1.0]))
+    assert s.solve().solved
+    s.update(l=np.array([3.0]), u=np.array([2.0]))
+    sol = s.solve()
+    assert not sol.solved
+    assert "l > u" in sol.status
+    assert np.all(np.isnan(sol.x))
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+def test_bad_shape_or_pattern_in_update_raises_and_changes_nothing(name):
+    rng = np.random.default_rng(4)
+    P, q, A, l, u = small_qp(rng)
+    s = make_solver(name, **TIGHT[name])
+    s.setup(P, q, A, l, u)
+    x_before = s.solve().x.copy()
+    with pytest.raises(QpShapeError, match="q has shape"):
+        s.update(q=np.zeros(5))
+    with pytest.raises(QpShapeError, match="u has shape"):
+        s.update(u=np.zeros(A.shape[0] + 1))
+    A_other = A.copy().tolil()
+    A_other[2, 0] = 0.0
+    A_other[2, 1] = 7.0
+    A_other = sp.csc_matrix(A_other)
+    A_other.eliminate_zeros()
+    with pytest.raises(QpShapeError, match="pattern"):
+        s.update(A=A_other)
+    with pytest.raises(QpShapeError, match="csc"):
+        s.update(P=P.toarray())
+    with pytest.raises(QpShapeError, match="shape"):
+        s.update(A=sp.csc_matrix(np.ones((3, 6))))
+    np.testing.assert_allclose(s.solve().x, x_before, atol=1e-8)
+
+
+def test_setup_rejects_upper_triangular_P_and_unknown_names():
+    P = sp.csc_matrix(np.array([[2.0, 1.0], [0.0, 2.0]]))
+    A = sp.csc_matrix(np.eye(2))
+    for name in BACKENDS:
+        with pytest.raises(QpShapeError, match="FULL symmetric"):
+            make_solver(name).setup(P, np.zeros(2), A, -np.ones(2), np.ones(2))
+    with pytest.raises(ValueError, match="unknown QP solver 'gurobi'"):
+        make_solver("gurobi")
+    with pytest.raises(ValueError, match="unknown daqp setting"):
+        make_solver("daqp", max_iter=3)
+    with pytest.raises(RuntimeError, match="setup"):
+        make_solver("osqp").solve()
+
+
+def test_iteration_limit_is_reported_unsolved():
+    rng = np.random.default_rng(5)
+    P, q, A, l, u = small_qp(rng)
+    s = make_solver("osqp", max_iter=2, check_termination=1, polishing=False)
+    s.setup(P, q, A, l, u)
+    sol = s.solve()
+    assert not sol.solved
+    assert "maximum iterations" in sol.status
+    assert np.all(np.isnan(sol.x))
