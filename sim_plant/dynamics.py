@@ -1,0 +1,610 @@
+"""Hybrid rigid-body dynamics of the simulated AMBER 3: flat-foot contacts, impacts, honest unilaterality.
+
+This is the plant's physics, usable in-process without CAN (the closed-loop walk of the controller
+runs it directly). DESIGN section 5; the contact model is the paper's eq. (2) with the holonomic
+constraints (11, 13) of every foot in contact, plus a Baumgarte drift term.
+
+Public API
+----------
+``PlantConfig.from_toml(table)`` / ``PlantConfig(...)``
+    Frozen, validated configuration (the ``[plant]`` table of a TOML file; keys in `PlantConfig`).
+``HybridPlant(robot, config=PlantConfig())``
+    ``.reset(q, v=None, contact=None)``     state and contact set (default: soles within 1 mm of the
+                                          ground and flat are in contact); clears events and fall.
+    ``.step(tau, duration_s) -> list[PlantEvent]``
+                                          joint torques (6, model order) held for whole sub-steps.
+    ``.advance(duration_s, source) -> list[PlantEvent]``
+                                          same, with ``source.joint_torque(t, q, v, out)`` asked for
+                                          the torques at every sub-step (the emulated drives' loop).
+    ``.t, .q, .v`` (copies are the caller's business: arrays are the plant's own, read-only by contract),
+    ``.contact`` bool[2] (left, right), ``.contact_force`` (6,) (Fx, Fz, τy) left then right of the
+    last sub-step, ``.cop(side)`` world x of a contact foot's CoP (nan in the air),
+    ``.fallen``, ``.fall`` (`Fall(reason, t)` or None), ``.events`` (list of `PlantEvent`),
+    ``.counters`` (event kind → count, and ``"<kind>_substeps"`` → sub-steps spent in violation),
+    ``.robot`` (the plant's own, possibly mass-scaled, description), ``.ground_height(x)``,
+    ``.torso_pitch``, ``.torso_pitch_rate``, ``.push_log`` (pushes applied: t, impulse).
+
+Physics, and what happens after a violation
+-------------------------------------------
+- Integration: symplectic (semi-implicit) Euler at ``substep_s``: v ← v + h q̈(q, v), then q ← q + h v
+  (every joint of the planar model is prismatic or revolute, so q + h v is exact on the manifold).
+- A foot in contact is 3 planar constraints on its sole point (x, z, pitch), anchored where it
+  touched down: J q̈ + J̇ q̇ = −(k_d J q̇ + k_p e), e = sole pose − anchor (Baumgarte).
+- Lift-off: a contact whose normal force F_z would be below ``liftoff_force_n`` is released (the most
+  negative first) and the sub-step re-solved without it: F_z ≥ 0 therefore holds for every force
+  the plant applies.
+- Touchdown: a swing foot whose sole, toe or heel reaches the ground moving down, with the sole pitch
+  within ``touchdown_pitch_tol_rad`` of the (flat) ground and toe and heel over the same ground
+  height, becomes a contact through the plastic impact map (restitution 0), jointly with the feet
+  already in contact; a stance foot whose impulse would pull is released and the impact re-solved.
+- Any other ground penetration by a foot (landing on the heel/toe edge, a sole not flat enough,
+  a toe against the riser of a ground step) is a *tip* — the foot would rotate about its edge, which
+  this flat-foot model does not represent.
+- Every sub-step (and every impact impulse) checks the friction cone |F_x| ≤ μ F_z (*slip*) and
+  the CoP inside [heel, toe] of that sole, a·F_z ≤ −τ_y ≤ b·F_z (*tip*). A violation is an event
+  (recorded at its onset, its duration counted in sub-steps). Then ``slip_action``/``tip_action``
+  decides: ``"fall"`` (default) ends the run, reason ``"slip"``/``"tip"`` — this plant does not model
+  sliding or foot rotation, so continuing would apply forces no ground could; ``"continue"`` keeps
+  the rigid contact (for debugging a controller), the forces it needed being reported and counted.
+- Fall: hip height above the ground under it outside ``torso_height_range_m``, torso pitch outside
+  ``torso_pitch_range_rad``, or a knee or the hip below the ground end the run (reason, time).
+  After a fall `step`/`advance` do nothing.
+
+Disturbances (each reported as an event of kind ``"push"`` or listed in the plant's `describe()`):
+``pushes`` (time, horizontal impulse in N·s on the torso COM; ``duration_s`` 0 → a velocity jump
+D⁻¹ J_pᵀ p projected onto the contacts by the same plastic impact map, > 0 → a constant force
+p/duration over that window), ``mass_scale``/``inertia_scale`` (the plant builds its own scaled
+model; the controller's model is untouched), and a ground step (x ≥ ``ground_step_x_m`` → ground at
+``ground_step_height_m``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping, Protocol
+
+import numpy as np
+import pinocchio as pin
+
+from amber_hil.robot.description import SIDES, SOLE_HEEL_M, SOLE_TOE_M, RobotDescription
+from amber_hil.robot.model_terms import ModelTerms, impact_map
+
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+_ACTIONS = ("fall", "continue")
+EVENT_KINDS = ("touchdown", "liftoff", "slip", "tip", "fall", "push")
+# Numerical slack on the unilateral checks: forces come from a linear solve (~1e-10 relative).
+_FORCE_TOL_N = 1e-6
+
+
+class PlantConfigError(ValueError):
+    """A [plant] setting is missing or out of range; the message names the key and what is allowed."""
+
+
+@dataclass(frozen=True)
+class Push:
+    """A horizontal push on the torso COM: `impulse_ns` N·s at `time_s` (over `duration_s`, 0 = instant)."""
+
+    time_s: float
+    impulse_ns: float
+    duration_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """Settings of the hybrid dynamics ([plant] table of a TOML file; these are its keys)."""
+
+    substep_s: float = 0.5e-3
+    friction_mu: float = 0.8
+    baumgarte_kp: float = 1.0e4  # 1/s²: (100 rad/s)², critically damped with kd = 2·100
+    baumgarte_kd: float = 200.0  # 1/s
+    liftoff_force_n: float = 0.0
+    touchdown_pitch_tol_rad: float = 0.05
+    torso_height_range_m: tuple[float, float] = (0.45, 1.6)
+    torso_pitch_range_rad: tuple[float, float] = (-0.8, 0.8)
+    slip_action: str = "fall"
+    tip_action: str = "fall"
+    mass_scale: float = 1.0
+    inertia_scale: float = 1.0
+    ground_step_x_m: float = math.inf
+    ground_step_height_m: float = 0.0
+    pushes: tuple[Push, ...] = ()
+
+    def __post_init__(self) -> None:
+        def positive(name: str, upper: float | None = None) -> None:
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not value > 0 or not math.isfinite(value):
+                raise PlantConfigError(f"[plant] {name} must be a positive number, got {value!r}")
+            if upper is not None and value > upper:
+                raise PlantConfigError(f"[plant] {name} must be <= {upper}, got {value!r}")
+
+        def non_negative(name: str) -> None:
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not value >= 0 or not math.isfinite(value):
+                raise PlantConfigError(f"[plant] {name} must be a number >= 0, got {value!r}")
+
+        def interval(name: str) -> None:
+            value = getattr(self, name)
+            if (
+                not isinstance(value, tuple)
+                or len(value) != 2
+                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in value)
+                or not value[0] < value[1]
+            ):
+                raise PlantConfigError(f"[plant] {name} must be [lower, upper] with lower < upper, got {value!r}")
+
+        positive("substep_s", 0.5e-3)
+        positive("friction_mu")
+        non_negative("baumgarte_kp")
+        non_negative("baumgarte_kd")
+        non_negative("liftoff_force_n")
+        positive("touchdown_pitch_tol_rad", 0.5)
+        positive("mass_scale")
+        positive("inertia_scale")
+        interval("torso_height_range_m")
+        interval("torso_pitch_range_rad")
+        for name in ("slip_action", "tip_action"):
+            if getattr(self, name) not in _ACTIONS:
+                raise PlantConfigError(f"[plant] {name} must be one of {_ACTIONS}, got {getattr(self, name)!r}")
+        x = self.ground_step_x_m
+        if not isinstance(x, (int, float)) or isinstance(x, bool) or math.isnan(x):
+            raise PlantConfigError(f"[plant] ground_step_x_m must be a number (m), got {x!r}")
+        h = self.ground_step_height_m
+        if not isinstance(h, (int, float)) or isinstance(h, bool) or not math.isfinite(h) or abs(h) > 0.5:
+            raise PlantConfigError(f"[plant] ground_step_height_m must be a number in [-0.5, 0.5] m, got {h!r}")
+        for i, p in enumerate(self.pushes):
+            if not isinstance(p, Push):
+                raise PlantConfigError(f"[plant] pushes[{i}] must be a Push, got {p!r}")
+            if not (p.time_s >= 0 and math.isfinite(p.time_s) and math.isfinite(p.impulse_ns) and p.duration_s >= 0):
+                raise PlantConfigError(
+                    f"[plant] push {i}: time_s >= 0, finite impulse_ns and duration_s >= 0 required, got {p!r}"
+                )
+
+    @classmethod
+    def from_toml(cls, table: Mapping[str, Any] | None) -> "PlantConfig":
+        """Build from a `[plant]` table; unknown keys are an error naming the known ones."""
+        table = dict(table or {})
+        fields = {f.name for f in dataclasses.fields(cls)}
+        pushes_raw = table.pop("push", None)
+        if "pushes" in table:
+            raise PlantConfigError("[plant] pushes are given as [[plant.push]] tables (time_s, impulse_ns, duration_s)")
+        unknown = sorted(set(table) - fields)
+        if unknown:
+            raise PlantConfigError(f"[plant] unknown key(s) {unknown}; known keys: {sorted(fields - {'pushes'}) + ['push']}")
+        kwargs: dict[str, Any] = {}
+        for key, value in table.items():
+            kwargs[key] = tuple(value) if isinstance(value, list) else value
+        if pushes_raw is not None:
+            if not isinstance(pushes_raw, list) or not all(isinstance(p, Mapping) for p in pushes_raw):
+                raise PlantConfigError("[plant] push must be an array of tables [[plant.push]] with time_s, impulse_ns")
+            pushes = []
+            for i, p in enumerate(pushes_raw):
+                extra = sorted(set(p) - {"time_s", "impulse_ns", "duration_s"})
+                if extra or "time_s" not in p or "impulse_ns" not in p:
+                    raise PlantConfigError(
+                        f"[[plant.push]] {i}: needs time_s and impulse_ns (and optional duration_s), got keys {sorted(p)}"
+                    )
+                pushes.append(Push(float(p["time_s"]), float(p["impulse_ns"]), float(p.get("duration_s", 0.0))))
+            kwargs["pushes"] = tuple(pushes)
+        return cls(**kwargs)
+
+
+@dataclass(frozen=True)
+class PlantEvent:
+    """Something the plant did or detected: kind in `EVENT_KINDS`, side "left"/"right" or "" (body)."""
+
+    t: float
+    kind: str
+    side: str
+    detail: str
+
+
+@dataclass(frozen=True)
+class Fall:
+    reason: str
+    t: float
+
+
+class TorqueSource(Protocol):
+    """Joint torques at every sub-step (the emulated drives' own loop, sim_plant.drives)."""
+
+    def joint_torque(self, t: float, q: np.ndarray, v: np.ndarray, out: np.ndarray) -> None: ...
+
+
+def scaled_robot(robot: RobotDescription, mass_scale: float, inertia_scale: float) -> RobotDescription:
+    """A copy of `robot` whose link masses and rotational inertias are scaled (model mismatch)."""
+    if mass_scale == 1.0 and inertia_scale == 1.0:
+        return robot
+    model = robot.model.copy()
+    for i in range(1, model.njoints):
+        inertia = model.inertias[i]
+        model.inertias[i] = pin.Inertia(inertia.mass * mass_scale, inertia.lever, inertia.inertia * inertia_scale)
+    return dataclasses.replace(robot, model=model, total_mass=float(sum(x.mass for x in model.inertias)))
+
+
+class HybridPlant:
+    """AMBER 3 with rigid flat-foot contacts; see the module docstring for the model and the API."""
+
+    def __init__(self, robot: RobotDescription, config: PlantConfig | None = None) -> None:
+        self.config = config or PlantConfig()
+        self.robot = scaled_robot(robot, self.config.mass_scale, self.config.inertia_scale)
+        self._model = self.robot.model
+        self._data = self._model.createData()
+        self._terms = ModelTerms.empty(self.robot)  # only sole Jacobians are filled: for impact_map
+        nv = self._model.nv
+        self._h = float(self.config.substep_s)
+        self._sole = [self.robot.sole_frame[s] for s in SIDES]
+        self._toe = [self.robot.toe_frame[s] for s in SIDES]
+        self._heel = [self.robot.heel_frame[s] for s in SIDES]
+        self._knee_joint = [self._model.getJointId(f"{s}_knee") for s in SIDES]
+        self._torso = self.robot.torso_frame
+        self._imu = self.robot.imu_frame
+        self._zero = np.zeros(nv)
+        self._tau_full = np.zeros(nv)
+        self._tau = np.zeros(6)
+        self._J = [np.zeros((3, nv)) for _ in SIDES]
+        self._drift = [np.zeros(3) for _ in SIDES]
+        self._pose = [np.zeros(3) for _ in SIDES]
+        self._anchor = [np.zeros(3) for _ in SIDES]
+        self._Jc = {k: np.zeros((3 * k, nv)) for k in (1, 2)}
+        self._gamma = {k: np.zeros(3 * k) for k in (1, 2)}
+        self._force = np.zeros(6)
+        self._violating = {"slip": [False, False], "tip": [False, False]}
+        self._pushes = sorted(self.config.pushes, key=lambda p: p.time_s)
+        self.reset(robot.squat_configuration())
+
+    # ----------------------------------------------------------------------------------- state
+    def reset(self, q: np.ndarray, v: np.ndarray | None = None, contact: tuple[bool, bool] | None = None) -> None:
+        """Set the state; clear time, events, counters and the fall. Contacts are anchored where they are."""
+        q = np.asarray(q, dtype=float)
+        if q.shape != (self._model.nq,):
+            raise ValueError(f"q must have shape ({self._model.nq},), got {q.shape}")
+        self._q = q.copy()
+        self._v = np.zeros(self._model.nv) if v is None else np.asarray(v, dtype=float).copy()
+        if self._v.shape != (self._model.nv,):
+            raise ValueError(f"v must have shape ({self._model.nv},), got {self._v.shape}")
+        self._t = 0.0
+        self._steps = 0
+        self._fall: Fall | None = None
+        self.events: list[PlantEvent] = []
+        self.counters: dict[str, int] = {k: 0 for k in EVENT_KINDS}
+        self.counters.update({"slip_substeps": 0, "tip_substeps": 0})
+        self.push_log: list[tuple[float, float]] = []
+        self._next_push = 0
+        self._force[:] = 0.0
+        for flags in self._violating.values():
+            flags[:] = [False, False]
+        self._kinematics()
+        if contact is None:
+            contact = tuple(
+                abs(self._pose[i][1] - self.ground_height(self._pose[i][0])) < 1e-3
+                and abs(self._pose[i][2]) < self.config.touchdown_pitch_tol_rad
+                for i in range(2)
+            )
+        self._contact = [bool(c) for c in contact]
+        for i in range(2):
+            if self._contact[i]:
+                self._set_anchor(i)
+
+    @property
+    def t(self) -> float:
+        return self._t
+
+    @property
+    def q(self) -> np.ndarray:
+        return self._q
+
+    @property
+    def v(self) -> np.ndarray:
+        return self._v
+
+    @property
+    def contact(self) -> np.ndarray:
+        return np.array(self._contact, dtype=bool)
+
+    @property
+    def contact_force(self) -> np.ndarray:
+        return self._force
+
+    @property
+    def fallen(self) -> bool:
+        return self._fall is not None
+
+    @property
+    def fall(self) -> Fall | None:
+        return self._fall
+
+    @property
+    def torso_pitch(self) -> float:
+        return float(self._q[2])
+
+    @property
+    def torso_pitch_rate(self) -> float:
+        return float(self._v[2])
+
+    def cop(self, side: str) -> float:
+        """World x of the centre of pressure of `side`'s sole (nan when not pressing on the ground)."""
+        i = SIDES.index(side)
+        fz = self._force[3 * i + 1]
+        if not self._contact[i] or fz <= 0.0:
+            return math.nan
+        return float(self._pose[i][0] - self._force[3 * i + 2] / fz)
+
+    def sole_pose(self, side: str) -> np.ndarray:
+        """(x, z, pitch) of the sole point, at the current state."""
+        return self._pose[SIDES.index(side)].copy()
+
+    def ground_height(self, x: float) -> float:
+        return self.config.ground_step_height_m if x >= self.config.ground_step_x_m else 0.0
+
+    def describe(self) -> dict[str, Any]:
+        """The disturbances and settings this plant runs with (for a run's summary)."""
+        c = self.config
+        return {
+            "substep_s": c.substep_s,
+            "friction_mu": c.friction_mu,
+            "mass_scale": c.mass_scale,
+            "inertia_scale": c.inertia_scale,
+            "ground_step": None
+            if not math.isfinite(c.ground_step_x_m)
+            else {"x_m": c.ground_step_x_m, "height_m": c.ground_step_height_m},
+            "pushes": [dataclasses.asdict(p) for p in c.pushes],
+            "pushes_applied": [{"t": t, "impulse_ns": p} for t, p in self.push_log],
+        }
+
+    # -------------------------------------------------------------------------------- stepping
+    def step(self, tau: np.ndarray, duration_s: float) -> list[PlantEvent]:
+        """Hold joint torques `tau` (6, N·m, model order) for `duration_s` (a whole number of sub-steps)."""
+        self._tau[:] = tau
+        return self._run(duration_s, None)
+
+    def advance(self, duration_s: float, source: TorqueSource) -> list[PlantEvent]:
+        """Advance `duration_s`, asking `source` for the joint torques at the start of every sub-step."""
+        return self._run(duration_s, source)
+
+    def substeps(self, duration_s: float) -> int:
+        n = round(duration_s / self._h)
+        if n < 0 or abs(n * self._h - duration_s) > 1e-9 * max(1.0, duration_s):
+            raise ValueError(
+                f"duration {duration_s!r} s is not a whole number of plant sub-steps of {self._h} s"
+            )
+        return n
+
+    def _run(self, duration_s: float, source: TorqueSource | None) -> list[PlantEvent]:
+        n = self.substeps(duration_s)
+        first = len(self.events)
+        for _ in range(n):
+            if self._fall is not None:
+                break
+            if source is not None:
+                source.joint_torque(self._t, self._q, self._v, self._tau)
+            self._substep()
+        return self.events[first:]
+
+    # --------------------------------------------------------------------------------- physics
+    def _kinematics(self) -> None:
+        """Forward kinematics at (q, v) with zero q̈: placements, Jacobians, sole drifts and poses."""
+        m, d = self._model, self._data
+        pin.forwardKinematics(m, d, self._q, self._v, self._zero)
+        pin.updateFramePlacements(m, d)
+        pin.computeJointJacobians(m, d)
+        for i, fid in enumerate(self._sole):
+            R = d.oMf[fid].rotation
+            t = d.oMf[fid].translation
+            pose = self._pose[i]
+            pose[0], pose[1], pose[2] = t[0], t[2], math.atan2(R[0, 2], R[0, 0])
+
+    def _contact_rows(self, i: int) -> None:
+        m, d = self._model, self._data
+        fid = self._sole[i]
+        J6 = pin.getFrameJacobian(m, d, fid, _LWA)
+        self._J[i][0] = J6[0]
+        self._J[i][1] = J6[2]
+        self._J[i][2] = J6[4]
+        acc = pin.getFrameClassicalAcceleration(m, d, fid, _LWA)
+        self._drift[i][0] = acc.linear[0]
+        self._drift[i][1] = acc.linear[2]
+        self._drift[i][2] = acc.angular[1]
+
+    def _set_anchor(self, i: int) -> None:
+        a = self._anchor[i]
+        a[0] = self._pose[i][0]
+        a[1] = self.ground_height(self._pose[i][0])
+        a[2] = 0.0
+
+    def _event(self, kind: str, side: str, detail: str) -> None:
+        self.events.append(PlantEvent(self._t, kind, side, detail))
+        self.counters[kind] += 1
+
+    def _end(self, reason: str, side: str = "") -> None:
+        self._fall = Fall(reason, self._t)
+        self._event("fall", side, reason)
+
+    def _substep(self) -> None:
+        self._kinematics()
+        self._apply_instant_pushes()
+        if self._ground_checks():
+            return
+        qdd = self._solve()
+        if qdd is None:
+            return
+        h = self._h
+        self._v += h * qdd
+        self._q += h * self._v
+        self._t = (self._steps + 1) * h  # no accumulated round-off: t is exact multiples of h
+        self._steps += 1
+
+    def _external_force(self) -> None:
+        """Joint torques plus any push being applied over a window (a force on the torso COM)."""
+        self._tau_full[:3] = 0.0
+        self._tau_full[3:] = self._tau
+        for p in self._pushes:
+            if p.duration_s > 0 and p.time_s <= self._t < p.time_s + p.duration_s:
+                Jp = pin.getFrameJacobian(self._model, self._data, self._imu, _LWA)
+                self._tau_full += Jp[0] * (p.impulse_ns / p.duration_s)
+
+    def _apply_instant_pushes(self) -> None:
+        while self._next_push < len(self._pushes) and self._pushes[self._next_push].time_s <= self._t + 0.5 * self._h:
+            p = self._pushes[self._next_push]
+            self._next_push += 1
+            self.push_log.append((self._t, p.impulse_ns))
+            self._event("push", "", f"{p.impulse_ns:+.3f} N*s on the torso over {p.duration_s} s")
+            if p.duration_s > 0:
+                continue
+            # Velocity jump of an impulse through the torso-COM Jacobian, then the contacts absorb
+            # what they must (the same plastic projection as a touchdown).
+            Jp = pin.getFrameJacobian(self._model, self._data, self._imu, _LWA)
+            pin.crba(self._model, self._data, self._q)
+            D = self._data.M
+            self._v += np.linalg.solve(D, Jp[0] * p.impulse_ns)
+            self._impact([i for i in range(2) if self._contact[i]], "push")
+            self._kinematics()
+
+    def _impact(self, sides: list[int], why: str) -> bool:
+        """Plastic impact onto `sides`; a contact whose impulse would pull is released. False if a fall."""
+        while sides:
+            for i in sides:
+                self._contact_rows(i)
+                self._terms.sole_jacobian[SIDES[i]][:] = self._J[i]
+            names = [SIDES[i] for i in sides]
+            v_plus, impulse = impact_map(self.robot, self._data, self._q, self._v, self._terms, names)
+            pulling = [(impulse[3 * k + 1], i) for k, i in enumerate(sides) if impulse[3 * k + 1] < -_FORCE_TOL_N * self._h]
+            if pulling:
+                _, i = min(pulling)
+                sides = [s for s in sides if s != i]
+                if self._contact[i]:
+                    self._contact[i] = False
+                    self._event("liftoff", SIDES[i], f"impulse would pull at {why}")
+                continue
+            self._v[:] = v_plus
+            for k, i in enumerate(sides):
+                if not self._unilateral(i, impulse[3 * k : 3 * k + 3], f"{why} impulse"):
+                    return False
+            return True
+        return True
+
+    def _ground_checks(self) -> bool:
+        """Falls, edge contacts and touchdowns at the current kinematics. True when the run ended."""
+        d = self._data
+        q = self._q
+        lo, hi = self.config.torso_height_range_m
+        height = q[1] - self.ground_height(q[0])
+        if not lo <= height <= hi:
+            self._end(f"torso height {height:.3f} m outside [{lo}, {hi}]")
+            return True
+        lo, hi = self.config.torso_pitch_range_rad
+        if not lo <= q[2] <= hi:
+            self._end(f"torso pitch {q[2]:.3f} rad outside [{lo}, {hi}]")
+            return True
+        for i, jid in enumerate(self._knee_joint):
+            p = d.oMi[jid].translation
+            if p[2] < self.ground_height(p[0]):
+                self._end("knee touched the ground", SIDES[i])
+                return True
+        hip = d.oMf[self._torso].translation
+        if hip[2] < self.ground_height(hip[0]):
+            self._end("hip touched the ground")
+            return True
+        landing = []
+        for i in range(2):
+            if self._contact[i]:
+                continue
+            toe = d.oMf[self._toe[i]].translation
+            heel = d.oMf[self._heel[i]].translation
+            sole = self._pose[i]
+            g_toe, g_heel, g_sole = self.ground_height(toe[0]), self.ground_height(heel[0]), self.ground_height(sole[0])
+            if toe[2] > g_toe and heel[2] > g_heel and sole[1] > g_sole:
+                continue
+            vz = pin.getFrameVelocity(self._model, d, self._sole[i], _LWA).linear[2]
+            flat = abs(sole[2]) <= self.config.touchdown_pitch_tol_rad and g_toe == g_heel
+            if flat and vz < 0.0:
+                landing.append(i)
+            elif not flat:
+                what = "not flat" if g_toe == g_heel else "over a ground step edge"
+                self._event("tip", SIDES[i], f"foot edge hit the ground, sole pitch {sole[2]:.3f} rad, {what}")
+                self._end("tip: landed on a foot edge", SIDES[i])
+                return True
+        if landing:
+            for i in landing:
+                self._contact[i] = True
+                self._set_anchor(i)
+                self._event("touchdown", SIDES[i], f"sole x {self._pose[i][0]:.4f} m")
+            ok = self._impact([i for i in range(2) if self._contact[i]], "touchdown")
+            self._kinematics()
+            if not ok:
+                return True
+        return False
+
+    def _solve(self) -> np.ndarray | None:
+        """q̈ of eq. (2) with the current contacts, releasing pulling feet; None if a violation ended the run."""
+        self._external_force()
+        m, d = self._model, self._data
+        cfg = self.config
+        for i in range(2):
+            if self._contact[i]:
+                self._contact_rows(i)
+        while True:
+            active = [i for i in range(2) if self._contact[i]]
+            if not active:
+                self._force[:] = 0.0
+                return pin.aba(m, d, self._q, self._v, self._tau_full)
+            k = len(active)
+            Jc, gamma = self._Jc[k], self._gamma[k]
+            for r, i in enumerate(active):
+                Jc[3 * r : 3 * r + 3] = self._J[i]
+                e = self._pose[i] - self._anchor[i]
+                # Baumgarte: J q̈ + J̇ q̇ = −(k_d J q̇ + k_p e) (eq. 13 plus drift stabilisation);
+                # Pinocchio's KKT takes γ with J q̈ = −γ (as model_terms.constrained_dynamics).
+                gamma[3 * r : 3 * r + 3] = self._drift[i] + cfg.baumgarte_kd * (self._J[i] @ self._v) + cfg.baumgarte_kp * e
+            qdd = pin.forwardDynamics(m, d, self._q, self._v, self._tau_full, Jc, gamma, 0.0)
+            lam = d.lambda_c
+            worst, side = cfg.liftoff_force_n, -1
+            for r, i in enumerate(active):
+                if lam[3 * r + 1] < worst:
+                    worst, side = lam[3 * r + 1], i
+            if side < 0:
+                break
+            self._contact[side] = False
+            self._event("liftoff", SIDES[side], f"normal force would be {worst:.2f} N")
+        self._force[:] = 0.0
+        for r, i in enumerate(active):
+            self._force[3 * i : 3 * i + 3] = lam[3 * r : 3 * r + 3]
+        for i in active:
+            if not self._unilateral(i, self._force[3 * i : 3 * i + 3], "contact force", per_substep=True):
+                return None
+        for i in range(2):
+            if not self._contact[i]:
+                self._violating["slip"][i] = self._violating["tip"][i] = False
+        return qdd
+
+    def _unilateral(self, i: int, f: np.ndarray, what: str, per_substep: bool = False) -> bool:
+        """Friction cone and CoP-in-sole of one foot's force (or impulse). False if the run ended."""
+        fx, fz, ty = float(f[0]), float(f[1]), float(f[2])
+        tol = _FORCE_TOL_N if per_substep else _FORCE_TOL_N * self._h
+        checks = (
+            ("slip", abs(fx) > self.config.friction_mu * fz + tol, f"{what}: |Fx| {abs(fx):.2f} > mu*Fz {self.config.friction_mu * fz:.2f}"),
+            ("tip", -ty > SOLE_TOE_M * fz + tol, f"{what}: CoP past the toe ({-ty / fz if fz > 0 else math.inf:+.4f} m > {SOLE_TOE_M})"),
+            ("tip", ty > SOLE_HEEL_M * fz + tol, f"{what}: CoP past the heel ({-ty / fz if fz > 0 else -math.inf:+.4f} m < {-SOLE_HEEL_M})"),
+        )
+        tipping = False
+        slipping = False
+        for kind, bad, detail in checks:
+            if not bad:
+                continue
+            if kind == "slip":
+                slipping = True
+            else:
+                tipping = True
+            if not (per_substep and self._violating[kind][i]):
+                self._event(kind, SIDES[i], detail)
+            if per_substep:
+                self.counters[f"{kind}_substeps"] += 1
+            action = self.config.slip_action if kind == "slip" else self.config.tip_action
+            if action == "fall":
+                self._end(f"{kind}: {detail}", SIDES[i])
+                return False
+        if per_substep:
+            self._violating["slip"][i] = slipping
+            self._violating["tip"][i] = tipping
+        return True
