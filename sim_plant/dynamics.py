@@ -21,6 +21,7 @@ Public API
     last sub-step, ``.cop(side)`` world x of a contact foot's CoP (nan in the air),
     ``.fallen``, ``.fall`` (`Fall(reason, t)` or None), ``.events`` (list of `PlantEvent`),
     ``.counters`` (event kind → count, and ``"<kind>_substeps"`` → sub-steps spent in violation),
+    ``.last_impact`` (`Impact`: v⁻, v⁺, impulse of the latest touchdown or push),
     ``.robot`` (the plant's own, possibly mass-scaled, description), ``.ground_height(x)``,
     ``.torso_pitch``, ``.torso_pitch_rate``, ``.push_log`` (pushes applied: t, impulse).
 
@@ -76,6 +77,8 @@ _ACTIONS = ("fall", "continue")
 EVENT_KINDS = ("touchdown", "liftoff", "slip", "tip", "fall", "push")
 # Numerical slack on the unilateral checks: forces come from a linear solve (~1e-10 relative).
 _FORCE_TOL_N = 1e-6
+# A stance sole's toe/heel may sit this far below its anchor height (Baumgarte transients).
+_EDGE_TOL_M = 1e-3
 
 
 class PlantConfigError(ValueError):
@@ -206,6 +209,22 @@ class Fall:
     t: float
 
 
+@dataclass(frozen=True)
+class Impact:
+    """One plastic impact at configuration q: D (v⁺ − v⁻) = J_hᵀ Λ (+ J_pᵀ p for a push), J_h v⁺ = 0.
+
+    `sides` are the feet in contact after it; Λ has 3 entries (Fx, Fz, τy impulses) per side.
+    """
+
+    t: float
+    cause: str  # "touchdown" or "push"
+    sides: tuple[str, ...]
+    q: np.ndarray
+    v_minus: np.ndarray
+    v_plus: np.ndarray
+    impulse: np.ndarray
+
+
 class TorqueSource(Protocol):
     """Joint torques at every sub-step (the emulated drives' own loop, sim_plant.drives)."""
 
@@ -272,6 +291,7 @@ class HybridPlant:
         self.counters.update({"slip_substeps": 0, "tip_substeps": 0})
         self.push_log: list[tuple[float, float]] = []
         self._next_push = 0
+        self.last_impact: Impact | None = None
         self._force[:] = 0.0
         for flags in self._violating.values():
             flags[:] = [False, False]
@@ -457,11 +477,12 @@ class HybridPlant:
             Jp = pin.getFrameJacobian(self._model, self._data, self._imu, _LWA)
             pin.crba(self._model, self._data, self._q)
             D = self._data.M
+            v_before = self._v.copy()
             self._v += np.linalg.solve(D, Jp[0] * p.impulse_ns)
-            self._impact([i for i in range(2) if self._contact[i]], "push")
+            self._impact([i for i in range(2) if self._contact[i]], "push", v_before)
             self._kinematics()
 
-    def _impact(self, sides: list[int], why: str) -> bool:
+    def _impact(self, sides: list[int], why: str, v_before: np.ndarray | None = None) -> bool:
         """Plastic impact onto `sides`; a contact whose impulse would pull is released. False if a fall."""
         while sides:
             for i in sides:
@@ -477,6 +498,10 @@ class HybridPlant:
                     self._contact[i] = False
                     self._event("liftoff", SIDES[i], f"impulse would pull at {why}")
                 continue
+            self.last_impact = Impact(
+                self._t, why, tuple(names), self._q.copy(),
+                self._v.copy() if v_before is None else v_before, v_plus.copy(), impulse.copy(),
+            )
             self._v[:] = v_plus
             for k, i in enumerate(sides):
                 if not self._unilateral(i, impulse[3 * k : 3 * k + 3], f"{why} impulse"):
@@ -508,10 +533,15 @@ class HybridPlant:
             return True
         landing = []
         for i in range(2):
-            if self._contact[i]:
-                continue
             toe = d.oMf[self._toe[i]].translation
             heel = d.oMf[self._heel[i]].translation
+            if self._contact[i]:
+                # A flat stance foot is at its ground height; only a ground step can cut into it.
+                if toe[2] < self.ground_height(toe[0]) - _EDGE_TOL_M or heel[2] < self.ground_height(heel[0]) - _EDGE_TOL_M:
+                    self._event("tip", SIDES[i], "a ground step edge cuts into the stance sole")
+                    self._end("tip: stance sole over a ground step edge", SIDES[i])
+                    return True
+                continue
             sole = self._pose[i]
             g_toe, g_heel, g_sole = self.ground_height(toe[0]), self.ground_height(heel[0]), self.ground_height(sole[0])
             if toe[2] > g_toe and heel[2] > g_heel and sole[1] > g_sole:
