@@ -1,0 +1,173 @@
+"""The loop's state estimate: base x, z and their rates from stance-foot kinematics (DESIGN §5, §6).
+
+The robot measures its six joints (encoders) and the torso pitch and pitch rate (the IMU); nothing
+measures where the base is. A stance sole is at rest, flat on the ground, at a point it reached at
+touchdown (its anchor), so the base follows from the joints: with the planar base PX → PZ → RY, the
+sole point's world position is (x, z) + s(pitch, joints), exactly linear in (x, z). One forward
+kinematics at x = z = 0 gives s, and x, z = anchor − s (least squares over both feet in double
+support: the mean). Velocities from the holonomic constraint of eq. (11), J_stance q̇ = 0: the base
+columns of J are the identity, so (ẋ, ż) = −J_rest q̇_rest, the mean over the stance feet.
+
+Anchors. `reset` anchors both feet where the start squat puts them. When the stance set changes, the
+estimate is first formed with the old stance feet at the current joint angles, then:
+- a foot that touches down is anchored at its sole x under that estimate and at the ground, z = 0
+  (flat ground: re-anchoring z from the estimate would let each early touchdown add up as drift);
+- a foot that stays in stance is re-anchored where that estimate puts it, so a lift-off never makes
+  the estimate jump when the two feet disagreed (slip, ground step, IMU bias): the disagreement is
+  kept, not split anew.
+With no foot in stance the base is unobservable here: position is held, base velocity is zero and
+`contact` is all False, which the loop's fall detection treats as such.
+
+The stance set comes from the caller (gait schedule or contact belief), not from a simulator.
+`stance_pitch_residual` is the largest |sole pitch| of the stance feet: ~0 when the IMU, the joints
+and "flat on the ground" agree; the loop can watch it as a tip-over or IMU fault sign.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+import pinocchio as pin
+
+from amber_hil.robot.description import N_BASE, SIDES, RobotDescription
+from amber_hil.robot.model_terms import frame_pitch
+from controller.types import RobotState
+
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+_XZ = np.array([0, 2])  # x, z rows of a translation / of a 6-D Jacobian's linear part
+
+
+class EstimatorError(ValueError):
+    """Bad input to the estimator; the message says what was wrong and what is allowed."""
+
+
+def stance_flags(stance: Sequence[str] | Sequence[bool] | np.ndarray) -> tuple[bool, bool]:
+    """(left, right) from ("left", ...) / a bool pair / a bool array of 2."""
+    if isinstance(stance, str):
+        stance = (stance,)
+    if len(stance) == 0:
+        return False, False
+    first = stance[0]
+    if isinstance(first, str):
+        bad = [s for s in stance if s not in SIDES]
+        if bad:
+            raise EstimatorError(f"stance sides must be 'left' and/or 'right', got {list(stance)!r}")
+        return "left" in stance, "right" in stance
+    if len(stance) != 2:
+        raise EstimatorError(f"stance as flags must be two booleans (left, right), got {list(stance)!r}")
+    return bool(stance[0]), bool(stance[1])
+
+
+class StateEstimator:
+    """Encoders + IMU pitch + stance feet → `RobotState` (q, v in model order), filled in place."""
+
+    def __init__(self, robot: RobotDescription) -> None:
+        self.robot = robot
+        self._model = robot.model
+        self._data = robot.new_data()
+        self._sole = tuple(robot.sole_frame[s] for s in SIDES)
+        self._q_fk = np.zeros(robot.nq)  # (0, 0, pitch, joints): the base-free kinematics
+        self._v_rest = np.zeros(robot.nv - 2)  # (pitch rate, joint rates)
+        self._offset = np.zeros((2, 2))  # per side: s = sole (x, z) relative to the base (x, z)
+        self._rate = np.zeros((2, 2))  # per side: −J_rest q̇_rest = base (ẋ, ż) if that foot is at rest
+        self._pitch = np.zeros(2)
+        self.anchor = np.zeros((2, 2))  # per side (left, right): sole (x, z) on the ground
+        self.base = np.zeros(2)  # x, z
+        self.base_velocity = np.zeros(2)
+        self.stance = (True, True)
+        self.stance_pitch_residual = 0.0
+        # The IMU is fixed on the torso: its pitch is the base pitch q[2] plus a mounting constant.
+        q0 = np.zeros(robot.nq)
+        pin.framesForwardKinematics(self._model, self._data, q0)
+        self._imu_offset = frame_pitch(self._data, robot.imu_frame)
+
+    def reset(self, q0: np.ndarray) -> None:
+        """Start from the full configuration `q0` (the initial squat), both feet in stance where q0 puts them."""
+        q0 = np.asarray(q0, dtype=float)
+        if q0.shape != (self.robot.nq,):
+            raise EstimatorError(f"reset expects q0 of shape ({self.robot.nq},), got {q0.shape}")
+        self._kinematics(q0[2], q0[N_BASE:], np.zeros(self.robot.nv - N_BASE), 0.0, velocities=False)
+        self.base[:] = q0[:2]
+        self.anchor[:] = self.base + self._offset
+        self.base_velocity[:] = 0.0
+        self.stance = (True, True)
+
+    def update(
+        self,
+        t: float,
+        joint_position: np.ndarray,
+        joint_velocity: np.ndarray,
+        imu_pitch: float,
+        imu_rate: float,
+        stance: Sequence[str] | Sequence[bool] | np.ndarray,
+        out: RobotState,
+    ) -> RobotState:
+        """Estimate the state at time t from one tick's measurements and write it into `out`."""
+        flags = stance_flags(stance)
+        pitch = imu_pitch - self._imu_offset
+        self._kinematics(pitch, joint_position, joint_velocity, imu_rate, velocities=any(flags))
+        if flags != self.stance:
+            self._place_base(self.stance)
+            for i in (0, 1):
+                if flags[i]:
+                    self.anchor[i, 0] = self.base[0] + self._offset[i, 0]
+                    # Touchdown: on the (flat) ground; staying in stance: where it is now.
+                    self.anchor[i, 1] = self.base[1] + self._offset[i, 1] if self.stance[i] else 0.0
+            self.stance = flags
+        self._place_base(flags)
+        out.t = t
+        out.q[0] = self.base[0]
+        out.q[1] = self.base[1]
+        out.q[2] = pitch
+        out.q[N_BASE:] = joint_position
+        out.v[0] = self.base_velocity[0]
+        out.v[1] = self.base_velocity[1]
+        out.v[2] = imu_rate
+        out.v[N_BASE:] = joint_velocity
+        out.contact[0] = flags[0]
+        out.contact[1] = flags[1]
+        return out
+
+    def _kinematics(
+        self, pitch: float, joints: np.ndarray, joint_rates: np.ndarray, pitch_rate: float, velocities: bool
+    ) -> None:
+        """Sole offsets s (and, if asked, the at-rest base rates) at x = z = 0 for both feet."""
+        q = self._q_fk
+        q[2] = pitch
+        q[N_BASE:] = joints
+        model, data = self._model, self._data
+        if velocities:
+            pin.computeJointJacobians(model, data, q)  # runs the forward kinematics too
+            self._v_rest[0] = pitch_rate
+            self._v_rest[1:] = joint_rates
+        else:
+            pin.forwardKinematics(model, data, q)
+        pin.updateFramePlacements(model, data)
+        for i, fid in enumerate(self._sole):
+            self._offset[i] = data.oMf[fid].translation[_XZ]
+            self._pitch[i] = frame_pitch(data, fid)
+            if velocities:
+                J = pin.getFrameJacobian(model, data, fid, _LWA)
+                # Base columns of the x, z rows are the identity (PX, PZ in world axes), so the sole
+                # at rest (eq. 11) gives the base rate directly.
+                self._rate[i] = -(J[_XZ, 2:] @ self._v_rest)
+
+    def _place_base(self, flags: tuple[bool, bool]) -> None:
+        n = int(flags[0]) + int(flags[1])
+        if n == 0:
+            self.base_velocity[:] = 0.0
+            self.stance_pitch_residual = 0.0
+            return
+        self.base[:] = 0.0
+        self.base_velocity[:] = 0.0
+        residual = 0.0
+        for i in (0, 1):
+            if flags[i]:
+                self.base += self.anchor[i] - self._offset[i]
+                self.base_velocity += self._rate[i]
+                residual = max(residual, abs(self._pitch[i]))
+        if n == 2:
+            self.base *= 0.5
+            self.base_velocity *= 0.5
+        self.stance_pitch_residual = residual
