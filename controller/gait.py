@@ -1,0 +1,263 @@
+"""The gait clock: alternating single/double support from the squat, and the MPC's three-domain horizon.
+
+Timeline (t in seconds since the walk's start, paper TABLE I defaults):
+
+    DS0 (t_start_ds, feet side by side)  SS1  DS1  SS2  DS2 ... SSn  DSn (final, never ends: finished)
+
+SS k swings `first_swing` for odd k and the other foot for even k. Step length convention: every new
+stance foot lands `step_length` ahead of the previous stance foot, so in every DS the feet are
+`step_length` apart (the first swing, from side by side, travels one step length; later swings travel
+two). The walk STOPS in DS with the feet left `step_length` apart (not brought together): every step
+is then the same step and the final DS is an ordinary DS that never ends. With n_steps = 0 the robot
+just stands in DS0.
+
+Horizon (paper §III-D.2): sample k = 0..N-1 covers time t + (k+1)·ΔT. Each sample takes the support
+of the phase in force at its time, so the samples split into the three domains of the paper: the rest
+of the current phase (N1), the whole next phase (N2) and the remainder (N3), N1 + N2 + N3 = N at every
+t. In a steady walk this is the paper's N1 = (T − t_in_phase)/ΔT, N2 = T_next/ΔT, N3 = t_in_phase/ΔT,
+up to the convention that a sample falling exactly on a phase boundary belongs to the later phase.
+Near the start (DS0 may differ from T_DS) and the end (the final DS lasts for ever) the same rule
+stays right with no special cases. ZMP bounds are in WORLD x (sole points under the ankles):
+SS = stance sole + [−heel, +toe]; DS = rear heel to front toe; each shrunk by `zmp_margin`. The next
+stance is thus shifted by the step length (the paper's eq. 18 text writes "a_SS + 0.5 L_step": its
+L_step is then the swing travel of a steady step, i.e. twice our per-foot advance; here L_step is what
+TABLE I calls the step length, the advance per step).
+
+ZMP goal (what the MPC's eq. 19 tracks; chosen to keep the plan capturable, see lip_mpc): in SS the
+centre of the stance sole's support interval; in DS a linear ramp over T_DS from the centre of the rear
+(last stance) sole to the centre of the front (next stance) sole, so the goal is continuous; in DS0
+from `zmp_x0` (default: the centre of the first stance sole) to the first stance sole's centre; in the
+final DS from the rear sole's centre to the midpoint of the two soles' centres, then held.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Any, Mapping
+
+import numpy as np
+
+from amber_hil.robot.description import SIDES, SOLE_HEEL_M, SOLE_TOE_M
+
+DS = 0
+SS = 1
+DOMAIN_NAMES = ("DS", "SS")
+_BOUNDARY_EPS = 1e-9  # a sample within 1 ns of a phase boundary belongs to the later phase
+
+
+class GaitConfigError(ValueError):
+    """A [gait] table (or GaitParams) value is wrong; the message names the field and what is allowed."""
+
+
+@dataclass(frozen=True)
+class GaitParams:
+    t_ss: float = 2.0  # single-support duration, s (TABLE I)
+    t_ds: float = 1.0  # double-support duration, s (TABLE I)
+    step_length: float = 0.10  # advance of each new stance sole over the previous one, m (TABLE I)
+    stride_height: float = 0.05  # swing-foot apex height, m (TABLE I)
+    n_steps: int = 10  # number of single-support phases; the walk then stands in DS
+    t_start_ds: float = 1.0  # DS0 in the squat before the first step, s
+    first_swing: str = "left"
+    zmp_margin: float = 0.01  # ZMP bounds kept this far inside the soles' heel/toe edges, m
+
+    def __post_init__(self) -> None:
+        for name in ("t_ss", "t_ds", "t_start_ds"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not value > 0 \
+                    or not np.isfinite(value):
+                raise GaitConfigError(f"gait.{name} must be a finite number > 0 s, got {value!r}")
+        for name in ("step_length", "stride_height", "zmp_margin"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not value >= 0 \
+                    or not np.isfinite(value):
+                raise GaitConfigError(f"gait.{name} must be a finite number >= 0 m, got {value!r}")
+        if not isinstance(self.n_steps, int) or isinstance(self.n_steps, bool) or self.n_steps < 0:
+            raise GaitConfigError(f"gait.n_steps must be an integer >= 0, got {self.n_steps!r}")
+        if self.first_swing not in SIDES:
+            raise GaitConfigError(f"gait.first_swing must be one of {SIDES}, got {self.first_swing!r}")
+        if 2 * self.zmp_margin >= SOLE_TOE_M + SOLE_HEEL_M:
+            raise GaitConfigError(f"gait.zmp_margin {self.zmp_margin} m leaves no single-support region: "
+                                  f"it must be < {(SOLE_TOE_M + SOLE_HEEL_M) / 2} m")
+
+    @classmethod
+    def from_toml(cls, table: Mapping[str, Any]) -> "GaitParams":
+        """From a [gait] TOML table; unknown keys are an error naming the allowed ones."""
+        allowed = [f.name for f in fields(cls)]
+        unknown = sorted(set(table) - set(allowed))
+        if unknown:
+            raise GaitConfigError(f"unknown [gait] key(s) {unknown}: allowed {allowed}")
+        return cls(**dict(table))
+
+
+@dataclass(frozen=True)
+class GaitPhase:
+    """The phase in force at one instant. Foot x are WORLD x of the sole points at the phase start."""
+
+    domain: str  # "DS" | "SS"
+    index: int  # position in the phase table (0 = DS0)
+    step_index: int  # 0 in DS0, k in SS k and the DS k that follows it
+    t_start: float
+    t_in_phase: float
+    duration: float  # inf for the final DS
+    stance: tuple[str, ...]  # sides on the ground
+    swing: str | None  # side in the air (SS) or None
+    left_x: float
+    right_x: float
+    swing_start_x: float | None  # swing sole x at lift-off (SS)
+    swing_target_x: float | None  # swing sole x at touchdown (SS)
+    finished: bool  # True in the final DS: the walk is over, stand
+
+    @property
+    def progress(self) -> float:
+        """t_in_phase / duration in [0, 1] (0 for the never-ending final DS)."""
+        if not np.isfinite(self.duration):
+            return 0.0
+        return min(max(self.t_in_phase / self.duration, 0.0), 1.0)
+
+    def foot_x(self, side: str) -> float:
+        return self.left_x if side == "left" else self.right_x
+
+
+class Horizon:
+    """The MPC horizon at one instant, preallocated and refilled by GaitSchedule.horizon (eq. 18).
+
+    `domain` (N,) is 1, 2 or 3 (the paper's three domains), `support` (N,) DS=0 / SS=1, `a`, `b`
+    (N,) the ZMP bounds and `zmp_goal` (N,) the ZMP goal, world x, for sample k at t + (k+1)·dt.
+    Iterating gives (domain, a, b, zmp_goal).
+    """
+
+    def __init__(self, n: int, dt: float) -> None:
+        self.n = n
+        self.dt = dt
+        self.t = 0.0
+        self.lengths = np.zeros(3, dtype=np.int64)  # N1, N2, N3
+        self.domain = np.zeros(n, dtype=np.int8)
+        self.support = np.zeros(n, dtype=np.int8)
+        self.phase = np.zeros(n, dtype=np.intp)  # phase-table index per sample
+        self.sample_time = np.zeros(n)
+        self.a = np.zeros(n)
+        self.b = np.zeros(n)
+        self.zmp_goal = np.zeros(n)
+        self._steps = dt * np.arange(1, n + 1)
+        self._tmp = np.zeros(n)
+
+    def __iter__(self):
+        return iter((self.domain, self.a, self.b, self.zmp_goal))
+
+
+class GaitSchedule:
+    """The phase table of one walk, built once; phase(t) and horizon(t) look it up."""
+
+    def __init__(self, params: GaitParams, left_x0: float = 0.0, right_x0: float = 0.0,
+                 zmp_x0: float | None = None, heel: float = SOLE_HEEL_M, toe: float = SOLE_TOE_M) -> None:
+        self.params = params
+        self.heel, self.toe = heel, toe
+        p = params
+        m = p.zmp_margin
+        centre = (toe - heel) / 2.0  # centre of a sole's support interval, relative to its sole point
+        other = {"left": "right", "right": "left"}
+        feet = {"left": float(left_x0), "right": float(right_x0)}
+        first_stance = other[p.first_swing]
+
+        rows: list[dict[str, Any]] = []
+        t = 0.0
+        final = p.n_steps == 0
+        start_goal = feet[first_stance] + centre if zmp_x0 is None else float(zmp_x0)
+        rows.append(self._ds_row(0, 0, t, np.inf if final else p.t_start_ds, feet, start_goal,
+                                 feet[first_stance] + centre if not final else
+                                 (feet["left"] + feet["right"]) / 2 + centre, p.t_start_ds, final, m))
+        t += p.t_start_ds
+        for k in range(1, p.n_steps + 1):
+            swing = p.first_swing if k % 2 == 1 else other[p.first_swing]
+            stance = other[swing]
+            target = feet[stance] + p.step_length
+            xs = feet[stance]
+            rows.append(dict(domain=SS, step=k, t_start=t, duration=p.t_ss, stance=(stance,), swing=swing,
+                             left_x=feet["left"], right_x=feet["right"], swing_start_x=feet[swing],
+                             swing_target_x=target, a=xs - heel + m, b=xs + toe - m,
+                             goal0=xs + centre, goal1=xs + centre, ramp=p.t_ss, finished=False))
+            t += p.t_ss
+            feet[swing] = target
+            final = k == p.n_steps
+            rear_centre = xs + centre
+            goal1 = (feet["left"] + feet["right"]) / 2 + centre if final else target + centre
+            rows.append(self._ds_row(len(rows), k, t, np.inf if final else p.t_ds, feet, rear_centre,
+                                     goal1, p.t_ds, final, m))
+            if not final:
+                t += p.t_ds
+        self._rows = rows
+        self.n_phases = len(rows)
+        self.t_end = rows[-1]["t_start"]  # the final DS starts here
+        self._starts = np.array([r["t_start"] for r in rows])
+        self._support = np.array([r["domain"] for r in rows], dtype=np.int8)
+        self._a = np.array([r["a"] for r in rows])
+        self._b = np.array([r["b"] for r in rows])
+        self._goal0 = np.array([r["goal0"] for r in rows])
+        self._dgoal = np.array([r["goal1"] - r["goal0"] for r in rows])
+        self._ramp = np.array([r["ramp"] for r in rows])
+
+    def _ds_row(self, index, step, t, duration, feet, goal0, goal1, ramp, final, m) -> dict[str, Any]:
+        rear, front = min(feet.values()), max(feet.values())
+        return dict(domain=DS, step=step, t_start=t, duration=duration, stance=SIDES, swing=None,
+                    left_x=feet["left"], right_x=feet["right"], swing_start_x=None, swing_target_x=None,
+                    a=rear - self.heel + m, b=front + self.toe - m, goal0=goal0, goal1=goal1,
+                    ramp=ramp, finished=final)
+
+    def _index(self, t: float) -> int:
+        if not t >= 0.0:
+            raise ValueError(f"gait time must be >= 0 s (time since the walk's start), got {t!r}")
+        return int(np.searchsorted(self._starts, t + _BOUNDARY_EPS, side="right")) - 1
+
+    def phase(self, t: float) -> GaitPhase:
+        """The phase in force at time t (s since the walk's start)."""
+        i = self._index(t)
+        r = self._rows[i]
+        return GaitPhase(DOMAIN_NAMES[r["domain"]], i, r["step"], r["t_start"], t - r["t_start"],
+                         r["duration"], r["stance"], r["swing"], r["left_x"], r["right_x"],
+                         r["swing_start_x"], r["swing_target_x"], r["finished"])
+
+    def zmp_bounds(self, t: float) -> tuple[float, float]:
+        """The instantaneous ZMP interval [a, b], world x, at time t."""
+        i = self._index(t)
+        return float(self._a[i]), float(self._b[i])
+
+    def zmp_goal(self, t: float) -> float:
+        i = self._index(t)
+        s = min(max((t - self._starts[i]) / self._ramp[i], 0.0), 1.0)
+        return float(self._goal0[i] + s * self._dgoal[i])
+
+    def new_horizon(self, n: int, dt: float) -> Horizon:
+        if not (isinstance(n, int) and n > 0) or not dt > 0:
+            raise ValueError(f"horizon needs n (int > 0) samples of dt > 0 s, got n={n!r}, dt={dt!r}")
+        return Horizon(n, dt)
+
+    def horizon(self, t: float, out: Horizon) -> Horizon:
+        """Fill `out` (from new_horizon) with the horizon at time t: the three domains, a, b, goal."""
+        i0 = self._index(t)
+        np.add(out._steps, t + _BOUNDARY_EPS, out=out.sample_time)
+        out.t = t
+        out.phase[:] = np.searchsorted(self._starts, out.sample_time, side="right")
+        out.phase -= 1
+        np.subtract(out.sample_time, _BOUNDARY_EPS, out=out.sample_time)
+        np.take(self._support, out.phase, out=out.support)
+        np.take(self._a, out.phase, out=out.a)
+        np.take(self._b, out.phase, out=out.b)
+        # goal = goal0 + clip((t_k − start)/ramp, 0, 1)·Δgoal, per sample
+        np.take(self._starts, out.phase, out=out._tmp)
+        np.subtract(out.sample_time, out._tmp, out=out._tmp)
+        np.take(self._ramp, out.phase, out=out.zmp_goal)
+        np.divide(out._tmp, out.zmp_goal, out=out._tmp)
+        np.clip(out._tmp, 0.0, 1.0, out=out._tmp)
+        np.take(self._dgoal, out.phase, out=out.zmp_goal)
+        np.multiply(out._tmp, out.zmp_goal, out=out._tmp)
+        np.take(self._goal0, out.phase, out=out.zmp_goal)
+        np.add(out.zmp_goal, out._tmp, out=out.zmp_goal)
+        # the three domains: current phase, next phase, the rest
+        np.subtract(out.phase, i0, out=out._tmp)
+        np.clip(out._tmp, 0.0, 2.0, out=out._tmp)
+        np.add(out._tmp, 1.0, out=out._tmp)
+        out.domain[:] = out._tmp
+        out.lengths[0] = np.count_nonzero(out.domain == 1)
+        out.lengths[1] = np.count_nonzero(out.domain == 2)
+        out.lengths[2] = out.n - out.lengths[0] - out.lengths[1]
+        return out
