@@ -1,0 +1,105 @@
+"""`amber-hil sim`: the main job. The plant and the controller on a CAN bus, walking (issue 5 item 3).
+
+The plant runs as its own process (`amber-hil plant ...`) on socketcan or udp_multicast, or as a
+thread on the in-process virtual bus; the controller side talks to it through CAN frames only.
+Exit status 0 only when the run completed its steps (hold/limp: its duration) without fall or fault.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from amber_hil.loop.bus_select import BUSES
+from amber_hil.loop.options import (
+    CONTROLLERS,
+    MODES,
+    Disturbances,
+    RunOptions,
+    parse_frame_loss,
+    parse_ground_step,
+    parse_mass_scale,
+    parse_push,
+    parse_sensor_noise,
+    validate,
+)
+
+
+def add_common_arguments(p: argparse.ArgumentParser) -> None:
+    """Flags shared by `sim` and `run` (the same loop; `run` has real drives instead of a plant)."""
+    p.add_argument("--steps", type=int, default=10, help="steps to walk (default 10)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="cap on simulated seconds; for hold/limp the run length (default 5 s)")
+    p.add_argument("--controller", choices=CONTROLLERS, default="unified",
+                   help="unified (paper eq. 22), sequential (MPC then CLF-QP), hold (keep the squat), limp (drives disabled)")
+    tc = p.add_mutually_exclusive_group()
+    tc.add_argument("--terminal-constraints", dest="terminal_constraints", action="store_true", default=None,
+                    help="MPC terminal equalities on x_c, x_c' (paper eq. 17-18)")
+    tc.add_argument("--no-terminal-constraints", dest="terminal_constraints", action="store_false",
+                    help="no terminal equalities (the unified QP's default, paper section IV)")
+    p.add_argument("--mode", choices=MODES, default=None,
+                   help="lockstep (deterministic, as fast as the CPU allows) or realtime (wall clock)")
+    p.add_argument("--rate", type=float, default=None, metavar="HZ", help="loop rate (default: the robot file's [can] rate_hz)")
+    p.add_argument("--config", type=Path, default=None, metavar="FILE", help="robot file merged over the packaged amber3.toml")
+    p.add_argument("--rrd", type=Path, default=None, metavar="PATH", help="Rerun recording (default runs/<name>.rrd)")
+    viewer = p.add_mutually_exclusive_group()
+    viewer.add_argument("--spawn", action="store_true", help="also stream to a local Rerun viewer it starts")
+    viewer.add_argument("--connect", default=None, metavar="URL", help="also stream to a Rerun viewer at URL (rerun+http://HOST:9876/proxy)")
+    p.add_argument("--candump", type=Path, default=None, metavar="PATH", help="log every CAN frame (candump format)")
+    p.add_argument("--summary", type=Path, default=None, metavar="PATH", help="write the run's JSON summary here")
+    p.add_argument("--ops", default=None, metavar="ENDPOINT",
+                   help="Zenoh listen endpoint for operator commands, e.g. tcp/127.0.0.1:7447 (default: off)")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("sim", help="walk the simulated AMBER 3 over CAN (plant + controller)",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--bus", choices=BUSES, default="auto",
+                   help="auto: vcan if the host has it, else udp_multicast, else in-process virtual")
+    add_common_arguments(p)
+    p.add_argument("--seed", type=int, default=0, help="seed of the plant's noise and frame loss")
+    d = p.add_argument_group("plant disturbances")
+    d.add_argument("--push", type=parse_push, default=None, metavar="T,IMPULSE", help="push the torso at T s with IMPULSE N*s")
+    d.add_argument("--mass-scale", type=parse_mass_scale, default=1.0, metavar="X", help="scale the plant's masses/inertias")
+    d.add_argument("--frame-loss", type=parse_frame_loss, default=0.0, metavar="P", help="drop each CAN frame with probability P")
+    d.add_argument("--sensor-noise", type=parse_sensor_noise, default=0.0, metavar="X", help="encoder/IMU noise factor")
+    d.add_argument("--ground-step", type=parse_ground_step, default=None, metavar="X,H", help="ground height H m from x = X m on")
+    p.set_defaults(func=handle)
+
+
+def options_from_args(args: argparse.Namespace, *, plant: bool = True) -> RunOptions:
+    disturbances = Disturbances(
+        push=getattr(args, "push", None),
+        mass_scale=getattr(args, "mass_scale", 1.0),
+        frame_loss=getattr(args, "frame_loss", 0.0),
+        sensor_noise=getattr(args, "sensor_noise", 0.0),
+        ground_step=getattr(args, "ground_step", None),
+    )
+    return validate(RunOptions(
+        bus=getattr(args, "bus", "config"),
+        steps=args.steps,
+        duration_s=args.duration,
+        controller=args.controller,
+        terminal_constraints=args.terminal_constraints,
+        mode=args.mode or ("lockstep" if plant else "realtime"),
+        rate_hz=args.rate,
+        config=args.config,
+        seed=getattr(args, "seed", 0),
+        disturbances=disturbances,
+        rrd=args.rrd,
+        spawn=args.spawn,
+        connect=args.connect,
+        candump=args.candump,
+        summary=args.summary,
+        progress=sys.stderr.isatty(),
+        ops_endpoint=args.ops,
+        plant=plant,
+    ))
+
+
+def handle(args: argparse.Namespace) -> int:
+    options = options_from_args(args, plant=True)
+    from amber_hil.loop.session import run_session  # heavy (pinocchio, rerun): after the flags are checked
+
+    return run_session(options)

@@ -1,0 +1,160 @@
+"""`--bus auto|socketcan|udp_multicast|virtual`: which python-can interface a sim run uses, and why.
+
+auto picks, in order (issue 5 item 3): SocketCAN on vcan when the host has AF_CAN and enough vcan
+interfaces up (the real kernel path), else udp_multicast when a multicast datagram loops back on this
+host (two processes, no kernel CAN), else the in-process virtual bus (plant as a thread). The choice
+and the reason are returned so the run can say it.
+
+Channel names are per run: several runs (tests, people) share one host, so udp_multicast runs get
+their own port and virtual runs their own bus names, and nobody hears another run's SYNC.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+BUSES = ("auto", "socketcan", "udp_multicast", "virtual")
+ARPHRD_CAN = 280  # /sys/class/net/<if>/type of CAN and vcan links
+MULTICAST_GROUP_PREFIX = "239.74.163."  # python-can's IPv4 default group is 239.74.163.2
+MULTICAST_PORT_BASE = 43200
+
+
+class BusSelectError(ValueError):
+    """The requested bus cannot be used on this host; the message says why and what would work."""
+
+
+@dataclass(frozen=True)
+class BusChoice:
+    interface: str  # python-can interface: socketcan | udp_multicast | virtual
+    reason: str
+    channels: dict[str, str]  # robot channel name -> python-can channel
+    port: int | None = None  # udp_multicast only
+
+    @property
+    def separate_process(self) -> bool:
+        """The plant runs as its own process except on the in-process virtual bus."""
+        return self.interface != "virtual"
+
+
+def can_interfaces(sys_net: Path = Path("/sys/class/net")) -> list[str]:
+    """Names of CAN-type links that are up (vcan0, can0, ...)."""
+    found = []
+    if not sys_net.is_dir():
+        return found
+    for link in sorted(sys_net.iterdir()):
+        try:
+            kind = int((link / "type").read_text().strip())
+            flags = int((link / "flags").read_text().strip(), 16)
+        except (OSError, ValueError):
+            continue
+        if kind == ARPHRD_CAN and flags & 0x1:  # IFF_UP
+            found.append(link.name)
+    return found
+
+
+def af_can_available() -> str | None:
+    """None if the kernel has SocketCAN, else why not."""
+    family = getattr(socket, "AF_CAN", None)
+    if family is None:
+        return "this Python has no socket.AF_CAN"
+    try:
+        socket.socket(family, socket.SOCK_RAW, socket.CAN_RAW).close()
+    except OSError as exc:
+        return f"the kernel has no SocketCAN ({exc})"
+    return None
+
+
+def multicast_loops_back(group: str = MULTICAST_GROUP_PREFIX + "250", port: int = 43199, timeout_s: float = 0.3) -> str | None:
+    """None if an IPv4 multicast datagram sent on this host comes back to a member socket, else why not."""
+    rx = tx = None
+    try:
+        rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
+        rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        rx.bind(("", port))
+        rx.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, struct.pack("4s4s", socket.inet_aton(group), socket.inet_aton("0.0.0.0")))
+        rx.settimeout(timeout_s)
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
+        tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+        tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 1)
+        token = os.urandom(8)
+        tx.sendto(token, (group, port))
+        while True:
+            data, _ = rx.recvfrom(64)
+            if data == token:
+                return None
+    except socket.timeout:
+        return "a multicast datagram did not loop back (no multicast route: see notes on `ip route add 239.0.0.0/8 dev lo`)"
+    except OSError as exc:
+        return f"multicast is not usable here ({exc})"
+    finally:
+        for s in (rx, tx):
+            if s is not None:
+                s.close()
+
+
+def _channels(interface: str, names: Sequence[str], run_id: int, can_links: Sequence[str]) -> dict[str, str]:
+    if interface == "socketcan":
+        return dict(zip(names, can_links))
+    if interface == "udp_multicast":
+        return {name: f"{MULTICAST_GROUP_PREFIX}{10 + i}" for i, name in enumerate(names)}
+    return {name: f"amber-{run_id}-{name}" for name in names}
+
+
+def select_bus(
+    requested: str,
+    channel_names: Sequence[str],
+    run_id: int | None = None,
+    *,
+    af_can: Callable[[], str | None] = af_can_available,
+    links: Callable[[], list[str]] = can_interfaces,
+    multicast: Callable[[], str | None] = multicast_loops_back,
+) -> BusChoice:
+    """Resolve `requested` for a robot with `channel_names`; raise BusSelectError if it cannot work."""
+    if requested not in BUSES:
+        raise BusSelectError(f"--bus must be one of {', '.join(BUSES)}, got {requested!r}")
+    if not channel_names:
+        raise BusSelectError("the robot file lists no [[can.channels]]")
+    run_id = os.getpid() if run_id is None else run_id
+    port = MULTICAST_PORT_BASE + run_id % 20000
+
+    def socketcan_problem() -> tuple[str | None, list[str]]:
+        why = af_can()
+        if why is not None:
+            return why, []
+        up = links()
+        if len(up) < len(channel_names):
+            return (
+                f"{len(channel_names)} CAN links needed, found {up or 'none'} up "
+                f"(create them: ip link add dev vcan0 type vcan; ip link set up vcan0)",
+                up,
+            )
+        return None, up
+
+    if requested == "socketcan":
+        why, up = socketcan_problem()
+        if why is not None:
+            raise BusSelectError(f"--bus socketcan: {why}; use --bus udp_multicast or --bus virtual on this host")
+        return BusChoice("socketcan", "requested", _channels("socketcan", channel_names, run_id, up))
+    if requested == "udp_multicast":
+        why = multicast()
+        if why is not None:
+            raise BusSelectError(f"--bus udp_multicast: {why}; use --bus virtual on this host")
+        return BusChoice("udp_multicast", "requested", _channels("udp_multicast", channel_names, run_id, []), port)
+    if requested == "virtual":
+        return BusChoice("virtual", "requested (plant in-process, as a thread)", _channels("virtual", channel_names, run_id, []))
+
+    why_not_can, up = socketcan_problem()
+    if why_not_can is None:
+        return BusChoice("socketcan", f"auto: SocketCAN links {', '.join(up[: len(channel_names)])} are up",
+                         _channels("socketcan", channel_names, run_id, up))
+    why_not_mc = multicast()
+    if why_not_mc is None:
+        return BusChoice("udp_multicast", f"auto: no SocketCAN ({why_not_can}); IPv4 multicast works on this host",
+                         _channels("udp_multicast", channel_names, run_id, []), port)
+    return BusChoice("virtual", f"auto: no SocketCAN ({why_not_can}), no multicast ({why_not_mc}); plant in-process",
+                     _channels("virtual", channel_names, run_id, []))

@@ -1,0 +1,169 @@
+"""The run's JSON summary (issue 5 item 4) and the final table printed after a run.
+
+`RunSummary` is filled by the loop as the run goes (counters, extremes) and turned into a plain
+dict at the end: every key of the issue is always present (null when a quantity does not apply, e.g.
+the QP of a `hold` run), so a script reading summaries never has to guess.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from amber_hil.loop.timing import LatencyHistogram, LoopTiming
+
+# Why a run ended. "duration" (the --duration cap came before the requested steps) is this project's
+# addition to the issue's list; only "completed" is a success.
+STOPPED_BY = ("completed", "fall", "fault", "estop", "signal", "duration")
+
+REQUIRED_KEYS = (
+    "controller", "bus", "mode", "rate_hz", "steps_requested", "steps_completed", "sim_time_s",
+    "wall_time_s", "fell", "fall_reason", "stopped_by", "faults", "qp", "loop", "zmp_margin_min_m",
+    "torque_max_nm", "torque_limit_nm", "can", "disturbances", "rrd",
+)
+QP_KEYS = ("solves", "failures", "fallbacks", "solve_us_p50", "solve_us_p99")
+LOOP_KEYS = ("cycle_us_p50", "cycle_us_p99", "overruns", "late_feedback")
+CAN_KEYS = ("frames_tx", "frames_rx", "unknown", "bad_length", "lost", "load_pct")
+
+
+@dataclass(frozen=True)
+class Fault:
+    time: float  # controller time, s
+    source: str  # e.g. "drive left_knee", "feedback", "qp", "limits", "estimator", "ops", "loop"
+    reason: str
+
+
+@dataclass
+class RunSummary:
+    controller: str
+    bus: str
+    mode: str
+    rate_hz: float
+    steps_requested: int
+    torque_limit_nm: float
+    bus_reason: str = ""
+    seed: int | None = None
+    terminal_constraints: bool | None = None
+    duration_s: float | None = None
+    disturbances: dict[str, Any] = field(default_factory=dict)
+    rrd: str | None = None
+    steps_completed: int = 0
+    sim_time_s: float = 0.0
+    wall_time_s: float = 0.0
+    fell: bool = False
+    fall_reason: str | None = None
+    fall_time_s: float | None = None
+    stopped_by: str | None = None
+    faults: list[Fault] = field(default_factory=list)
+    qp_solves: int = 0
+    qp_failures: int = 0
+    qp_fallbacks: int = 0
+    qp_time: LatencyHistogram = field(default_factory=lambda: LatencyHistogram(bin_us=2.0, max_us=50_000.0))
+    timing: LoopTiming = field(default_factory=LoopTiming)
+    zmp_margin_min_m: float = math.inf
+    torque_max_nm: float = 0.0
+    can: dict[str, Any] = field(default_factory=dict)
+    modes: list[dict[str, Any]] = field(default_factory=list)
+    realtime_note: str = ""
+    plant: dict[str, Any] | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def record_torque(self, abs_max: float) -> None:
+        if abs_max > self.torque_max_nm:
+            self.torque_max_nm = abs_max
+
+    def record_zmp_margin(self, margin_m: float) -> None:
+        if margin_m < self.zmp_margin_min_m:
+            self.zmp_margin_min_m = margin_m
+
+    def add_fault(self, time: float, source: str, reason: str) -> None:
+        self.faults.append(Fault(time, source, reason))
+
+    @property
+    def ok(self) -> bool:
+        return self.stopped_by == "completed" and not self.fell and not self.faults
+
+    def as_dict(self) -> dict[str, Any]:
+        t = self.timing
+        qp_ran = self.qp_solves > 0
+        return {
+            "controller": self.controller,
+            "bus": self.bus,
+            "bus_reason": self.bus_reason,
+            "mode": self.mode,
+            "rate_hz": self.rate_hz,
+            "seed": self.seed,
+            "terminal_constraints": self.terminal_constraints,
+            "duration_s": self.duration_s,
+            "steps_requested": self.steps_requested,
+            "steps_completed": self.steps_completed,
+            "sim_time_s": round(self.sim_time_s, 6),
+            "wall_time_s": round(self.wall_time_s, 3),
+            "realtime_factor": round(self.sim_time_s / self.wall_time_s, 3) if self.wall_time_s > 0 else None,
+            "fell": self.fell,
+            "fall_reason": self.fall_reason,
+            "fall_time_s": self.fall_time_s,
+            "stopped_by": self.stopped_by,
+            "ok": self.ok,
+            "faults": [{"time": round(f.time, 6), "source": f.source, "reason": f.reason} for f in self.faults],
+            "qp": {
+                "solves": self.qp_solves,
+                "failures": self.qp_failures,
+                "fallbacks": self.qp_fallbacks,
+                "solve_us_p50": self.qp_time.percentile(50) if qp_ran else None,
+                "solve_us_p99": self.qp_time.percentile(99) if qp_ran else None,
+            },
+            "loop": t.as_dict(),
+            "zmp_margin_min_m": None if math.isinf(self.zmp_margin_min_m) else round(self.zmp_margin_min_m, 5),
+            "torque_max_nm": round(self.torque_max_nm, 4),
+            "torque_limit_nm": self.torque_limit_nm,
+            "can": {k: self.can.get(k) for k in CAN_KEYS} | {k: v for k, v in self.can.items() if k not in CAN_KEYS},
+            "disturbances": self.disturbances,
+            "rrd": self.rrd,
+            "modes": self.modes,
+            "realtime": self.realtime_note,
+            "plant": self.plant,
+            **self.extra,
+        }
+
+
+def write_summary(path: Path | str, summary: dict[str, Any]) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(summary, indent=2, sort_keys=False) + "\n")
+
+
+def _fmt(value: Any) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
+
+
+def format_table(s: dict[str, Any]) -> str:
+    """The human-readable end-of-run table (the JSON has everything; this has what one looks at)."""
+    qp, lp, can = s["qp"], s["loop"], s["can"]
+    rows = [
+        ("result", f"{'OK' if s['ok'] else 'FAILED'} (stopped by {s['stopped_by']})"),
+        ("controller / bus / mode", f"{s['controller']} / {s['bus']} / {s['mode']} @ {_fmt(s['rate_hz'])} Hz"),
+        ("steps", f"{s['steps_completed']} of {s['steps_requested']}"),
+        ("sim time / wall time", f"{_fmt(s['sim_time_s'])} s / {_fmt(s['wall_time_s'])} s (RT factor {_fmt(s['realtime_factor'])})"),
+        ("fell", f"{s['fell']}" + (f": {s['fall_reason']}" if s["fall_reason"] else "")),
+        ("faults", "; ".join(f"{f['time']:.3f}s {f['source']}: {f['reason']}" for f in s["faults"]) or "none"),
+        ("qp solves / failures / fallbacks", f"{qp['solves']} / {qp['failures']} / {qp['fallbacks']}"),
+        ("qp solve p50 / p99", f"{_fmt(qp['solve_us_p50'])} / {_fmt(qp['solve_us_p99'])} us"),
+        ("cycle p50 / p99", f"{_fmt(lp['cycle_us_p50'])} / {_fmt(lp['cycle_us_p99'])} us"),
+        ("overruns / late feedback", f"{lp['overruns']} / {lp['late_feedback']}"),
+        ("zmp margin min", f"{_fmt(s['zmp_margin_min_m'])} m"),
+        ("torque max / limit", f"{_fmt(s['torque_max_nm'])} / {_fmt(s['torque_limit_nm'])} N*m"),
+        ("can tx / rx / lost", f"{_fmt(can['frames_tx'])} / {_fmt(can['frames_rx'])} / {_fmt(can['lost'])}"),
+        ("can unknown / bad length", f"{_fmt(can['unknown'])} / {_fmt(can['bad_length'])}"),
+        ("can load %", _fmt(can["load_pct"])),
+        ("recording", _fmt(s["rrd"])),
+    ]
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"  {k.ljust(width)}  {v}" for k, v in rows)

@@ -1,0 +1,106 @@
+"""The `sim` / `run` argument surface: every flag of issue 5 item 3, each bad value named."""
+
+import argparse
+
+import pytest
+
+from amber_hil.cli import build_parser, main
+from amber_hil.cli.sim import options_from_args
+from amber_hil.loop.options import GroundStep, OptionError, Push
+from amber_hil.loop.settings import LoopConfigError, LoopSettings
+
+
+def parse(*argv):
+    args = build_parser().parse_args(["sim", *argv])
+    return options_from_args(args, plant=True)
+
+
+def test_defaults_are_the_main_job():
+    o = parse()
+    assert (o.bus, o.steps, o.controller, o.mode, o.seed) == ("auto", 10, "unified", "lockstep", 0)
+    assert o.terminal_constraints is None and o.rate_hz is None and not o.disturbances.any
+    assert o.steps_requested == 10 and o.plant
+
+
+def test_every_flag_is_parsed(tmp_path):
+    cfg = tmp_path / "robot.toml"
+    cfg.write_text("")
+    o = parse(
+        "--bus", "virtual", "--steps", "4", "--duration", "30", "--controller", "sequential",
+        "--terminal-constraints", "--mode", "realtime", "--rate", "250", "--config", str(cfg), "--seed", "3",
+        "--push", "2.5,-8", "--mass-scale", "1.2", "--frame-loss", "0.01", "--sensor-noise", "2",
+        "--ground-step", "0.35,0.02", "--rrd", str(tmp_path / "a.rrd"), "--spawn",
+        "--candump", str(tmp_path / "c.log"), "--summary", str(tmp_path / "s.json"),
+    )
+    assert (o.bus, o.steps, o.duration_s, o.controller, o.terminal_constraints) == ("virtual", 4, 30.0, "sequential", True)
+    assert (o.mode, o.rate_hz, o.config, o.seed, o.spawn) == ("realtime", 250.0, cfg, 3, True)
+    d = o.disturbances
+    assert d.push == Push(2.5, -8.0) and d.ground_step == GroundStep(0.35, 0.02)
+    assert (d.mass_scale, d.frame_loss, d.sensor_noise) == (1.2, 0.01, 2.0) and d.any
+    assert o.rrd.name == "a.rrd" and o.candump.name == "c.log" and o.summary.name == "s.json"
+    assert parse("--no-terminal-constraints").terminal_constraints is False
+    assert parse("--connect", "rerun+http://10.0.0.2:9876/proxy").connect.endswith("/proxy")
+
+
+def test_hold_and_limp_have_no_steps_and_a_default_duration():
+    o = parse("--controller", "hold")
+    assert o.steps_requested == 0 and o.static_duration_s == 5.0
+    assert parse("--controller", "limp", "--duration", "2").static_duration_s == 2.0
+
+
+@pytest.mark.parametrize(
+    "argv, flag",
+    [
+        (["--push", "2"], "--push"),
+        (["--push", "a,b"], "--push"),
+        (["--mass-scale", "0"], "--mass-scale"),
+        (["--frame-loss", "1.5"], "--frame-loss"),
+        (["--sensor-noise", "-1"], "--sensor-noise"),
+        (["--ground-step", "0.3,1"], "--ground-step"),
+        (["--controller", "pid"], "--controller"),
+        (["--bus", "pcan"], "--bus"),
+        (["--mode", "fast"], "--mode"),
+        (["--terminal-constraints", "--no-terminal-constraints"], "terminal"),
+        (["--spawn", "--connect", "rerun+http://h:9876/proxy"], "connect"),
+    ],
+)
+def test_bad_flag_values_are_argparse_errors_naming_the_flag(argv, flag, capsys):
+    with pytest.raises(SystemExit) as exc:
+        build_parser().parse_args(["sim", *argv])
+    assert exc.value.code == 2
+    assert flag in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "argv, word",
+    [(["--steps", "-1"], "--steps"), (["--rate", "5"], "--rate"), (["--duration", "0"], "--duration"),
+     (["--config", "/nonexistent/robot.toml"], "--config"), (["--connect", "10.0.0.2"], "--connect")],
+)
+def test_bad_values_caught_after_parsing_exit_2_with_one_line(argv, word, capsys):
+    assert main(["sim", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert word in err and "\n" not in err
+
+
+def test_run_needs_a_config_and_refuses_lockstep(tmp_path, capsys):
+    assert main(["run"]) == 2
+    assert "--config" in capsys.readouterr().err
+    cfg = tmp_path / "robot.toml"
+    cfg.write_text("")
+    assert main(["run", "--config", str(cfg), "--mode", "lockstep"]) == 2
+    assert "realtime" in capsys.readouterr().err
+    args = build_parser().parse_args(["run", "--config", str(cfg)])
+    o = options_from_args(args, plant=False)
+    assert o.mode == "realtime" and o.bus == "config" and not o.plant
+    assert not hasattr(args, "push")  # plant disturbances belong to sim only
+
+
+def test_loop_table_is_validated_field_by_field():
+    assert LoopSettings.from_toml({"stale_budget_cycles": 3}).stale_budget_cycles == 3
+    with pytest.raises(LoopConfigError, match="stale_budget_cycles"):
+        LoopSettings.from_toml({"stale_budget_cycles": 0})
+    with pytest.raises(LoopConfigError, match="unknown field"):
+        LoopSettings.from_toml({"stale_budget": 3})
+    with pytest.raises(LoopConfigError, match="fall_pitch_rad"):
+        LoopSettings.from_toml({"fall_pitch_rad": "big"})
+    assert LoopSettings(fifo_priority=0).rt_settings().fifo_priority is None
