@@ -38,16 +38,18 @@ PITCH = 2  # q index of the torso pitch
 class SwingProfile:
     """Time shape of the swing foot (paper §III-C: smooth polynomials, zero boundary vel and acc).
 
-    x: quintic blend s ↦ 10s³ − 15s⁴ + 6s⁵ from the lift-off x to the target x;
+    x: quintic blend s ↦ 10s³ − 15s⁴ + 6s⁵ from the lift-off x to the target x, with
+       s = t / (x_fraction · T_SS): the foot stops moving forward before it lands, so the touchdown
+       impulse has no horizontal part from the swing (the plant checks its friction cone);
     z: stride_height · 64 s³(1 − s)³ (peak stride_height at s = ½, zero vel/acc at both ends), plus a
-       quintic blend to −touchdown_depth so the sole reaches the ground slightly before the end of
-       single support and the contact is made by touchdown, not by the clock;
-    s = t / (land_fraction · T_SS), clipped to [0, 1].
+       quintic blend to −touchdown_depth, with s = t / T_SS: the sole reaches the ground slightly
+       before the end of single support, so contact is made by a touchdown, not by the clock.
+    s is clipped to [0, 1].
     """
 
     stride_height: float = 0.05
     touchdown_depth: float = 0.003
-    land_fraction: float = 1.0
+    x_fraction: float = 0.85
 
 
 def _blend(s: float) -> tuple[float, float, float]:
@@ -76,6 +78,7 @@ class SwingTrajectory:
         self.x_target = 0.0
         self.z_start = 0.0
         self.duration = 1.0
+        self.duration_x = 1.0
         self.pos = np.zeros(3)
         self.vel = np.zeros(3)
         self.acc = np.zeros(3)
@@ -84,19 +87,23 @@ class SwingTrajectory:
         if not t_ss > 0:
             raise ValueError(f"single-support duration must be > 0 s, got {t_ss}")
         self.x_start, self.z_start, self.x_target = x_start, z_start, x_target
-        self.duration = self.profile.land_fraction * t_ss
+        self.duration = t_ss
+        self.duration_x = self.profile.x_fraction * t_ss
 
     def evaluate(self, t_in_phase: float) -> None:
+        Tx = self.duration_x
+        s = min(max(t_in_phase / Tx, 0.0), 1.0)
+        b, db, ddb = _blend(s)
+        dx = self.x_target - self.x_start
+        self.pos[0] = self.x_start + dx * b
+        self.vel[0] = dx * db / Tx
+        self.acc[0] = dx * ddb / (Tx * Tx)
         T = self.duration
         s = min(max(t_in_phase / T, 0.0), 1.0)
         b, db, ddb = _blend(s)
         h, dh, ddh = _bump(s)
-        dx = self.x_target - self.x_start
         dz = -self.profile.touchdown_depth - self.z_start
         H = self.profile.stride_height
-        self.pos[0] = self.x_start + dx * b
-        self.vel[0] = dx * db / T
-        self.acc[0] = dx * ddb / (T * T)
         self.pos[1] = self.z_start + dz * b + H * h
         self.vel[1] = (dz * db + H * dh) / T
         self.acc[1] = (dz * ddb + H * ddh) / (T * T)

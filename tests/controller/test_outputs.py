@@ -76,9 +76,11 @@ def test_double_support_zeroes_the_swing_rows():
 
 
 def test_swing_polynomial_boundaries_and_peak():
-    profile = SwingProfile(stride_height=0.05, touchdown_depth=0.003)
+    profile = SwingProfile(stride_height=0.05, touchdown_depth=0.003, x_fraction=0.8)
     swing = SwingTrajectory(profile)
     swing.start(-0.1, 0.0, 0.1, 2.0)
+    swing.evaluate(1.6)
+    assert swing.pos[0] == pytest.approx(0.1) and swing.vel[0] == pytest.approx(0.0, abs=1e-12)
     for t in (0.0, 2.0):
         swing.evaluate(t)
         np.testing.assert_allclose(swing.vel, 0.0, atol=1e-12)
@@ -91,7 +93,7 @@ def test_swing_polynomial_boundaries_and_peak():
     assert swing.pos[1] == pytest.approx(0.05 - 0.0015, abs=1e-12)
     # derivatives are consistent with the positions
     h = 1e-5
-    for t in (0.3, 1.1, 1.7):
+    for t in (0.3, 1.1, 1.5, 1.7):
         swing.evaluate(t + h); p1, v1 = swing.pos.copy(), swing.vel.copy()
         swing.evaluate(t - h); p0, v0 = swing.pos.copy(), swing.vel.copy()
         swing.evaluate(t)

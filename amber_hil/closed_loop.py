@@ -1,0 +1,167 @@
+"""In-process closed loop (issue 4 item 7): a controller walking the plant's hybrid dynamics, no CAN.
+
+Every control period (1 ms default) the controller sees the plant's exact state (q, v, contact) and
+its torques are applied to `sim_plant.dynamics.HybridPlant` with a zero-order hold over the period.
+This proves the controller before the HIL loop exists; the `controller` package itself never imports
+`sim_plant`, this module wires the two (DESIGN §1).
+
+`walk(controller_name, steps, ...) -> WalkResult` runs the gait of `steps` steps from the squat and
+then `settle_s` of standing in the final double support.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from amber_hil.robot.description import SIDES, SOLE_HEEL_M, SOLE_TOE_M, RobotDescription, load_robot
+from controller import make_controller
+from controller.config import ControllerConfig
+from controller.types import ControlResult, RobotState
+from sim_plant.dynamics import HybridPlant, PlantConfig
+
+
+@dataclass
+class WalkResult:
+    controller: str
+    steps_commanded: int
+    touchdowns: int  # plant touchdown events (one per completed step)
+    fell: bool
+    fall_reason: str | None
+    fall_time_s: float | None
+    faulted: bool  # controller fault (fallback budget exhausted)
+    duration_s: float  # simulated
+    ticks: int
+    counters: dict[str, int]
+    min_zmp_margin_m: float  # min over ticks of the plant CoP's distance inside its sole (m)
+    max_abs_torque_nm: float
+    torque_limit_nm: float
+    plant_counters: dict[str, int]
+    tick_time_p50_s: float
+    tick_time_p99_s: float
+    final_x_m: float  # COM x at the end
+    trace: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def summary(self) -> str:
+        return (f"{self.controller}: {self.touchdowns}/{self.steps_commanded} touchdowns, "
+                f"{'FELL ' + str(self.fall_reason) + f' at {self.fall_time_s:.3f} s' if self.fell else 'no fall'}"
+                f"{', CONTROLLER FAULT' if self.faulted else ''}; min ZMP margin {self.min_zmp_margin_m * 1e3:.1f} mm, "
+                f"max |u| {self.max_abs_torque_nm:.2f}/{self.torque_limit_nm:.0f} N·m, counters {self.counters}, "
+                f"tick p50 {self.tick_time_p50_s * 1e6:.0f} µs p99 {self.tick_time_p99_s * 1e6:.0f} µs")
+
+
+def _sole_margin(plant: HybridPlant) -> float:
+    """Smallest distance of any loaded sole's CoP to its heel or toe edge (m); +inf if none loaded."""
+    margin = math.inf
+    f = plant.contact_force
+    for i, side in enumerate(SIDES):
+        fz = f[3 * i + 1]
+        if fz <= 1e-6:
+            continue
+        cop_rel = -f[3 * i + 2] / fz
+        margin = min(margin, cop_rel + SOLE_HEEL_M, SOLE_TOE_M - cop_rel)
+    return margin
+
+
+def walk(controller_name: str = "unified", steps: int = 30, config: ControllerConfig | None = None,
+         plant_config: PlantConfig | None = None, seed: int = 0, robot: RobotDescription | None = None,
+         settle_s: float = 1.0, initial_velocity_noise: float = 0.0, trace: bool = False,
+         record_qp_ticks: tuple[int, ...] = (), record_qp_path: Path | str | None = None) -> WalkResult:
+    """Walk `steps` steps in-process; `seed` drives the optional initial joint-velocity noise (rad/s std).
+
+    `record_qp_ticks`: ticks whose primary QP (P, q, A, l, u and the solution) is saved to
+    `record_qp_path` (npz) for solver benchmarks and cross-checks.
+    """
+    robot = robot or load_robot()
+    base = config or ControllerConfig.from_toml({}, robot)
+    config = replace(base, gait=replace(base.gait, n_steps=steps))
+    plant = HybridPlant(robot, plant_config or PlantConfig())
+    q0 = robot.squat_configuration()
+    v0 = np.zeros(robot.nv)
+    if initial_velocity_noise > 0:
+        v0[3:] = np.random.default_rng(seed).normal(0.0, initial_velocity_noise, 6)
+    plant.reset(q0, v0)
+    ctrl = make_controller(controller_name, robot, config)
+    state = RobotState()
+    result = ControlResult()
+    dt = config.qp.control_period_s
+
+    def read_state() -> None:
+        state.t = plant.t
+        state.q[:] = plant.q
+        state.v[:] = plant.v
+        state.contact[:] = plant.contact
+
+    read_state()
+    ctrl.reset(state, 0.0)
+    t_end = ctrl.schedule.t_end + settle_s
+    n_ticks = int(round(t_end / dt))
+    tick_times = np.zeros(n_ticks)
+    min_margin = math.inf
+    max_torque = 0.0
+    rec = {k: np.zeros(n_ticks) for k in ("t", "x_com", "zmp_qp", "cop_margin", "V", "delta")} if trace else {}
+    if trace:
+        rec["torque"] = np.zeros((n_ticks, 6))
+        rec["q"] = np.zeros((n_ticks, robot.nq))
+        rec["contact"] = np.zeros((n_ticks, 2), dtype=bool)
+    recorded: dict[str, np.ndarray] = {}
+    record_set = set(record_qp_ticks)
+    k = 0
+    for k in range(n_ticks):
+        read_state()
+        t0 = time.perf_counter()
+        ctrl.step(state, result)
+        tick_times[k] = time.perf_counter() - t0
+        if k in record_set:
+            for name, value in ctrl.snapshot_qp().items():
+                recorded[f"tick{k}_{name}"] = value
+        if ctrl.faulted:
+            break
+        max_torque = max(max_torque, float(np.abs(result.torque).max()))
+        plant.step(result.torque, dt)
+        margin = _sole_margin(plant)
+        min_margin = min(min_margin, margin)
+        if trace:
+            rec["t"][k] = state.t
+            rec["x_com"][k] = ctrl.terms.com[0]
+            rec["zmp_qp"][k] = result.zmp
+            rec["cop_margin"][k] = margin
+            rec["V"][k] = result.clf_value
+            rec["delta"][k] = result.clf_relaxation
+            rec["torque"][k] = result.torque
+            rec["q"][k] = state.q
+            rec["contact"][k] = state.contact
+        if plant.fallen:
+            break
+    ticks = k + 1
+    if recorded and record_qp_path is not None:
+        Path(record_qp_path).parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(record_qp_path, **recorded)
+    times = tick_times[:ticks]
+    fall = plant.fall
+    if trace:
+        rec = {key: v[:ticks] for key, v in rec.items()}
+    return WalkResult(
+        controller=controller_name,
+        steps_commanded=steps,
+        touchdowns=plant.counters["touchdown"],
+        fell=plant.fallen,
+        fall_reason=fall.reason if fall else None,
+        fall_time_s=fall.t if fall else None,
+        faulted=ctrl.faulted,
+        duration_s=plant.t,
+        ticks=ticks,
+        counters=ctrl.counters.as_dict(),
+        min_zmp_margin_m=min_margin,
+        max_abs_torque_nm=max_torque,
+        torque_limit_nm=float(robot.limits.torque_nm.max()),
+        plant_counters=dict(plant.counters),
+        tick_time_p50_s=float(np.percentile(times, 50)),
+        tick_time_p99_s=float(np.percentile(times, 99)),
+        final_x_m=float(ctrl.terms.com[0]),
+        trace=rec,
+    )

@@ -1,0 +1,564 @@
+"""The unified CLF-QP + LIP-MPC controller of paper eq. (22), and the CLF-QP machinery it shares with
+the sequential baseline (`controller.sequential`).
+
+Decision vector (fixed for the controller's lifetime, the same in every domain):
+
+    z = [ū (12) = (u 6, F_left 3, F_right 3);  U (N, ZMP velocities of the plan, eq. 5);  δ]
+
+Rows (l ≤ A z ≤ u; equalities have l = u):
+
+    CLF (12)            L_gV A ū − δ ≤ −γV − L_fV − L_gV L_f²y                       1 row
+    holonomic (11, 13)  J_h D⁻¹B̄ ū = J_h D⁻¹H − J̇_h q̇  for each sole in contact    3 per foot
+                        (a foot off the ground: the same rows with ±∞ bounds)
+    foot ZMP (10, 1)    −(heel − m) F_z ≤ −τ_y ≤ (toe − m) F_z  (m = zmp_margin)        2 per foot
+    friction (10)       −μ F_z ≤ F_x ≤ μ F_z                                          2 per foot
+    box                 −u_max ≤ u ≤ u_max; stance F_z ≥ F_min; swing F = 0 (so the QP keeps its
+                        shape between single and double support)                      12 rows
+    δ ≥ 0                                                                             1 row
+    MPC ZMP (17, 18)    a − A_zmp x₀ ≤ B_zmp U ≤ b − A_zmp x₀                         N rows
+    terminal (17, 18)   optional (switch, default off in the unified QP, paper §IV)   0 or 2 rows
+    bridge (22)         (z₀/g)(L_f²x_c + J_xc D⁻¹B̄ ū) + x_z(U) = x_c                1 row
+
+Cost: μᵀμ + ūᵀRū (14, plus a small regularisation, Hessian PD in double support) + p δ² +
+w·(½UᵀH_pU + f_pᵀU) (21); ½zᵀPz + qᵀz for the solver.
+
+The bridge's ZMP sample ([mpc] bridge_lead τ): the default τ = ΔT equates the LIP's instantaneous
+ZMP x_c − (z₀/g)ẍ_c with the plan's first sample x_z[1] = x_z0 + ΔT·U₀; the measured alternative is
+τ = the control period, the ZMP of the piecewise-linear plan at the next tick. x_z0, the plan's ZMP "now", is the previous
+tick's plan propagated by one period (x_z0 ← x_z0 + Δt·U₀), the COM (x_c, ẋ_c) of x₀ is measured.
+
+Failure handling (issue 4 item 5): the primary QP already has δ. If it is not solved, a second
+pre-built problem with the same rows plus ZMP slacks σ_f (foot ZMP rows) and σ_m (MPC ZMP rows),
+weighted `zmp_slack_weight`, is solved; if that fails too the last good ū is reused for at most
+`fallback_budget` consecutive ticks, then the controller reports a fault (zero torque, status
+"fault"): torques never come from an unsolved QP. Every case is counted in `counters`.
+
+Setup happens once in the constructor; every tick is `update` + warm `solve` on value arrays
+filled in place (no scipy.sparse construction in the tick).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from amber_hil.robot.description import SIDES, SOLE_HEEL_M, SOLE_TOE_M, RobotDescription
+from amber_hil.robot.model_terms import ModelTerms, compute_terms
+from controller.clf import RapidClf
+from controller.config import ControllerConfig
+from controller.gait import GaitSchedule
+from controller.lip_mpc import LipMpc
+from controller.outputs import (
+    FORCE_SLICE,
+    N_U,
+    N_UBAR,
+    AffineDynamics,
+    SwingProfile,
+    SwingTrajectory,
+    WalkingOutputs,
+)
+from controller.qp_solver import make_solver
+from controller.types import ControlResult, RobotState
+
+INF = math.inf
+
+
+@dataclass
+class Counters:
+    """Per-controller tallies since reset (reported by tests, telemetry and the bench)."""
+
+    ticks: int = 0
+    solves: int = 0  # primary QP solved
+    failures: int = 0  # primary QP not solved
+    relaxations: int = 0  # solved only by the ZMP-slack problem
+    fallbacks: int = 0  # ticks that reused the last good solution
+    faults: int = 0  # ticks after the fallback budget ran out
+    mpc_failures: int = 0  # sequential baseline: its MPC-QP not solved (previous plan reused)
+    touchdowns: int = 0
+    max_iterations: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+class _Pattern:
+    """A dense scratch matrix plus the fixed csc pattern taken from it each tick (values only)."""
+
+    def __init__(self, mask: np.ndarray) -> None:
+        rows, cols = np.nonzero(mask)
+        self.dense = np.zeros(mask.shape)
+        ones = np.ones(rows.size)
+        self.csc = sp.csc_matrix((ones, (rows, cols)), shape=mask.shape)
+        self.csc.sort_indices()
+        if self.csc.nnz != rows.size:
+            raise AssertionError("pattern lost structural entries")
+        col_of = np.repeat(np.arange(mask.shape[1]), np.diff(self.csc.indptr))
+        self._flat = (self.csc.indices * mask.shape[1] + col_of).astype(np.intp)
+        self._ravel = self.dense.reshape(-1)
+
+    def refresh(self) -> sp.csc_matrix:
+        np.take(self._ravel, self._flat, out=self.csc.data)
+        return self.csc
+
+
+class ClfQp:
+    """The rows and cost above for one problem instance; `slack` adds the ZMP slacks (fallback)."""
+
+    def __init__(self, robot: RobotDescription, config: ControllerConfig, n_outputs: int, n_mpc: int,
+                 terminal: bool, slack: bool) -> None:
+        qp = config.qp
+        self.n_mpc = N = n_mpc
+        self.iU = slice(N_UBAR, N_UBAR + N)
+        self.i_delta = N_UBAR + N
+        self.i_sf = self.i_delta + 1 if slack else None
+        self.i_sm = self.i_delta + 2 if slack and N else None
+        self.n = self.i_delta + 1 + (1 if slack else 0) + (1 if slack and N else 0)
+        r = 0
+        self.r_clf = r; r += 1
+        self.r_hol = slice(r, r + 6); r += 6
+        self.r_zmp = slice(r, r + 4); r += 4
+        self.r_fric = slice(r, r + 4); r += 4
+        self.r_box = slice(r, r + N_UBAR); r += N_UBAR
+        self.r_delta = r; r += 1
+        self.r_mpc = slice(r, r + N); r += N
+        self.r_term = slice(r, r + (2 if terminal and N else 0)); r += 2 if terminal and N else 0
+        self.r_bridge = r if N else None; r += 1 if N else 0
+        self.r_slack = slice(r, r + (self.n - self.i_delta - 1)); r += self.n - self.i_delta - 1
+        self.r_mpc2 = slice(r, r + (N if slack else 0)); r += N if slack else 0
+        self.m = r
+
+        n, m = self.n, self.m
+        maskA = np.zeros((m, n), dtype=bool)
+        maskA[self.r_clf, :N_UBAR] = True
+        maskA[self.r_clf, self.i_delta] = True
+        maskA[self.r_hol, :N_UBAR] = True
+        maskA[self.r_box, :N_UBAR] = np.eye(N_UBAR, dtype=bool)
+        maskA[self.r_delta, self.i_delta] = True
+        if N:
+            maskA[self.r_mpc, self.iU] = np.tril(np.ones((N, N), dtype=bool))
+            maskA[self.r_term, self.iU] = True
+            maskA[self.r_bridge, :N_UBAR] = True
+            maskA[self.r_bridge, self.iU] = True
+        Ad = np.zeros((m, n))
+        heel = SOLE_HEEL_M - qp.zmp_margin
+        toe = SOLE_TOE_M - qp.zmp_margin
+        mu = qp.friction_mu
+        for k, side in enumerate(SIDES):
+            fs = FORCE_SLICE[side]
+            fx, fz, ty = fs.start, fs.start + 1, fs.start + 2
+            zr, fr = self.r_zmp.start + 2 * k, self.r_fric.start + 2 * k
+            # Single-foot ZMP = x_sole − τ_y/F_z (model_terms): heel ≤ −τ_y/F_z ≤ toe, times F_z > 0.
+            Ad[zr, ty], Ad[zr, fz] = -1.0, heel  # −τ_y + heel F_z ≥ 0
+            Ad[zr + 1, ty], Ad[zr + 1, fz] = -1.0, -toe  # −τ_y − toe F_z ≤ 0
+            Ad[fr, fx], Ad[fr, fz] = 1.0, -mu  # F_x − μF_z ≤ 0
+            Ad[fr + 1, fx], Ad[fr + 1, fz] = 1.0, mu  # F_x + μF_z ≥ 0
+            maskA[zr:zr + 2, [ty, fz]] = True
+            maskA[fr:fr + 2, [fx, fz]] = True
+            if slack:
+                Ad[zr, self.i_sf], Ad[zr + 1, self.i_sf] = 1.0, -1.0
+                maskA[zr:zr + 2, self.i_sf] = True
+        Ad[self.r_box, :N_UBAR] = np.eye(N_UBAR)
+        Ad[self.r_delta, self.i_delta] = 1.0
+        Ad[self.r_clf, self.i_delta] = -1.0
+        if slack:
+            for j, i in enumerate(range(self.i_delta + 1, n)):
+                Ad[self.r_slack.start + j, i] = 1.0
+                maskA[self.r_slack.start + j, i] = True
+            if N:
+                maskA[self.r_mpc, self.i_sm] = True
+                maskA[self.r_mpc2, self.iU] = np.tril(np.ones((N, N), dtype=bool))
+                maskA[self.r_mpc2, self.i_sm] = True
+                Ad[self.r_mpc, self.i_sm] = 1.0  # B U + σ_m ≥ a − A x₀
+                Ad[self.r_mpc2, self.i_sm] = -1.0  # B U − σ_m ≤ b − A x₀
+        self.Apat = _Pattern(maskA)
+        self.Apat.dense[:] = Ad
+
+        maskP = np.zeros((n, n), dtype=bool)
+        maskP[:N_UBAR, :N_UBAR] = True
+        maskP[self.iU, self.iU] = True
+        maskP[np.arange(self.i_delta, n), np.arange(self.i_delta, n)] = True
+        self.Ppat = _Pattern(maskP)
+        Pd = self.Ppat.dense
+        Pd[self.i_delta, self.i_delta] = 2.0 * config.clf.relaxation_weight
+        for i in range(self.i_delta + 1, n):
+            Pd[i, i] = 2.0 * qp.zmp_slack_weight
+        self.reg = np.r_[np.full(N_U, qp.regularisation_torque), np.full(2 * 3, qp.regularisation_force)]
+        self.q = np.zeros(n)
+        if slack:
+            self.q[self.i_delta + 1:] = qp.zmp_slack_weight  # linear part: an exact penalty
+        self.l = np.full(m, -INF)
+        self.u = np.full(m, INF)
+        self.l[self.r_zmp] = [0.0, -INF, 0.0, -INF]
+        self.u[self.r_zmp] = [INF, 0.0, INF, 0.0]
+        self.l[self.r_fric] = [-INF, 0.0, -INF, 0.0]
+        self.u[self.r_fric] = [0.0, INF, 0.0, INF]
+        self.l[self.r_delta] = 0.0
+        self.l[self.r_slack] = 0.0
+        self.u_max = robot.limits.torque_nm
+        self.l[self.r_box.start:self.r_box.start + N_U] = -self.u_max
+        self.u[self.r_box.start:self.r_box.start + N_U] = self.u_max
+        self.solver = make_solver(qp.solver)
+        self.solver.setup(self.Ppat.refresh(), self.q, self.Apat.refresh(), self.l, self.u)
+
+    def solve(self):
+        self.solver.update(P=self.Ppat.refresh(), q=self.q, A=self.Apat.refresh(), l=self.l, u=self.u)
+        return self.solver.solve()
+
+
+class ClfQpController:
+    """Shared tick of the unified and the sequential controllers (DESIGN §3)."""
+
+    name = "clf-qp"
+    com_x_output = False
+    with_mpc_block = True
+
+    def __init__(self, robot: RobotDescription, config: ControllerConfig) -> None:
+        self.robot = robot
+        self.config = config
+        qp = config.qp
+        self.dt = qp.control_period_s
+        self.z0 = config.mpc.z0
+        self.g = config.mpc.g
+        self.data = robot.new_data()
+        self.terms = ModelTerms.empty(robot)
+        self.dyn = AffineDynamics(robot)
+        self.outputs = WalkingOutputs(robot, self.z0, self.com_x_output)
+        self.clf = RapidClf(self.outputs.n, config.clf.epsilon, config.clf.q_position,
+                            config.clf.q_velocity, config.clf.rate_scale)
+        self.swing = SwingTrajectory(SwingProfile(config.gait.stride_height, qp.touchdown_depth, qp.swing_x_fraction))
+        self.mpc = LipMpc(config.mpc)
+        self.N = config.mpc.n
+        n_block = self.N if self.with_mpc_block else 0
+        terminal = bool(config.mpc.terminal_constraints) and self.with_mpc_block
+        self.problem = ClfQp(robot, config, self.outputs.n, n_block, terminal, slack=False)
+        self.fallback_problem = ClfQp(robot, config, self.outputs.n, n_block, terminal, slack=True)
+        self.counters = Counters()
+        self.schedule: GaitSchedule | None = None
+        self.Jh = np.zeros((6, robot.nv))
+        self.drift_h = np.zeros(6)
+        self.JhM = np.zeros((6, N_UBAR + 1))
+        self.ubar = np.zeros(N_UBAR)
+        self.ubar_good = np.zeros(N_UBAR)
+        self.U = np.zeros(self.N)
+        self.x0 = np.zeros(3)
+        self.qdd = np.zeros(robot.nv)
+        self._com_row = np.zeros(N_UBAR + 1)
+        self._tmp12 = np.zeros(N_UBAR)
+        self._tmp1212 = np.zeros((N_UBAR, N_UBAR))
+        self._diag12 = np.diag_indices(N_UBAR)
+        self._tmpN = np.zeros(self.N)
+        self.t0 = 0.0
+        self._fallback_run = 0
+        self._support = [True, True]
+        self._lifted = False
+        self._swing_started = -1
+        self._impact_dv = 0.0
+        self._impact_t = -INF
+        self._prev_contact = np.ones(2, dtype=bool)
+        self._prev_com_v = 0.0
+        self.faulted = False
+
+    # ------------------------------------------------------------------------------ lifecycle
+    def reset(self, state: RobotState, t0: float | None = None) -> None:
+        """Start the gait clock at t0 (default state.t) from a standing state; clear counters."""
+        self.t0 = state.t if t0 is None else float(t0)
+        compute_terms(self.robot, self.data, state.q, state.v, self.terms)
+        left = self.terms.sole_pose["left"][0]
+        right = self.terms.sole_pose["right"][0]
+        self.schedule = GaitSchedule(self.config.gait, left_x0=left, right_x0=right)
+        self.horizon = self.schedule.new_horizon(self.N, self.config.mpc.dt)
+        self.counters = Counters()
+        self.x0[:] = (self.terms.com[0], self.terms.com_velocity[0], self.terms.com[0])
+        self.U.fill(0.0)
+        self.ubar_good.fill(0.0)
+        self._have_good = False
+        self._fallback_run = 0
+        self._lifted = False
+        self._swing_started = -1
+        self._impact_dv = 0.0
+        self._impact_t = -INF
+        self._prev_contact = np.array(state.contact, dtype=bool)
+        self._prev_com_v = self.terms.com_velocity[0]
+        self.faulted = False
+
+    # ------------------------------------------------------------------------------ the tick
+    def step(self, state: RobotState, out: ControlResult) -> ControlResult:
+        if self.schedule is None:
+            raise RuntimeError(f"{self.name} controller: call reset(state) before step()")
+        c = self.counters
+        c.ticks += 1
+        t = state.t - self.t0
+        phase = self.schedule.phase(t)
+        compute_terms(self.robot, self.data, state.q, state.v, self.terms)
+        swing_side = self._domain(phase, state)
+        self._impact_bookkeeping(state, t)
+        self.outputs.com_x_desired[:] = 0.0
+        horizon = self.schedule.horizon(t, self.horizon)
+        self._planner_state(t)
+        self._before_qp(horizon)
+        self.outputs.evaluate(self.terms, state.q, state.v, swing_side, self.swing)
+        self.dyn.update(self.terms)
+        self.outputs.affine(self.dyn)
+        self.clf.evaluate(self.outputs.y, self.outputs.dy)
+        self._fill(self.problem, horizon)
+        sol = self.problem.solve()
+        c.max_iterations = max(c.max_iterations, sol.iterations)
+        out.iterations = sol.iterations
+        out.solve_time_s = sol.solve_time_s
+        out.fallback = False
+        if sol.solved:
+            c.solves += 1
+            out.status = sol.status
+            out.solved = True
+            self._accept(sol.x, self.problem)
+        else:
+            c.failures += 1
+            self._fill_fallback(horizon)
+            fsol = self.fallback_problem.solve()
+            out.iterations += fsol.iterations
+            out.solve_time_s += fsol.solve_time_s
+            if fsol.solved:
+                c.relaxations += 1
+                out.status = f"zmp-relaxed ({sol.status})"
+                out.solved = True
+                self._accept(fsol.x, self.fallback_problem)
+            elif self._have_good and self._fallback_run < self.config.qp.fallback_budget:
+                c.fallbacks += 1
+                self._fallback_run += 1
+                out.status = "fallback"
+                out.solved = False
+                out.fallback = True
+                self.ubar[:] = self.ubar_good
+            else:
+                c.faults += 1
+                self.faulted = True
+                out.status = "fault"
+                out.solved = False
+                self.ubar.fill(0.0)
+        self._publish(out, horizon)
+        return out
+
+    # ----------------------------------------------------------------------- domain and gait
+    def _domain(self, phase, state: RobotState) -> str | None:
+        """Support set for the holonomic rows and the swing side for the outputs (None in DS).
+
+        Contact comes from the state (the estimator/plant), the intent from the gait clock:
+        a scheduled swing foot still on the ground at the start of SS is lifting (its F is held at
+        zero, so the ground releases it); one that is back on the ground after lifting has touched
+        down early and the step continues in double support; a scheduled stance foot still in the
+        air (late touchdown) keeps its swing outputs at the clamped end of the polynomial.
+        """
+        contact = state.contact
+        if phase.domain == "SS" and not phase.finished:
+            swing = phase.swing
+            k = SIDES.index(swing)
+            if self._swing_started != phase.step_index:
+                self._swing_started = phase.step_index
+                self._lifted = False
+                self._swing_side = swing
+                pose = self.terms.sole_pose[swing]
+                self.swing.start(pose[0], pose[1], phase.swing_target_x, phase.duration)
+            if not contact[k]:
+                self._lifted = True
+            self.swing.evaluate(phase.t_in_phase)
+            if contact[k] and self._lifted:
+                self._support[:] = [True, True]
+                return None
+            self._support[:] = [s != swing for s in SIDES]
+            return swing
+        # double support (scheduled): a foot that has not landed yet stays a swing foot
+        self._support[:] = [bool(contact[0]), bool(contact[1])]
+        if self._swing_started >= 0 and not all(self._support) and any(self._support):
+            side = SIDES[0] if not self._support[0] else SIDES[1]
+            self.swing.evaluate(INF)
+            return side
+        return None
+
+    def _impact_bookkeeping(self, state: RobotState, t: float) -> None:
+        contact = state.contact
+        new = contact & ~self._prev_contact
+        v = self.terms.com_velocity[0]
+        if new.any():
+            self.counters.touchdowns += 1
+            self._impact_dv = v - self._prev_com_v
+            self._impact_t = t
+        self._prev_contact[:] = contact
+        self._prev_com_v = v
+
+    def _planner_state(self, t: float) -> None:
+        """x₀ = (x_c, ẋ_c, x_z0): measured COM; the plan's own ZMP propagated one period.
+
+        Post-impact COM-velocity zeroing (§IV): for `impact_window_s` after a touchdown the velocity
+        the planner sees has the impact's jump removed, so the COM is planned as free of impact.
+        """
+        self.x0[0] = self.terms.com[0]
+        v = self.terms.com_velocity[0]
+        qp = self.config.qp
+        if qp.post_impact_com_velocity_zeroing and t - self._impact_t < qp.impact_window_s:
+            v -= self._impact_dv
+        self.x0[1] = v
+
+    def _before_qp(self, horizon) -> None:
+        """Hook: the sequential controller solves its MPC here."""
+
+    # ------------------------------------------------------------------------------ QP rows
+    def _fill(self, P: ClfQp, horizon) -> None:
+        out, clf, dyn = self.outputs, self.clf, self.dyn
+        Ad, Pd = P.Apat.dense, P.Ppat.dense
+        # cost (14): μᵀμ = ūᵀAᵀAū + 2 L_f²yᵀAū + const, plus regularisation
+        uu = self._tmp1212
+        np.dot(out.A.T, out.A, out=uu)
+        uu *= 2.0
+        uu[self._diag12] += 2.0 * P.reg
+        Pd[:N_UBAR, :N_UBAR] = uu
+        np.dot(out.Lf2, out.A, out=self._tmp12)
+        np.multiply(self._tmp12, 2.0, out=P.q[:N_UBAR])
+        # CLF row (12)
+        np.dot(clf.LgV, out.A, out=Ad[P.r_clf, :N_UBAR])
+        P.u[P.r_clf] = -clf.rate * clf.V - clf.LfV - float(clf.LgV @ out.Lf2)
+        # holonomic rows (11, 13)
+        Jh = self.Jh
+        Jh[0:3] = self.terms.sole_jacobian["left"]
+        Jh[3:6] = self.terms.sole_jacobian["right"]
+        self.drift_h[0:3] = self.terms.sole_drift["left"]
+        self.drift_h[3:6] = self.terms.sole_drift["right"]
+        np.dot(Jh, dyn.M, out=self.JhM)
+        Ad[P.r_hol, :N_UBAR] = self.JhM[:, :N_UBAR]
+        rh = P.r_hol.start
+        box = P.r_box.start
+        Fmin = self.config.qp.min_normal_force
+        for k, side in enumerate(SIDES):
+            fs = FORCE_SLICE[side]
+            b = box + fs.start
+            if self._support[k]:
+                val = self.JhM[3 * k:3 * k + 3, N_UBAR] - self.drift_h[3 * k:3 * k + 3]
+                P.l[rh + 3 * k:rh + 3 * k + 3] = val
+                P.u[rh + 3 * k:rh + 3 * k + 3] = val
+                P.l[b:b + 3] = (-INF, Fmin, -INF)
+                P.u[b:b + 3] = INF
+            else:
+                P.l[rh + 3 * k:rh + 3 * k + 3] = -INF
+                P.u[rh + 3 * k:rh + 3 * k + 3] = INF
+                P.l[b:b + 3] = 0.0
+                P.u[b:b + 3] = 0.0
+        if P.n_mpc:
+            self._fill_mpc(P, horizon)
+
+    def _fill_mpc(self, P: ClfQp, horizon) -> None:
+        blocks = self.mpc.qp_blocks(self.x0, horizon)
+        w = self.config.qp.mpc_weight
+        Ad, Pd = P.Apat.dense, P.Ppat.dense
+        np.multiply(blocks.H, w, out=Pd[P.iU, P.iU])
+        np.multiply(blocks.f, w, out=P.q[P.iU])
+        Ad[P.r_mpc, P.iU] = blocks.G
+        P.l[P.r_mpc] = blocks.lower
+        P.u[P.r_mpc] = blocks.upper
+        if P.r_term.stop > P.r_term.start:
+            Ad[P.r_term, P.iU] = blocks.T
+            P.l[P.r_term] = blocks.t_rhs
+            P.u[P.r_term] = blocks.t_rhs
+        # bridge (22): (z₀/g)(J̇_xc q̇ − J_xc D⁻¹H + J_xc D⁻¹B̄ ū) + x_z(U) = x_c
+        k = self.z0 / self.g
+        np.dot(self.terms.com_jacobian[0], self.dyn.M, out=self._com_row)
+        rb = P.r_bridge
+        np.multiply(self._com_row[:N_UBAR], k, out=Ad[rb, :N_UBAR])
+        Ad[rb, P.iU] = blocks.bridge_row
+        lf2_xc = self.terms.com_drift[0] - self._com_row[N_UBAR]
+        rhs = self.terms.com[0] - k * lf2_xc - blocks.bridge_const[0]
+        P.l[rb] = rhs
+        P.u[rb] = rhs
+        self._blocks = blocks
+
+    def _fill_fallback(self, horizon) -> None:
+        """Copy the primary's data into the slack problem (same rows first, then slack entries)."""
+        P, F = self.problem, self.fallback_problem
+        n, m = P.n, P.m
+        F.Apat.dense[:m, :n] = P.Apat.dense
+        F.Ppat.dense[:n, :n] = P.Ppat.dense
+        F.q[:n] = P.q
+        F.l[:m] = P.l
+        F.u[:m] = P.u
+        if P.n_mpc:
+            F.Apat.dense[F.r_mpc2, F.iU] = P.Apat.dense[P.r_mpc, P.iU]
+            F.l[F.r_mpc] = P.l[P.r_mpc]
+            F.u[F.r_mpc] = INF
+            F.l[F.r_mpc2] = -INF
+            F.u[F.r_mpc2] = P.u[P.r_mpc]
+        # keep the slack entries that the copy overwrote
+        F.Apat.dense[F.r_clf, F.i_delta] = -1.0
+        for k in range(2):
+            zr = F.r_zmp.start + 2 * k
+            F.Apat.dense[zr, F.i_sf], F.Apat.dense[zr + 1, F.i_sf] = 1.0, -1.0
+        if F.i_sm is not None:
+            F.Apat.dense[F.r_mpc, F.i_sm] = 1.0
+
+    def snapshot_qp(self) -> dict[str, np.ndarray]:
+        """Copies of the primary QP of this tick (½zᵀPz + qᵀz, l ≤ Az ≤ u) and its solution, for records."""
+        P = self.problem
+        Pm, Am = P.Ppat.csc, P.Apat.csc
+        return {"P_data": Pm.data.copy(), "P_indices": Pm.indices.copy(), "P_indptr": Pm.indptr.copy(),
+                "A_data": Am.data.copy(), "A_indices": Am.indices.copy(), "A_indptr": Am.indptr.copy(),
+                "shape": np.array([P.m, P.n]), "q": P.q.copy(), "l": P.l.copy(), "u": P.u.copy(),
+                "x": P.solver._x.copy()}
+
+    # --------------------------------------------------------------------------- the result
+    def _accept(self, x: np.ndarray, P: ClfQp) -> None:
+        self.ubar[:] = x[:N_UBAR]
+        self.ubar_good[:] = self.ubar
+        self._have_good = True
+        self._fallback_run = 0
+        if P.n_mpc:
+            self.U[:] = x[P.iU]
+        self.delta = float(x[P.i_delta])
+
+    def _advance_plan_zmp(self) -> None:
+        self.x0[2] += self.dt * self.U[0]
+
+    def _publish(self, out: ControlResult, horizon) -> None:
+        ub = self.ubar
+        out.torque[:] = ub[:N_U]
+        out.contact_force[:] = ub[N_U:]
+        np.dot(self.dyn.M_bar, ub, out=self.qdd)
+        self.qdd -= self.dyn.M_h
+        out.acceleration[:] = self.qdd
+        fz = 0.0
+        mom = 0.0
+        lo, hi = INF, -INF
+        for k, side in enumerate(SIDES):
+            if not self._support[k]:
+                continue
+            f = ub[FORCE_SLICE[side]]
+            x = self.terms.sole_pose[side][0]
+            fz += f[1]
+            mom += x * f[1] - f[2]
+            lo, hi = min(lo, x - SOLE_HEEL_M), max(hi, x + SOLE_TOE_M)
+        out.zmp = mom / fz if fz > 1e-9 else math.nan
+        out.zmp_bounds[0], out.zmp_bounds[1] = lo, hi
+        out.clf_value = self.clf.V
+        out.clf_relaxation = getattr(self, "delta", 0.0)
+        self._publish_plan(out)
+        self._advance_plan_zmp()
+
+    def _publish_plan(self, out: ControlResult) -> None:
+        """X_c and X_z of the plan (eq. 16) from this tick's x₀ and U."""
+        if out.com_plan.shape != (self.N,):
+            out.com_plan = np.zeros(self.N)
+            out.zmp_plan = np.zeros(self.N)
+        m = self.mpc
+        np.dot(m.A_com, self.x0, out=out.com_plan)
+        np.dot(m.B_com, self.U, out=self._tmpN)
+        out.com_plan += self._tmpN
+        np.dot(m.A_zmp, self.x0, out=out.zmp_plan)
+        np.dot(m.B_zmp, self.U, out=self._tmpN)
+        out.zmp_plan += self._tmpN
+
+
+class UnifiedController(ClfQpController):
+    """Paper eq. (22): one QP for ū, the MPC plan U and δ, coupled by the bridge row."""
+
+    name = "unified"
+    com_x_output = False  # paper §IV: x_c is driven by the bridge, not an output
+    with_mpc_block = True
