@@ -157,7 +157,7 @@ class OsqpSolver(_Base):
     """
 
     name = "osqp"
-    DEFAULTS = dict(verbose=False, eps_abs=1e-5, eps_rel=1e-5, polishing=True, warm_starting=True,
+    DEFAULTS = dict(verbose=False, eps_abs=1e-5, eps_rel=1e-5, polishing=False, warm_starting=True,
                     adaptive_rho=True, max_iter=1000, time_limit=1e10, check_termination=10)
 
     def __init__(self, **settings) -> None:

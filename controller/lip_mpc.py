@@ -1,0 +1,322 @@
+"""LIP-MPC of paper §III-D: prediction matrices (eq. 16), ZMP bounds and goals over three domains
+(eq. 18), cost (eq. 19–21), optional terminal equalities (eq. 17–18), and the bridge data of eq. 22.
+
+State x = (x_c, ẋ_c, x_z) (COM position, COM velocity, ZMP; world x), input U_k = ZMP velocity held
+over sample k (eq. 5). LIP: ẍ_c = ω²(x_c − x_z), ω² = g/z0 (eq. 4).
+
+Discretisation. "zoh" (default) is exact for a ZMP moving at constant velocity over each sample:
+with c = cosh ωΔT, s = sinh ωΔT,
+    A_d = [[c, s/ω, 1−c], [ω s, c, −ω s], [0, 0, 1]],   B_d = [ΔT − s/ω, 1 − c, ΔT].
+"euler" is the paper's eq. 5 (forward Euler); at ωΔT ≈ 0.39 it is visibly coarse (tests quantify it).
+Either way x_z is an exact integrator, so B_zmp = ΔT·tril(1) and its pattern never changes.
+
+The unstable mode. The LIP's divergent component ξ = x_c + ẋ_c/ω obeys ξ̇ = ω(ξ − x_z). The cost of
+eq. 19 penalises only U and the ZMP's distance from its goal, so with no terminal equalities (the
+unified QP's default, paper §IV) nothing in the plan stops ξ from running away after the horizon, and
+a receding-horizon loop on such plans drifts off (a test shows it). This module therefore adds a
+terminal CAPTURE-POINT cost w_capture·(λ^(−N)(ξ_N − x_z,N^goal))²: the plan must end with the divergent
+component over the last ZMP goal, i.e. a state from which holding the ZMP at that goal brings the
+COM to rest over it (capturable). λ^(−N) (λ = e^{ωΔT}) rescales the residual to metres of DCM offset
+NOW (see __init__), without which the row has entries ~1e5 and OSQP fails. It is one rank-one term in
+the Hessian, adds no rows (so it cannot make the QP infeasible), and it is on by default with or
+without the terminal equalities. Measured on a receding-horizon LIP walk (tests): w_capture = 10
+diverges (a soft capture term only corrects a fraction of the DCM gap per replanning, and the gap
+grows at ω), 1e3 and above walk and stop at rest; the default is 1e4, and w_capture = 0 diverges. The ZMP
+goals (controller.gait) are the centres of the support regions with ramps across DS, so the capture
+target is always well inside a support region.
+
+Terminal equalities (eq. 17–18, switch `terminal_constraints`, rule "rest"): x_c,N = x_z,N^goal and
+ẋ_c,N = 0, i.e. the pendulum at rest over the last goal (which is ξ_N = goal too).
+
+Bridge (eq. 22). The unified QP equates x_c − (z0/g)ẍ_c to "x_z", the ZMP of the plan `bridge_lead`
+seconds ahead: x_z(t + τ) = x_z0 + τ·U_0 (exact under both discretisations since U is held over a
+sample), i.e. bridge_row·U + bridge_const with bridge_row = τ e₀. The default τ = ΔT is the first
+predicted sample x_z[1] = e₀ᵀ(A_zmp x0 + B_zmp U). τ → 0 would decouple U from the torques entirely.
+
+x0's x_z component is the caller's choice; the usual one is the previous plan propagated to now,
+`predict_zmp(elapsed)` = x_z0 + U_0·elapsed (the ZMP the LIP is following), rather than the ZMP
+measured from contact forces, which is noisy and jumps at impacts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Any, Mapping
+
+import numpy as np
+import pinocchio as pin
+import scipy.sparse as sp
+
+from controller.gait import Horizon
+from controller.qp_solver import QpSolution, make_solver
+
+DISCRETISATIONS = ("zoh", "euler")
+TERMINAL_GOALS = ("rest",)
+
+
+class MpcConfigError(ValueError):
+    """An [mpc] table (or MpcParams) value is wrong; the message names the field and what is allowed."""
+
+
+def squat_com_height(robot) -> float:
+    """COM height (m) of the robot's initial squat with the soles on the ground: the LIP's z0."""
+    data = robot.new_data()
+    pin.centerOfMass(robot.model, data, robot.squat_configuration())
+    return float(data.com[0][2])
+
+
+@dataclass(frozen=True)
+class MpcParams:
+    z0: float  # LIP COM height, m: use squat_com_height(robot), ≈ 0.657 m for AMBER 3
+    dt: float = 0.1  # ΔT, s (TABLE I)
+    n: int = 30  # N = (T_SS + T_DS)/ΔT (paper §III-D.1)
+    g: float = 9.81
+    w_input: float = 1e-3  # ω1 on UᵀU, (m/s)⁻²
+    w_zmp: float = 1.0  # ω2 on |X_z − X_z^goal|², m⁻²
+    w_capture: float = 1e4  # weight on the scaled capture residual λ^(−N)(ξ_N − x_z,N^goal), m⁻²
+    discretisation: str = "zoh"
+    terminal_constraints: bool = False
+    terminal_goal: str = "rest"
+    bridge_lead: float | None = None  # τ of the bridge ZMP, s; None = dt (first predicted sample)
+
+    def __post_init__(self) -> None:
+        for name in ("z0", "dt", "g"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (np.isfinite(v) and v > 0):
+                raise MpcConfigError(f"mpc.{name} must be a finite number > 0, got {v!r}")
+        for name in ("w_input", "w_zmp", "w_capture"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (np.isfinite(v) and v >= 0):
+                raise MpcConfigError(f"mpc.{name} must be a finite number >= 0, got {v!r}")
+        if not self.w_input > 0:
+            raise MpcConfigError("mpc.w_input must be > 0 (it keeps the MPC Hessian positive definite)")
+        if isinstance(self.n, bool) or not isinstance(self.n, int) or self.n < 2:
+            raise MpcConfigError(f"mpc.n must be an integer >= 2 samples, got {self.n!r}")
+        if self.discretisation not in DISCRETISATIONS:
+            raise MpcConfigError(f"mpc.discretisation must be one of {DISCRETISATIONS}, "
+                                 f"got {self.discretisation!r}")
+        if not isinstance(self.terminal_constraints, bool):
+            raise MpcConfigError(f"mpc.terminal_constraints must be true or false, got {self.terminal_constraints!r}")
+        if self.terminal_goal not in TERMINAL_GOALS:
+            raise MpcConfigError(f"mpc.terminal_goal must be one of {TERMINAL_GOALS}, got {self.terminal_goal!r}")
+        if self.bridge_lead is not None:
+            v = self.bridge_lead
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 < v <= self.dt):
+                raise MpcConfigError(f"mpc.bridge_lead must be in (0, dt={self.dt}] s, got {v!r}")
+
+    @property
+    def omega(self) -> float:
+        return float(np.sqrt(self.g / self.z0))
+
+    @property
+    def lead(self) -> float:
+        return self.dt if self.bridge_lead is None else float(self.bridge_lead)
+
+    @classmethod
+    def from_toml(cls, table: Mapping[str, Any], z0: float | None = None) -> "MpcParams":
+        """From an [mpc] table; z0 from the table or (usually) squat_com_height(robot)."""
+        allowed = [f.name for f in fields(cls)]
+        unknown = sorted(set(table) - set(allowed))
+        if unknown:
+            raise MpcConfigError(f"unknown [mpc] key(s) {unknown}: allowed {allowed}")
+        kw = dict(table)
+        if "z0" not in kw:
+            if z0 is None:
+                raise MpcConfigError("mpc.z0 missing: give it in [mpc] or pass squat_com_height(robot)")
+            kw["z0"] = z0
+        return cls(**kw)
+
+
+def lip_discrete(omega: float, dt: float, method: str = "zoh") -> tuple[np.ndarray, np.ndarray]:
+    """(A_d (3,3), B_d (3,)) of the LIP with ZMP-velocity input, exact ZOH or forward Euler (eq. 5)."""
+    if method == "zoh":
+        c, s = np.cosh(omega * dt), np.sinh(omega * dt)
+        Ad = np.array([[c, s / omega, 1.0 - c], [omega * s, c, -omega * s], [0.0, 0.0, 1.0]])
+        Bd = np.array([dt - s / omega, 1.0 - c, dt])
+    elif method == "euler":
+        w2 = omega * omega
+        Ad = np.array([[1.0, dt, 0.0], [w2 * dt, 1.0, -w2 * dt], [0.0, 0.0, 1.0]])
+        Bd = np.array([0.0, 0.0, dt])
+    else:
+        raise MpcConfigError(f"discretisation must be one of {DISCRETISATIONS}, got {method!r}")
+    return Ad, Bd
+
+
+@dataclass
+class MpcBlocks:
+    """The MPC's pieces of a QP in U (N,), refilled in place by LipMpc.qp_blocks.
+
+    cost ½UᵀH U + fᵀU (eq. 20–21 plus the capture-point term); zmp rows lower ≤ G U ≤ upper (eq. 18,
+    G = B_zmp); terminal rows T U = t_rhs (eq. 17–18 recombined as scaled-ξ_N and s_N rows, see
+    LipMpc.__init__; used only if terminal_constraints);
+    bridge: x_z(t + τ) = bridge_row·U + bridge_const[0] (eq. 22).
+    """
+
+    H: np.ndarray
+    f: np.ndarray
+    G: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    T: np.ndarray
+    t_rhs: np.ndarray
+    x_goal: np.ndarray  # (x_c^goal, ẋ_c^goal) of the terminal rule
+    bridge_row: np.ndarray
+    bridge_const: np.ndarray  # (1,)
+    zmp_free: np.ndarray  # A_zmp x0: the ZMP plan with U = 0
+
+
+@dataclass
+class MpcSolution:
+    U: np.ndarray
+    X_c: np.ndarray
+    X_cv: np.ndarray
+    X_z: np.ndarray
+    com_acceleration: float  # ω²(x_c0 − x_z(t + τ)): the LIP's COM acceleration the bridge implies
+    zmp_bridge: float  # x_z(t + τ)
+    capture_gap: float  # λ^(−N)(ξ_N − x_z,N^goal), m: ≈ 0 when the plan is capturable; large = falling
+    qp: QpSolution
+
+    @property
+    def solved(self) -> bool:
+        return self.qp.solved
+
+
+class LipMpc:
+    """Prediction matrices built once; qp_blocks fills the QP data; solve runs it on its own QpSolver."""
+
+    def __init__(self, params: MpcParams, solver: str = "osqp", **solver_settings) -> None:
+        self.params = p = params
+        n, w = p.n, p.omega
+        self.omega = w
+        self.Ad, self.Bd = lip_discrete(w, p.dt, p.discretisation)
+        # eq. 16 by recursion: X_k = A_d^k x0 + Σ_j A_d^(k−1−j) B_d U_j, rows k = 1..N
+        A_pred = np.zeros((n, 3, 3))
+        B_pred = np.zeros((n, 3, n))
+        Ak = np.eye(3)
+        for k in range(n):
+            Ak = self.Ad @ Ak
+            A_pred[k] = Ak
+            if k:
+                B_pred[k] = self.Ad @ B_pred[k - 1]
+            B_pred[k][:, k] = self.Bd
+        self.A_com, self.A_comv, self.A_zmp = (np.ascontiguousarray(A_pred[:, i, :]) for i in range(3))
+        self.B_com, self.B_comv, self.B_zmp = (np.ascontiguousarray(B_pred[:, i, :]) for i in range(3))
+        self._Bz_T = np.ascontiguousarray(self.B_zmp.T)
+        # The divergent mode grows by λ = max|eig(A_d)| (e^{ωΔT} for ZOH) per sample, so ξ_N's row has
+        # entries ~λ^N ≈ 1e5 for a 3 s horizon: a cost or constraint on it as such wrecks the QP's
+        # conditioning (OSQP hits max_iter). Rows on ξ_N are therefore scaled by λ^(−N): the scaled
+        # residual λ^(−N)(ξ_N − goal) is the gap, in metres, between the DCM now and the DCM that the
+        # planned ZMP (held at its last goal after the horizon) keeps bounded.
+        lam_n = float(np.max(np.abs(np.linalg.eigvals(self.Ad)))) ** n
+        self.unstable_gain = lam_n
+        self.a_xi = (self.A_com[-1] + self.A_comv[-1] / w) / lam_n
+        self.c_xi = (self.B_com[-1] + self.B_comv[-1] / w) / lam_n
+        # the stable component s = x_c − ẋ_c/ω at N: decays, so its row is well scaled as is
+        self.a_s = self.A_com[-1] - self.A_comv[-1] / w
+        self.c_s = self.B_com[-1] - self.B_comv[-1] / w
+        H = 2.0 * p.w_input * np.eye(n) + 2.0 * p.w_zmp * self._Bz_T @ self.B_zmp \
+            + 2.0 * p.w_capture * np.outer(self.c_xi, self.c_xi)
+        H = 0.5 * (H + H.T)
+        bridge_row = np.zeros(n)
+        bridge_row[0] = p.lead
+        self.blocks = MpcBlocks(
+            H=H, f=np.zeros(n), G=self.B_zmp, lower=np.zeros(n), upper=np.zeros(n),
+            T=np.vstack([self.c_xi, self.c_s]), t_rhs=np.zeros(2), x_goal=np.zeros(2),
+            bridge_row=bridge_row, bridge_const=np.zeros(1), zmp_free=np.zeros(n))
+        self._err = np.zeros(n)
+        self._tmp = np.zeros(n)
+        # own QP for the standalone / sequential use: U only; rows = ZMP bounds (+ 2 terminal rows)
+        self._solver = make_solver(solver, **solver_settings)
+        self._P = _dense_csc(H)
+        rows = [self.B_zmp] + ([self.blocks.T] if p.terminal_constraints else [])
+        self._A = _dense_csc(np.vstack(rows), lower_triangular_rows=n)
+        m = self._A.shape[0]
+        self._l = np.zeros(m)
+        self._u = np.zeros(m)
+        self._is_setup = False
+        self.solution = MpcSolution(np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), 0.0, 0.0, 0.0,
+                                    QpSolution(np.zeros(n), "unsolved", False, 0, 0.0))
+        self._x0 = np.zeros(3)
+
+    @property
+    def n(self) -> int:
+        return self.params.n
+
+    def qp_blocks(self, x0: np.ndarray, horizon: Horizon) -> MpcBlocks:
+        """Fill self.blocks for state x0 = (x_c, ẋ_c, x_z) and the horizon's bounds and goals."""
+        p, b = self.params, self.blocks
+        if horizon.n != p.n or not np.isclose(horizon.dt, p.dt):
+            raise ValueError(f"horizon has n={horizon.n}, dt={horizon.dt}; this MPC needs n={p.n}, dt={p.dt}: "
+                             f"make it with schedule.new_horizon({p.n}, {p.dt})")
+        x0 = np.asarray(x0, dtype=float)
+        if x0.shape != (3,) or not np.isfinite(x0).all():
+            raise ValueError(f"MPC state x0 must be finite (x_c, ẋ_c, x_z), got {x0!r}")
+        goal = horizon.zmp_goal
+        np.dot(self.A_zmp, x0, out=b.zmp_free)
+        # eq. 21: f = 2ω2 B_zmpᵀ(A_zmp x0 − X_z^goal), plus the capture term 2w_c c_ξ (a_ξ·x0 − goal_N)
+        np.subtract(b.zmp_free, goal, out=self._err)
+        np.dot(self._Bz_T, self._err, out=b.f)
+        b.f *= 2.0 * p.w_zmp
+        np.multiply(self.c_xi, 2.0 * p.w_capture * (self.a_xi @ x0 - goal[-1] / self.unstable_gain),
+                    out=self._tmp)
+        b.f += self._tmp
+        # eq. 18: a − A_zmp x0 ≤ B_zmp U ≤ b − A_zmp x0
+        np.subtract(horizon.a, b.zmp_free, out=b.lower)
+        np.subtract(horizon.b, b.zmp_free, out=b.upper)
+        # eq. 17–18, rule "rest": x_c,N = goal, ẋ_c,N = 0, written as the equivalent pair
+        # λ^(−N)(ξ_N − ξ_goal) = 0 and s_N − s_goal = 0 (an invertible recombination of the two rows,
+        # same solution set, well conditioned), with ξ_goal = x_goal + ẋ_goal/ω, s_goal = x_goal − ẋ_goal/ω
+        b.x_goal[0] = goal[-1]
+        b.x_goal[1] = 0.0
+        xi_goal = b.x_goal[0] + b.x_goal[1] / self.omega
+        s_goal = b.x_goal[0] - b.x_goal[1] / self.omega
+        b.t_rhs[0] = xi_goal / self.unstable_gain - self.a_xi @ x0
+        b.t_rhs[1] = s_goal - self.a_s @ x0
+        b.bridge_const[0] = x0[2]
+        return b
+
+    def solve(self, x0: np.ndarray, horizon: Horizon) -> MpcSolution:
+        """The MPC-QP (eq. 20) alone, warm-started on this object's solver."""
+        b = self.qp_blocks(x0, horizon)
+        n = self.n
+        self._l[:n] = b.lower
+        self._u[:n] = b.upper
+        if self.params.terminal_constraints:
+            self._l[n:] = b.t_rhs
+            self._u[n:] = b.t_rhs
+        if not self._is_setup:
+            self._solver.setup(self._P, b.f, self._A, self._l, self._u)
+            self._is_setup = True
+        else:
+            self._solver.update(q=b.f, l=self._l, u=self._u)
+        qp = self._solver.solve()
+        s = self.solution
+        s.qp = qp
+        np.copyto(self._x0, x0)
+        np.copyto(s.U, qp.x)
+        for X, A, B in ((s.X_c, self.A_com, self.B_com), (s.X_cv, self.A_comv, self.B_comv),
+                        (s.X_z, self.A_zmp, self.B_zmp)):
+            np.dot(A, self._x0, out=X)
+            np.dot(B, s.U, out=self._tmp)
+            X += self._tmp
+        s.zmp_bridge = float(b.bridge_row @ s.U + b.bridge_const[0])
+        s.com_acceleration = self.omega ** 2 * (self._x0[0] - s.zmp_bridge)
+        s.capture_gap = float(self.a_xi @ self._x0 + self.c_xi @ s.U - horizon.zmp_goal[-1] / self.unstable_gain)
+        return s
+
+    def predict_zmp(self, elapsed: float) -> float:
+        """The last solved plan's ZMP `elapsed` s after its x0 (x_z0 + U_0·elapsed, exact for elapsed ≤ dt)."""
+        return float(self._x0[2] + self.solution.U[0] * elapsed)
+
+
+def _dense_csc(M: np.ndarray, lower_triangular_rows: int = 0) -> sp.csc_matrix:
+    """csc with every entry structural (so values can change without changing the pattern), except the
+    strictly upper triangle of the first `lower_triangular_rows` rows (B_zmp is lower-triangular)."""
+    mask = np.ones(M.shape, dtype=bool)
+    k = lower_triangular_rows
+    if k:
+        mask[:k, :k] = np.tril(np.ones((k, k), dtype=bool))
+    col, row = np.nonzero(mask.T)  # column-major order, matching M.T[mask.T]
+    out = sp.csc_matrix((M.T[mask.T], (row, col)), shape=M.shape)
+    out.sort_indices()
+    return out
