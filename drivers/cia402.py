@@ -202,14 +202,14 @@ class _PdoCodec:
 
     __slots__ = ("frames", "structs", "ids", "sizes", "buffers", "messages", "_slots")
 
-    def __init__(self, frames: tuple[PdoFrame, ...], node_id: int, fd: bool) -> None:
+    def __init__(self, frames: tuple[PdoFrame, ...], node_id: int, fd: bool, brs: bool) -> None:
         self.frames = frames
         self.structs = tuple(f.struct for f in frames)
         self.ids = tuple(f.cob_id(node_id) for f in frames)
         self.sizes = tuple(f.size for f in frames)
         self.buffers = tuple(bytearray(f.size) for f in frames)
         self.messages = tuple(
-            can.Message(arbitration_id=i, data=b, is_extended_id=False, is_fd=fd, bitrate_switch=fd)
+            can.Message(arbitration_id=i, data=b, is_extended_id=False, is_fd=fd, bitrate_switch=brs)
             for i, b in zip(self.ids, self.buffers)
         )
         # Each field's slot in PdoValues: "word" for control/status words, else by quantity.
@@ -244,13 +244,15 @@ class Cia402Frames:
     A part index names which of the (one or two) PDOs a frame is; `expected_len(part)` its DLC.
     """
 
-    def __init__(self, node_id: int, fd: bool) -> None:
+    def __init__(self, node_id: int, fd: bool, brs: bool | None = None) -> None:
+        """`brs`: bit-rate switch on FD frames (default: on for FD, as with dbitrate > bitrate)."""
+        brs = fd if brs is None else brs and fd
         if not NODE_ID_MIN <= node_id <= NODE_ID_MAX:
             raise ValueError(f"node id {node_id} outside {NODE_ID_MIN}..{NODE_ID_MAX}")
         self.node_id = node_id
         self.layout = layout_for(fd)
-        self._tx_master = _PdoCodec(self.layout.rpdo, node_id, fd)
-        self._tx_device = _PdoCodec(self.layout.tpdo, node_id, fd)
+        self._tx_master = _PdoCodec(self.layout.rpdo, node_id, fd, brs)
+        self._tx_device = _PdoCodec(self.layout.tpdo, node_id, fd, brs)
         self.tpdo_ids = self._tx_device.ids
         self.rpdo_ids = self._tx_master.ids
         self.tpdo_sizes = self._tx_device.sizes

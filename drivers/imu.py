@@ -40,12 +40,13 @@ def unpack_imu(data: bytes | bytearray) -> tuple[float, float]:
 class ImuFrames:
     """The IMU's preallocated frame (device side), and its COB-ID for the master."""
 
-    def __init__(self, node_id: int, fd: bool) -> None:
+    def __init__(self, node_id: int, fd: bool, brs: bool | None = None) -> None:
+        brs = fd if brs is None else brs and fd
         self.node_id = node_id
         self.cob_id = imu_cob_id(node_id)
         self._buf = bytearray(IMU_LEN)
         self.message = can.Message(
-            arbitration_id=self.cob_id, data=self._buf, is_extended_id=False, is_fd=fd, bitrate_switch=fd
+            arbitration_id=self.cob_id, data=self._buf, is_extended_id=False, is_fd=fd, bitrate_switch=brs
         )
 
     def encode(self, pitch_rad: float, pitch_rate_rad_s: float) -> can.Message:

@@ -1,0 +1,443 @@
+"""The actuator bus: N drives on M channels, one cycle at a time, from the loop's own thread.
+
+A cycle is `send_sync()` → `collect(deadline)` → `send_setpoints(...)`:
+
+- `send_sync()` first drains what arrived since the last deadline (frames of a closed window count
+  as late; EMCY and heartbeat are always taken), opens every CiA 402 drive's and the IMU's window
+  and sends SYNC on each channel that has one.
+- `collect(deadline)` polls the buses until every open window is complete or the monotonic deadline
+  passes, then marks each drive fresh or stale and converts its feedback to joint units in the
+  preallocated `JointFeedback`.
+- `send_setpoints(position, velocity, torque_offset)` sends each CiA 402 drive its RPDO(s), with the
+  controlword that moves it toward the requested goal (CiA 402 table in `drivers.cia402`), and each
+  MIT motor its command; an MIT command opens that motor's window (its reply is this cycle's
+  feedback, collected in the next `collect`).
+
+No threads, no allocation per frame beyond python-can's own (messages and buffers are preallocated
+and refilled). A malformed or unknown frame never raises: it is counted per channel.
+"""
+
+from __future__ import annotations
+
+import select
+import time
+from dataclasses import dataclass, fields
+from typing import Callable, Mapping
+
+import can
+import numpy as np
+
+from drivers import cia402, imu as imu_codec, mit
+from drivers.cia402 import State
+from drivers.config import CanConfig
+from drivers.feedback import JointFeedback
+
+_TPDO, _IMU, _MIT_REPLY, _EMCY, _HEARTBEAT, _ECHO = range(6)
+POLL_SLICE_S = 0.0002  # fallback polling of several buses that have no file descriptor (virtual)
+DRAIN_LIMIT = 4096  # frames per bus per drain: a flooded bus cannot hold the loop forever
+
+
+@dataclass
+class ChannelCounters:
+    """Per channel, since start. `echo`: our own frames seen again (udp_multicast loops them back)."""
+
+    frames_tx: int = 0
+    frames_rx: int = 0
+    unknown: int = 0
+    bad_length: int = 0
+    late: int = 0
+    error_frames: int = 0
+    echo: int = 0
+    tx_errors: int = 0
+    rx_errors: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+class _Drive:
+    __slots__ = (
+        "index", "cfg", "channel", "cia", "frames", "scaling", "rx", "tx", "full", "received",
+        "window", "complete_at", "state", "goal", "previous_cw", "reset_allowed", "mit_mode",
+        "mit_p", "mit_v", "mit_t",
+    )
+
+    def __init__(self, index: int, cfg, channel: int, fd: bool, brs: bool) -> None:
+        self.index = index
+        self.cfg = cfg
+        self.channel = channel
+        self.cia = cfg.protocol == "cia402"
+        if self.cia:
+            self.frames = cia402.Cia402Frames(cfg.node_id, fd, brs)
+            self.scaling = cia402.Cia402Scaling.from_drive(cfg)
+            self.full = (1 << self.frames.n_tpdo) - 1
+        else:
+            self.frames = mit.MitFrames(cfg.node_id, cfg.reply_id)
+            self.scaling = mit.MitScaling.from_drive(cfg)
+            self.full = 1
+        self.rx = cia402.PdoValues()
+        self.tx = cia402.PdoValues()
+        self.received = 0
+        self.window = False
+        self.complete_at = float("nan")
+        self.state = State.UNKNOWN
+        self.goal = State.SWITCH_ON_DISABLED
+        self.previous_cw = 0
+        self.reset_allowed = False
+        self.mit_mode = False
+        self.mit_p = self.mit_v = self.mit_t = 0.0
+
+
+class ActuatorBus:
+    """Master side of every drive and the IMU. `buses` maps channel name → an open python-can bus."""
+
+    def __init__(
+        self,
+        cfg: CanConfig,
+        buses: Mapping[str, can.BusABC],
+        clock: Callable[[], float] = time.monotonic,
+        send_timeout_s: float = 0.001,
+    ) -> None:
+        missing = [c.name for c in cfg.channels if c.name not in buses]
+        if missing:
+            raise ValueError(f"no open bus for channel(s) {', '.join(missing)}")
+        self.cfg = cfg
+        self.clock = clock
+        self.send_timeout_s = send_timeout_s
+        self.channel_names = tuple(c.name for c in cfg.channels)
+        self._buses = tuple(buses[n] for n in self.channel_names)
+        self.counters = {n: ChannelCounters() for n in self.channel_names}
+        self._counters = tuple(self.counters[n] for n in self.channel_names)
+        index = {n: k for k, n in enumerate(self.channel_names)}
+        self.feedback = JointFeedback(len(cfg.drives))
+        self._drives = tuple(
+            _Drive(i, d, index[d.channel], cfg.channel(d.channel).fd, cfg.channel(d.channel).brs)
+            for i, d in enumerate(cfg.drives)
+        )
+        self._tables: tuple[dict, ...] = tuple({} for _ in self.channel_names)
+        self._has_sync = [False] * len(self.channel_names)
+        for d in self._drives:
+            table = self._tables[d.channel]
+            if d.cia:
+                self._has_sync[d.channel] = True
+                for part, cob in enumerate(d.frames.tpdo_ids):
+                    table[cob] = (_TPDO, d, part)
+                table[cia402.EMCY_BASE + d.cfg.node_id] = (_EMCY, d, 0)
+                table[cia402.HEARTBEAT_BASE + d.cfg.node_id] = (_HEARTBEAT, d, 0)
+                for cob in d.frames.rpdo_ids:
+                    table[cob] = (_ECHO, None, 0)
+            else:
+                entry = table.setdefault(d.cfg.reply_id, (_MIT_REPLY, {}, 0))
+                entry[1][d.cfg.node_id] = d
+                table[d.cfg.node_id] = (_ECHO, None, 0)
+        self._imu = None
+        self._imu_window = False
+        self._imu_done = False
+        if cfg.imu is not None:
+            k = index[cfg.imu.channel]
+            self._imu = (k, imu_codec.imu_cob_id(cfg.imu.node_id))
+            self._tables[k][self._imu[1]] = (_IMU, None, 0)
+            self._tables[k][cia402.EMCY_BASE + cfg.imu.node_id] = (_EMCY, None, 0)
+            self._tables[k][cia402.HEARTBEAT_BASE + cfg.imu.node_id] = (_HEARTBEAT, None, 0)
+            self._has_sync[k] = True
+        self._sync = []
+        self._nmt_buf = []
+        for k, c in enumerate(cfg.channels):
+            if self._has_sync[k]:
+                self._tables[k][cia402.SYNC_ID] = (_ECHO, None, 0)
+                self._tables[k][cia402.NMT_ID] = self._tables[k].get(cia402.NMT_ID, (_ECHO, None, 0))
+            self._sync.append(can.Message(arbitration_id=cia402.SYNC_ID, data=bytearray(0), is_extended_id=False,
+                                          is_fd=c.fd, bitrate_switch=c.brs))
+            buf = bytearray(2)
+            self._nmt_buf.append((buf, can.Message(arbitration_id=cia402.NMT_ID, data=buf, is_extended_id=False,
+                                                   is_fd=c.fd, bitrate_switch=c.brs)))
+        self._pending = 0
+        self._fds = None
+        if len(self._buses) > 1:
+            try:
+                self._fds = {b.fileno(): k for k, b in enumerate(self._buses)}
+            except (NotImplementedError, AttributeError, OSError):
+                self._fds = None
+        self.imu_emcy_code = 0
+        self.imu_nmt_state = -1
+
+    # ------------------------------------------------------------------ operator-level requests
+    def nmt(self, command: int, node_id: int = 0) -> None:
+        """NMT command on every channel with CANopen nodes (node 0 = all nodes)."""
+        for k, (buf, msg) in enumerate(self._nmt_buf):
+            if self._has_sync[k]:
+                buf[0], buf[1] = int(command), node_id
+                self._send(k, msg)
+
+    def enable(self) -> None:
+        """NMT start, then drive every joint to operation enabled over the next cycles (0x06, 0x07,
+        0x0F with the actual position as target until enabled; MIT: enter motor mode)."""
+        self.nmt(cia402.NmtCommand.START)
+        self._set_goal(State.OPERATION_ENABLED)
+
+    def quick_stop(self) -> None:
+        """Quick stop every drive (CiA 402 transition 11; MIT: damping only, kp = 0)."""
+        self._set_goal(State.QUICK_STOP_ACTIVE)
+
+    def disable(self) -> None:
+        """Disable voltage (CiA 402: switch on disabled; MIT: exit motor mode)."""
+        self._set_goal(State.SWITCH_ON_DISABLED)
+
+    def fault_reset(self) -> None:
+        """Allow the rising edge of controlword bit 7 for drives in FAULT (cleared once they leave it)."""
+        for d in self._drives:
+            d.reset_allowed = True
+
+    def _set_goal(self, goal: State) -> None:
+        for d in self._drives:
+            d.goal = goal
+
+    @property
+    def all_enabled(self) -> bool:
+        return all(d.state is State.OPERATION_ENABLED for d in self._drives)
+
+    def states(self) -> tuple[State, ...]:
+        return tuple(d.state for d in self._drives)
+
+    # ------------------------------------------------------------------ the cycle
+    def send_sync(self) -> None:
+        self.drain()
+        for d in self._drives:
+            if d.cia:
+                self._open(d)
+        if self._imu is not None and not self._imu_window:
+            self._imu_window, self._imu_done = True, False
+            self._pending += 1
+        for k, msg in enumerate(self._sync):
+            if self._has_sync[k]:
+                self._send(k, msg)
+
+    def collect(self, deadline: float) -> JointFeedback:
+        """Receive until every expected frame arrived or `deadline` (clock() time) passed."""
+        clock = self.clock
+        while self._pending > 0:
+            remaining = deadline - clock()
+            if remaining <= 0.0:
+                break
+            self._poll(remaining)
+        self._close()
+        return self.feedback
+
+    def send_setpoints(self, position: np.ndarray, velocity: np.ndarray, torque_offset: np.ndarray) -> None:
+        """Setpoints in model order, joint side, SI. Only drives in operation enabled follow them; the
+        others get their actual position (the field's rule: never enable onto a stale target)."""
+        for d in self._drives:
+            i = d.index
+            if d.cia:
+                cw = cia402.controlword_toward(d.state, d.goal, d.previous_cw, d.reset_allowed)
+                tx, s = d.tx, d.scaling
+                tx.word = cw
+                if d.state is State.OPERATION_ENABLED and d.goal is State.OPERATION_ENABLED:
+                    tx.position = s.position_to_counts(float(position[i]))
+                    tx.velocity = s.velocity_to_counts(float(velocity[i]))
+                    tx.torque = s.torque_to_permille(float(torque_offset[i]))
+                else:
+                    tx.position, tx.velocity, tx.torque = d.rx.position, 0, 0
+                d.previous_cw = cw
+                for msg in d.frames.rpdo_messages(tx):
+                    self._send(d.channel, msg)
+            else:
+                self._send(d.channel, self._mit_frame(d, position[i], velocity[i], torque_offset[i]))
+                self._open(d)
+
+    def drain(self) -> int:
+        """Take every frame already queued on every bus, without waiting. Returns how many."""
+        n = 0
+        for k, bus in enumerate(self._buses):
+            for _ in range(DRAIN_LIMIT):
+                msg = self._recv(k, bus, 0.0)
+                if msg is None:
+                    break
+                self._handle(k, msg)
+                n += 1
+        return n
+
+    # ------------------------------------------------------------------ internals
+    def _mit_frame(self, d: _Drive, p: float, v: float, t: float) -> can.Message:
+        s, r, cfg = d.scaling, d.scaling.ranges, d.cfg
+        if d.goal is State.OPERATION_ENABLED:
+            if not d.mit_mode:
+                d.mit_mode = True
+                d.state = State.OPERATION_ENABLED
+                return d.frames.special(mit.ENTER_MOTOR_MODE)
+            return d.frames.command(s.position_to_motor(float(p)), s.velocity_to_motor(float(v)),
+                                    cfg.kp, cfg.kd, s.torque_to_motor(float(t)), r)
+        if d.goal is State.QUICK_STOP_ACTIVE and d.mit_mode:
+            d.state = State.QUICK_STOP_ACTIVE
+            return d.frames.command(d.mit_p, 0.0, 0.0, cfg.kd, 0.0, r)  # damping: brakes, no spring
+        d.mit_mode = False
+        d.state = State.SWITCH_ON_DISABLED
+        return d.frames.special(mit.EXIT_MOTOR_MODE)
+
+    def _open(self, d: _Drive) -> None:
+        if not d.window:
+            d.window = True
+            d.received = 0
+            self._pending += 1
+
+    def _close(self) -> None:
+        fb = self.feedback
+        for d in self._drives:
+            i = d.index
+            if d.window and d.received == d.full:
+                fb.fresh[i] = True
+                fb.stale_cycles[i] = 0
+                fb.stamp[i] = d.complete_at
+                if d.cia:
+                    r, s = d.rx, d.scaling
+                    fb.position[i] = s.counts_to_position(r.position)
+                    fb.velocity[i] = s.counts_to_velocity(r.velocity)
+                    fb.torque[i] = s.permille_to_torque(r.torque)
+                    fb.statusword[i] = r.word
+                    d.state = cia402.decode_statusword(r.word)
+                    if d.state not in (State.FAULT, State.FAULT_REACTION_ACTIVE):
+                        d.reset_allowed = False
+                else:
+                    s = d.scaling
+                    fb.position[i] = s.motor_to_position(d.mit_p)
+                    fb.velocity[i] = s.motor_to_velocity(d.mit_v)
+                    fb.torque[i] = s.motor_to_torque(d.mit_t)
+                    fb.statusword[i] = cia402.encode_statusword(d.state) if d.state is not State.UNKNOWN else 0
+                fb.state[i] = d.state
+            else:
+                fb.fresh[i] = False
+                fb.stale_cycles[i] += 1
+            d.window = False
+        if self._imu is not None:
+            fb.imu_fresh = self._imu_window and self._imu_done
+            self._imu_window = False
+        self._pending = 0
+        fb.cycle += 1
+
+    def _poll(self, timeout: float) -> None:
+        buses = self._buses
+        if len(buses) == 1:
+            msg = self._recv(0, buses[0], timeout)
+            if msg is not None:
+                self._handle(0, msg)
+            return
+        if self._fds is not None:
+            try:
+                readable, _, _ = select.select(list(self._fds), [], [], timeout)
+            except (OSError, ValueError):
+                readable = ()
+            for fd in readable:
+                k = self._fds[fd]
+                msg = self._recv(k, buses[k], 0.0)
+                if msg is not None:
+                    self._handle(k, msg)
+            return
+        got = False
+        for k, bus in enumerate(buses):
+            msg = self._recv(k, bus, 0.0)
+            if msg is not None:
+                self._handle(k, msg)
+                got = True
+        if not got:
+            k = self._waiting_channel()
+            msg = self._recv(k, buses[k], min(timeout, POLL_SLICE_S))
+            if msg is not None:
+                self._handle(k, msg)
+
+    def _waiting_channel(self) -> int:
+        for d in self._drives:
+            if d.window and d.received != d.full:
+                return d.channel
+        return self._imu[0] if self._imu is not None else 0
+
+    def _recv(self, k: int, bus: can.BusABC, timeout: float) -> can.Message | None:
+        try:
+            return bus.recv(timeout)
+        except (can.CanError, OSError, ValueError):
+            self._counters[k].rx_errors += 1
+            return None
+
+    def _send(self, k: int, msg: can.Message) -> None:
+        try:
+            self._buses[k].send(msg, timeout=self.send_timeout_s)
+        except (can.CanError, OSError, ValueError):
+            self._counters[k].tx_errors += 1
+            return
+        self._counters[k].frames_tx += 1
+
+    def _handle(self, k: int, msg: can.Message) -> None:
+        c = self._counters[k]
+        if msg.is_error_frame:
+            c.error_frames += 1
+            return
+        c.frames_rx += 1
+        entry = None if msg.is_extended_id or msg.is_remote_frame else self._tables[k].get(msg.arbitration_id)
+        if entry is None:
+            c.unknown += 1
+            return
+        kind, d, part = entry
+        data = msg.data
+        n = len(data)
+        if kind is _TPDO:
+            if n != d.frames.tpdo_sizes[part]:
+                c.bad_length += 1
+            elif not d.window or d.received & (1 << part):
+                c.late += 1
+            else:
+                d.frames.decode_tpdo(part, data, d.rx)
+                d.received |= 1 << part
+                if d.received == d.full:
+                    d.complete_at = self.clock()
+                    self._pending -= 1
+        elif kind is _MIT_REPLY:
+            if n != mit.REPLY_LEN:
+                c.bad_length += 1
+                return
+            d = d.get(data[0])
+            if d is None:
+                c.unknown += 1
+            elif not d.window or d.received:
+                c.late += 1
+            else:
+                _, d.mit_p, d.mit_v, d.mit_t = mit.unpack_reply(data, d.scaling.ranges)
+                d.received = 1
+                d.complete_at = self.clock()
+                self._pending -= 1
+        elif kind is _IMU:
+            if n != imu_codec.IMU_LEN:
+                c.bad_length += 1
+            elif not self._imu_window or self._imu_done:
+                c.late += 1
+            else:
+                fb = self.feedback
+                fb.imu_pitch, fb.imu_rate = imu_codec.unpack_imu(data)
+                fb.imu_stamp = self.clock()
+                self._imu_done = True
+                self._pending -= 1
+        elif kind is _EMCY:
+            if n != 8:
+                c.bad_length += 1
+                return
+            code = data[0] | (data[1] << 8)
+            if d is None:
+                self.imu_emcy_code = code
+                return
+            fb = self.feedback
+            fb.emcy_code[d.index] = code
+            fb.emcy_time[d.index] = self.clock()
+            fb.emcy_count[d.index] += 1
+        elif kind is _HEARTBEAT:
+            if n != 1:
+                c.bad_length += 1
+            elif d is None:
+                self.imu_nmt_state = data[0]
+            else:
+                self.feedback.nmt_state[d.index] = data[0]
+        else:
+            c.echo += 1
+
+    def report(self) -> str:
+        """One line per channel of counters (for logs and the end-of-run summary)."""
+        return "\n".join(
+            f"{n}: " + " ".join(f"{k}={v}" for k, v in c.as_dict().items()) for n, c in self.counters.items()
+        )

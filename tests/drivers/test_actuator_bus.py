@@ -1,0 +1,233 @@
+"""Master (ActuatorBus) and emulated drives exchanging full cycles on python-can's virtual bus."""
+
+import copy
+import itertools
+import threading
+import time
+
+import can
+import numpy as np
+import pytest
+
+from amber_hil.robot import read_robot_file
+from drivers import cia402
+from drivers.actuator_bus import ActuatorBus
+from drivers.bus import open_buses, udp_multicast_address
+from drivers.cia402 import State
+from drivers.config import parse_can_config
+
+RAW = read_robot_file()
+JOINTS = tuple(RAW["robot"]["joints"])
+_ns = itertools.count()
+COUNTS = 39113.8961
+
+
+def make(fd=True, mit_right_ankle=False):
+    raw = copy.deepcopy(RAW)
+    for c in raw["can"]["channels"]:
+        c["interface"] = "virtual"
+        if not fd:
+            c["fd"] = False
+            c.pop("dbitrate")
+    if mit_right_ankle:
+        raw["drives"][5].update(protocol="mit", reply_id=0x7F0, kp=50.0, kd=1.0)
+    if not fd:
+        raw["can"]["rate_hz"] = 100  # classic CAN carries the 6 drives only at a lower rate
+    cfg = parse_can_config(raw, JOINTS)
+    ns = f"t{next(_ns)}-{time.monotonic_ns()}-"
+    from device_responder import Responder
+    dev = Responder(cfg, ns)
+    buses = open_buses(cfg, "virtual", ns)
+    master = ActuatorBus(cfg, buses)
+    return cfg, master, dev, buses
+
+
+@pytest.fixture
+def rig(request):
+    made = []
+
+    def build(**kw):
+        r = make(**kw)
+        made.append(r)
+        return r
+
+    yield build
+    for _, _, dev, buses in made:
+        dev.shutdown()
+        for b in buses.values():
+            b.shutdown()
+
+
+def cycle(master, dev, setpoints=None, wait_s=0.005):
+    master.send_sync()
+    dev.service()
+    fb = master.collect(time.monotonic() + wait_s)
+    pos = fb.position.copy() if setpoints is None else setpoints
+    master.send_setpoints(pos, np.zeros(6), np.zeros(6))
+    dev.service()
+    return fb
+
+
+@pytest.mark.parametrize("fd", [True, False])
+def test_full_cycles_enable_and_track(rig, fd):
+    cfg, master, dev, _ = rig(fd=fd)
+    master.enable()
+    dev.service()
+    seen = []
+    for _ in range(6):
+        fb = cycle(master, dev)
+        seen.append(tuple(fb.state))
+        if master.all_enabled:
+            break
+    assert master.all_enabled, seen
+    assert fb.all_fresh and fb.imu_fresh
+    # The enable sequence the drives saw: shutdown, switch on, enable; target = actual until enabled.
+    assert dev.controlwords[0][:3] == [0x06, 0x07, 0x0F]
+    # Feedback in joint units: node i starts at 1000·(i+1) counts; right leg has direction -1.
+    want = np.array([1000 * (i + 1) / COUNTS * (1 if i < 3 else -1) for i in range(6)])
+    np.testing.assert_allclose(fb.position, want, atol=1e-12)
+    assert fb.imu_pitch == pytest.approx(0.05) and fb.imu_rate == pytest.approx(-0.2)
+    # Now track setpoints: the ideal drives move to the target; feedback shows it next cycle.
+    target = np.linspace(-0.5, 0.5, 6)
+    cycle(master, dev, setpoints=target)
+    fb = cycle(master, dev, setpoints=target)
+    np.testing.assert_allclose(fb.position, target, atol=0.5 / COUNTS + 1e-12)
+    assert dev.targets[3][0] == round(-target[3] * COUNTS)  # direction applied once, at the codec
+    for name in master.channel_names:
+        c = master.counters[name]
+        assert c.unknown == c.bad_length == c.late == c.tx_errors == 0
+        assert c.frames_rx > 0 and c.frames_tx > 0
+
+
+def test_stale_drive_marked_and_late_frame_counted(rig):
+    cfg, master, dev, _ = rig()
+    master.enable()
+    dev.service()
+    for _ in range(4):
+        cycle(master, dev)
+    assert master.all_enabled
+    dev.silent = {4}
+    t0 = time.monotonic()
+    fb = cycle(master, dev, wait_s=0.01)
+    assert time.monotonic() - t0 >= 0.01  # waited for the missing frame until the deadline
+    assert fb.fresh.tolist() == [True, True, True, True, False, True]
+    assert fb.stale_cycles[4] == 1
+    before = fb.position[4]
+    # The late TPDO arrives after the deadline: counted late at the next cycle, data not used.
+    e = dev.drives[4]
+    e["pos"] += 5000
+    (m,) = e["frames"].tpdo_messages(cia402.PdoValues(e["sm"].statusword(), e["pos"], 0, 0))
+    dev.send("can1", m)
+    dev.silent = set()
+    fb = cycle(master, dev)
+    assert master.counters["can1"].late == 1 and master.counters["can0"].late == 0
+    assert fb.all_fresh and fb.stale_cycles[4] == 0
+    assert fb.position[4] != before
+
+
+def test_unknown_and_bad_length_counted_never_raised(rig):
+    cfg, master, dev, _ = rig()
+    master.enable()
+    for _ in range(4):
+        cycle(master, dev)
+    dev.send("can0", can.Message(arbitration_id=0x555, data=b"\x01\x02", is_extended_id=False))
+    dev.send("can0", can.Message(arbitration_id=0x1ABCDE, data=b"\x01", is_extended_id=True))
+    dev.send("can0", can.Message(arbitration_id=0x181, data=b"\x00" * 5, is_fd=True, is_extended_id=False))  # TPDO1 of node 1, 5 B
+    dev.send("can1", can.Message(arbitration_id=0x704, data=b"\x05\x00", is_extended_id=False))  # heartbeat, 2 B
+    dev.send("can1", can.Message(arbitration_id=0x190, data=b"", is_extended_id=False))  # IMU id on can1: unknown
+    dev.send("can0", can.Message(is_error_frame=True))
+    fb = cycle(master, dev)
+    c0, c1 = master.counters["can0"], master.counters["can1"]
+    assert (c0.unknown, c0.bad_length, c0.error_frames) == (2, 1, 1)
+    assert (c1.unknown, c1.bad_length) == (1, 1)
+    assert fb.all_fresh  # the good frames of the same cycle still made it
+
+
+def test_emcy_heartbeat_fault_and_reset(rig):
+    cfg, master, dev, _ = rig()
+    master.enable()
+    for _ in range(4):
+        cycle(master, dev)
+    assert master.all_enabled
+    dev.send("can0", can.Message(arbitration_id=0x082, data=cia402.encode_emcy(0x8611, 0x81), is_fd=True, is_extended_id=False))
+    dev.send("can0", can.Message(arbitration_id=0x702, data=b"\x05", is_fd=True, is_extended_id=False))
+    dev.fault(1)
+    fb = cycle(master, dev)
+    assert fb.emcy_code[1] == 0x8611 and fb.emcy_count[1] == 1 and fb.nmt_state[1] == 5
+    assert fb.state[1] == State.FAULT and not master.all_enabled
+    # Without fault_reset() the master never sends the reset edge.
+    for _ in range(3):
+        cycle(master, dev)
+    assert dev.drives[1]["sm"].state is State.FAULT
+    assert all(cw & 0x80 == 0 for cw in dev.controlwords[1])
+    master.fault_reset()
+    for _ in range(6):
+        cycle(master, dev)
+    assert master.all_enabled
+
+
+def test_quick_stop_all(rig):
+    cfg, master, dev, _ = rig()
+    master.enable()
+    for _ in range(4):
+        cycle(master, dev)
+    master.quick_stop()
+    fb = cycle(master, dev)
+    fb = cycle(master, dev)
+    assert all(s == State.QUICK_STOP_ACTIVE for s in fb.state)
+    assert dev.drives[0]["sm"].last_transition.number == 11
+
+
+def test_mixed_cia402_and_mit_drive(rig):
+    cfg, master, dev, _ = rig(mit_right_ankle=True)
+    master.enable()
+    for _ in range(5):
+        fb = cycle(master, dev)
+    assert master.all_enabled and fb.all_fresh
+    target = np.full(6, 0.3)
+    cycle(master, dev, setpoints=target)
+    fb = cycle(master, dev, setpoints=target)
+    # MIT positions are quantised by float_to_uint truncation on the command and again on the reply
+    # (direction -1 flips which way the joint-side error points): within two 16-bit steps of 25 rad.
+    assert abs(target[5] - fb.position[5]) < 2 * 25.0 / 65535
+    p, v, kp, kd, t = dev.targets[5]
+    assert kp == pytest.approx(50.0, abs=500 / 4095) and kd == pytest.approx(1.0, abs=5 / 4095)
+    dev.silent = {5}
+    # The reply collected in a cycle answers the previous cycle's command: silence shows one cycle later.
+    fb = cycle(master, dev, setpoints=target, wait_s=0.003)
+    assert fb.fresh.all()
+    fb = cycle(master, dev, setpoints=target, wait_s=0.003)
+    assert not fb.fresh[5] and fb.fresh[:5].all()
+
+
+def test_threaded_device_many_cycles(rig):
+    """The device side in its own thread, the master blocking on the deadline: 200 cycles, no loss."""
+    cfg, master, dev, _ = rig()
+    stop = threading.Event()
+
+    def serve():
+        while not stop.is_set():
+            dev.service(timeout=0.001)
+
+    th = threading.Thread(target=serve, daemon=True)
+    th.start()
+    try:
+        master.enable()
+        stale = 0
+        for k in range(200):
+            master.send_sync()
+            fb = master.collect(time.monotonic() + 0.05)
+            stale += int(not fb.all_fresh)
+            master.send_setpoints(fb.position.copy(), np.zeros(6), np.zeros(6))
+        assert master.all_enabled and stale <= 2  # first cycles precede NMT start / first answers
+        assert fb.cycle == 200
+    finally:
+        stop.set()
+        th.join()
+
+
+def test_udp_multicast_address_is_deterministic():
+    assert udp_multicast_address("can0") == udp_multicast_address("can0")
+    assert udp_multicast_address("can0") != udp_multicast_address("can1")
+    group, port = udp_multicast_address("can0")
+    assert group.startswith("239.74.163.") and 43113 <= port < 44113
