@@ -74,6 +74,7 @@ from amber_hil.robot.model_terms import ModelTerms, impact_map
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _ACTIONS = ("fall", "continue")
+_SAGITTAL = [0, 2, 4]  # x, z, pitch rows of a 6-D LOCAL_WORLD_ALIGNED quantity
 EVENT_KINDS = ("touchdown", "liftoff", "slip", "tip", "fall", "push")
 # Numerical slack on the unilateral checks: forces come from a linear solve (~1e-10 relative).
 _FORCE_TOL_N = 1e-6
@@ -262,12 +263,17 @@ class HybridPlant:
         self._zero = np.zeros(nv)
         self._tau_full = np.zeros(nv)
         self._tau = np.zeros(6)
-        self._J = [np.zeros((3, nv)) for _ in SIDES]
-        self._drift = [np.zeros(3) for _ in SIDES]
-        self._pose = [np.zeros(3) for _ in SIDES]
-        self._anchor = [np.zeros(3) for _ in SIDES]
-        self._Jc = {k: np.zeros((3 * k, nv)) for k in (1, 2)}
-        self._gamma = {k: np.zeros(3 * k) for k in (1, 2)}
+        # Both feet stacked (left rows 0:3, right 3:6); per-side views are contiguous slices, so a
+        # single-support solve uses the side's rows as they are and double support the whole stack.
+        self._J_all = np.zeros((6, nv))
+        self._drift_all = np.zeros(6)
+        self._pose_all = np.zeros(6)
+        self._anchor_all = np.zeros(6)
+        self._gamma_all = np.zeros(6)
+        self._J = [self._J_all[0:3], self._J_all[3:6]]
+        self._drift = [self._drift_all[0:3], self._drift_all[3:6]]
+        self._pose = [self._pose_all[0:3], self._pose_all[3:6]]
+        self._anchor = [self._anchor_all[0:3], self._anchor_all[3:6]]
         self._force = np.zeros(6)
         self._violating = {"slip": [False, False], "tip": [False, False]}
         self._pushes = sorted(self.config.pushes, key=lambda p: p.time_s)
@@ -418,10 +424,7 @@ class HybridPlant:
     def _contact_rows(self, i: int) -> None:
         m, d = self._model, self._data
         fid = self._sole[i]
-        J6 = pin.getFrameJacobian(m, d, fid, _LWA)
-        self._J[i][0] = J6[0]
-        self._J[i][1] = J6[2]
-        self._J[i][2] = J6[4]
+        self._J[i][:] = pin.getFrameJacobian(m, d, fid, _LWA)[_SAGITTAL]
         acc = pin.getFrameClassicalAcceleration(m, d, fid, _LWA)
         self._drift[i][0] = acc.linear[0]
         self._drift[i][1] = acc.linear[2]
@@ -579,14 +582,15 @@ class HybridPlant:
             if not active:
                 self._force[:] = 0.0
                 return pin.aba(m, d, self._q, self._v, self._tau_full)
-            k = len(active)
-            Jc, gamma = self._Jc[k], self._gamma[k]
-            for r, i in enumerate(active):
-                Jc[3 * r : 3 * r + 3] = self._J[i]
-                e = self._pose[i] - self._anchor[i]
-                # Baumgarte: J q̈ + J̇ q̇ = −(k_d J q̇ + k_p e) (eq. 13 plus drift stabilisation);
-                # Pinocchio's KKT takes γ with J q̈ = −γ (as model_terms.constrained_dynamics).
-                gamma[3 * r : 3 * r + 3] = self._drift[i] + cfg.baumgarte_kd * (self._J[i] @ self._v) + cfg.baumgarte_kp * e
+            rows = slice(0, 6) if len(active) == 2 else slice(3 * active[0], 3 * active[0] + 3)
+            Jc = self._J_all[rows]
+            gamma = self._gamma_all[rows]
+            # Baumgarte: J q̈ + J̇ q̇ = −(k_d J q̇ + k_p e), e = pose − anchor (eq. 13 plus drift
+            # stabilisation); Pinocchio's KKT takes γ with J q̈ = −γ (as model_terms.constrained_dynamics).
+            np.subtract(self._pose_all[rows], self._anchor_all[rows], out=gamma)
+            gamma *= cfg.baumgarte_kp
+            gamma += self._drift_all[rows]
+            gamma += cfg.baumgarte_kd * (Jc @ self._v)
             qdd = pin.forwardDynamics(m, d, self._q, self._v, self._tau_full, Jc, gamma, 0.0)
             lam = d.lambda_c
             worst, side = cfg.liftoff_force_n, -1
@@ -598,10 +602,14 @@ class HybridPlant:
             self._contact[side] = False
             self._event("liftoff", SIDES[side], f"normal force would be {worst:.2f} N")
         self._force[:] = 0.0
-        for r, i in enumerate(active):
-            self._force[3 * i : 3 * i + 3] = lam[3 * r : 3 * r + 3]
+        self._force[rows] = lam
+        mu, tol = cfg.friction_mu, _FORCE_TOL_N
         for i in active:
-            if not self._unilateral(i, self._force[3 * i : 3 * i + 3], "contact force", per_substep=True):
+            fx, fz, ty = self._force[3 * i : 3 * i + 3].tolist()
+            inside = abs(fx) <= mu * fz + tol and -ty <= SOLE_TOE_M * fz + tol and ty <= SOLE_HEEL_M * fz + tol
+            if inside:
+                self._violating["slip"][i] = self._violating["tip"][i] = False
+            elif not self._unilateral(i, self._force[3 * i : 3 * i + 3], "contact force", per_substep=True):
                 return None
         for i in range(2):
             if not self._contact[i]:

@@ -1,0 +1,309 @@
+"""The simulated AMBER 3 on CAN: `HybridPlant` + `DriveBank` behind python-can buses, as a thread or a process.
+
+Clock modes (DESIGN section 5)
+- ``lockstep``: the master's SYNC is the clock. A cycle is complete when a SYNC has arrived on every
+  channel that carries SYNC (channels are read in their own FIFO order and a channel is not read past
+  its SYNC until the cycle is done, so the split of frames between cycles does not depend on thread
+  timing). Then the plant commits the RPDOs received since the previous SYNC, advances exactly one
+  control period (1 / [can] rate_hz), and the drives and the IMU answer with the new state. Nothing
+  depends on the wall clock: two runs with one seed and one frame sequence give identical frames.
+  (With only MIT motors, there is no SYNC: a cycle is one command to every motor.)
+- ``realtime``: the plant advances one period per period of wall time (absolute deadlines) whether
+  or not the master keeps up, so lateness shows as it would on the robot; a SYNC on a channel
+  commits that channel's latched RPDOs and is answered at once with the current state. Periods the
+  plant itself could not simulate in time are counted (``late_periods``) and caught up.
+
+After a fall the plant's state is frozen (the run has ended) but the drives keep answering, so the
+master sees the fallen robot and stops on its own; the summary says when and why it fell.
+Frames with unknown IDs or wrong lengths are counted, never fatal; a failed send is counted.
+
+Public API: `BusSpec(interface, channels, port=None)`, `open_buses(spec, can_config) -> dict[str, Bus]`,
+`PlantProcess(robot, can_config, buses, mode="lockstep", plant_config=None, drive_config=None, seed=0,
+rate_hz=None, q0=None, duration_s=None)` with `.run(stop_event=None) -> dict` (blocking),
+`.start()` / `.stop(timeout=5.0) -> dict` (as a thread), `.summary() -> dict`, `.plant`, `.bank`,
+`.t`, `.cycles`, `.done` (threading.Event set when the loop has ended), `.error`.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import can
+import numpy as np
+
+from amber_hil.robot.description import RobotDescription
+from drivers.config import CanConfig
+from sim_plant.drives import DriveBank, DriveEmulationConfig
+from sim_plant.dynamics import HybridPlant, PlantConfig
+
+MODES = ("lockstep", "realtime")
+INTERFACES = ("socketcan", "virtual", "udp_multicast")
+_POLL_S = 0.005  # how long one blocking receive waits before the stop flag is looked at again
+
+
+class PlantProcessError(ValueError):
+    """Bad arguments to the plant process; the message names what is wrong and what is allowed."""
+
+
+@dataclass(frozen=True)
+class BusSpec:
+    """How to open the buses: python-can interface and robot channel name → python-can channel."""
+
+    interface: str
+    channels: Mapping[str, str] = field(default_factory=dict)
+    port: int | None = None  # udp_multicast
+
+
+def open_buses(spec: BusSpec, can_config: CanConfig) -> dict[str, can.BusABC]:
+    """One bus per configured channel (FD as configured). Closes what it opened if one fails."""
+    if spec.interface not in INTERFACES:
+        raise PlantProcessError(f"--bus must be one of {', '.join(INTERFACES)}, got {spec.interface!r}")
+    buses: dict[str, can.BusABC] = {}
+    try:
+        for ch in can_config.channels:
+            name = spec.channels.get(ch.name, ch.name)
+            kwargs: dict[str, Any] = {"interface": spec.interface, "channel": name}
+            if spec.interface == "socketcan":
+                kwargs["fd"] = ch.fd
+            elif spec.interface == "udp_multicast":
+                kwargs["fd"] = ch.fd
+                if spec.port is not None:
+                    kwargs["port"] = spec.port
+            buses[ch.name] = can.Bus(**kwargs)
+    except (OSError, can.CanError, ValueError, ImportError) as exc:
+        for bus in buses.values():
+            bus.shutdown()
+        raise PlantProcessError(f"cannot open {spec.interface} bus for channels {dict(spec.channels)}: {exc}") from None
+    return buses
+
+
+class PlantProcess:
+    """The plant's loop on CAN; see the module docstring."""
+
+    def __init__(
+        self,
+        robot: RobotDescription,
+        can_config: CanConfig,
+        buses: Mapping[str, can.BusABC],
+        mode: str = "lockstep",
+        plant_config: PlantConfig | None = None,
+        drive_config: DriveEmulationConfig | None = None,
+        seed: int = 0,
+        rate_hz: float | None = None,
+        q0: np.ndarray | None = None,
+        duration_s: float | None = None,
+    ) -> None:
+        if mode not in MODES:
+            raise PlantProcessError(f"--mode must be one of {', '.join(MODES)}, got {mode!r}")
+        missing = [c.name for c in can_config.channels if c.name not in buses]
+        if missing:
+            raise PlantProcessError(f"no bus for channel(s) {missing}; give one bus per [[can.channels]]")
+        self.mode = mode
+        self.seed = seed
+        self.can_config = can_config
+        self.buses = dict(buses)
+        self.plant = HybridPlant(robot, plant_config)
+        self.plant.reset(robot.squat_configuration() if q0 is None else q0)
+        self.bank = DriveBank(self.plant.robot, can_config, drive_config, seed)
+        self.rate_hz = float(rate_hz or can_config.rate_hz)
+        self.period = 1.0 / self.rate_hz
+        n = self.plant.substeps(self.period)  # raises if the period is not whole sub-steps
+        if n < 1:
+            raise PlantProcessError(f"control period {self.period} s is shorter than the plant sub-step")
+        self.duration_s = duration_s
+        self.cycles = 0
+        self.t = 0.0
+        self.late_periods = 0
+        self.tx_errors = 0
+        self.wall_time_s = 0.0
+        self.stopped_by = "running"
+        self.done = threading.Event()
+        self.error: BaseException | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._out: list[tuple[str, can.Message]] = []
+        self._step_times: list[float] = []
+        self.bank.set_plant_state(self.plant.q, self.plant.v, self.plant.torso_pitch, self.plant.torso_pitch_rate)
+
+    # ------------------------------------------------------------------------------- control
+    def start(self) -> None:
+        if self._thread is not None:
+            raise RuntimeError("plant already started")
+        self._thread = threading.Thread(target=self._thread_main, name="sim-plant", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 5.0) -> dict[str, Any]:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+        return self.summary()
+
+    def _thread_main(self) -> None:
+        try:
+            self.run(self._stop)
+        except BaseException as exc:  # reported by summary(); a thread has nobody else to tell
+            self.error = exc
+            self.stopped_by = "error"
+            self.done.set()
+
+    def run(self, stop_event: threading.Event | None = None) -> dict[str, Any]:
+        """Serve the buses until `stop_event` is set (or `duration_s` of simulated time has passed)."""
+        stop = stop_event or self._stop
+        start = time.perf_counter()
+        self._housekeeping()
+        try:
+            if self.mode == "lockstep":
+                self._lockstep(stop)
+            else:
+                self._realtime(stop, start)
+        finally:
+            self.wall_time_s = time.perf_counter() - start
+            if self.stopped_by == "running":
+                self.stopped_by = "stop"
+            self.done.set()
+        return self.summary()
+
+    # ------------------------------------------------------------------------------ internals
+    def _send(self) -> None:
+        for channel, msg in self._out:
+            try:
+                self.buses[channel].send(msg)
+            except can.CanError:
+                self.tx_errors += 1
+        self._out.clear()
+
+    def _housekeeping(self) -> None:
+        self.bank.housekeeping(self.t, self._out)
+        self._send()
+
+    def _advance(self) -> None:
+        t0 = time.perf_counter()
+        self.plant.advance(self.period, self.bank)
+        self._step_times.append(time.perf_counter() - t0)
+        self.cycles += 1
+        self.t = self.cycles * self.period  # the CAN side's clock goes on after a fall
+        p = self.plant
+        self.bank.set_plant_state(p.q, p.v, p.torso_pitch, p.torso_pitch_rate)
+
+    def _finished(self) -> bool:
+        if self.duration_s is not None and self.t >= self.duration_s - 1e-12:
+            self.stopped_by = "duration"
+            return True
+        return False
+
+    def _lockstep(self, stop: threading.Event) -> None:
+        bank = self.bank
+        sync_channels = bank.sync_channels
+        channels = tuple(self.buses)
+        synced = {c: False for c in sync_channels}
+        mit_seen: set[int] = set()
+        while not stop.is_set():
+            for c in channels:
+                if synced.get(c):
+                    continue
+                msg = self.buses[c].recv(timeout=0.0)
+                while msg is not None:
+                    kind = bank.handle(c, msg, self.t)
+                    if kind == "sync":
+                        synced[c] = True
+                        break
+                    if kind == "mit":
+                        mit_seen.add(msg.arbitration_id)
+                        self._housekeeping()  # the motor answers each command at once
+                    msg = self.buses[c].recv(timeout=0.0)
+            ready = all(synced.values()) if sync_channels else (bank.mit and len(mit_seen) >= len(bank.mit))
+            if ready:
+                bank.commit(self.t)
+                self._advance()
+                bank.feedback(self.t, self._out)
+                self._housekeeping()
+                for c in synced:
+                    synced[c] = False
+                mit_seen.clear()
+                if self._finished():
+                    return
+                continue
+            waiting = next((c for c in channels if not synced.get(c)), channels[0])
+            msg = self.buses[waiting].recv(timeout=_POLL_S)
+            if msg is not None:
+                kind = bank.handle(waiting, msg, self.t)
+                if kind == "sync":
+                    synced[waiting] = True
+                elif kind == "mit":
+                    mit_seen.add(msg.arbitration_id)
+                    self._housekeeping()
+
+    def _realtime(self, stop: threading.Event, start: float) -> None:
+        bank = self.bank
+        channels = tuple(self.buses)
+        deadline = start + self.period
+        while not stop.is_set():
+            # Serve frames until this period's deadline, then simulate the period.
+            while True:
+                remaining = deadline - time.perf_counter()
+                if remaining <= 0:
+                    break
+                got = False
+                for c in channels:
+                    msg = self.buses[c].recv(timeout=0.0)
+                    while msg is not None:
+                        got = True
+                        kind = bank.handle(c, msg, self.t)
+                        if kind == "sync":
+                            bank.commit(self.t, c)
+                            bank.feedback(self.t, self._out, c)
+                            self._send()
+                        elif kind == "mit":
+                            self._housekeeping()
+                        msg = self.buses[c].recv(timeout=0.0)
+                if not got:
+                    time.sleep(min(remaining, 0.0002))
+            self._advance()
+            self._housekeeping()
+            deadline += self.period
+            if time.perf_counter() > deadline:
+                self.late_periods += 1
+            if self._finished():
+                return
+
+    # -------------------------------------------------------------------------------- summary
+    def summary(self) -> dict[str, Any]:
+        p, b = self.plant, self.bank
+        steps = np.array(self._step_times) if self._step_times else np.zeros(1)
+        return {
+            "mode": self.mode,
+            "seed": self.seed,
+            "rate_hz": self.rate_hz,
+            "substep_s": p.config.substep_s,
+            "stopped_by": self.stopped_by,
+            "error": None if self.error is None else repr(self.error),
+            "sim_time_s": self.t,
+            "plant_time_s": p.t,
+            "cycles": self.cycles,
+            "wall_time_s": self.wall_time_s,
+            "real_time_factor": self.t / self.wall_time_s if self.wall_time_s > 0 else None,
+            "step_us_p50": float(np.percentile(steps, 50) * 1e6),
+            "step_us_p99": float(np.percentile(steps, 99) * 1e6),
+            "late_periods": self.late_periods,
+            "fell": p.fallen,
+            "fall": None if p.fall is None else {"reason": p.fall.reason, "t": p.fall.t},
+            "events": {k: v for k, v in p.counters.items()},
+            "event_log": [
+                {"t": e.t, "kind": e.kind, "side": e.side, "detail": e.detail} for e in p.events[:200]
+            ],
+            "can": {**b.counters, "tx_errors": self.tx_errors},
+            "drive_states": b.drive_states(),
+            "emcy": list(b.emcy_log),
+            "disturbances": {
+                **p.describe(),
+                "encoder_noise_counts": b.emu.encoder_noise_counts,
+                "imu_pitch_noise_rad": b.emu.imu_pitch_noise_rad,
+                "imu_rate_noise_rad_s": b.emu.imu_rate_noise_rad_s,
+                "tx_loss": b.emu.tx_loss,
+                "rx_loss": b.emu.rx_loss,
+                "tx_delay_cycles": b.emu.tx_delay_cycles,
+            },
+        }
