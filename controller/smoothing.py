@@ -1,11 +1,21 @@
 """Ruckig safety filter on the drive setpoint stream (DESIGN section 3, last paragraph).
 
-Each tick the raw (q_d, q̇_d) of `controller.setpoints` (with the backward difference of q̇_d as
-target acceleration) becomes the target of one 6-DoF Ruckig instance (Δt = the setpoint period) whose current state is its own previous output; the first step
-of the time-optimal trajectory to that target, within the velocity, acceleration and jerk limits, is
-what the drives get. So the setpoints never jump, whatever the QP does, at the price of the torque
-the drive then produces (its PD law acts on the filtered q_d): `amber_hil.bench.setpoints` measures
-that price.
+One 6-DoF Ruckig instance (Δt = the setpoint period) turns the q_d stream into a trajectory within
+the velocity, acceleration and jerk limits: each tick its target is the raw q_d with, as target
+velocity and acceleration, the backward differences of the q_d stream itself (clipped to the limits),
+its current state is its own previous output, and the first step of the time-optimal trajectory to
+that target is the q_d the drives get. So the position setpoint never jumps, whatever the QP does.
+The velocity setpoint q̇_d is passed on clipped to ±max_velocity (clips counted), not replaced by
+Ruckig's velocity. Why, measured by `amber_hil.bench.setpoints` on a 1 Hz swing (mode "setpoints",
+worst joint, torque vs u*): targeting (q_d, q̇_d) as one kinematic state and sending Ruckig's
+velocity gave 6.2 N·m RMS / 22.7 N·m max; this scheme gives 0.12 / 2.0 (0.45 max once past
+the first 50 ms after reset). In mode "setpoints" q̇_d
+is not the derivative of q_d (q_d = q + (u* − …)/K_p moves with u̇*/K_p too): the pair encodes a
+torque, and forcing it to be one consistent trajectory is what cost the 22 N·m.
+
+The filter still costs torque wherever u* moves faster than the limits allow (a 10 N·m step of u*
+is ramped over several periods in mode "setpoints"); in mode "feedforward" u* rides on the torque
+offset, which this filter does not touch. The bench reports both.
 
 Synchronization is off: each joint moves toward its own target in its own minimum time, so a jump on
 one joint does not slow the others down (a filter, not a coordinated point-to-point move).
@@ -100,10 +110,12 @@ class SetpointSmoother:
         self._target_v = np.zeros(6)
         self._target_a = np.zeros(6)
         self._last_target_v = np.zeros(6)
+        self._last_target_p = np.zeros(6)
+        self._speed = np.zeros(6)
         self._a_max = np.array(config.max_acceleration)
         self._a_min = -self._a_max
         self._clipped = np.zeros(6, dtype=bool)
-        # Target velocities beyond max_velocity are invalid for Ruckig: they are clipped and counted.
+        # Velocity setpoints beyond max_velocity are clipped and counted per joint.
         self.velocity_clip_counts = np.zeros(6, dtype=np.int64)
         self.updates = 0
         self.failures = 0  # ticks Ruckig could not compute, rate-limited instead (see _rate_limit)
@@ -111,9 +123,6 @@ class SetpointSmoother:
         self._prev_v = np.zeros(6)
         self._step = np.zeros(6)
         self._dv_max = np.array(config.max_acceleration) * self.period
-        self._dv_min = -self._dv_max
-        self._dp_max = self._v_max * self.period
-        self._dp_min = -self._dp_max
         try:
             self._ruckig.validate_input(self._input, False, True)
         except ruckig.RuckigError as exc:
@@ -121,27 +130,36 @@ class SetpointSmoother:
         self._primed = False
 
     def reset(self, q: np.ndarray, v: np.ndarray) -> None:
-        """Start the filter at joint position `q` and velocity `v` (6 each), zero acceleration."""
+        """Start the filter at position setpoint `q` moving at `v` (6 each), zero acceleration.
+
+        Reset it to the first q_d it will filter (or the joint state, if that is all there is: in
+        mode "setpoints" q_d sits u*/K_p away from q and the filter then ramps over ~20 ms)."""
         self._input.current_position = q
-        self._input.current_velocity = v
+        self._input.current_velocity = np.clip(v, self._v_min, self._v_max)
         self._input.current_acceleration = [0.0] * 6
+        np.copyto(self._last_target_p, q)
         np.clip(v, self._v_min, self._v_max, out=self._last_target_v)
         self._primed = True
 
     def filter(self, setpoints: Setpoints) -> Setpoints:
-        """Replace setpoints.position/velocity by the filter's next state (unchanged when disabled)."""
+        """Replace setpoints.position by the filter's next position, clip setpoints.velocity to
+        ±max_velocity (both unchanged when disabled). The torque offset is never touched."""
         if not self.enabled:
             return setpoints
         if not self._primed:
             raise SmoothingError("SetpointSmoother.filter called before reset(q, v)")
-        np.clip(setpoints.velocity, self._v_min, self._v_max, out=self._target_v)
-        np.not_equal(self._target_v, setpoints.velocity, out=self._clipped)
-        np.add(self.velocity_clip_counts, self._clipped, out=self.velocity_clip_counts)
-        # Target acceleration from the target velocity stream (backward difference, clipped): with a
-        # zero target acceleration the filter lags a curving stream several times more (bench).
+        dt = self.period
+        # Target velocity and acceleration: backward differences of the q_d stream, so the target is
+        # a state the stream actually passes through (clipped: Ruckig rejects targets beyond limits).
+        # (A half-period correction a·Δt/2 on the velocity was tried: worse in the bench, 6.4 N·m
+        # peak in mode "feedforward", and it made Ruckig fail.)
+        np.subtract(setpoints.position, self._last_target_p, out=self._target_v)
+        np.divide(self._target_v, dt, out=self._target_v)
+        np.clip(self._target_v, self._v_min, self._v_max, out=self._target_v)
         np.subtract(self._target_v, self._last_target_v, out=self._target_a)
-        np.divide(self._target_a, self.period, out=self._target_a)
+        np.divide(self._target_a, dt, out=self._target_a)
         np.clip(self._target_a, self._a_min, self._a_max, out=self._target_a)
+        np.copyto(self._last_target_p, setpoints.position)
         np.copyto(self._last_target_v, self._target_v)
         inp, out = self._input, self._output
         inp.target_position = setpoints.position
@@ -154,29 +172,32 @@ class SetpointSmoother:
             result = ruckig.Result.Error
         if result in (ruckig.Result.Working, ruckig.Result.Finished):
             setpoints.position[:] = out.new_position
-            setpoints.velocity[:] = out.new_velocity
             out.pass_to_input(inp)
         else:
             self._rate_limit(setpoints)
+        np.greater(np.abs(setpoints.velocity, out=self._speed), self._v_max, out=self._clipped)
+        np.add(self.velocity_clip_counts, self._clipped, out=self.velocity_clip_counts)
+        np.clip(setpoints.velocity, self._v_min, self._v_max, out=setpoints.velocity)
         return setpoints
 
     def _rate_limit(self, setpoints: Setpoints) -> None:
         """One tick without Ruckig: its profile calculation can fail numerically on tiny moves with a
-        large jerk limit (seen with max_jerk = 1e6 at Δt = 1 ms). The step is then limited in velocity
-        and acceleration only (not jerk) and counted in `failures`, so the loop keeps a bounded
-        stream and can report how often it happened."""
+        large jerk limit (seen with max_jerk = 1e6 at Δt = 1 ms). The position step is then limited
+        in velocity and acceleration only (not jerk) and counted in `failures`, so the loop keeps a
+        bounded stream and can report how often it happened."""
         self.failures += 1
         dt = self.period
         np.copyto(self._prev_p, self._input.current_position)
         np.copyto(self._prev_v, self._input.current_velocity)
-        # v_new within ±a_max·dt of the last velocity and ±v_max; p_new within ±v_max·dt of the last.
-        np.subtract(self._target_v, self._prev_v, out=self._step)
-        np.clip(self._step, self._dv_min, self._dv_max, out=self._step)
-        np.add(self._prev_v, self._step, out=setpoints.velocity)
+        # New velocity within ±a_max·dt of the last one and within ±v_max; position follows it.
+        np.subtract(setpoints.position, self._prev_p, out=self._step)
+        np.divide(self._step, dt, out=self._step)
+        np.clip(self._step, self._prev_v - self._dv_max, self._prev_v + self._dv_max, out=self._step)
+        np.clip(self._step, self._v_min, self._v_max, out=self._step)
+        np.multiply(self._step, dt, out=setpoints.position)
+        np.add(setpoints.position, self._prev_p, out=setpoints.position)
+        self._input.current_position = setpoints.position
+        self._input.current_velocity = self._step
+        np.subtract(self._step, self._prev_v, out=self._step)
         np.divide(self._step, dt, out=self._step)
         self._input.current_acceleration = self._step
-        np.subtract(setpoints.position, self._prev_p, out=self._step)
-        np.clip(self._step, self._dp_min, self._dp_max, out=self._step)
-        np.add(self._prev_p, self._step, out=setpoints.position)
-        self._input.current_position = setpoints.position
-        self._input.current_velocity = setpoints.velocity

@@ -29,22 +29,25 @@ def test_a_step_is_smoothed_within_velocity_acceleration_and_jerk_limits():
     f.reset(np.zeros(6), np.zeros(6))
     target = np.array([0.3, -0.2, 0.1, 0.3, -0.2, 0.1])
     pos, vel = run(f, np.tile(target, (1500, 1)), np.zeros((1500, 6)))
-    acc = np.diff(vel, axis=0) / DT
+    # The position stream as the drives see it, sampled every period, with its finite differences.
+    p = np.vstack([np.zeros(6), pos])
+    v = np.diff(p, axis=0) / DT
+    acc = np.diff(v, axis=0) / DT
     jerk = np.diff(acc, axis=0) / DT
-    assert np.all(np.abs(vel) <= 2.0 + 1e-9)
     amax = np.array(cfg.max_acceleration)
+    assert np.all(np.abs(v) <= 2.0 + 1e-9)
     assert np.all(np.abs(acc) <= amax * (1 + 1e-6) + 1e-6)
-    # Finite differences of a jerk-limited profile sampled at Δt stay within the jerk bound.
     assert np.all(np.abs(jerk) <= 5000.0 * (1 + 1e-6) + 1e-3)
     assert np.abs(pos[0] - target).min() > 0.09  # it did not jump to the target
-    assert np.allclose(pos[-1], target, atol=1e-9) and np.allclose(vel[-1], 0.0, atol=1e-9)
-    assert f.updates == 1500
+    assert np.allclose(pos[-1], target, atol=1e-9)
+    assert np.all(vel == 0.0)  # the velocity setpoint is passed on (here within its limit)
+    assert f.updates == 1500 and f.failures == 0
 
 
 def test_a_smooth_reachable_stream_is_tracked_closely():
     """A 0.2 rad, 0.5 Hz swing, well inside the limits: the filter, started one period before the first
-    target, stays within 1 mrad and 5 mrad/s of it (0.2 N·m at K_p = 200); with a zero target
-    acceleration instead of the velocity stream's difference it would lag by 2.9 mrad."""
+    target, stays within 2 mrad of it, 0.5 mrad RMS (0.4 and 0.1 N·m at K_p = 200). Its target velocity
+    is the stream's backward difference, half a period late, hence not exact."""
     f = SetpointSmoother(SmoothingConfig(), DT)
     t = np.arange(3001) * DT
     w = 2 * np.pi * 0.5
@@ -52,9 +55,23 @@ def test_a_smooth_reachable_stream_is_tracked_closely():
     v = 0.2 * w * np.cos(w * t)[:, None] * np.ones(6)
     f.reset(p[0], v[0])
     pos, vel = run(f, p[1:], v[1:])
-    assert np.abs(pos - p[1:]).max() < 1e-3
-    assert np.abs(vel - v[1:]).max() < 5e-3
+    assert np.abs(pos - p[1:]).max() < 2e-3
+    assert np.sqrt(np.mean((pos - p[1:]) ** 2)) < 5e-4
+    assert np.array_equal(vel, v[1:])
     assert f.failures == 0
+
+
+def test_a_stream_whose_velocity_is_not_its_derivative_is_not_distorted():
+    """Mode "setpoints": q_d = q + u*/K_p moves with u̇*/K_p, q̇_d does not. The filter follows the q_d
+    stream as a trajectory and passes q̇_d on, so neither channel is bent toward the other."""
+    f = SetpointSmoother(SmoothingConfig(), DT)
+    t = np.arange(2001) * DT
+    p = (0.1 * np.sin(2 * np.pi * t) + 0.05 * np.sin(2 * np.pi * 1.5 * t))[:, None] * np.ones(6)
+    v = np.zeros_like(p)  # the velocity channel, deliberately not the derivative of p
+    f.reset(p[0], np.full(6, 0.1 * 2 * np.pi + 0.05 * 3 * np.pi))  # the filter starts moving with p
+    pos, vel = run(f, p[1:], v[1:])
+    assert np.abs(pos - p[1:]).max() < 2e-3
+    assert np.all(vel == 0.0)
 
 
 def test_disabled_is_a_pass_through():
@@ -65,15 +82,18 @@ def test_disabled_is_a_pass_through():
     assert f.updates == 0
 
 
-def test_filter_in_place_and_target_velocity_clipped_and_counted():
+def test_filter_in_place_and_velocity_clipped_and_counted():
     f = SetpointSmoother(SmoothingConfig(max_velocity=1.0), DT)
     f.reset(np.zeros(6), np.zeros(6))
     sp = Setpoints()
     arrays = (sp.position, sp.velocity)
     sp.velocity[:] = [0.0, 3.0, -3.0, 0.5, 0.0, 0.0]
+    sp.torque_offset[:] = 7.0
     assert f.filter(sp) is sp
     assert sp.position is arrays[0] and sp.velocity is arrays[1]
+    assert sp.velocity.tolist() == [0.0, 1.0, -1.0, 0.5, 0.0, 0.0]
     assert f.velocity_clip_counts.tolist() == [0, 1, 1, 0, 0, 0]
+    assert np.all(sp.torque_offset == 7.0)
 
 
 def test_filter_before_reset_is_an_error():
@@ -122,9 +142,10 @@ def test_a_ruckig_calculation_failure_falls_back_to_a_counted_rate_limit():
     sp = Setpoints(np.full(6, 0.5), np.full(6, 1.0), np.zeros(6))
     f.filter(sp)
     assert f.failures == 1
-    assert np.allclose(sp.velocity, 100.0 * DT)  # one acceleration-limited step
-    assert np.allclose(sp.position, 2.0 * DT)  # one velocity-limited step
+    # One acceleration-limited step from rest: velocity 100·Δt, position 100·Δt².
+    assert np.allclose(sp.position, 100.0 * DT * DT)
+    assert np.allclose(sp.velocity, 1.0)
     sp.position[:], sp.velocity[:] = 0.5, 1.0
     f.filter(sp)
     assert f.failures == 2
-    assert np.allclose(sp.velocity, 2 * 100.0 * DT) and np.allclose(sp.position, 2 * 2.0 * DT)
+    assert np.allclose(sp.position, 3 * 100.0 * DT * DT)

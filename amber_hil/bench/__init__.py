@@ -1,0 +1,134 @@
+"""Benchmarks: measurements, not tests (the project's rule: speed and quality targets are measured
+here and quoted with the machine, never asserted in the test suite).
+
+Contract of a benchmark module `amber_hil/bench/<name>.py` (found by `amber-hil bench` with
+pkgutil, so a new module needs no registration):
+
+- ``NAME``: str, the name on the command line (by convention the module name).
+- ``DESCRIPTION``: str, one line for ``amber-hil bench --help``.
+- ``run(args) -> dict``: runs the measurement and returns a *flat* dict of named numbers (int or
+  float; no nesting, no strings). Name timings ``<what>_us_p50`` / ``<what>_us_p99`` (also
+  ``_median``, ``_max``, ``_mean`` suffixes are grouped by the table), other numbers with their unit
+  in the name (``..._nm``, ``..._pct``, ``..._count``). `args` is an argparse namespace holding at
+  least ``quick`` (bool: a short run for smoke checks) and whatever `add_arguments` added.
+- ``add_arguments(parser)`` (optional): add the module's own options to an argparse group. Use
+  names prefixed with the module's name (``--setpoints-seconds``) so modules never collide.
+- Keep heavy work out of import time: the command imports every module to list them.
+- Runnable alone: end the module with ``if __name__ == "__main__": sys.exit(main(sys.modules[__name__]))``
+  using `main` below (``python -m amber_hil.bench.<name> [--quick] [--json PATH]``).
+
+Helpers here are stdlib-only so importing this package stays light.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+from types import ModuleType
+from typing import Any, Iterable, Mapping, Sequence
+
+_GROUPED = ("_p50", "_median", "_p99", "_max", "_mean")
+
+
+def machine() -> dict[str, Any]:
+    """The facts a timing needs next to it."""
+    return {
+        "cpu_count": os.cpu_count(),
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "python": platform.python_version(),
+    }
+
+
+def percentiles_us(samples_s: Sequence[float], prefix: str) -> dict[str, float]:
+    """`<prefix>_us_p50`, `_us_p99`, `_us_max` of durations given in seconds."""
+    values = sorted(samples_s)
+    if not values:
+        raise ValueError(f"percentiles_us: no samples for {prefix!r}")
+
+    def pick(p: float) -> float:
+        return values[min(len(values) - 1, max(0, math.ceil(p / 100.0 * len(values)) - 1))] * 1e6
+
+    return {f"{prefix}_us_p50": pick(50), f"{prefix}_us_p99": pick(99), f"{prefix}_us_max": values[-1] * 1e6}
+
+
+def check_result(name: str, result: Any) -> dict[str, float]:
+    """The module's result, verified to be a flat dict of named numbers."""
+    if not isinstance(result, Mapping):
+        raise TypeError(f"benchmark {name}: run() must return a dict of named numbers, got {type(result).__name__}")
+    bad = {k: v for k, v in result.items() if not isinstance(k, str) or isinstance(v, bool) or not isinstance(v, (int, float))}
+    if bad:
+        raise TypeError(f"benchmark {name}: run() returned non-numbers (flat dict of numbers expected): {bad!r}")
+    return dict(result)
+
+
+def _fmt(value: float | None) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, int):
+        return str(value)
+    if value != 0 and (abs(value) >= 1e6 or abs(value) < 1e-3):
+        return f"{value:.3e}"
+    return f"{value:.4g}"
+
+
+def format_table(results: Mapping[str, Mapping[str, float]], info: Mapping[str, Any]) -> str:
+    """One row per metric; `<stem>_p50/_median/_p99/_max/_mean` share a row (columns p50, p99, max, mean)."""
+    lines = [
+        f"machine: {info['cpu_count']} CPUs, {info['platform']}, Python {info['python']}",
+        "",
+    ]
+    header = ("benchmark", "metric", "p50", "p99", "max", "mean", "value")
+    rows: list[tuple[str, ...]] = []
+    for bench, metrics in results.items():
+        grouped: dict[str, dict[str, float]] = {}
+        order: list[str] = []
+        for key, value in metrics.items():
+            stem, col = key, "value"
+            for suffix in _GROUPED:
+                if key.endswith(suffix):
+                    stem, col = key[: -len(suffix)], "p50" if suffix == "_median" else suffix[1:]
+                    break
+            if stem not in grouped:
+                grouped[stem] = {}
+                order.append(stem)
+            grouped[stem][col] = value
+        for stem in order:
+            g = grouped[stem]
+            rows.append((bench, stem, *(_fmt(g.get(c)) for c in header[2:])))
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
+    lines.append("  ".join(h.ljust(w) for h, w in zip(header, widths)).rstrip())
+    lines.append("  ".join("-" * w for w in widths))
+    lines.extend("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows)
+    return "\n".join(lines)
+
+
+def write_json(path: str, results: Mapping[str, Mapping[str, float]], errors: Mapping[str, str]) -> None:
+    with open(path, "w", encoding="utf-8") as f:
+        json.dump({"machine": machine(), "results": results, "errors": dict(errors)}, f, indent=2)
+        f.write("\n")
+
+
+def add_common_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--quick", action="store_true", help="short runs (smoke check; numbers are noisier)")
+    parser.add_argument("--json", metavar="PATH", help="also write the results and the machine as JSON")
+
+
+def main(module: ModuleType, argv: Iterable[str] | None = None) -> int:
+    """Run one benchmark module on its own: parse its options, run, print the table (and JSON)."""
+    parser = argparse.ArgumentParser(prog=f"python -m {module.__name__}", description=module.DESCRIPTION)
+    add_common_arguments(parser)
+    if hasattr(module, "add_arguments"):
+        module.add_arguments(parser.add_argument_group(module.NAME))
+    args = parser.parse_args(None if argv is None else list(argv))
+    results = {module.NAME: check_result(module.NAME, module.run(args))}
+    print(format_table(results, machine()))
+    if args.json:
+        write_json(args.json, results, {})
+    return 0
+
+
+__all__ = ["machine", "percentiles_us", "check_result", "format_table", "write_json", "add_common_arguments", "main"]
