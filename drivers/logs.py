@@ -1,0 +1,172 @@
+"""Decode a CAN log (candump -l .log, Vector .asc, .blf: anything `can.LogReader` reads) into named
+signals, with the CiA 402 state words spelled out, using the stack's own codecs."""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import can
+
+from drivers import cia402, imu, mit
+from drivers.config import CanConfig
+
+
+@dataclass(frozen=True)
+class DecodedFrame:
+    timestamp: float
+    channel: str | None
+    arbitration_id: int
+    name: str  # e.g. "TPDO1 left_hip", "unknown"
+    signals: dict[str, object]
+
+    def line(self) -> str:
+        sig = " ".join(f"{k}={_fmt(v)}" for k, v in self.signals.items())
+        return f"{self.timestamp:.6f} {self.channel or '-'} 0x{self.arbitration_id:03X} {self.name} {sig}".rstrip()
+
+
+def _fmt(v: object) -> str:
+    return f"{v:.6g}" if isinstance(v, float) else str(v)
+
+
+def spell_statusword(word: int) -> str:
+    """'0x0237 OPERATION_ENABLED' plus the flags that are set (warning, target reached, ...)."""
+    state = cia402.decode_statusword(word)
+    flags = [n for bit, n in ((cia402.SW_WARNING, "warning"), (cia402.SW_TARGET_REACHED, "target_reached"),
+                              (cia402.SW_FOLLOWING_ERROR, "following_error")) if word & bit]
+    return f"0x{word:04X}:{state.name}" + "".join(f"+{f}" for f in flags)
+
+
+def spell_controlword(word: int) -> str:
+    for command, value in cia402.COMMAND_CONTROLWORD.items():
+        if word == value:
+            return f"0x{word:04X}:{command.name}"
+    # Not one of the canonical words: name the command its bits carry (previous word unknown here).
+    command = cia402.decode_command(word, 0)
+    return f"0x{word:04X}:{command.name if command else 'none'}"
+
+
+class LogDecoder:
+    """Names every frame of a configured robot, per channel (falls back to any channel that knows the id)."""
+
+    def __init__(self, cfg: CanConfig) -> None:
+        self.cfg = cfg
+        self._tables: dict[str, dict[int, tuple]] = {}
+        for ch in cfg.channels:
+            t: dict[int, tuple] = {cia402.SYNC_ID: ("SYNC", None, None), cia402.NMT_ID: ("NMT", None, None)}
+            for d in cfg.drives_on(ch.name):
+                if d.protocol == "cia402":
+                    frames = cia402.Cia402Frames(d.node_id, ch.fd)
+                    scale = cia402.Cia402Scaling.from_drive(d)
+                    for part, cob in enumerate(frames.tpdo_ids):
+                        t[cob] = ("TPDO", d, (frames.layout.tpdo[part], scale))
+                    for part, cob in enumerate(frames.rpdo_ids):
+                        t[cob] = ("RPDO", d, (frames.layout.rpdo[part], scale))
+                    t[cia402.EMCY_BASE + d.node_id] = ("EMCY", d, None)
+                    t[cia402.HEARTBEAT_BASE + d.node_id] = ("HEARTBEAT", d, None)
+                else:
+                    t[d.node_id] = ("MIT_COMMAND", d, mit.MitScaling.from_drive(d))
+                    t.setdefault(d.reply_id, ("MIT_REPLY", {}, None))[1][d.node_id] = d
+            if cfg.imu is not None and cfg.imu.channel == ch.name:
+                t[imu.imu_cob_id(cfg.imu.node_id)] = ("IMU", None, None)
+            self._tables[ch.name] = t
+
+    def _lookup(self, channel: str | None, aid: int) -> tuple | None:
+        if channel in self._tables:
+            return self._tables[channel].get(aid)
+        for t in self._tables.values():
+            if aid in t:
+                return t[aid]
+        return None
+
+    def decode(self, msg: can.Message) -> DecodedFrame:
+        channel = None if msg.channel is None else str(msg.channel)
+        aid, data = msg.arbitration_id, bytes(msg.data)
+        entry = None if msg.is_extended_id or msg.is_error_frame else self._lookup(channel, aid)
+        if entry is None:
+            return DecodedFrame(msg.timestamp, channel, aid, "unknown", {"data": data.hex()})
+        kind, d, extra = entry
+        try:
+            name, signals = self._signals(kind, d, extra, data)
+        except (ValueError, IndexError, KeyError, struct.error) as exc:
+            name, signals = f"{kind} (malformed: {exc})", {"data": data.hex()}
+        return DecodedFrame(msg.timestamp, channel, aid, name, signals)
+
+    def _signals(self, kind: str, d, extra, data: bytes) -> tuple[str, dict[str, object]]:
+        if kind == "SYNC":
+            return "SYNC", {}
+        if kind == "NMT":
+            command, node = cia402.decode_nmt(data)
+            try:
+                spelled = cia402.NmtCommand(command).name
+            except ValueError:
+                spelled = f"0x{command:02X}"
+            return "NMT", {"command": spelled, "node": node}
+        if kind in ("TPDO", "RPDO"):
+            frame, s = extra
+            values = frame.struct.unpack(data)
+            out: dict[str, object] = {}
+            for fld, v in zip(frame.fields, values):
+                if fld is cia402.STATUSWORD:
+                    out["statusword"] = spell_statusword(v)
+                elif fld is cia402.CONTROLWORD:
+                    out["controlword"] = spell_controlword(v)
+                elif fld in (cia402.POSITION_ACTUAL, cia402.TARGET_POSITION):
+                    out[f"{fld.name}_rad"] = s.counts_to_position(v)
+                elif fld in (cia402.VELOCITY_ACTUAL, cia402.VELOCITY_OFFSET):
+                    out[f"{fld.name}_rad_s"] = s.counts_to_velocity(v)
+                else:
+                    out[f"{fld.name}_nm"] = s.permille_to_torque(v)
+            return f"{frame.name} {d.joint}", out
+        if kind == "EMCY":
+            code, register, vendor = cia402.decode_emcy(data)
+            return f"EMCY {d.joint}", {"error_code": f"0x{code:04X}", "error_register": f"0x{register:02X}",
+                                       "vendor": vendor.hex()}
+        if kind == "HEARTBEAT":
+            if len(data) != 1:
+                raise ValueError(f"{len(data)} bytes, expected 1")
+            try:
+                state = cia402.NmtState(data[0]).name
+            except ValueError:
+                state = f"0x{data[0]:02X}"
+            return f"HEARTBEAT {d.joint}", {"nmt_state": state}
+        if kind == "IMU":
+            if len(data) != imu.IMU_LEN:
+                raise ValueError(f"{len(data)} bytes, expected {imu.IMU_LEN}")
+            pitch, rate = imu.unpack_imu(data)
+            return "IMU", {"pitch_rad": pitch, "pitch_rate_rad_s": rate}
+        if kind == "MIT_COMMAND":
+            special = mit.special_frame(data)
+            if special is not None:
+                return f"MIT {d.joint}", {"special": special}
+            if len(data) != mit.COMMAND_LEN:
+                raise ValueError(f"{len(data)} bytes, expected {mit.COMMAND_LEN}")
+            p, v, kp, kd, t = mit.unpack_command(data, extra.ranges)
+            return f"MIT_COMMAND {d.joint}", {"position_rad": extra.motor_to_position(p),
+                                             "velocity_rad_s": extra.motor_to_velocity(v), "kp": kp, "kd": kd,
+                                             "torque_nm": extra.motor_to_torque(t)}
+        if len(data) != mit.REPLY_LEN:
+            raise ValueError(f"{len(data)} bytes, expected {mit.REPLY_LEN}")
+        drive = d[data[0]]
+        s = mit.MitScaling.from_drive(drive)
+        _, p, v, t = mit.unpack_reply(data, s.ranges)
+        return f"MIT_REPLY {drive.joint}", {"position_rad": s.motor_to_position(p),
+                                            "velocity_rad_s": s.motor_to_velocity(v),
+                                            "torque_nm": s.motor_to_torque(t)}
+
+
+def decode_log(path: str | Path, cfg: CanConfig) -> Iterator[DecodedFrame]:
+    """Every frame of a log file, decoded. Raises ValueError for a missing or unreadable file."""
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"CAN log {path} does not exist")
+    decoder = LogDecoder(cfg)
+    try:
+        reader = can.LogReader(path)
+    except (ValueError, NotImplementedError) as exc:
+        raise ValueError(f"CAN log {path}: cannot read it ({exc}); formats: .log (candump -l), .asc, .blf, .csv, .trc") from None
+    with reader:
+        for msg in reader:
+            yield decoder.decode(msg)

@@ -1,0 +1,70 @@
+"""Logs written by python-can (candump .log, .asc, .blf) decode into named signals, state words spelled out."""
+
+import copy
+
+import can
+import pytest
+
+from amber_hil.robot import read_robot_file
+from drivers import cia402, imu
+from drivers.config import parse_can_config
+from drivers.logs import decode_log, spell_controlword, spell_statusword
+
+RAW = read_robot_file()
+CFG = parse_can_config(RAW, tuple(RAW["robot"]["joints"]))
+COUNTS = 39113.8961
+
+
+def frames():
+    d1 = cia402.Cia402Frames(1, True)
+    sw = cia402.encode_statusword(cia402.State.OPERATION_ENABLED)
+    (tp,) = d1.tpdo_messages(cia402.PdoValues(sw, round(0.5 * COUNTS), 0, 100))
+    (rp,) = d1.rpdo_messages(cia402.PdoValues(0x0F, 0, 0, 0))
+    out = [
+        can.Message(arbitration_id=0x080, data=b"", is_extended_id=False, is_fd=True, channel="can0"),
+        can.Message(arbitration_id=tp.arbitration_id, data=bytes(tp.data), is_extended_id=False, is_fd=True,
+                    bitrate_switch=True, channel="can0"),
+        can.Message(arbitration_id=rp.arbitration_id, data=bytes(rp.data), is_extended_id=False, is_fd=True,
+                    channel="can0"),
+        can.Message(arbitration_id=0x190, data=bytes(imu.ImuFrames(16, True).encode(0.25, 0.0).data),
+                    is_extended_id=False, is_fd=True, channel="can0"),
+        can.Message(arbitration_id=0x000, data=cia402.encode_nmt(1, 0), is_extended_id=False, channel="can1"),
+        can.Message(arbitration_id=0x704, data=b"\x05", is_extended_id=False, channel="can1"),
+        can.Message(arbitration_id=0x555, data=b"\xaa", is_extended_id=False, channel="can1"),
+        can.Message(arbitration_id=0x181, data=b"\x00" * 3, is_extended_id=False, channel="can0"),
+    ]
+    for k, m in enumerate(out):
+        m.timestamp = 100.0 + k * 1e-3
+    return out
+
+
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf"])
+def test_decode_log_round_trip(tmp_path, suffix):
+    path = tmp_path / f"run{suffix}"
+    with can.Logger(str(path)) as logger:
+        for m in frames():
+            logger(m)
+    lines = [f.line() for f in decode_log(path, CFG)]
+    assert len(lines) == 8
+    text = "\n".join(lines)
+    assert " SYNC" in lines[0]
+    assert "TPDO1 left_hip statusword=0x0237:OPERATION_ENABLED position_actual_rad=0.5" in lines[1]
+    assert "torque_actual_nm=3" in lines[1]
+    assert "RPDO1 left_hip controlword=0x000F:ENABLE_OPERATION" in lines[2]
+    assert "IMU pitch_rad=0.25" in lines[3]
+    assert "NMT command=START node=0" in lines[4]
+    assert "HEARTBEAT right_hip nmt_state=OPERATIONAL" in lines[5]
+    assert "unknown data=aa" in lines[6]
+    assert "malformed" in lines[7]
+    assert text.count("\n") == 7
+
+
+def test_spelling():
+    assert spell_statusword(0x0218 | cia402.SW_WARNING) == "0x0298:FAULT+warning"
+    assert spell_controlword(0x0080) == "0x0080:FAULT_RESET"
+    assert spell_controlword(0x000B) == "0x000B:QUICK_STOP"
+
+
+def test_missing_log_is_a_clear_error(tmp_path):
+    with pytest.raises(ValueError, match="does not exist"):
+        list(decode_log(tmp_path / "nope.log", CFG))
