@@ -25,7 +25,7 @@ def test_vcan_group_in_vm(request: pytest.FixtureRequest, tmp_path, vm_forwarded
     timing_path = tmp_path / "timing.json"
     cmd = [sys.executable, str(vm_harness_path), "run", "--cwd", str(request.config.rootpath),
            "--out", str(tmp_path / "guest"), "--timing", str(timing_path),
-           "--", "-m", "vcan", "-v", *nodeids]
+           "--", "-m", "vcan", "-v", "--durations=10", *nodeids]
     proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
     report = f"{proc.stdout}\n{proc.stderr}"
     print(report)
