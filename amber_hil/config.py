@@ -50,7 +50,7 @@ class AppConfig:
         """[controller]/[clf]/[gait]/[mpc] → controller.config.ControllerConfig (walking controllers only)."""
         from controller.config import ControllerConfig
 
-        return _build(self.source, ControllerConfig.from_toml, self.raw)
+        return _build(self.source, ControllerConfig.from_toml, self.raw, self.robot)
 
 
 def _build(source: str, build, *args):

@@ -1,0 +1,428 @@
+"""The HIL loop (DESIGN section 6, issue 5 items 1-2): one thread owns the period.
+
+Each tick:  SYNC → collect feedback by the deadline → drive checks (EMCY, fault, stale budget) →
+state estimate (encoders + IMU pitch + stance-foot kinematics: never simulator truth) → fall and
+limit checks → by mode: enable / hold the squat / controller → setpoints → Ruckig → RPDOs →
+snapshot to telemetry (never blocks) → wait for the next deadline.
+
+The run ends in STOPPING (completed, duration, signal, operator stop) or FAULT (drive fault/EMCY,
+stale feedback, QP fault, limit breach, fall, e-stop, an exception in the tick). Either way the
+`finally` of `run()` quick-stops every drive and keeps cycling the bus until each drive reports it
+(or a bounded number of cycles passed), so the last torque command never stays on the bus.
+
+`hold` keeps the squat (setpoints = the initial pose); `limp` starts the nodes (NMT, so they report)
+but never enables the drives. Walking controllers stand `stand_s` in the squat, walk the gait, then
+stand `settle_s` in the final double support.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+import traceback
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from amber_hil.loop.clock import LoopClock
+from amber_hil.loop.modes import Mode, ModeMachine
+from amber_hil.loop.rt import RtSettings, apply_realtime, release_realtime
+from amber_hil.loop.safety import SafetyMonitor
+from amber_hil.loop.settings import LoopSettings
+from amber_hil.loop.summary import RunSummary
+from amber_hil.robot.description import N_BASE, RobotDescription
+from controller.types import ControlResult, RobotState, Setpoints
+from drivers.cia402 import NmtCommand, State
+
+log = logging.getLogger("amber_hil.loop")
+
+BOTH_FEET = ("left", "right")
+# After the safe stop is requested: cycles to wait for every drive to report quick stop / disabled.
+SAFE_STOP_CYCLES = 200
+_STOPPED = (int(State.QUICK_STOP_ACTIVE), int(State.SWITCH_ON_DISABLED), int(State.FAULT),
+            int(State.FAULT_REACTION_ACTIVE), int(State.READY_TO_SWITCH_ON), int(State.SWITCHED_ON))
+
+
+class TelemetrySink(Protocol):
+    """What the loop hands its snapshot to; `offer` must never block (drop when full, count drops)."""
+
+    def offer(self, tick: "TickSnapshot") -> None: ...
+
+
+class OpsChannel(Protocol):
+    """Operator commands in, state out; `poll_command` returns None or a command name."""
+
+    def poll_command(self) -> Any: ...
+
+    def publish_state(self, tick: "TickSnapshot") -> None: ...
+
+
+@dataclass
+class TickSnapshot:
+    """References to the loop's own preallocated state, valid during `offer` only (copy what you keep)."""
+
+    t: float
+    mode: Mode
+    state: RobotState
+    feedback: Any  # drivers.feedback.JointFeedback
+    result: ControlResult | None
+    setpoints: Setpoints
+    cycle_us: float
+    steps_completed: int
+    phase: Any  # controller.gait.GaitPhase or None
+
+
+class HilLoop:
+    """Runs one session from INIT to DISABLED or FAULT on an `ActuatorBus`-like bus."""
+
+    def __init__(
+        self,
+        *,
+        robot: RobotDescription,
+        settings: LoopSettings,
+        clock: LoopClock,
+        bus: Any,  # drivers.actuator_bus.ActuatorBus
+        controller_name: str,
+        controller: Any,  # make_controller(...) result, or None for hold / limp
+        estimator: Any,  # amber_hil.estimator.StateEstimator
+        converter: Any,  # controller.setpoints.SetpointConverter (walking only)
+        smoother: Any,  # controller.smoothing.SetpointSmoother
+        summary: RunSummary,
+        steps: int,
+        duration_s: float | None,
+        stop_request: threading.Event | None = None,
+        telemetry: TelemetrySink | None = None,
+        ops: OpsChannel | None = None,
+        rt: RtSettings | None = None,
+    ) -> None:
+        self.robot = robot
+        self.settings = settings
+        self.clock = clock
+        self.bus = bus
+        self.controller_name = controller_name
+        self.controller = controller
+        self.walking = controller is not None
+        self.limp = controller_name == "limp"
+        self.estimator = estimator
+        self.converter = converter
+        self.smoother = smoother
+        self.summary = summary
+        self.steps = steps
+        self.duration_s = duration_s
+        self.stop_request = stop_request or threading.Event()
+        self.stop_reason = "signal"
+        self.telemetry = telemetry
+        self.ops = ops
+        self.rt = rt
+        self.modes = ModeMachine()
+        self.safety = SafetyMonitor(robot, settings)
+        n = robot.n_joints
+        self.state = RobotState()
+        self.result = ControlResult() if self.walking else None
+        self.setpoints = Setpoints()
+        self.hold_pose = robot.initial_pose_rad.copy()
+        self.setpoints.position[:] = self.hold_pose
+        self.phase = None
+        self.steps_completed = 0
+        self.mode_since = 0.0
+        self.walk_t0 = 0.0
+        self._emcy_seen = np.zeros(n, dtype=np.int64)
+        self._changed = np.zeros(n, dtype=bool)
+        self._zeros = np.zeros(n)
+        self._imu_stale = 0
+        self._seen_feedback = False
+        self._stop_stance = BOTH_FEET
+        self.snapshot = TickSnapshot(0.0, Mode.INIT, self.state, bus.feedback, self.result, self.setpoints, 0.0, 0, None)
+        self.stopped_by: str | None = None
+        self.error: BaseException | None = None
+        self._fault_source = ""
+
+    # ------------------------------------------------------------------------------ the run
+    def run(self) -> RunSummary:
+        """Blocking; call from the thread that should own the period."""
+        s = self.summary
+        if self.clock.realtime and self.rt is not None:
+            report = apply_realtime(self.rt)
+            s.realtime_note = report.line()
+        else:
+            s.realtime_note = "lockstep: no real-time set-up (the plant waits for SYNC)"
+        log.info("%s", s.realtime_note)
+        self.estimator.reset(self.robot.squat_configuration())
+        wall0 = time.perf_counter()
+        self.clock.start()
+        try:
+            # NMT start goes out before the first SYNC, so the first SYNC is already answered.
+            self._start(0.0)
+            while self.modes.mode not in (Mode.STOPPING, Mode.FAULT, Mode.DISABLED):
+                self._tick()
+        except BaseException as exc:  # noqa: BLE001 (any failure of the tick must end in a safe stop)
+            self.error = exc
+            self._fault("loop", f"exception in the tick: {exc!r}", "fault")
+            s.extra["traceback"] = traceback.format_exc()
+            log.error("exception in the loop; drives are being quick-stopped\n%s", s.extra["traceback"])
+        finally:
+            self._safe_stop()
+            s.wall_time_s = time.perf_counter() - wall0
+            if self.clock.realtime and self.rt is not None:
+                release_realtime()
+        s.sim_time_s = self.clock.time_s
+        s.steps_completed = self.steps_completed
+        s.stopped_by = self.stopped_by
+        s.timing.overruns = self.clock.overruns
+        s.timing.skipped_periods = self.clock.skipped_periods
+        s.modes = [{"t": round(h.t, 6), "from": h.source.value, "to": h.target.value, "reason": h.reason}
+                   for h in self.modes.history]
+        if self.controller is not None:
+            c = self.controller.counters
+            s.qp_solves = c.solves + c.relaxations
+            s.qp_failures = c.failures
+            s.qp_fallbacks = c.fallbacks
+            s.extra["qp_counters"] = c.as_dict()
+        if self.converter is not None:
+            s.extra["setpoint_clamps"] = dict(zip(self.robot.joint_names, self.converter.clamp_counts.tolist()))
+        s.extra["drive_states_at_end"] = {
+            j: State(int(v)).name for j, v in zip(self.robot.joint_names, self.bus.feedback.state)
+        }
+        return s
+
+    # ------------------------------------------------------------------------------ one tick
+    def _tick(self) -> None:
+        clock, bus, s = self.clock, self.bus, self.summary
+        t = clock.time_s
+        t_start = time.perf_counter()
+        bus.send_sync()
+        fb = bus.collect(clock.feedback_deadline())
+        t_fb = time.perf_counter()
+        n_stale = fb.n - int(np.count_nonzero(fb.fresh)) + (0 if fb.imu_fresh else 1)
+        mode = self.modes.mode
+        self._check_drives(fb, t)
+        if not self.modes.terminal and self.modes.mode is not Mode.STOPPING:
+            self._estimate(fb, t)
+        if self.modes.mode in (Mode.STANDING, Mode.WALKING, Mode.ENABLING):
+            self._command(fb, t)
+        self._operator(t)
+        bus.send_setpoints(self.setpoints.position, self.setpoints.velocity, self.setpoints.torque_offset)
+        cycle_us = (time.perf_counter() - t_start) * 1e6
+        s.timing.record_tick(cycle_us, (t_fb - t_start) * 1e6, n_stale)
+        snap = self.snapshot
+        snap.t, snap.mode, snap.cycle_us = t, self.modes.mode, cycle_us
+        snap.steps_completed, snap.phase = self.steps_completed, self.phase
+        if self.telemetry is not None:
+            self.telemetry.offer(snap)
+        if self.ops is not None:
+            self.ops.publish_state(snap)
+        clock.wait_next()
+
+    def _start(self, t: float) -> None:
+        if self.limp:
+            # The nodes must be operational to report (TPDOs), but the drives are never enabled.
+            self.bus.nmt(NmtCommand.START)
+            self.bus.disable()
+            self._to(Mode.STANDING, "limp: NMT start, drives left disabled (no torque)", t)
+        else:
+            self.bus.enable()
+            self._to(Mode.ENABLING, "NMT start; CiA 402 shutdown -> switch on -> enable, actual position as target", t)
+
+    def _check_drives(self, fb: Any, t: float) -> None:
+        names = self.robot.joint_names
+        emcy, changed = fb.emcy_count, self._changed
+        np.not_equal(emcy, self._emcy_seen, out=changed)
+        if changed.any():
+            i = int(np.argmax(changed))
+            self._emcy_seen[:] = emcy
+            self._fault(f"drive {names[i]}", f"EMCY 0x{int(fb.emcy_code[i]):04X} from node of {names[i]}", "fault", t)
+            return
+        budget = self.settings.stale_budget_cycles
+        stale = fb.stale_cycles
+        if int(stale.max()) >= budget:
+            i = int(np.argmax(stale))
+            self._fault("feedback", f"no feedback from drive {names[i]} for {int(stale[i])} cycles (budget {budget})",
+                        "fault", t)
+            return
+        self._imu_stale = 0 if fb.imu_fresh else self._imu_stale + 1
+        if self._imu_stale >= budget:
+            self._fault("feedback", f"no IMU frame for {self._imu_stale} cycles (budget {budget})", "fault", t)
+            return
+        if fb.fresh.all():
+            self._seen_feedback = True
+        mode = self.modes.mode
+        states = fb.state
+        if mode is Mode.ENABLING:
+            if (states == int(State.FAULT)).any():
+                i = int(np.argmax(states == int(State.FAULT)))
+                self._fault(f"drive {names[i]}", f"drive {names[i]} in FAULT while enabling (statusword "
+                            f"0x{int(fb.statusword[i]):04X})", "fault", t)
+            elif self.bus.all_enabled:
+                self.smoother.reset(fb.position, np.zeros_like(fb.velocity))
+                self._to(Mode.STANDING, "all drives in operation enabled", t)
+            elif t - self.mode_since > self.settings.enable_timeout_s:
+                late = [f"{n} {State(int(v)).name}" for n, v in zip(names, states) if v != int(State.OPERATION_ENABLED)]
+                self._fault("drives", f"not enabled within {self.settings.enable_timeout_s} s: {', '.join(late)}",
+                            "fault", t)
+        elif mode in (Mode.STANDING, Mode.WALKING) and not self.limp:
+            off = states != int(State.OPERATION_ENABLED)
+            if off.any():
+                i = int(np.argmax(off))
+                self._fault(f"drive {names[i]}", f"drive {names[i]} left operation enabled: now "
+                            f"{State(int(states[i])).name} (statusword 0x{int(fb.statusword[i]):04X})", "fault", t)
+
+    def _stance(self, t: float) -> tuple[str, ...]:
+        """The stance feet the estimator assumes: the gait's, once a walk has begun; both feet before."""
+        if self.phase is not None:
+            self.phase = self.controller.schedule.phase(t - self.walk_t0)
+            return self.phase.stance
+        return BOTH_FEET
+
+    def _estimate(self, fb: Any, t: float) -> None:
+        stance = self._stance(t)
+        self.estimator.update(t, fb.position, fb.velocity, fb.imu_pitch, fb.imu_rate, stance, self.state)
+        if not self._seen_feedback:
+            return  # nothing measured yet: the estimate is the reset pose
+        why = self.safety.fall(self.state)
+        if why is not None:
+            s = self.summary
+            s.fell, s.fall_reason, s.fall_time_s = True, why, t
+            self._fault("estimator", f"fall: {why}", "fall", t)
+            return
+        why = self.safety.joint_limits(self.state)
+        if why is None and self.modes.mode is not Mode.ENABLING:
+            why = self.safety.torque(fb.torque, "measured")
+        if why is not None:
+            self._fault("limits", why, "fault", t)
+            return
+        if self.modes.commanding:
+            self.summary.record_torque(float(np.abs(fb.torque).max()))
+
+    def _command(self, fb: Any, t: float) -> None:
+        mode = self.modes.mode
+        sp = self.setpoints
+        if self.limp:
+            if self._run_over(t):
+                self._stop("completed", f"limp: {t:.3f} s done", t)
+            return  # the bus sends the actual position to drives that are not enabled
+        if mode is Mode.ENABLING:
+            return
+        elapsed = t - self.mode_since
+        if mode is Mode.STANDING and self.phase is None:
+            # Before the walk (or the whole run for `hold`): hold the squat.
+            sp.position[:] = self.hold_pose
+            sp.velocity[:] = 0.0
+            sp.torque_offset[:] = 0.0
+            self.smoother.filter(sp)
+            if self.walking and elapsed >= self.settings.stand_s:
+                self.walk_t0 = t
+                self.controller.reset(self.state, t)
+                self.phase = self.controller.schedule.phase(0.0)
+                self._to(Mode.WALKING, f"stood {self.settings.stand_s} s in the squat; walking {self.steps} steps", t)
+                self._control(t)
+            elif not self.walking and self._run_over(t):
+                self._stop("completed", f"{self.controller_name}: {t:.3f} s done", t)
+            return
+        self._control(t)
+        if self.modes.terminal:
+            return
+        ph = self.phase
+        done = ph.step_index if ph.domain == "DS" else ph.step_index - 1
+        self.steps_completed = max(self.steps_completed, min(max(done, 0), self.steps))
+        if mode is Mode.WALKING and ph.finished:
+            self._to(Mode.STANDING, f"gait finished: {self.steps_completed} steps, standing in double support", t)
+        elif mode is Mode.STANDING and elapsed >= self.settings.settle_s:
+            self._stop("completed", f"walked {self.steps_completed} steps and stood {self.settings.settle_s} s", t)
+        elif self.duration_s is not None and t >= self.duration_s:
+            self._stop("duration", f"--duration {self.duration_s} s reached after {self.steps_completed} steps", t)
+
+    def _control(self, t: float) -> None:
+        r, sp = self.result, self.setpoints
+        self.controller.step(self.state, r)
+        s = self.summary
+        s.qp_time.record(r.solve_time_s * 1e6)
+        if self.controller.faulted:
+            self._fault("qp", f"controller fault: QP status {r.status!r} after "
+                        f"{self.controller.counters.fallbacks} fallbacks", "fault", t)
+            return
+        why = self.safety.torque(r.torque, "commanded")
+        if why is not None:
+            self._fault("limits", why, "fault", t)
+            return
+        lo, hi = r.zmp_bounds
+        if hi > lo:
+            s.record_zmp_margin(min(r.zmp - lo, hi - r.zmp))
+        self.converter.convert(self.state, r, sp)
+        self.smoother.filter(sp)
+
+    def _run_over(self, t: float) -> bool:
+        return self.duration_s is not None and t >= self.duration_s
+
+    def _operator(self, t: float) -> None:
+        if self.stop_request.is_set() and not self.modes.terminal and self.modes.mode is not Mode.STOPPING:
+            self._stop("signal", f"stop requested ({self.stop_reason})", t)
+        if self.ops is None:
+            return
+        command = self.ops.poll_command()
+        if command is None or self.modes.terminal or self.modes.mode is Mode.STOPPING:
+            return
+        name = getattr(command, "name", command)
+        if name == "estop":
+            self._fault("ops", "e-stop from the operator", "estop", t)
+        elif name == "stop":
+            self._stop("stop", "stop from the operator", t)
+
+    # ------------------------------------------------------------------------------ transitions
+    def _to(self, target: Mode, reason: str, t: float) -> None:
+        self.modes.to(target, reason, t)
+        self.mode_since = t
+
+    def _stop(self, stopped_by: str, reason: str, t: float) -> None:
+        if self.stopped_by is None:
+            self.stopped_by = stopped_by
+        self._to(Mode.STOPPING, reason, t)
+
+    def _fault(self, source: str, reason: str, stopped_by: str, t: float | None = None) -> None:
+        t = self.clock.time_s if t is None else t
+        self.summary.add_fault(t, source, reason)
+        if self.stopped_by is None or self.stopped_by in ("completed", "duration"):
+            self.stopped_by = stopped_by
+        if self.modes.mode is not Mode.FAULT:
+            self.modes.fault(f"{source}: {reason}", t)
+            self.mode_since = t
+
+    # ------------------------------------------------------------------------------ safe stop
+    def _safe_stop(self) -> None:
+        """Quick stop every drive and cycle until each one that answers reports it (bounded); never raises.
+
+        A drive that does not answer cannot confirm: it is named in the report (its own command
+        watchdog quick-stops it once the RPDOs stop, CiA 402 / DESIGN section 5).
+        """
+        bus, s, names = self.bus, self.summary, self.robot.joint_names
+        budget = self.settings.stale_budget_cycles
+        # Lockstep: the plant answers as soon as it has stepped; do not wait the long start-up timeout.
+        wait_s = min(self.settings.lockstep_timeout_s, 0.1)
+        try:
+            bus.quick_stop()
+            confirmed = False
+            fb = bus.feedback
+            for _ in range(SAFE_STOP_CYCLES):
+                bus.send_sync()
+                deadline = self.clock.feedback_deadline() if self.clock.realtime else time.monotonic() + wait_s
+                fb = bus.collect(deadline)
+                bus.send_setpoints(fb.position, self._zeros, self._zeros)
+                answering = fb.stale_cycles < budget
+                stopped = np.isin(fb.state, _STOPPED)
+                if (stopped | ~answering).all() and (fb.fresh | ~answering).all():
+                    confirmed = True
+                    break
+                self.clock.wait_next()
+            silent = [n for n, st in zip(names, fb.stale_cycles) if st >= budget]
+            s.extra["quick_stop_confirmed"] = confirmed and not silent
+            s.extra["quick_stop_unconfirmed_drives"] = silent
+            if not confirmed:
+                s.add_fault(self.clock.time_s, "drives", f"quick stop not confirmed within {SAFE_STOP_CYCLES} "
+                            "cycles: states " + ", ".join(f"{n} {State(int(v)).name}" for n, v in zip(names, fb.state)))
+        except BaseException as exc:  # noqa: BLE001 (the bus itself failed: report, do not mask the first error)
+            s.extra["quick_stop_confirmed"] = False
+            s.add_fault(self.clock.time_s, "bus", f"quick stop could not be sent: {exc!r}")
+        if self.modes.mode is Mode.STOPPING:
+            self._to(Mode.DISABLED, "every drive in quick stop" if s.extra.get("quick_stop_confirmed")
+                     else "quick stop requested (not confirmed by every drive)", self.clock.time_s)

@@ -1,0 +1,142 @@
+"""Start and stop the simulated plant for `amber-hil sim`: a subprocess on shared buses, a thread on virtual.
+
+Both are built from one `amber-hil plant` argument list (sim_plant's own CLI decides what each
+disturbance flag means), so the thread and the process are the same plant. The subprocess is ready
+when it prints its "amber-hil plant:" line (its buses are open, it waits for the first SYNC in
+lockstep); it is stopped with SIGTERM and its JSON summary (fall, events, CAN counters) is read back.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+from amber_hil.loop.options import RunOptions
+
+READY_PREFIX = "amber-hil plant:"
+START_TIMEOUT_S = 120.0  # importing pinocchio on a loaded 2-core machine can take a while
+
+
+class PlantStartError(RuntimeError):
+    """The plant did not come up; the message carries its last lines of output."""
+
+
+def plant_argv(options: RunOptions, interface: str, namespace: str, rate_hz: float, summary_path: Path) -> list[str]:
+    d = options.disturbances
+    argv = ["--bus", interface, "--namespace", namespace, "--mode", options.mode, "--rate", repr(float(rate_hz)),
+            "--seed", str(options.seed), "--summary", str(summary_path)]
+    if options.config is not None:
+        argv += ["--config", str(options.config)]
+    if d.push is not None:
+        argv += ["--push", f"{d.push.time_s!r},{d.push.impulse_ns!r}"]
+    if d.mass_scale != 1.0:
+        argv += ["--mass-scale", repr(d.mass_scale)]
+    if d.frame_loss:
+        argv += ["--frame-loss", repr(d.frame_loss)]
+    if d.sensor_noise:
+        argv += ["--sensor-noise", repr(d.sensor_noise)]
+    if d.ground_step is not None:
+        argv += ["--ground-step", f"{d.ground_step.x_m!r},{d.ground_step.height_m!r}"]
+    return argv
+
+
+class PlantThread:
+    """The plant in this process (virtual bus): `sim_plant.process.PlantProcess` as a thread."""
+
+    def __init__(self, argv: list[str]) -> None:
+        from amber_hil.cli import build_parser
+        from amber_hil.cli.plant import build
+        from sim_plant.process import PlantProcess, open_buses
+
+        args = build_parser().parse_args(["plant", *argv])
+        built = build(args)
+        self._buses = open_buses(built["spec"], built["can"])
+        self.process = PlantProcess(
+            built["robot"], built["can"], self._buses, mode=args.mode, plant_config=built["plant"],
+            drive_config=built["drives"], seed=args.seed, rate_hz=args.rate,
+        )
+        self.description = "plant thread (in-process virtual bus)"
+
+    def start(self) -> None:
+        self.process.start()
+
+    def stop(self) -> dict[str, Any]:
+        summary = self.process.stop()
+        for bus in self._buses.values():
+            bus.shutdown()
+        return summary
+
+
+class PlantSubprocess:
+    """`amber-hil plant ...` as its own process: the controller and the plant share only CAN."""
+
+    def __init__(self, argv: list[str], summary_path: Path) -> None:
+        self.argv = argv
+        self.summary_path = summary_path
+        self.proc: subprocess.Popen | None = None
+        self._lines: deque[str] = deque(maxlen=40)
+        self._ready = threading.Event()
+        self._reader: threading.Thread | None = None
+        self.description = "plant process"
+
+    def start(self) -> None:
+        cmd = [sys.executable, "-c", "import sys; from amber_hil.cli import main; sys.exit(main(sys.argv[1:]))",
+               "plant", *self.argv]
+        env = dict(os.environ, RERUN_ANALYTICS="0")
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                     text=True, env=env, start_new_session=True)
+        self._reader = threading.Thread(target=self._read, name="plant-stderr", daemon=True)
+        self._reader.start()
+        if not self._ready.wait(START_TIMEOUT_S) or self.proc.poll() is not None:
+            self.stop()
+            raise PlantStartError(
+                f"the plant process did not start (exit {self.proc.returncode}); its output:\n" + "\n".join(self._lines)
+            )
+        self.description = f"plant process pid {self.proc.pid}: {self._ready_line}"
+
+    def _read(self) -> None:
+        assert self.proc is not None and self.proc.stderr is not None
+        for line in self.proc.stderr:
+            line = line.rstrip("\n")
+            self._lines.append(line)
+            if line.startswith(READY_PREFIX) and not self._ready.is_set():
+                self._ready_line = line[len(READY_PREFIX):].strip()
+                self._ready.set()
+        self._ready.set()  # EOF: the process ended; start() looks at poll()
+
+    def stop(self) -> dict[str, Any]:
+        proc = self.proc
+        if proc is None:
+            return {}
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(15.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5.0)
+        if self._reader is not None:
+            self._reader.join(2.0)
+        try:
+            summary = json.loads(self.summary_path.read_text())
+        except (OSError, ValueError):
+            summary = {"error": f"no plant summary (exit {proc.returncode})", "output": list(self._lines)}
+        summary["exit_status"] = proc.returncode
+        return summary
+
+
+def make_plant(options: RunOptions, interface: str, namespace: str, rate_hz: float):
+    """A plant for this run: a thread on the virtual bus, a subprocess otherwise."""
+    summary_path = Path(tempfile.mkdtemp(prefix="amber-plant-")) / "plant-summary.json"
+    argv = plant_argv(options, interface, namespace, rate_hz, summary_path)
+    if interface == "virtual":
+        return PlantThread(argv)
+    return PlantSubprocess(argv, summary_path)

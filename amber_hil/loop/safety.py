@@ -1,0 +1,64 @@
+"""Fault checks of every tick from what the loop measures (issue 5 item 2), never simulator truth.
+
+Fall: the estimate's torso pitch (IMU) beyond ±fall_pitch_rad, or its hip height (stance-foot
+kinematics) more than fall_height_drop_m below the start squat. Limits: a measured joint position
+outside [limits] by more than the margin, or a measured or commanded torque above
+torque_limit_factor · the torque limit. Each check is a few comparisons on preallocated arrays; a
+message is built only when a check fails (then the run is ending anyway).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from amber_hil.loop.settings import LoopSettings
+from amber_hil.robot.description import N_BASE, RobotDescription
+from controller.types import RobotState
+
+
+class SafetyMonitor:
+    def __init__(self, robot: RobotDescription, settings: LoopSettings) -> None:
+        self.names = robot.joint_names
+        self.fall_pitch = settings.fall_pitch_rad
+        self.fall_drop = settings.fall_height_drop_m
+        self.height0 = float(robot.squat_configuration()[1])
+        margin = settings.joint_limit_margin_rad
+        self.q_low = robot.limits.position_rad[:, 0] - margin
+        self.q_high = robot.limits.position_rad[:, 1] + margin
+        self.tau_limit = robot.limits.torque_nm * settings.torque_limit_factor
+        self._abs = np.zeros(robot.n_joints)
+        self._bad = np.zeros(robot.n_joints, dtype=bool)
+        self._bad2 = np.zeros(robot.n_joints, dtype=bool)
+
+    def fall(self, state: RobotState) -> str | None:
+        pitch = state.q[2]
+        if abs(pitch) > self.fall_pitch:
+            return f"torso pitch {pitch:+.3f} rad beyond ±{self.fall_pitch:.3f} rad (IMU)"
+        height = state.q[1]
+        if height < self.height0 - self.fall_drop:
+            return (
+                f"hip height {height:.3f} m is {self.height0 - height:.3f} m below the squat's {self.height0:.3f} m "
+                f"(limit {self.fall_drop:.3f} m, stance-foot kinematics)"
+            )
+        return None
+
+    def joint_limits(self, state: RobotState) -> str | None:
+        q = state.q[N_BASE:]
+        np.less(q, self.q_low, out=self._bad)
+        np.greater(q, self.q_high, out=self._bad2)
+        np.logical_or(self._bad, self._bad2, out=self._bad)
+        if not self._bad.any():
+            return None
+        i = int(np.argmax(self._bad))
+        return (
+            f"joint {self.names[i]} at {q[i]:+.3f} rad outside its limits "
+            f"[{self.q_low[i]:+.3f}, {self.q_high[i]:+.3f}] rad (margin included)"
+        )
+
+    def torque(self, torque: np.ndarray, what: str) -> str | None:
+        np.abs(torque, out=self._abs)
+        np.greater(self._abs, self.tau_limit, out=self._bad)
+        if not self._bad.any():
+            return None
+        i = int(np.argmax(self._bad))
+        return f"{what} torque of {self.names[i]} {torque[i]:+.2f} N*m beyond ±{self.tau_limit[i]:.2f} N*m"

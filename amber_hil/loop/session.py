@@ -1,0 +1,175 @@
+"""One run of `amber-hil sim` or `amber-hil run`: wire the parts, run the loop, report.
+
+sim: choose the bus (`--bus auto` says which and why), start the plant (a subprocess on socketcan or
+udp_multicast, a thread on virtual), open the controller's own buses, run `HilLoop` in its own
+thread (the main thread handles SIGINT/SIGTERM and draws the progress line), stop the plant, read
+its summary, write the JSON summary and print the final table.
+run: the same without a plant, on the robot file's own channels, realtime.
+
+The exit status is 0 only when the run completed (its steps; hold/limp: its duration) without a
+fall or a fault. A fall is what the loop's estimate saw; the plant's own fall report (truth, read
+after the run) is merged in, so a fall the estimate missed still fails the run and says so.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import threading
+import time
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+from amber_hil.config import AppConfig, BusOverride, load_app_config
+from amber_hil.loop.bus_select import BusChoice, select_bus
+from amber_hil.loop.options import RunOptions
+from amber_hil.loop.progress import Progress, progress_line
+from amber_hil.loop.summary import RunSummary, format_table, write_summary
+
+RUNS_DIR = Path("runs")
+
+
+def _say(text: str) -> None:
+    print(f"amber-hil: {text}", file=sys.stderr, flush=True)
+
+
+def default_rrd(options: RunOptions) -> Path:
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    return RUNS_DIR / f"{stamp}-{options.controller}-{os.getpid()}.rrd"
+
+
+def _can_summary(app: AppConfig, bus: Any, summary: RunSummary, plant: dict[str, Any] | None) -> dict[str, Any]:
+    from drivers.budget import layout_load
+
+    counters = {name: c.as_dict() for name, c in bus.counters.items()}
+    total = {k: sum(c[k] for c in counters.values()) for k in ("frames_tx", "frames_rx", "unknown", "bad_length", "late")}
+    loads = {load.channel.name: round(load.load_pct, 2) for load in layout_load(app.can)}
+    out = {
+        **{k: total[k] for k in ("frames_tx", "frames_rx", "unknown", "bad_length")},
+        # Feedback windows (drive x cycle) that did not complete by their deadline: lost or late frames.
+        "lost": summary.timing.stale_drive_samples,
+        "late": total["late"],
+        "load_pct": loads,
+        "load_note": "worst-case load of the configured layout (drivers.budget), not measured on this transport",
+        "channels": counters,
+    }
+    if plant:
+        pc = plant.get("can", {})
+        out["plant"] = {k: pc.get(k) for k in ("rx", "tx", "unknown_id", "bad_length", "tx_lost", "rx_lost",
+                                               "watchdog_quick_stops", "faults")}
+    return out
+
+
+class Session:
+    def __init__(self, options: RunOptions) -> None:
+        self.options = options
+        self.stop_request = threading.Event()
+        self.signal_name = ""
+
+    # ------------------------------------------------------------------------------ set-up
+    def _bus(self, channel_names: list[str]) -> tuple[BusChoice | None, str]:
+        o = self.options
+        if not o.plant:
+            return None, "robot file channels"
+        choice = select_bus(o.bus, channel_names)
+        return choice, f"{choice.interface} ({choice.reason})"
+
+    def run(self) -> int:
+        o = self.options
+        from amber_hil.robot.description import read_robot_file
+
+        raw = read_robot_file(o.config)
+        names = [c.get("name") for c in raw.get("can", {}).get("channels", []) if isinstance(c, dict)]
+        choice, bus_text = self._bus(names)
+        interface = choice.interface if choice else None
+        app = load_app_config(
+            o.config, rate_hz=o.rate_hz, steps=o.steps if o.walking else None,
+            terminal_constraints=o.terminal_constraints,
+            bus=BusOverride(interface) if interface else None,
+        )
+        namespace = f"amber{os.getpid()}-"
+        _say(f"bus {bus_text}; {o.controller} controller, {o.mode} at {app.rate_hz:g} Hz")
+        summary = RunSummary(
+            controller=o.controller, bus=interface or ",".join(sorted({c.interface for c in app.can.channels})),
+            mode=o.mode, rate_hz=app.rate_hz, steps_requested=o.steps_requested,
+            torque_limit_nm=float(app.robot.limits.torque_nm.max()), bus_reason=bus_text, seed=o.seed if o.plant else None,
+            terminal_constraints=o.terminal_constraints, duration_s=o.duration_s if o.walking else o.static_duration_s,
+            disturbances=o.disturbances.as_dict() if o.plant else {},
+        )
+        loop, parts = self._build(app, summary, namespace, interface)
+        plant = None
+        plant_summary: dict[str, Any] | None = None
+        try:
+            if o.plant:
+                from amber_hil.loop.plant_runner import make_plant
+
+                plant = make_plant(o, interface, namespace, app.rate_hz)
+                plant.start()
+                _say(plant.description)
+            self._run_loop(loop, summary)
+        finally:
+            if plant is not None:
+                plant_summary = plant.stop()
+            parts.close()
+        summary.plant = plant_summary
+        if plant_summary and plant_summary.get("fell") and not summary.fell:
+            fall = plant_summary.get("fall") or {}
+            summary.fell = True
+            summary.fall_reason = f"plant reported a fall the estimate did not see: {fall.get('reason')}"
+            summary.fall_time_s = fall.get("t")
+            if summary.stopped_by == "completed":
+                summary.stopped_by = "fall"
+        summary.extra["fall_detected_by"] = (
+            None if not summary.fell else ("plant" if summary.fall_reason and summary.fall_reason.startswith("plant") else "estimate")
+        )
+        summary.can = _can_summary(app, parts.bus, summary, plant_summary)
+        summary.rrd = parts.rrd
+        if loop.error is not None:
+            summary.extra["error"] = repr(loop.error)
+        result = summary.as_dict()
+        if o.summary is not None:
+            write_summary(o.summary, result)
+        print(format_table(result))
+        return 0 if result["ok"] else 1
+
+    def _build(self, app: AppConfig, summary: RunSummary, namespace: str, interface: str | None):
+        from amber_hil.loop.parts import build_parts
+
+        parts = build_parts(self.options, app, summary, namespace, interface, self.stop_request)
+        return parts.loop, parts
+
+    # ------------------------------------------------------------------------------ running
+    def _run_loop(self, loop, summary: RunSummary) -> None:
+        o = self.options
+        thread = threading.Thread(target=loop.run, name="hil-loop")
+
+        def on_signal(signum, frame):  # noqa: ARG001
+            loop.stop_reason = signal.Signals(signum).name
+            self.stop_request.set()
+
+        previous = {}
+        if threading.current_thread() is threading.main_thread():
+            previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        progress = Progress(o.progress)
+        wall0 = time.perf_counter()
+        try:
+            thread.start()
+            while thread.is_alive():
+                thread.join(0.2)
+                progress.draw(progress_line(loop.steps_completed, o.steps_requested, loop.clock.time_s,
+                                            None if o.walking else o.static_duration_s,
+                                            time.perf_counter() - wall0, loop.modes.mode.value))
+        finally:
+            progress.close()
+            for s, h in previous.items():
+                signal.signal(s, h)
+            if thread.is_alive():  # only if the main thread itself was interrupted
+                self.stop_request.set()
+                thread.join(30.0)
+
+
+def run_session(options: RunOptions) -> int:
+    return Session(options).run()
+
