@@ -18,6 +18,15 @@ from controller.lip_mpc import MpcParams, squat_com_height
 SOLVERS = ("osqp", "daqp")
 
 
+# The controllers' own defaults for [mpc] keys (measured in closed loop, tests/controller/test_walk.py):
+# - bridge_lead = one control period: the bridge (22) equates the LIP ZMP of the robot to the plan's
+#   ZMP at the next tick, so the executed ZMP is the plan's continuous ZMP. With the plan's first
+#   sample (τ = ΔT = 0.1 s) the robot's ZMP runs 0.1 s ahead of the plan and the COM overshot the
+#   stance foot in the first step (walk fails in SS1); see the bench/notes for the comparison.
+# - w_capture = 100: the plan must end capturable; at 10 the plan's COM diverges inside the horizon.
+CONTROLLER_MPC_DEFAULTS = {"bridge_lead": 1.0e-3, "w_capture": 100.0}
+
+
 class ControllerConfigError(ValueError):
     """A controller setting is missing or out of range; the message names the field and the allowed values."""
 
@@ -74,12 +83,16 @@ class QpParams:
     friction_mu: float = 0.6  # μ of |Fx| ≤ μ Fz (the plant's ground: 0.8)
     zmp_margin: float = 0.01  # the foot ZMP rows keep the CoP this far inside heel and toe (m)
     zmp_slack_weight: float = 1.0e6  # weight of the ZMP slack of the fallback problem
+    plan_torque_fraction: float = 0.9  # the plan's ZMP region: sole ∩ this share of u_max/(M g) around the ankle
     fallback_budget: int = 20  # ticks the last good solution may be reused before a fault
     post_impact_com_velocity_zeroing: bool = True  # §IV: the planner does not see the impact's jump
     impact_window_s: float = 0.1  # how long after a touchdown the planner's ẋ_c ignores the jump
     control_period_s: float = 1.0e-3
-    touchdown_depth: float = 0.003  # the swing z polynomial ends this far below the ground (m)
-    swing_x_fraction: float = 0.85  # the swing x reaches its target at this fraction of T_SS
+    touchdown_depth: float = 0.001  # the swing z polynomial ends this far below the ground (m)
+    swing_x_fraction: float = 0.85
+    hover_height: float = 0.002  # a support foot the touchdown impulse lifted is held this high (m)
+    trailing_foot_unloaded: bool = True  # plan DS on the front sole only (the trailing foot hovers)
+    transfer_window_s: float = 0.5  # end of SS in which the plan's ZMP must already be on both soles  # the swing x reaches its target at this fraction of T_SS
 
     def __post_init__(self) -> None:
         if self.solver not in SOLVERS:
@@ -87,15 +100,16 @@ class QpParams:
         for name in ("regularisation_torque", "regularisation_force", "mpc_weight", "friction_mu",
                      "zmp_slack_weight", "control_period_s"):
             _number("controller", name, getattr(self, name), positive=True)
-        for name in ("min_normal_force", "impact_window_s", "touchdown_depth"):
+        for name in ("min_normal_force", "impact_window_s", "touchdown_depth", "hover_height", "transfer_window_s"):
             _number("controller", name, getattr(self, name), non_negative=True)
         _number("controller", "zmp_margin", self.zmp_margin, non_negative=True, upper=0.05)
+        _number("controller", "plan_torque_fraction", self.plan_torque_fraction, positive=True, upper=1.0)
         _number("controller", "swing_x_fraction", self.swing_x_fraction, positive=True, upper=1.0)
         if not isinstance(self.fallback_budget, int) or isinstance(self.fallback_budget, bool) \
                 or self.fallback_budget < 0:
             raise ControllerConfigError(
                 f"[controller] fallback_budget must be an integer number of ticks >= 0, got {self.fallback_budget!r}")
-        for name in ("post_impact_com_velocity_zeroing",):
+        for name in ("post_impact_com_velocity_zeroing", "trailing_foot_unloaded"):
             if not isinstance(getattr(self, name), bool):
                 raise ControllerConfigError(f"[controller] {name} must be true or false, got {getattr(self, name)!r}")
 
@@ -120,7 +134,7 @@ class ControllerConfig:
         [mpc] z0 defaults to the squat's COM height of `robot` (the LIP height the outputs hold).
         """
         doc = doc or {}
-        mpc = dict(doc.get("mpc") or {})
+        mpc = {**CONTROLLER_MPC_DEFAULTS, **dict(doc.get("mpc") or {})}
         if "z0" not in mpc and robot is None:
             raise ControllerConfigError("[mpc] z0 missing: give it, or pass the robot to take its squat COM height")
         return cls(

@@ -90,6 +90,12 @@ class SwingTrajectory:
         self.duration = t_ss
         self.duration_x = self.profile.x_fraction * t_ss
 
+    def hold(self, x: float, height: float) -> None:
+        """A still target: sole at x, `height` above the ground, flat."""
+        self.pos[:] = (x, height, 0.0)
+        self.vel.fill(0.0)
+        self.acc.fill(0.0)
+
     def evaluate(self, t_in_phase: float) -> None:
         Tx = self.duration_x
         s = min(max(t_in_phase / Tx, 0.0), 1.0)

@@ -237,6 +237,12 @@ class ClfQpController:
         self.fallback_problem = ClfQp(robot, config, self.outputs.n, n_block, terminal, slack=True)
         self.counters = Counters()
         self.schedule: GaitSchedule | None = None
+        # The plan's support region (eq. 18 bounds): the sole, cut to the CoP offset the ankle can
+        # hold with u_max under the whole weight (30 N·m / 276 N ≈ 0.109 m < the 0.152 m toe), so
+        # the LIP never plans a ZMP the torque rows will refuse.
+        reach = qp.plan_torque_fraction * float(robot.limits.torque_nm.min()) / (robot.total_mass * self.g)
+        self.plan_heel = min(SOLE_HEEL_M, reach)
+        self.plan_toe = min(SOLE_TOE_M, reach)
         self.Jh = np.zeros((6, robot.nv))
         self.drift_h = np.zeros(6)
         self.JhM = np.zeros((6, N_UBAR + 1))
@@ -250,10 +256,16 @@ class ClfQpController:
         self._tmp1212 = np.zeros((N_UBAR, N_UBAR))
         self._diag12 = np.diag_indices(N_UBAR)
         self._tmpN = np.zeros(self.N)
+        self._hN = np.zeros(self.N)
+        self._hI = np.zeros(self.N, dtype=np.intp)
+        self._hmask = np.zeros(self.N, dtype=bool)
         self.t0 = 0.0
         self._fallback_run = 0
         self._support = [True, True]
         self._lifted = False
+        self._free_side = None
+        self._swing_side = None
+        self._landed = False
         self._swing_started = -1
         self._impact_dv = 0.0
         self._impact_t = -INF
@@ -268,7 +280,8 @@ class ClfQpController:
         compute_terms(self.robot, self.data, state.q, state.v, self.terms)
         left = self.terms.sole_pose["left"][0]
         right = self.terms.sole_pose["right"][0]
-        self.schedule = GaitSchedule(self.config.gait, left_x0=left, right_x0=right)
+        self.schedule = GaitSchedule(self.config.gait, left_x0=left, right_x0=right,
+                                     heel=self.plan_heel, toe=self.plan_toe)
         self.horizon = self.schedule.new_horizon(self.N, self.config.mpc.dt)
         self.counters = Counters()
         self.x0[:] = (self.terms.com[0], self.terms.com_velocity[0], self.terms.com[0])
@@ -277,6 +290,7 @@ class ClfQpController:
         self._have_good = False
         self._fallback_run = 0
         self._lifted = False
+        self._free_side = None
         self._swing_started = -1
         self._impact_dv = 0.0
         self._impact_t = -INF
@@ -297,6 +311,8 @@ class ClfQpController:
         self._impact_bookkeeping(state, t)
         self.outputs.com_x_desired[:] = 0.0
         horizon = self.schedule.horizon(t, self.horizon)
+        if self.config.qp.trailing_foot_unloaded:
+            self._trailing_foot_bounds(horizon)
         self._planner_state(t)
         self._before_qp(horizon)
         self.outputs.evaluate(self.terms, state.q, state.v, swing_side, self.swing)
@@ -343,39 +359,91 @@ class ClfQpController:
 
     # ----------------------------------------------------------------------- domain and gait
     def _domain(self, phase, state: RobotState) -> str | None:
-        """Support set for the holonomic rows and the swing side for the outputs (None in DS).
+        """Support set for the holonomic rows and the side whose sole is an output (None: none).
 
-        Contact comes from the state (the estimator/plant), the intent from the gait clock:
-        a scheduled swing foot still on the ground at the start of SS is lifting (its F is held at
-        zero, so the ground releases it); one that is back on the ground after lifting has touched
-        down early and the step continues in double support; a scheduled stance foot still in the
-        air (late touchdown) keeps its swing outputs at the clamped end of the polynomial.
+        The gait clock says which feet should carry the robot; a foot is a support only while it
+        is on the ground (state.contact, from the estimator or the plant):
+        - SS: the swing foot follows its polynomial; while still on the ground at the start of SS
+          it is lifting (its F is held at zero, so the ground releases it); back on the ground
+          after lifting it has touched down and the step goes on in double support.
+        - A rigid plastic touchdown pulls the trailing sole off the ground for ANY landing velocity
+          with this robot's inertia (the 6×3 impulse map shows the trailing foot's normal impulse
+          ≈ −0.7× the landing foot's), so after a touchdown the trailing foot is usually in the
+          air. It is then held `hover_height` above the ground where it is (x held, flat): pressing
+          it back down would pull the other foot off in turn, every sub-step. The plan's double
+          support then lies on the front sole alone (see `_trailing_foot_bounds`).
+        - A foot the clock wants down that has not reached the ground yet (late landing) keeps its
+          swing outputs at the end of the polynomial, `touchdown_depth` below the ground.
         """
         contact = state.contact
-        if phase.domain == "SS" and not phase.finished:
-            swing = phase.swing
-            k = SIDES.index(swing)
-            if self._swing_started != phase.step_index:
-                self._swing_started = phase.step_index
-                self._lifted = False
-                self._swing_side = swing
-                pose = self.terms.sole_pose[swing]
-                self.swing.start(pose[0], pose[1], phase.swing_target_x, phase.duration)
+        support = self._support
+        support[0], support[1] = bool(contact[0]), bool(contact[1])
+        if phase.domain == "SS" and not phase.finished and self._swing_started != phase.step_index:
+            self._swing_started = phase.step_index
+            self._swing_side = phase.swing
+            self._lifted = False
+            self._landed = False
+            pose = self.terms.sole_pose[phase.swing]
+            self.swing.start(pose[0], pose[1], phase.swing_target_x, phase.duration)
+        if self._swing_side is not None:
+            k = SIDES.index(self._swing_side)
             if not contact[k]:
                 self._lifted = True
-            self.swing.evaluate(phase.t_in_phase)
-            if contact[k] and self._lifted:
-                self._support[:] = [True, True]
-                return None
-            self._support[:] = [s != swing for s in SIDES]
-            return swing
-        # double support (scheduled): a foot that has not landed yet stays a swing foot
-        self._support[:] = [bool(contact[0]), bool(contact[1])]
-        if self._swing_started >= 0 and not all(self._support) and any(self._support):
-            side = SIDES[0] if not self._support[0] else SIDES[1]
-            self.swing.evaluate(INF)
-            return side
-        return None
+            elif self._lifted:
+                self._landed = True
+            if not self._lifted:
+                support[k] = False  # lifting: force held at zero until the ground lets go
+            if not self._landed and not support[k]:
+                in_ss = phase.domain == "SS" and not phase.finished
+                self.swing.evaluate(phase.t_in_phase if in_ss else math.inf)
+                self._free_side = None
+                return self._swing_side
+        if support[0] and support[1]:
+            self._free_side = None
+            return None
+        if not (support[0] or support[1]):
+            return self._free_side  # no foot on the ground: nothing to hold; the QP will fail safe
+        side = SIDES[0] if not support[0] else SIDES[1]
+        if self._free_side != side:
+            self._free_side = side
+            self.swing.hold(self.terms.sole_pose[side][0], self.config.qp.hover_height)
+        return side
+
+    def _trailing_foot_bounds(self, h) -> None:
+        """Plan double support on the front sole only, and end each SS with the ZMP on both soles.
+
+        Consequence of the touchdown physics in `_domain`: after a touchdown the trailing foot
+        hovers, so the DS support region (eq. 18: rear heel to front toe) is really the front
+        sole's, and the ZMP must already be where the two soles overlap (step 0.10 m < sole
+        0.20 m) when the swing foot lands, i.e. in the last `transfer_window_s` of SS. DS0 (feet
+        side by side, both loaded since the start) keeps its bounds.
+        """
+        g = self.config.gait
+        m = g.zmp_margin
+        toe, heel = self.plan_toe - m, self.plan_heel - m
+        tmp, mask = self._hN, self._hmask
+        # DS after a step: a = front sole's heel (front = b − toe)
+        np.equal(h.support, 0, out=mask)
+        np.logical_and(mask, h.phase > 0, out=mask)
+        np.subtract(h.b, toe + heel, out=tmp)
+        np.maximum(h.a, tmp, out=tmp)
+        np.copyto(h.a, tmp, where=mask)
+        # SS samples within transfer_window_s of the SS end: a = the next stance sole's heel
+        np.equal(h.support, 1, out=mask)
+        cycle = g.t_ss + g.t_ds
+        np.subtract(h.phase, 1, out=self._hI)
+        self._hI //= 2
+        np.multiply(self._hI, cycle, out=tmp)
+        tmp += g.t_start_ds + g.t_ss  # SS end time of each sample's phase
+        tmp -= h.sample_time
+        np.logical_and(mask, tmp < self.config.qp.transfer_window_s, out=mask)
+        np.subtract(h.b, toe - g.step_length + heel, out=tmp)
+        np.maximum(h.a, tmp, out=tmp)
+        np.copyto(h.a, tmp, where=mask)
+        # ... and there the ZMP goal is the middle of the overlap, so the COM arrives over it
+        np.add(h.a, h.b, out=tmp)
+        tmp *= 0.5
+        np.copyto(h.zmp_goal, tmp, where=mask)
 
     def _impact_bookkeeping(self, state: RobotState, t: float) -> None:
         contact = state.contact
