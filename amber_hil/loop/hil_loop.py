@@ -227,12 +227,7 @@ class HilLoop:
 
     def _check_drives(self, fb: Any, t: float) -> None:
         names = self.robot.joint_names
-        emcy, changed = fb.emcy_count, self._changed
-        np.not_equal(emcy, self._emcy_seen, out=changed)
-        if changed.any():
-            i = int(np.argmax(changed))
-            self._emcy_seen[:] = emcy
-            self._fault(f"drive {names[i]}", f"EMCY 0x{int(fb.emcy_code[i]):04X} from node of {names[i]}", "fault", t)
+        if self._record_emcy(fb, t):
             return
         budget = self.settings.stale_budget_cycles
         stale = fb.stale_cycles
@@ -267,6 +262,18 @@ class HilLoop:
                 i = int(np.argmax(off))
                 self._fault(f"drive {names[i]}", f"drive {names[i]} left operation enabled: now "
                             f"{State(int(states[i])).name} (statusword 0x{int(fb.statusword[i]):04X})", "fault", t)
+
+    def _record_emcy(self, fb: Any, t: float) -> bool:
+        """Every drive with a new EMCY since the last look becomes a fault entry; True if there was one."""
+        changed = self._changed
+        np.not_equal(fb.emcy_count, self._emcy_seen, out=changed)
+        if not changed.any():
+            return False
+        names = self.robot.joint_names
+        for i in np.flatnonzero(changed):
+            self._fault(f"drive {names[i]}", f"EMCY 0x{int(fb.emcy_code[i]):04X} from the node of {names[i]}", "fault", t)
+        self._emcy_seen[:] = fb.emcy_count
+        return True
 
     def _stance(self, t: float) -> tuple[str, ...]:
         """The stance feet the estimator assumes: the gait's, once a walk has begun; both feet before."""
@@ -408,6 +415,7 @@ class HilLoop:
                 deadline = self.clock.feedback_deadline() if self.clock.realtime else time.monotonic() + wait_s
                 fb = bus.collect(deadline)
                 bus.send_setpoints(fb.position, self._zeros, self._zeros)
+                self._record_emcy(fb, self.clock.time_s)
                 answering = fb.stale_cycles < budget
                 stopped = np.isin(fb.state, _STOPPED)
                 if (stopped | ~answering).all() and (fb.fresh | ~answering).all():

@@ -63,10 +63,15 @@ def _can_summary(app: AppConfig, bus: Any, summary: RunSummary, plant: dict[str,
 
 
 class Session:
-    def __init__(self, options: RunOptions) -> None:
+    """`on_plant(plant)` and `on_parts(parts)` are called once each after they are built (before the
+    run starts): a seam for tests that inject drive faults into the plant or failures into the loop."""
+
+    def __init__(self, options: RunOptions, on_plant=None, on_parts=None) -> None:
         self.options = options
         self.stop_request = threading.Event()
-        self.signal_name = ""
+        self.on_plant = on_plant
+        self.on_parts = on_parts
+        self.summary_dict: dict[str, Any] | None = None
 
     # ------------------------------------------------------------------------------ set-up
     def _bus(self, channel_names: list[str]) -> tuple[BusChoice | None, str]:
@@ -102,10 +107,14 @@ class Session:
         plant = None
         plant_summary: dict[str, Any] | None = None
         try:
+            if self.on_parts is not None:
+                self.on_parts(parts)
             if o.plant:
                 from amber_hil.loop.plant_runner import make_plant
 
                 plant = make_plant(o, interface, namespace, app.rate_hz)
+                if self.on_plant is not None:
+                    self.on_plant(plant)
                 plant.start()
                 _say(plant.description)
             self._run_loop(loop, summary)
@@ -129,6 +138,7 @@ class Session:
         if loop.error is not None:
             summary.extra["error"] = repr(loop.error)
         result = summary.as_dict()
+        self.summary_dict = result
         if o.summary is not None:
             write_summary(o.summary, result)
         print(format_table(result))

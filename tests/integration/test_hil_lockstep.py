@@ -1,0 +1,173 @@
+"""Lockstep HIL runs: the loop and the simulated plant talking CAN only (virtual bus, plant thread).
+
+What each test asserts comes from two sides: the loop's summary (what the controller side saw and
+did) and the plant's own summary (truth: fall, drive states), so "quick stop" is checked at the
+drives, not just requested by the loop.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from amber_hil.loop.options import RunOptions, validate
+from amber_hil.loop.session import Session
+from drivers import cia402
+
+STOPPED_STATES = {"QUICK_STOP_ACTIVE", "SWITCH_ON_DISABLED", "FAULT"}
+
+
+def run(controller="hold", duration=None, steps=10, on_plant=None, on_parts=None, **kw):
+    options = validate(RunOptions(bus="virtual", controller=controller, duration_s=duration, steps=steps,
+                                  mode="lockstep", **kw))
+    session = Session(options, on_plant=on_plant, on_parts=on_parts)
+    code = session.run()
+    return code, session.summary_dict
+
+
+def test_hold_stands_and_ends_with_every_drive_in_quick_stop():
+    code, s = run("hold", duration=1.5)
+    assert code == 0, s["faults"]
+    assert s["stopped_by"] == "completed" and not s["fell"] and s["faults"] == []
+    assert s["sim_time_s"] == pytest.approx(1.5, abs=0.01)
+    assert [m["to"] for m in s["modes"]] == ["ENABLING", "STANDING", "STOPPING", "DISABLED"]
+    plant = s["plant"]
+    assert plant["fell"] is False and plant["events"]["tip"] == 0 and plant["events"]["slip"] == 0
+    assert set(plant["drive_states"].values()) == {"QUICK_STOP_ACTIVE"}
+    assert s["quick_stop_confirmed"] is True
+    assert 0 < s["torque_max_nm"] < s["torque_limit_nm"]
+    assert s["loop"]["late_feedback"] == 0 and s["can"]["unknown"] == 0 and s["can"]["bad_length"] == 0
+
+
+def test_limp_falls_with_a_reason_and_fails():
+    code, s = run("limp", duration=3.0)
+    assert code != 0
+    assert s["fell"] is True and s["stopped_by"] == "fall"
+    assert "hip height" in s["fall_reason"] or "pitch" in s["fall_reason"]
+    assert s["fall_time_s"] < 3.0
+    assert s["faults"][0]["source"] == "estimator"
+    assert [m["to"] for m in s["modes"]][:1] == ["STANDING"]  # never enabled
+    assert s["torque_max_nm"] == 0.0
+
+
+def _silence_drive(joint_index: int, after_s: float):
+    def hook(plant):
+        proc = plant.process
+        drive = proc.bank.cia[joint_index]
+        original = drive.feedback
+
+        def feedback(q, v, torque, noise):
+            return () if proc.t >= after_s else original(q, v, torque, noise)
+
+        drive.feedback = feedback
+
+    return hook
+
+
+def test_a_drive_that_stops_answering_faults_and_everything_quick_stops():
+    code, s = run("hold", duration=3.0, on_plant=_silence_drive(1, 0.5))
+    assert code != 0 and s["stopped_by"] == "fault"
+    first = s["faults"][0]
+    assert first["source"] == "feedback" and "left_knee" in first["reason"]
+    assert 0.5 <= first["time"] <= 0.5 + 0.02  # within the stale budget of 5 cycles
+    assert s["modes"][-1]["to"] == "FAULT"
+    assert s["quick_stop_unconfirmed_drives"] == ["left_knee"]
+    # Truth at the drives: all six in quick stop (the silent one still hears the master).
+    assert set(s["plant"]["drive_states"].values()) == {"QUICK_STOP_ACTIVE"}
+
+
+def _emcy_from_drive(joint_index: int, at_s: float, code: int = cia402.EMCY_OVER_CURRENT):
+    def hook(plant):
+        drive = plant.process.bank.cia[joint_index]
+        original = drive.commit
+        fired = []
+
+        def commit(t, q):
+            if t >= at_s and not fired:
+                fired.append(t)
+                drive.fault(t, code, 0x02, "injected by the test")
+            return original(t, q)
+
+        drive.commit = commit
+
+    return hook
+
+
+def test_a_drive_fault_with_its_emcy_faults_and_every_other_drive_quick_stops():
+    code, s = run("hold", duration=3.0, on_plant=_emcy_from_drive(3, 0.5))
+    assert code != 0 and s["stopped_by"] == "fault"
+    first = s["faults"][0]
+    assert first["source"] == "drive right_hip" and first["time"] == pytest.approx(0.5, abs=0.01)
+    emcy = [f for f in s["faults"] if "EMCY" in f["reason"]]
+    assert emcy and emcy[0]["source"] == "drive right_hip" and "EMCY 0x2310" in emcy[0]["reason"]
+    states = s["plant"]["drive_states"]
+    assert states["right_hip"] == "FAULT"  # no torque; only an operator's fault reset leaves it
+    assert {v for k, v in states.items() if k != "right_hip"} == {"QUICK_STOP_ACTIVE"}
+    assert s["plant"]["emcy"][0]["code"] == cia402.EMCY_OVER_CURRENT
+
+
+def test_an_emcy_alone_faults_the_loop_and_quick_stops_every_drive():
+    # An EMCY without a state change (e.g. a following-error warning): the loop must not ignore it.
+    def hook(plant):
+        drive = plant.process.bank.cia[2]
+        original = drive.commit
+        fired = []
+
+        def commit(t, q):
+            if t >= 0.5 and not fired:
+                fired.append(t)
+                drive.emcy(t, cia402.EMCY_FOLLOWING_ERROR, 0x20, "injected warning")
+            return original(t, q)
+
+        drive.commit = commit
+
+    code, s = run("hold", duration=3.0, on_plant=hook)
+    assert code != 0 and s["stopped_by"] == "fault"
+    first = s["faults"][0]
+    assert first["source"] == "drive left_ankle" and "EMCY 0x8611" in first["reason"]
+    assert first["time"] == pytest.approx(0.5, abs=0.01)
+    assert set(s["plant"]["drive_states"].values()) == {"QUICK_STOP_ACTIVE"}
+
+
+def test_an_exception_in_the_tick_still_quick_stops_every_drive():
+    def break_estimator(parts):
+        est = parts.loop.estimator
+        original = est.update
+        calls = []
+
+        def update(*args):
+            calls.append(1)
+            if len(calls) == 300:
+                raise FloatingPointError("injected failure in the estimator")
+            return original(*args)
+
+        est.update = update
+
+    code, s = run("hold", duration=3.0, on_parts=break_estimator)
+    assert code != 0 and s["stopped_by"] == "fault"
+    assert s["faults"][0]["source"] == "loop" and "FloatingPointError" in s["faults"][0]["reason"]
+    assert "traceback" in s and s["quick_stop_confirmed"] is True
+    assert set(s["plant"]["drive_states"].values()) == {"QUICK_STOP_ACTIVE"}
+
+
+def test_a_stop_request_stops_the_same_safe_way():
+    holder = {}
+
+    def keep(parts):
+        holder["loop"] = parts.loop
+        original = parts.loop.estimator.update
+        calls = []
+
+        def update(*args):
+            calls.append(1)
+            if len(calls) == 400:
+                parts.loop.stop_reason = "SIGINT"
+                parts.loop.stop_request.set()
+            return original(*args)
+
+        parts.loop.estimator.update = update
+
+    code, s = run("hold", duration=5.0, on_parts=keep)
+    assert code != 0 and s["stopped_by"] == "signal" and s["faults"] == []
+    assert s["modes"][-2]["to"] == "STOPPING" and "SIGINT" in s["modes"][-2]["reason"]
+    assert set(s["plant"]["drive_states"].values()) == {"QUICK_STOP_ACTIVE"}
