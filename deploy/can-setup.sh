@@ -118,11 +118,10 @@ run() {
         echo "+ $*"
         return 0
     fi
-    if [[ $EUID -ne 0 ]]; then
-        echo "can-setup.sh: '$*' needs root (CAP_NET_ADMIN): run with sudo" >&2
+    "$@" || {
+        echo "can-setup.sh: '$*' failed$([[ $EUID -ne 0 ]] && echo " (it needs root / CAP_NET_ADMIN: run with sudo)")" >&2
         exit 1
-    fi
-    "$@"
+    }
 }
 
 link_details() { "$IP" -details link show dev "$1" 2>/dev/null; }

@@ -72,6 +72,23 @@ expand_cpus() {
     done
 }
 
+# "NAME RTPRIO PID" of the threaded handler of IRQ $1 (PREEMPT_RT runs every handler as a thread).
+irq_thread() {
+    local comm_file comm stat rest
+    local -a field
+    for comm_file in "$ROOT"/proc/[0-9]*/comm; do
+        comm=$(read_file "$comm_file")
+        [[ $comm == "irq/$1-"* ]] || continue
+        stat=$(read_file "${comm_file%/comm}/stat")
+        rest=${stat##*) }
+        read -ra field <<<"$rest"
+        # /proc/PID/stat field 40 is rt_priority; `rest` starts at field 3.
+        echo "$comm ${field[37]:-?} $(basename "${comm_file%/comm}")"
+        return 0
+    done
+    return 1
+}
+
 unit_property() {
     local value
     value=$("$SYSTEMCTL" show -p "$1" --value "$unit" 2>/dev/null) || return 1
@@ -90,7 +107,8 @@ fi
 
 # ------------------------------------------------------------------------------------ limits
 limits=$(read_file "$ROOT/proc/self/limits")
-limit_soft() { awk -v name="$1" 'index($0, name) == 1 { print $(NF - 2) }' <<<"$limits"; }
+# /proc/PID/limits is fixed-width: name in columns 1-26, soft limit in 27-47 (the Units column may be empty).
+limit_soft() { awk -v name="$1" 'index($0, name) == 1 { v = substr($0, 27, 21); gsub(/ /, "", v); print v }' <<<"$limits"; }
 rt_soft=$(limit_soft "Max realtime priority")
 ml_soft=$(limit_soft "Max locked memory")
 
@@ -185,7 +203,8 @@ for name in "${ifaces[@]}"; do
     else
         warn "CAN link $name: down; bring it up with can-setup.sh (amber-hil-can.service)"
     fi
-    device=$(readlink -f "$net/device" 2>/dev/null || true)
+    device=""
+    [[ -e $net/device ]] && device=$(readlink -f "$net/device")
     irqs=$(awk -v name="$name" '$0 ~ ("[ -]" name "([ -]|$)") { sub(":", "", $1); print $1 }' <<<"$interrupts")
     if [[ -n $irqs ]]; then
         for irq in $irqs; do
@@ -194,6 +213,14 @@ for name in "${ifaces[@]}"; do
                 warn "CAN link $name: IRQ $irq on CPUs $affinity, none of them isolated: pin it next to the loop (echo CPU > /proc/irq/$irq/smp_affinity_list)"
             else
                 pass "CAN link $name: IRQ $irq on CPUs ${affinity:-?}"
+            fi
+            if thread=$(irq_thread "$irq"); then
+                read -r thread_name thread_prio thread_pid <<<"$thread"
+                if [[ $thread_prio =~ ^[0-9]+$ && $thread_prio -le $rtprio ]]; then
+                    info "CAN link $name: IRQ thread $thread_name at FIFO $thread_prio, not above the loop's $rtprio: frames wait while the loop computes; consider chrt -f -p $((rtprio + 5 > 99 ? 99 : rtprio + 5)) $thread_pid"
+                else
+                    pass "CAN link $name: IRQ thread $thread_name at FIFO $thread_prio"
+                fi
             fi
         done
     elif [[ -z $device ]]; then
