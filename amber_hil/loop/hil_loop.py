@@ -22,7 +22,7 @@ import threading
 import time
 import traceback
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
@@ -45,33 +45,11 @@ _STOPPED = (int(State.QUICK_STOP_ACTIVE), int(State.SWITCH_ON_DISABLED), int(Sta
             int(State.FAULT_REACTION_ACTIVE), int(State.READY_TO_SWITCH_ON), int(State.SWITCHED_ON))
 
 
-class TelemetrySink(Protocol):
-    """What the loop hands its snapshot to; `offer` must never block (drop when full, count drops)."""
-
-    def offer(self, tick: "TickSnapshot") -> None: ...
-
-
-class OpsChannel(Protocol):
-    """Operator commands in, state out; `poll_command` returns None or a command name."""
-
-    def poll_command(self) -> Any: ...
-
-    def publish_state(self, tick: "TickSnapshot") -> None: ...
-
-
-@dataclass
-class TickSnapshot:
-    """References to the loop's own preallocated state, valid during `offer` only (copy what you keep)."""
-
-    t: float
-    mode: Mode
-    state: RobotState
-    feedback: Any  # drivers.feedback.JointFeedback
-    result: ControlResult | None
-    setpoints: Setpoints
-    cycle_us: float
-    steps_completed: int
-    phase: Any  # controller.gait.GaitPhase or None
+MODE_CODES = {m: i for i, m in enumerate(Mode)}
+MODE_NAMES = {i: m.value for m, i in MODE_CODES.items()}
+# qp_status codes of the telemetry snapshot and the ops state.
+QP_NONE, QP_SOLVED, QP_RELAXED, QP_FALLBACK, QP_FAULT = -1, 0, 1, 2, 3
+OPS_STATE_STRIDE_HZ = 100.0  # the ops state is filled at ~100 Hz (the publisher sends the latest)
 
 
 class HilLoop:
@@ -93,8 +71,10 @@ class HilLoop:
         steps: int,
         duration_s: float | None,
         stop_request: threading.Event | None = None,
-        telemetry: TelemetrySink | None = None,
-        ops: OpsChannel | None = None,
+        telemetry: Any = None,  # amber_hil.telemetry.recorder.TelemetryRecorder (started)
+        ops: Any = None,  # amber_hil.ops.server.OpsServer (started)
+        wait_for_start: bool = False,  # STANDING waits for the operator's "start" before walking
+        bus_load_pct: np.ndarray | None = None,
         rt: RtSettings | None = None,
     ) -> None:
         self.robot = robot
@@ -134,7 +114,19 @@ class HilLoop:
         self._imu_stale = 0
         self._seen_feedback = False
         self._stop_stance = BOTH_FEET
-        self.snapshot = TickSnapshot(0.0, Mode.INIT, self.state, bus.feedback, self.result, self.setpoints, 0.0, 0, None)
+        self.wait_for_start = wait_for_start
+        self.start_requested = not wait_for_start
+        self.tick = 0
+        self._overrun = False
+        self._cycle_us = 0.0
+        self.snap = telemetry.new_snapshot() if telemetry is not None else None
+        self._bus_load = np.zeros(len(bus.channel_names)) if bus_load_pct is None else np.asarray(bus_load_pct, float)
+        if ops is not None:
+            from amber_hil.ops.state import new_state
+
+            self.ops_state = new_state()
+            self._ops_stride = max(1, int(round(1.0 / (clock.period_s * OPS_STATE_STRIDE_HZ))))
+        self.estop_taken = False
         self.stopped_by: str | None = None
         self.error: BaseException | None = None
         self._fault_source = ""
@@ -196,7 +188,6 @@ class HilLoop:
         fb = bus.collect(clock.feedback_deadline())
         t_fb = time.perf_counter()
         n_stale = fb.n - int(np.count_nonzero(fb.fresh)) + (0 if fb.imu_fresh else 1)
-        mode = self.modes.mode
         self._check_drives(fb, t)
         if not self.modes.terminal and self.modes.mode is not Mode.STOPPING:
             self._estimate(fb, t)
@@ -206,14 +197,13 @@ class HilLoop:
         bus.send_setpoints(self.setpoints.position, self.setpoints.velocity, self.setpoints.torque_offset)
         cycle_us = (time.perf_counter() - t_start) * 1e6
         s.timing.record_tick(cycle_us, (t_fb - t_start) * 1e6, n_stale)
-        snap = self.snapshot
-        snap.t, snap.mode, snap.cycle_us = t, self.modes.mode, cycle_us
-        snap.steps_completed, snap.phase = self.steps_completed, self.phase
-        if self.telemetry is not None:
-            self.telemetry.offer(snap)
-        if self.ops is not None:
-            self.ops.publish_state(snap)
-        clock.wait_next()
+        self._cycle_us = cycle_us
+        if self.snap is not None:
+            self._record_telemetry(t, fb)
+        if self.ops is not None and self.tick % self._ops_stride == 0:
+            self._publish_ops(t)
+        self.tick += 1
+        self._overrun = clock.wait_next()
 
     def _start(self, t: float) -> None:
         if self.limp:
@@ -318,7 +308,7 @@ class HilLoop:
             sp.velocity[:] = 0.0
             sp.torque_offset[:] = 0.0
             self.smoother.filter(sp)
-            if self.walking and elapsed >= self.settings.stand_s:
+            if self.walking and elapsed >= self.settings.stand_s and self.start_requested:
                 self.walk_t0 = t
                 self.controller.reset(self.state, t)
                 self.phase = self.controller.schedule.phase(0.0)
@@ -368,18 +358,120 @@ class HilLoop:
         if self.ops is None:
             return
         command = self.ops.poll_command()
-        if command is None or self.modes.terminal or self.modes.mode is Mode.STOPPING:
+        if command is None:
             return
-        name = getattr(command, "name", command)
+        name = command.name
+        if self.telemetry is not None:
+            self.telemetry.event(t, f"operator command {name} {dict(command.params) or ''}".strip())
+        if self.modes.terminal or self.modes.mode is Mode.STOPPING:
+            return
         if name == "estop":
-            self._fault("ops", "e-stop from the operator", "estop", t)
+            self.estop_taken = True
+            self._fault("ops", f"e-stop from the operator (command {command.id})", "estop", t)
         elif name == "stop":
-            self._stop("stop", "stop from the operator", t)
+            self._stop("operator", f"stop from the operator (command {command.id})", t)
+        elif name == "start":
+            self.start_requested = True
+        else:  # "set": the gait schedule is fixed for a walk in this version (see the summary)
+            self.summary.extra.setdefault("ignored_commands", []).append(
+                {"t": round(t, 6), "cmd": name, "params": dict(command.params),
+                 "why": "gait parameters cannot change during a walk in this version"})
+
+    # ------------------------------------------------------------------------------ telemetry, ops
+    def _record_telemetry(self, t: float, fb: Any) -> None:
+        snap, r, sp = self.snap, self.result, self.setpoints
+        snap.t[...] = t
+        snap.tick[...] = self.tick
+        snap.mode[...] = MODE_CODES[self.modes.mode]
+        snap.q[:] = self.state.q
+        snap.v[:] = self.state.v
+        snap.q_desired[:] = sp.position
+        snap.v_desired[:] = sp.velocity
+        snap.torque_actual[:] = fb.torque
+        snap.drive_state[:] = fb.state
+        snap.cycle_s[...] = self._cycle_us * 1e-6
+        snap.overrun[...] = self._overrun
+        snap.bus_load[:] = self._bus_load
+        if r is not None and self.phase is not None:
+            snap.torque_desired[:] = r.torque
+            # No force sensors: the GRFs and the "measured" ZMP are those of the QP's contact forces,
+            # the forces the drives were asked to produce (the plant's true CoP is in its summary).
+            snap.grf[:] = r.contact_force
+            snap.zmp_measured[...] = r.zmp
+            snap.zmp_bounds[:] = r.zmp_bounds
+            n = min(len(r.com_plan), len(snap.com_plan))
+            snap.com_plan[:n] = r.com_plan[:n]
+            snap.zmp_plan[:n] = r.zmp_plan[:n]
+            snap.zmp_planned[...] = r.zmp_plan[0] if len(r.zmp_plan) else np.nan
+            snap.clf_v[...] = r.clf_value
+            snap.clf_delta[...] = r.clf_relaxation
+            snap.qp_solve_s[...] = r.solve_time_s
+            snap.qp_status[...] = self._qp_code(r)
+        else:
+            # hold / limp / before the walk: the drives' own PD law, nothing planned.
+            snap.torque_desired[:] = fb.torque
+            snap.qp_status[...] = QP_NONE
+            for name in ("grf", "zmp_measured", "zmp_planned", "zmp_bounds", "com_plan", "zmp_plan"):
+                getattr(snap, name)[...] = np.nan
+        self.telemetry.record(snap)
+
+    @staticmethod
+    def _qp_code(r: ControlResult) -> int:
+        if r.fallback:
+            return QP_FALLBACK
+        if not r.solved:
+            return QP_FAULT
+        return QP_RELAXED if r.status.startswith("zmp-relaxed") else QP_SOLVED
+
+    def _publish_ops(self, t: float) -> None:
+        m, r = self.ops_state, self.result
+        m["estop"] = self.estop_taken
+        m["mode"] = MODE_CODES[self.modes.mode]
+        m["tick"] = self.tick
+        m["t"] = t
+        m["steps_completed"] = self.steps_completed
+        m["overruns"] = self.clock.overruns
+        m["base"][:] = self.state.q[:N_BASE]
+        m["base_velocity"][:] = self.state.v[:N_BASE]
+        m["q"][:] = self.state.q[N_BASE:]
+        m["cycle_us"] = self._cycle_us
+        if r is not None and self.phase is not None:
+            m["torque"][:] = r.torque
+            lo, hi = r.zmp_bounds
+            m["zmp_margin"] = min(r.zmp - lo, hi - r.zmp) if hi > lo else np.nan
+            m["clf_v"] = r.clf_value
+            m["qp_status"] = self._qp_code(r)
+        else:
+            m["torque"][:] = self.bus.feedback.torque
+            m["zmp_margin"] = np.nan
+            m["clf_v"] = np.nan
+            m["qp_status"] = QP_NONE
+        self.ops.publish_state(m)
+
+    def _status(self) -> dict[str, Any]:
+        last = self.modes.history[-1] if self.modes.history else None
+        return {
+            "mode": self.modes.mode.value,
+            "since_s": round(self.mode_since, 6),
+            "reason": last.reason if last else "",
+            "controller": self.controller_name,
+            "steps_completed": self.steps_completed,
+            "steps_requested": self.steps,
+            "faults": [{"time": f.time, "source": f.source, "reason": f.reason} for f in self.summary.faults],
+            "waiting_for_start": self.modes.mode is Mode.STANDING and self.walking and not self.start_requested,
+        }
 
     # ------------------------------------------------------------------------------ transitions
     def _to(self, target: Mode, reason: str, t: float) -> None:
         self.modes.to(target, reason, t)
         self.mode_since = t
+        self._announce(t, f"mode {target.value}: {reason}", "INFO")
+
+    def _announce(self, t: float, text: str, level: str) -> None:
+        if self.telemetry is not None:
+            self.telemetry.event(t, text, level)
+        if self.ops is not None:
+            self.ops.set_status(self._status())
 
     def _stop(self, stopped_by: str, reason: str, t: float) -> None:
         if self.stopped_by is None:
@@ -394,6 +486,7 @@ class HilLoop:
         if self.modes.mode is not Mode.FAULT:
             self.modes.fault(f"{source}: {reason}", t)
             self.mode_since = t
+        self._announce(t, f"fault {source}: {reason}", "ERROR")
 
     # ------------------------------------------------------------------------------ safe stop
     def _safe_stop(self) -> None:

@@ -29,14 +29,26 @@ class Parts:
     rrd: str | None = None
     closers: list = field(default_factory=list)
 
-    def close(self) -> None:
+    def close(self) -> dict[str, Any]:
+        """Release everything; returns what telemetry reports about itself (rows, drops, errors)."""
         from drivers.bus import close_buses
 
-        for close in self.closers:
-            close()
-        if self.candump is not None:
-            self.candump.close()
-        close_buses(self.buses)
+        report: dict[str, Any] = {}
+        try:
+            if self.telemetry is not None:
+                stats = self.telemetry.close()
+                report = {"rows_recorded": stats.rows_recorded, "rows_logged": stats.rows_logged,
+                          "rows_dropped": stats.rows_dropped, "blocks": stats.blocks,
+                          "block_log_ms_p50": stats.block_log_ms(50), "block_log_ms_p99": stats.block_log_ms(99),
+                          "error": stats.error}
+        finally:
+            if self.ops is not None:
+                self.ops.close()
+            if self.candump is not None:
+                self.candump.close()
+                report["candump_frames"] = self.candump.frames
+            close_buses(self.buses)
+        return report
 
 
 def build_parts(
@@ -67,8 +79,15 @@ def build_parts(
         lockstep_timeout_s=app.loop.lockstep_timeout_s,
     ))
     buses = open_buses(app.can, interface, namespace)
-    candump = None
+    candump = telemetry = ops = None
+    rrd = None
     try:
+        if options.rrd is not None or options.spawn or options.connect:
+            telemetry, rrd = _telemetry(options, app)
+        if options.ops_endpoint is not None:
+            from amber_hil.ops.server import OpsServer
+
+            ops = OpsServer(robot.name, options.ops_endpoint).start()
         io_buses = buses
         if options.candump is not None:
             from amber_hil.loop.candump import CandumpWriter
@@ -81,13 +100,37 @@ def build_parts(
             controller=controller, estimator=StateEstimator(robot), converter=converter, smoother=smoother,
             summary=summary, steps=options.steps_requested,
             duration_s=options.duration_s if options.walking else options.static_duration_s,
-            stop_request=stop_request, rt=app.loop.rt_settings(),
+            stop_request=stop_request, rt=app.loop.rt_settings(), telemetry=telemetry, ops=ops,
+            wait_for_start=ops is not None and not options.plant, bus_load_pct=_bus_load(app),
         )
     except BaseException:
-        if candump is not None:
-            candump.close()
-        from drivers.bus import close_buses
-
-        close_buses(buses)
+        Parts(loop=None, bus=None, buses=buses, candump=candump, telemetry=telemetry, ops=ops).close()
         raise
-    return Parts(loop=loop, bus=bus, buses=buses, candump=candump)
+    return Parts(loop=loop, bus=bus, buses=buses, candump=candump, telemetry=telemetry, ops=ops, rrd=rrd)
+
+
+def _bus_load(app: AppConfig):
+    from drivers.budget import layout_load
+
+    return [load.load_pct for load in layout_load(app.can)]
+
+
+def _telemetry(options: RunOptions, app: AppConfig):
+    """A started TelemetryRecorder on the run's sinks (.rrd file, spawned or remote viewer)."""
+    import numpy as np
+
+    from amber_hil.loop.hil_loop import MODE_NAMES
+    from amber_hil.telemetry.recorder import TelemetryConfig, TelemetryRecorder, TelemetrySinks
+
+    step = options.disturbances.ground_step
+    ground = None
+    if step is not None:
+        ground = np.array([[-1.0, 0.0], [step.x_m, 0.0], [step.x_m, step.height_m], [50.0, step.height_m]])
+    horizon = int(app.raw.get("mpc", {}).get("n", 30)) if isinstance(app.raw.get("mpc"), dict) else 30
+    recorder = TelemetryRecorder(
+        app.robot, TelemetrySinks(rrd=options.rrd, spawn=options.spawn, connect=options.connect),
+        TelemetryConfig(horizon=horizon), mode_names=MODE_NAMES, ground=ground,
+        recording_name=f"amber-hil {'sim' if options.plant else 'run'} {options.controller}",
+    )
+    recorder.start()
+    return recorder, None if options.rrd is None else str(options.rrd)

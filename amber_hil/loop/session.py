@@ -13,6 +13,7 @@ after the run) is merged in, so a fall the estimate missed still fails the run a
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import sys
@@ -88,6 +89,8 @@ class Session:
         raw = read_robot_file(o.config)
         names = [c.get("name") for c in raw.get("can", {}).get("channels", []) if isinstance(c, dict)]
         choice, bus_text = self._bus(names)
+        if o.rrd is None:
+            o = self.options = dataclasses.replace(o, rrd=default_rrd(o))
         interface = choice.interface if choice else None
         app = load_app_config(
             o.config, rate_hz=o.rate_hz, steps=o.steps if o.walking else None,
@@ -121,7 +124,7 @@ class Session:
         finally:
             if plant is not None:
                 plant_summary = plant.stop()
-            parts.close()
+            summary.extra["telemetry"] = parts.close()
         summary.plant = plant_summary
         if plant_summary and plant_summary.get("fell") and not summary.fell:
             fall = plant_summary.get("fall") or {}

@@ -15,9 +15,10 @@ from typing import Any
 
 from amber_hil.loop.timing import LatencyHistogram, LoopTiming
 
-# Why a run ended. "duration" (the --duration cap came before the requested steps) is this project's
-# addition to the list; only "completed" is a success.
-STOPPED_BY = ("completed", "fall", "fault", "estop", "signal", "duration")
+# Why a run ended. "duration" (the --duration cap came before the requested steps) and "operator"
+# (a stop command over ops) are this project's additions to the list; only "completed" is a
+# success.
+STOPPED_BY = ("completed", "fall", "fault", "estop", "signal", "duration", "operator")
 
 REQUIRED_KEYS = (
     "controller", "bus", "mode", "rate_hz", "steps_requested", "steps_completed", "sim_time_s",

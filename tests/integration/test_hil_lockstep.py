@@ -14,7 +14,13 @@ from amber_hil.loop.options import RunOptions, validate
 from amber_hil.loop.session import Session
 from drivers import cia402
 
-STOPPED_STATES = {"QUICK_STOP_ACTIVE", "SWITCH_ON_DISABLED", "FAULT"}
+
+
+@pytest.fixture(autouse=True)
+def _in_tmp(tmp_path, monkeypatch):
+    # Recordings go to runs/ under the working directory: keep them out of the work tree.
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("RERUN_ANALYTICS", "0")
 
 
 def run(controller="hold", duration=None, steps=10, on_plant=None, on_parts=None, **kw):
@@ -37,6 +43,8 @@ def test_hold_stands_and_ends_with_every_drive_in_quick_stop():
     assert s["quick_stop_confirmed"] is True
     assert 0 < s["torque_max_nm"] < s["torque_limit_nm"]
     assert s["loop"]["late_feedback"] == 0 and s["can"]["unknown"] == 0 and s["can"]["bad_length"] == 0
+    assert s["rrd"].startswith("runs/") and s["telemetry"]["rows_dropped"] == 0
+    assert s["telemetry"]["rows_logged"] == s["loop"]["ticks"]
 
 
 def test_limp_falls_with_a_reason_and_fails():
