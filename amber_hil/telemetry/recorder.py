@@ -28,6 +28,7 @@ from amber_hil.telemetry.stick_figure import STRIP_COLORS, STRIP_NAMES, StickFig
 # CiA 402 power-state machine states (statusword decoding, CiA 402 part 2 §6.5) in the order the
 # drivers number them; the loop passes its own mapping if its codes differ.
 CIA402_STATE_NAMES: Mapping[int, str] = {
+    -1: "unknown",
     0: "not_ready_to_switch_on",
     1: "switch_on_disabled",
     2: "ready_to_switch_on",

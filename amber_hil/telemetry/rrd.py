@@ -20,6 +20,35 @@ def entity_rows(path: Path | str) -> dict[str, int]:
     return rows
 
 
+def entity_columns(path: Path | str, entity: str) -> dict[str, list]:
+    """Every column of one entity's temporal rows, ordered by sim_time; sim_time in integer ns.
+
+    Static rows (no sim_time) are left out. Component columns are lists of per-row lists
+    (e.g. "Scalars:scalars", "TextLog:text").
+    """
+    import pyarrow as pa
+
+    want = "/" + entity.lstrip("/")
+    merged: dict[str, list] = {}
+    for chunk in RrdReader(str(path)).stream().to_chunks():
+        if str(chunk.entity_path) != want:
+            continue
+        batch = chunk.to_record_batch()
+        if "sim_time" not in batch.schema.names:
+            continue
+        for name in batch.schema.names:
+            if name == "rerun.controls.RowId":
+                continue
+            column = batch.column(name)
+            if name == "sim_time":
+                column = column.cast(pa.int64())
+            merged.setdefault(name, []).extend(column.to_pylist())
+    if not merged:
+        return merged
+    order = sorted(range(len(merged["sim_time"])), key=merged["sim_time"].__getitem__)
+    return {name: [values[i] for i in order] for name, values in merged.items()}
+
+
 def rerun_cli() -> str:
     """The `rerun` executable next to this Python (the venv's), else the one on PATH."""
     beside = Path(sys.executable).with_name("rerun")
