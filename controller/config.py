@@ -89,10 +89,10 @@ class QpParams:
     impact_window_s: float = 0.1  # how long after a touchdown the planner's ẋ_c ignores the jump
     control_period_s: float = 1.0e-3
     touchdown_depth: float = 0.001  # the swing z polynomial ends this far below the ground (m)
-    swing_x_fraction: float = 0.85
+    swing_x_fraction: float = 0.85  # the swing x reaches its target at this fraction of T_SS
     hover_height: float = 0.002  # a support foot the touchdown impulse lifted is held this high (m)
     trailing_foot_unloaded: bool = True  # plan DS on the front sole only (the trailing foot hovers)
-    transfer_window_s: float = 0.5  # end of SS in which the plan's ZMP must already be on both soles  # the swing x reaches its target at this fraction of T_SS
+    transfer_window_s: float = 0.5  # end of SS in which the plan's ZMP must already be on both soles
 
     def __post_init__(self) -> None:
         if self.solver not in SOLVERS:

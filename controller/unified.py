@@ -85,9 +85,12 @@ class Counters:
 
 
 class _Pattern:
-    """A dense scratch matrix plus the fixed csc pattern taken from it each tick (values only)."""
+    """A dense scratch matrix plus the fixed csc pattern taken from it each tick (values only).
 
-    def __init__(self, mask: np.ndarray) -> None:
+    `entry_scale` (one factor per structural entry) applies the variable scaling of `ClfQp`.
+    """
+
+    def __init__(self, mask: np.ndarray, row_scale: np.ndarray, col_scale: np.ndarray) -> None:
         rows, cols = np.nonzero(mask)
         self.dense = np.zeros(mask.shape)
         ones = np.ones(rows.size)
@@ -98,9 +101,11 @@ class _Pattern:
         col_of = np.repeat(np.arange(mask.shape[1]), np.diff(self.csc.indptr))
         self._flat = (self.csc.indices * mask.shape[1] + col_of).astype(np.intp)
         self._ravel = self.dense.reshape(-1)
+        self._entry_scale = row_scale[self.csc.indices] * col_scale[col_of]
 
     def refresh(self) -> sp.csc_matrix:
         np.take(self._ravel, self._flat, out=self.csc.data)
+        self.csc.data *= self._entry_scale
         return self.csc
 
 
@@ -173,14 +178,24 @@ class ClfQp:
                 maskA[self.r_mpc2, self.i_sm] = True
                 Ad[self.r_mpc, self.i_sm] = 1.0  # B U + σ_m ≥ a − A x₀
                 Ad[self.r_mpc2, self.i_sm] = -1.0  # B U − σ_m ≤ b − A x₀
-        self.Apat = _Pattern(maskA)
+        # Variable scaling z = S z̃: torques in 10 N·m, forces in 100 N, τ_y in 10 N·m, so every
+        # entry of z̃ is O(1) and OSQP's relative tolerance (eps_rel·‖z‖∞) does not become
+        # millimetres on the MPC rows because a normal force is 276 N.
+        self.scale = np.ones(n)
+        self.scale[:N_U] = 10.0
+        for side in SIDES:
+            fs = FORCE_SLICE[side]
+            self.scale[fs] = (100.0, 100.0, 10.0)
+        self._q_scaled = np.zeros(n)
+        self.x = np.zeros(n)  # the last solution, unscaled
+        self.Apat = _Pattern(maskA, np.ones(m), self.scale)
         self.Apat.dense[:] = Ad
 
         maskP = np.zeros((n, n), dtype=bool)
         maskP[:N_UBAR, :N_UBAR] = True
         maskP[self.iU, self.iU] = True
         maskP[np.arange(self.i_delta, n), np.arange(self.i_delta, n)] = True
-        self.Ppat = _Pattern(maskP)
+        self.Ppat = _Pattern(maskP, self.scale, self.scale)
         Pd = self.Ppat.dense
         Pd[self.i_delta, self.i_delta] = 2.0 * config.clf.relaxation_weight
         for i in range(self.i_delta + 1, n):
@@ -201,11 +216,18 @@ class ClfQp:
         self.l[self.r_box.start:self.r_box.start + N_U] = -self.u_max
         self.u[self.r_box.start:self.r_box.start + N_U] = self.u_max
         self.solver = make_solver(qp.solver)
-        self.solver.setup(self.Ppat.refresh(), self.q, self.Apat.refresh(), self.l, self.u)
+        np.multiply(self.q, self.scale, out=self._q_scaled)
+        self.solver.setup(self.Ppat.refresh(), self._q_scaled, self.Apat.refresh(), self.l, self.u)
 
     def solve(self):
-        self.solver.update(P=self.Ppat.refresh(), q=self.q, A=self.Apat.refresh(), l=self.l, u=self.u)
-        return self.solver.solve()
+        """Update + warm solve; on success `self.x` (and the returned solution's x) is unscaled."""
+        np.multiply(self.q, self.scale, out=self._q_scaled)
+        self.solver.update(P=self.Ppat.refresh(), q=self._q_scaled, A=self.Apat.refresh(), l=self.l, u=self.u)
+        sol = self.solver.solve()
+        if sol.solved:
+            np.multiply(sol.x, self.scale, out=self.x)
+            sol.x = self.x
+        return sol
 
 
 class ClfQpController:
@@ -564,13 +586,14 @@ class ClfQpController:
             F.Apat.dense[F.r_mpc, F.i_sm] = 1.0
 
     def snapshot_qp(self) -> dict[str, np.ndarray]:
-        """Copies of the primary QP of this tick (½zᵀPz + qᵀz, l ≤ Az ≤ u) and its solution, for records."""
+        """Copies of the primary QP of this tick as the solver saw it (scaled variables z̃ = z / scale:
+        ½z̃ᵀPz̃ + qᵀz̃, l ≤ Az̃ ≤ u) and its scaled solution, for records and solver benchmarks."""
         P = self.problem
         Pm, Am = P.Ppat.csc, P.Apat.csc
         return {"P_data": Pm.data.copy(), "P_indices": Pm.indices.copy(), "P_indptr": Pm.indptr.copy(),
                 "A_data": Am.data.copy(), "A_indices": Am.indices.copy(), "A_indptr": Am.indptr.copy(),
-                "shape": np.array([P.m, P.n]), "q": P.q.copy(), "l": P.l.copy(), "u": P.u.copy(),
-                "x": P.solver._x.copy()}
+                "shape": np.array([P.m, P.n]), "q": P._q_scaled.copy(), "l": P.l.copy(), "u": P.u.copy(),
+                "x": P.solver._x.copy(), "scale": P.scale.copy()}
 
     # --------------------------------------------------------------------------- the result
     def _accept(self, x: np.ndarray, P: ClfQp) -> None:
