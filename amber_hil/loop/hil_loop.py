@@ -132,8 +132,12 @@ class HilLoop:
         self._fault_source = ""
 
     # ------------------------------------------------------------------------------ the run
-    def run(self) -> RunSummary:
-        """Blocking; call from the thread that should own the period."""
+    def run(self, prepared: threading.Event | None = None, go: threading.Event | None = None) -> RunSummary:
+        """Blocking; call from the thread that should own the period.
+
+        Real-time set-up (mlockall can take a while) happens first; then `prepared` is set and the
+        loop waits for `go`, so a realtime plant is started only once the loop is ready to serve it.
+        """
         s = self.summary
         if self.clock.realtime and self.rt is not None:
             report = apply_realtime(self.rt)
@@ -142,9 +146,15 @@ class HilLoop:
             s.realtime_note = "lockstep: no real-time set-up (the plant waits for SYNC)"
         log.info("%s", s.realtime_note)
         self.estimator.reset(self.robot.squat_configuration())
+        if prepared is not None:
+            prepared.set()
+        if go is not None:
+            go.wait()
         wall0 = time.perf_counter()
         self.clock.start()
         try:
+            if self.stop_request.is_set():
+                raise RuntimeError("the run was stopped before the loop started")
             # NMT start goes out before the first SYNC, so the first SYNC is already answered.
             self._start(0.0)
             while self.modes.mode not in (Mode.STOPPING, Mode.FAULT, Mode.DISABLED):

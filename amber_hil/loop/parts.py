@@ -11,11 +11,17 @@ import threading
 from dataclasses import dataclass, field
 from typing import Any
 
+import can
+
 from amber_hil.config import AppConfig
 from amber_hil.loop.clock import ClockSettings, LoopClock
 from amber_hil.loop.hil_loop import HilLoop
 from amber_hil.loop.options import RunOptions
 from amber_hil.loop.summary import RunSummary
+
+
+class BusOpenError(ValueError):
+    """The configured CAN channels cannot be opened; the message says which and what to do."""
 
 
 @dataclass
@@ -78,7 +84,15 @@ def build_parts(
         mode=options.mode, rate_hz=app.rate_hz, feedback_fraction=app.loop.feedback_fraction,
         lockstep_timeout_s=app.loop.lockstep_timeout_s,
     ))
-    buses = open_buses(app.can, interface, namespace)
+    try:
+        buses = open_buses(app.can, interface, namespace)
+    except (OSError, ImportError, can.CanError) as exc:
+        kinds = interface or ", ".join(sorted({c.interface for c in app.can.channels}))
+        raise BusOpenError(
+            f"cannot open the CAN channels {', '.join(c.name for c in app.can.channels)} ({kinds}): {exc}; "
+            "on the robot bring the links up first (deploy/can-setup.sh); without kernel CAN use "
+            "`amber-hil sim --bus udp_multicast` or `--bus virtual`"
+        ) from None
     candump = telemetry = ops = None
     rrd = None
     try:

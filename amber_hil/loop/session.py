@@ -97,7 +97,8 @@ class Session:
             terminal_constraints=o.terminal_constraints,
             bus=BusOverride(interface) if interface else None,
         )
-        namespace = f"amber{os.getpid()}-"
+        # A sim run's buses are its own (several runs share a host); `run` uses the real channel names.
+        namespace = f"amber{os.getpid()}-" if o.plant else ""
         _say(f"bus {bus_text}; {o.controller} controller, {o.mode} at {app.rate_hz:g} Hz")
         summary = RunSummary(
             controller=o.controller, bus=interface or ",".join(sorted({c.interface for c in app.can.channels})),
@@ -109,9 +110,13 @@ class Session:
         loop, parts = self._build(app, summary, namespace, interface)
         plant = None
         plant_summary: dict[str, Any] | None = None
+        prepared, go = threading.Event(), threading.Event()
+        thread = threading.Thread(target=loop.run, args=(prepared, go), name="hil-loop")
         try:
             if self.on_parts is not None:
                 self.on_parts(parts)
+            thread.start()
+            prepared.wait()
             if o.plant:
                 from amber_hil.loop.plant_runner import make_plant
 
@@ -120,8 +125,13 @@ class Session:
                     self.on_plant(plant)
                 plant.start()
                 _say(plant.description)
-            self._run_loop(loop, summary)
+            go.set()
+            self._wait_loop(thread, loop)
         finally:
+            if not go.is_set():  # set-up failed: let the loop thread end through its safe stop
+                self.stop_request.set()
+                go.set()
+            thread.join()
             if plant is not None:
                 plant_summary = plant.stop()
             summary.extra["telemetry"] = parts.close()
@@ -154,9 +164,9 @@ class Session:
         return parts.loop, parts
 
     # ------------------------------------------------------------------------------ running
-    def _run_loop(self, loop, summary: RunSummary) -> None:
+    def _wait_loop(self, thread: threading.Thread, loop) -> None:
+        """Main thread while the loop runs: SIGINT/SIGTERM become a stop request; the progress line."""
         o = self.options
-        thread = threading.Thread(target=loop.run, name="hil-loop")
 
         def on_signal(signum, frame):  # noqa: ARG001
             loop.stop_reason = signal.Signals(signum).name
@@ -168,7 +178,6 @@ class Session:
         progress = Progress(o.progress)
         wall0 = time.perf_counter()
         try:
-            thread.start()
             while thread.is_alive():
                 thread.join(0.2)
                 progress.draw(progress_line(loop.steps_completed, o.steps_requested, loop.clock.time_s,
@@ -180,7 +189,6 @@ class Session:
                 signal.signal(s, h)
             if thread.is_alive():  # only if the main thread itself was interrupted
                 self.stop_request.set()
-                thread.join(30.0)
 
 
 def run_session(options: RunOptions) -> int:
