@@ -1,0 +1,28 @@
+"""In-process walks (issue 4 Must-show): 30 steps with TABLE I parameters on the plant's hybrid
+dynamics, unified and sequential, no fall, ZMP inside the soles, torques within limits, the QP solved
+every tick (no relaxation, no fallback)."""
+
+import pytest
+
+from amber_hil.closed_loop import walk
+
+STEPS = 30
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["unified", "sequential"])
+def test_walks_30_steps_table_i(name):
+    r = walk(name, steps=STEPS, seed=0)
+    print(r.summary())
+    assert not r.fell, r.fall_reason
+    assert not r.faulted
+    assert r.touchdowns == STEPS
+    c = r.counters
+    assert c["failures"] == 0 and c["relaxations"] == 0 and c["fallbacks"] == 0 and c["faults"] == 0
+    assert c["mpc_failures"] == 0
+    assert c["solves"] == r.ticks
+    assert r.plant_counters["slip"] == 0 and r.plant_counters["tip"] == 0
+    assert r.min_zmp_margin_m > 0.0  # every loaded sole's CoP strictly inside heel..toe
+    assert r.max_abs_torque_nm <= r.torque_limit_nm + 1e-6
+    # TABLE I: 30 steps of 0.10 m; the walk stops with the feet 0.10 m apart, the last stance at 3.0 m
+    assert r.final_x_m == pytest.approx(3.0, abs=0.15)
