@@ -47,7 +47,7 @@ class OpsServer:
         self.gait_ranges = dict(gait_ranges)
         self.queue_size = queue_size
         self._queue: collections.deque[Command] = collections.deque()
-        self._estop: Command | None = None
+        self._estops: collections.deque[Command] = collections.deque()  # jumps the queue
         self._next_id = 1
         self._id_lock = threading.Lock()  # Zenoh may run two callbacks at once
         self.accepted = 0
@@ -98,10 +98,11 @@ class OpsServer:
     # -- loop side (non-blocking) ---------------------------------------------------------------
     def poll_command(self) -> Command | None:
         """The next command for the loop, e-stop first; None when there is none. Never blocks."""
-        estop = self._estop
-        if estop is not None:
-            self._estop = None
-            return estop
+        # deque.popleft is atomic under the GIL: a command arriving meanwhile is never lost.
+        try:
+            return self._estops.popleft()
+        except IndexError:
+            pass
         try:
             return self._queue.popleft()
         except IndexError:
@@ -139,7 +140,7 @@ class OpsServer:
             self._next_id += 1
         command = Command(name, params, cid, time.monotonic())
         if name == "estop":
-            self._estop = command
+            self._estops.append(command)
         else:
             self._queue.append(command)
         self.accepted += 1
@@ -161,7 +162,7 @@ class OpsServer:
                 "ops": {
                     "commands_accepted": self.accepted,
                     "commands_rejected": self.rejected,
-                    "commands_pending": len(self._queue) + (self._estop is not None),
+                    "commands_pending": len(self._queue) + len(self._estops),
                     "last_rejection": self.last_rejection,
                 },
             },
