@@ -22,7 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
+import scipy.linalg.lapack
 
 from amber_hil.robot.description import RobotDescription
 from amber_hil.robot.model_terms import ModelTerms
@@ -125,19 +125,26 @@ class AffineDynamics:
 
     def __init__(self, robot: RobotDescription) -> None:
         nv = robot.nv
-        self.Bbar_H = np.zeros((nv, N_UBAR + 1))
-        self.Bbar_H[:, :N_U] = robot.actuation
+        self._D = np.zeros((nv, nv), order="F")
+        self._rhs = np.zeros((nv, N_UBAR + 1), order="F")  # [B̄ | H], solved in place
         self.M = np.zeros((nv, N_UBAR + 1))
         self.M_bar = self.M[:, :N_UBAR]
         self.M_h = self.M[:, N_UBAR]
+        self._B = robot.actuation
 
     def update(self, terms: ModelTerms) -> None:
-        self.Bbar_H[:, N_U:N_U + N_F] = terms.sole_jacobian["left"].T
-        self.Bbar_H[:, N_U + N_F:N_UBAR] = terms.sole_jacobian["right"].T
-        self.Bbar_H[:, N_UBAR] = terms.H
-        # D is symmetric positive definite: one Cholesky solve for all 13 right-hand sides.
-        self.M[:] = scipy.linalg.cho_solve(scipy.linalg.cho_factor(terms.D, check_finite=False),
-                                           self.Bbar_H, check_finite=False)
+        rhs = self._rhs
+        rhs[:, :N_U] = self._B
+        rhs[:, N_U:N_U + N_F] = terms.sole_jacobian["left"].T
+        rhs[:, N_U + N_F:N_UBAR] = terms.sole_jacobian["right"].T
+        rhs[:, N_UBAR] = terms.H
+        self._D[:] = terms.D
+        # D is symmetric positive definite: one LAPACK Cholesky solve (dposv) for all 13 right-hand
+        # sides, in place in Fortran-ordered scratch (the scipy wrappers cost ~10× more per tick).
+        _, x, info = scipy.linalg.lapack.dposv(self._D, rhs, overwrite_a=1, overwrite_b=1)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"mass matrix D not positive definite (dposv info {info})")
+        self.M[:] = x
 
 
 class WalkingOutputs:

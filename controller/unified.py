@@ -466,6 +466,8 @@ class ClfQpController:
         np.add(h.a, h.b, out=tmp)
         tmp *= 0.5
         np.copyto(h.zmp_goal, tmp, where=mask)
+        # goals inside the (raised) bounds, so the terminal "rest" goal (eq. 17) stays reachable
+        np.clip(h.zmp_goal, h.a, h.b, out=h.zmp_goal)
 
     def _impact_bookkeeping(self, state: RobotState, t: float) -> None:
         contact = state.contact

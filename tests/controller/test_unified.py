@@ -215,3 +215,43 @@ def test_osqp_matches_clarabel_on_recorded_walk_qps(reference_qp):
         np.testing.assert_allclose(x_walk[:6], x_ref[:6], atol=0.05, err_msg=tick)  # torques / 10 N·m
         n_checked += 1
     assert n_checked >= 6
+
+
+def test_terminal_constraints_switch_adds_two_rows_and_still_solves():
+    base = config()
+    cfg = replace(base, mpc=replace(base.mpc, terminal_constraints=True))
+    ctrl = make_controller("unified", ROBOT, cfg)
+    plain = make_controller("unified", ROBOT, base)
+    assert ctrl.problem.m == plain.problem.m + 2
+    _, out, _ = run_until(ctrl, 0.3)
+    assert out.solved
+    P = ctrl.problem
+    np.testing.assert_allclose(P.Apat.dense[P.r_term] @ P.x, P.l[P.r_term], atol=1e-4)
+
+
+def test_daqp_backend_is_selectable_and_agrees_with_osqp():
+    outs = {}
+    for solver in ("osqp", "daqp"):
+        ctrl = make_controller("unified", ROBOT, config(solver=solver))
+        assert ctrl.problem.solver.name == solver
+        _, out, _ = run_until(ctrl, 0.3)
+        assert out.solved
+        outs[solver] = out.torque.copy()
+    np.testing.assert_allclose(outs["osqp"], outs["daqp"], atol=0.05)
+
+
+def test_post_impact_velocity_zeroing_removes_the_jump_from_the_planner_state():
+    ctrl = make_controller("unified", ROBOT, config(impact_window_s=0.1))
+    ctrl.reset(RobotState(), 0.0)
+    ctrl.terms.com_velocity[0] = 0.05
+    ctrl._impact_dv, ctrl._impact_t = 0.02, 1.0
+    ctrl._planner_state(1.05)
+    assert ctrl.x0[1] == pytest.approx(0.03)  # inside the window: measured minus the impact's jump
+    ctrl._planner_state(1.2)
+    assert ctrl.x0[1] == pytest.approx(0.05)
+    off = make_controller("unified", ROBOT, config(post_impact_com_velocity_zeroing=False))
+    off.reset(RobotState(), 0.0)
+    off.terms.com_velocity[0] = 0.05
+    off._impact_dv, off._impact_t = 0.02, 1.0
+    off._planner_state(1.05)
+    assert off.x0[1] == pytest.approx(0.05)

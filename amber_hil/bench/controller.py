@@ -1,0 +1,114 @@
+"""Controller tick cost: RobotState -> ControlResult, unified (eq. 22) vs sequential, OSQP vs DAQP.
+
+The states come from an in-process walk (amber_hil.closed_loop: the controller on the plant's hybrid
+dynamics, 1 kHz) of `--controller-steps` steps; they are then replayed through a fresh controller of
+each kind with `time.perf_counter` around `step` only (no plant, no telemetry), so every controller
+sees the same states. The tick includes the model terms, the gait horizon, the MPC blocks, the QP
+update + warm solve and the result; the QP's own share is reported separately (`solve` = the
+backend's update-free solve time as the solver reports it).
+
+    python -m amber_hil.bench.controller [--quick] [--json PATH]
+    amber-hil bench controller
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import sys
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from amber_hil.bench import main, percentiles_us
+
+NAME = "controller"
+DESCRIPTION = "controller tick (state -> torques) median/p99: unified vs sequential, OSQP vs DAQP"
+
+
+def add_arguments(group: argparse._ArgumentGroup) -> None:
+    group.add_argument("--controller-steps", type=int, default=2,
+                       help="steps of the walk whose states are replayed (default 2: ~7 s, 7000 ticks)")
+    group.add_argument("--controller-solvers", default="osqp,daqp",
+                       help="comma-separated QP backends to time (default osqp,daqp)")
+
+
+def record_states(steps: int):
+    """States of an in-process unified walk (the plant's exact state each tick)."""
+    from amber_hil.robot.description import load_robot
+    from controller import make_controller
+    from controller.config import ControllerConfig
+    from controller.types import ControlResult, RobotState
+    from sim_plant.dynamics import HybridPlant
+
+    robot = load_robot()
+    base = ControllerConfig.from_toml({}, robot)
+    config = replace(base, gait=replace(base.gait, n_steps=steps))
+    plant = HybridPlant(robot)
+    plant.reset(robot.squat_configuration())
+    ctrl = make_controller("unified", robot, config)
+    state, out = RobotState(), ControlResult()
+    states = []
+
+    def read() -> None:
+        state.t, state.q[:], state.v[:], state.contact[:] = plant.t, plant.q, plant.v, plant.contact
+
+    read()
+    ctrl.reset(state, 0.0)
+    n = int(round((ctrl.schedule.t_end + 0.5) / config.qp.control_period_s))
+    for _ in range(n):
+        read()
+        states.append(state.copy())
+        ctrl.step(state, out)
+        plant.step(out.torque, config.qp.control_period_s)
+        if plant.fallen:
+            break
+    return robot, config, states, plant.fallen
+
+
+def time_ticks(robot, config, states, name: str, solver: str) -> dict[str, float]:
+    from controller import make_controller
+    from controller.types import ControlResult
+
+    cfg = replace(config, qp=replace(config.qp, solver=solver))
+    ctrl = make_controller(name, robot, cfg)
+    out = ControlResult()
+    ctrl.reset(states[0], 0.0)
+    tick = np.zeros(len(states))
+    solve = np.zeros(len(states))
+    gc.collect()
+    gc.disable()  # a collection pause is not the controller's cost; the loop disables gc too
+    try:
+        for k, s in enumerate(states):
+            t0 = time.perf_counter()
+            ctrl.step(s, out)
+            tick[k] = time.perf_counter() - t0
+            solve[k] = out.solve_time_s
+    finally:
+        gc.enable()
+    c = ctrl.counters
+    key = f"{name}_{solver}"
+    res = {**percentiles_us(tick, f"{key}_tick"), **percentiles_us(solve, f"{key}_solve")}
+    res[f"{key}_ticks_count"] = len(states)
+    res[f"{key}_not_solved_count"] = c.failures
+    res[f"{key}_fallbacks_count"] = c.fallbacks
+    res[f"{key}_tick_over_1ms_count"] = int((tick > 1e-3).sum())
+    return res
+
+
+def run(args: argparse.Namespace) -> dict[str, float]:
+    steps = 1 if getattr(args, "quick", False) else int(getattr(args, "controller_steps", 2))
+    solvers = [s for s in str(getattr(args, "controller_solvers", "osqp,daqp")).split(",") if s]
+    robot, config, states, fell = record_states(steps)
+    if getattr(args, "quick", False):
+        states = states[:1500]
+    result: dict[str, float] = {"walk_fell_count": int(fell), "states_count": len(states)}
+    for solver in solvers:
+        for name in ("unified", "sequential"):
+            result.update(time_ticks(robot, config, states, name, solver))
+    return result
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.modules[__name__]))
