@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from amber_hil.loop.clock import LoopClock
+from amber_hil.loop.contact import ContactEstimator
 from amber_hil.loop.modes import Mode, ModeMachine
 from amber_hil.loop.rt import RtSettings, apply_realtime, release_realtime
 from amber_hil.loop.safety import SafetyMonitor
@@ -38,7 +39,6 @@ from drivers.cia402 import NmtCommand, State
 
 log = logging.getLogger("amber_hil.loop")
 
-BOTH_FEET = ("left", "right")
 # After the safe stop is requested: cycles to wait for every drive to report quick stop / disabled.
 SAFE_STOP_CYCLES = 200
 _STOPPED = (int(State.QUICK_STOP_ACTIVE), int(State.SWITCH_ON_DISABLED), int(State.FAULT),
@@ -98,6 +98,7 @@ class HilLoop:
         self.rt = rt
         self.modes = ModeMachine()
         self.safety = SafetyMonitor(robot, settings)
+        self.contacts = ContactEstimator(robot)
         n = robot.n_joints
         self.state = RobotState()
         self.result = ControlResult() if self.walking else None
@@ -106,6 +107,8 @@ class HilLoop:
         self.setpoints.position[:] = self.hold_pose
         self.phase = None
         self.steps_completed = 0
+        self.touchdowns = 0  # swing-foot landings seen by the contact estimate
+        self._last_swing: str | None = None
         self.mode_since = 0.0
         self.walk_t0 = 0.0
         self._emcy_seen = np.zeros(n, dtype=np.int64)
@@ -113,7 +116,6 @@ class HilLoop:
         self._zeros = np.zeros(n)
         self._imu_stale = 0
         self._seen_feedback = False
-        self._stop_stance = BOTH_FEET
         self.wait_for_start = wait_for_start
         self.start_requested = not wait_for_start
         self.tick = 0
@@ -182,6 +184,7 @@ class HilLoop:
             s.qp_failures = c.failures
             s.qp_fallbacks = c.fallbacks
             s.extra["qp_counters"] = c.as_dict()
+            s.extra["touchdowns_seen"] = self.touchdowns
         if self.converter is not None:
             s.extra["setpoint_clamps"] = dict(zip(self.robot.joint_names, self.converter.clamp_counts.tolist()))
         s.extra["drive_states_at_end"] = {
@@ -275,16 +278,26 @@ class HilLoop:
         self._emcy_seen[:] = fb.emcy_count
         return True
 
-    def _stance(self, t: float) -> tuple[str, ...]:
-        """The stance feet the estimator assumes: the gait's, once a walk has begun; both feet before."""
+    def _estimate(self, fb: Any, t: float) -> None:
         if self.phase is not None:
             self.phase = self.controller.schedule.phase(t - self.walk_t0)
-            return self.phase.stance
-        return BOTH_FEET
-
-    def _estimate(self, fb: Any, t: float) -> None:
-        stance = self._stance(t)
-        self.estimator.update(t, fb.position, fb.velocity, fb.imu_pitch, fb.imu_rate, stance, self.state)
+        # Base from the feet believed on the ground (last tick's contact estimate), then contact anew
+        # from the drives' torques and the kinematics (loop.contact): no force sensor, no truth.
+        c = self.contacts.contact
+        self.estimator.update(t, fb.position, fb.velocity, fb.imu_pitch, fb.imu_rate, (bool(c[0]), bool(c[1])), self.state)
+        if self._seen_feedback:
+            qdd = self.result.acceleration if self.result is not None and self.phase is not None else None
+            before_l, before_r = bool(c[0]), bool(c[1])
+            self.contacts.update(self.state.q, self.state.v, fb.torque, qdd)
+            self.state.contact[:] = self.contacts.contact
+            ph = self.phase
+            if ph is not None and ph.step_index > self.touchdowns and ph.step_index >= 1:
+                # Touchdown of step k: the foot that swung in SS k comes back (rising edge of its contact).
+                side = 0 if (ph.swing or self._last_swing) == "left" else 1
+                if (not (before_l, before_r)[side]) and self.contacts.contact[side]:
+                    self.touchdowns += 1
+            if ph is not None and ph.swing is not None:
+                self._last_swing = ph.swing
         if not self._seen_feedback:
             return  # nothing measured yet: the estimate is the reset pose
         why = self.safety.fall(self.state)
@@ -331,8 +344,10 @@ class HilLoop:
         if self.modes.terminal:
             return
         ph = self.phase
+        # A step counts when the gait has moved past its swing AND the swing foot was seen landing
+        # (contact estimate), so a robot that stopped moving does not "complete" steps on the clock.
         done = ph.step_index if ph.domain == "DS" else ph.step_index - 1
-        self.steps_completed = max(self.steps_completed, min(max(done, 0), self.steps))
+        self.steps_completed = max(self.steps_completed, min(max(done, 0), self.touchdowns, self.steps))
         if mode is Mode.WALKING and ph.finished:
             self._to(Mode.STANDING, f"gait finished: {self.steps_completed} steps, standing in double support", t)
         elif mode is Mode.STANDING and elapsed >= self.settings.settle_s:
@@ -404,10 +419,10 @@ class HilLoop:
         snap.bus_load[:] = self._bus_load
         if r is not None and self.phase is not None:
             snap.torque_desired[:] = r.torque
-            # No force sensors: the GRFs and the "measured" ZMP are those of the QP's contact forces,
-            # the forces the drives were asked to produce (the plant's true CoP is in its summary).
-            snap.grf[:] = r.contact_force
-            snap.zmp_measured[...] = r.zmp
+            # No force sensors: GRFs and the measured ZMP are estimated from the drives' torques
+            # (loop.contact); the plant's true CoP is in its own summary.
+            snap.grf[:] = self.contacts.force
+            snap.zmp_measured[...] = self.contacts.zmp()
             snap.zmp_bounds[:] = r.zmp_bounds
             n = min(len(r.com_plan), len(snap.com_plan))
             snap.com_plan[:n] = r.com_plan[:n]
@@ -421,7 +436,9 @@ class HilLoop:
             # hold / limp / before the walk: the drives' own PD law, nothing planned.
             snap.torque_desired[:] = fb.torque
             snap.qp_status[...] = QP_NONE
-            for name in ("grf", "zmp_measured", "zmp_planned", "zmp_bounds", "com_plan", "zmp_plan"):
+            snap.grf[:] = self.contacts.force
+            snap.zmp_measured[...] = self.contacts.zmp()
+            for name in ("zmp_planned", "zmp_bounds", "com_plan", "zmp_plan"):
                 getattr(snap, name)[...] = np.nan
         self.telemetry.record(snap)
 
