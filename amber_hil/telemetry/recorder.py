@@ -22,6 +22,7 @@ import rerun as rr
 
 from amber_hil.robot.description import RobotDescription
 from amber_hil.telemetry.ring import TelemetryBuffer
+from amber_hil.telemetry.rrd import rerun_cli
 from amber_hil.telemetry.snapshot import Field, Snapshot, snapshot_dtype, snapshot_fields
 from amber_hil.telemetry.stick_figure import STRIP_COLORS, STRIP_NAMES, StickFigure, to_view
 
@@ -88,12 +89,13 @@ class TelemetryConfig:
     stick_rate_hz: float = 30.0  # stick figure and world-view ZMP, per second of simulated time
     plan_rate_hz: float = 10.0  # MPC plan strips
     horizon: int = 30  # MPC samples in com_plan / zmp_plan
+    scalar_every: int = 1  # log scalar series on ticks divisible by this (1: every tick; ~1.2 MB/s at 1 kHz)
 
     def __post_init__(self) -> None:
         positive = {
             "capacity": self.capacity, "block_rows": self.block_rows, "max_latency_s": self.max_latency_s,
             "poll_s": self.poll_s, "stick_rate_hz": self.stick_rate_hz, "plan_rate_hz": self.plan_rate_hz,
-            "horizon": self.horizon,
+            "horizon": self.horizon, "scalar_every": self.scalar_every,
         }
         for name, value in positive.items():
             if not value > 0:
@@ -191,7 +193,8 @@ class TelemetryRecorder:
             sinks.append(rr.FileSink(str(path)))
         if self.sinks.spawn:
             try:
-                rec.spawn(port=self.sinks.spawn_port, connect=False)
+                # The venv's viewer, found even when the venv is not on PATH.
+                rr.spawn(port=self.sinks.spawn_port, connect=False, executable_path=rerun_cli(), recording=rec)
             except Exception as exc:  # the viewer binary or a display may be missing
                 raise TelemetryError(f"could not spawn a Rerun viewer on port {self.sinks.spawn_port}: {exc}") from exc
             sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{self.sinks.spawn_port}/proxy"))
@@ -205,14 +208,22 @@ class TelemetryRecorder:
         self._thread = threading.Thread(target=self._run, name="telemetry", daemon=True)
         self._thread.start()
 
-    def close(self, timeout_s: float = 30.0) -> TelemetryStats:
-        """Drain everything recorded, flush, and finish the file (footer). Returns the stats."""
+    def close(self, timeout_s: float = 30.0, flush_timeout_s: float = 5.0) -> TelemetryStats:
+        """Drain everything recorded, flush, and finish the file (footer). Never raises; returns the stats.
+
+        A viewer that went away (or never came up) makes the flush time out: that is reported in
+        `stats.error` and the .rrd is still finished.
+        """
         if self._thread is not None:
             self._stop.set()
             self._thread.join(timeout_s)
             self._thread = None
         if self._rec is not None:
-            self._rec.flush(timeout_sec=timeout_s)
+            try:
+                self._rec.flush(timeout_sec=flush_timeout_s)
+            except RuntimeError as exc:  # rerun: "Flush timed out - not all log messages were sent"
+                note = f"flush to the viewer failed ({exc}); the viewer may miss the end of the run"
+                self.stats.error = self.stats.error or note
             self._rec.disconnect()  # finishes the .rrd (footer) and closes gRPC sinks
             self._rec = None
         self.stats.rows_recorded = self.buffer.written
@@ -271,15 +282,23 @@ class TelemetryRecorder:
 
     def _log_block(self, block: np.ndarray) -> None:
         t, tick = block["t"], block["tick"]
-        index = self._index(t, tick)
-        for f in self.fields:
-            column = block[f.name]
-            for s in f.plots:
-                values = column if column.ndim == 1 else column[:, s.start : s.stop]
-                self._send_scalars(s.path, index, values * s.scale if s.scale != 1.0 else values)
         overruns = self._overruns + np.cumsum(block["overrun"], dtype=np.int64)
         self._overruns = int(overruns[-1])
-        self._send_scalars(OVERRUNS_PATH, index, overruns)
+        every = self.config.scalar_every
+        if every > 1:  # decimate the scalar series only; transitions and world views see every row
+            keep = np.flatnonzero(tick % every == 0)
+            overruns = overruns[keep]
+            scalars = block[keep]
+        else:
+            scalars = block
+        if len(scalars):
+            index = self._index(scalars["t"], scalars["tick"])
+            for f in self.fields:
+                column = scalars[f.name]
+                for s in f.plots:
+                    values = column if column.ndim == 1 else column[:, s.start : s.stop]
+                    self._send_scalars(s.path, index, values * s.scale if s.scale != 1.0 else values)
+            self._send_scalars(OVERRUNS_PATH, index, overruns)
         dropped = self.buffer.dropped
         self._send_scalars(DROPPED_PATH, self._index(t[-1:], tick[-1:]), np.array([dropped]))
         if dropped > self._last_dropped:

@@ -166,6 +166,24 @@ def test_rerun_rrd_verify_accepts_the_recording(recording):
     assert result.returncode == 0, result.stdout + result.stderr
 
 
+def test_scalar_decimation_keeps_every_nth_tick_and_all_transitions(robot, tmp_path):
+    path = tmp_path / "decimated.rrd"
+    rec = TelemetryRecorder(robot, TelemetrySinks(rrd=path), TelemetryConfig(block_rows=333, scalar_every=10), mode_names=MODES)
+    snap = rec.new_snapshot()
+    q0 = robot.squat_configuration()
+    rec.start()
+    for k in range(N_ROWS):
+        fill(snap, k, q0)
+        rec.record(snap)
+    rec.close()
+    knee = entity_columns(path, "joints/left_knee/q/actual")
+    assert knee["tick"] == list(range(0, N_ROWS, 10))
+    assert entity_columns(path, "loop/overruns")["Scalars:scalars"][-1][0] == 5
+    text = [row[0] for row in entity_columns(path, "events")["TextLog:text"]]
+    assert "mode WALKING -> FAULT" in text
+    assert len(entity_columns(path, "world/robot")["tick"]) == 75
+
+
 def test_full_ring_drops_rows_counts_them_and_reports(robot, tmp_path):
     path = tmp_path / "drops.rrd"
     rec = TelemetryRecorder(robot, TelemetrySinks(rrd=path), TelemetryConfig(capacity=64, block_rows=32))
@@ -249,3 +267,20 @@ def test_connect_sink_streams_to_a_remote_viewer_server(robot, tmp_path):
     rows = entity_rows(saved)
     assert rows.get("joints/right_ankle/torque/desired", 0) >= 300
     assert "world/robot" in rows
+
+
+def test_an_absent_viewer_does_not_break_the_run_or_the_file(robot, tmp_path):
+    path = tmp_path / "both.rrd"
+    url = f"rerun+http://127.0.0.1:{_free_port()}/proxy"  # nothing listens there
+    rec = TelemetryRecorder(robot, TelemetrySinks(rrd=path, connect=url))
+    snap = rec.new_snapshot()
+    q0 = robot.squat_configuration()
+    rec.start()
+    for k in range(200):
+        fill(snap, k, q0)
+        assert rec.record(snap)
+    stats = rec.close(flush_timeout_s=1.0)
+    assert stats.rows_logged == 200
+    assert "flush to the viewer failed" in stats.error
+    assert verify(path).returncode == 0
+    assert entity_rows(path)["qp/status"] == 201  # 200 rows + the static series names
