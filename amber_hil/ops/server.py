@@ -120,7 +120,8 @@ class OpsServer:
 
     # -- Zenoh callbacks ------------------------------------------------------------------------
     def _reply(self, query: zenoh.Query, body: Mapping[str, Any]) -> None:
-        query.reply(query.key_expr, json.dumps(body).encode("utf-8"))
+        # default=str: a status value the loop passed that JSON cannot hold still gets an answer.
+        query.reply(query.key_expr, json.dumps(body, default=str).encode("utf-8"))
 
     def _on_command(self, query: zenoh.Query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
