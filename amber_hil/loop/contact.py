@@ -6,9 +6,11 @@ The drives report the torque they apply; with the model, the ground forces follo
 of motion (paper eq. 2), D q̈ + H = B τ + Σ J_iᵀ F_i: with q̈ the QP's predicted acceleration of the
 last tick (zero when there is none) the six unknowns F = (F_left, F_right) are the least-squares
 solution of the nine rows [J_Lᵀ J_Rᵀ] F = D q̈ + H − B τ (the three base rows make it
-over-determined). A foot is in contact when its normal force is above `on_n`, out of contact
-below `off_n` (hysteresis), and never while its sole is estimated more than `max_height_m` above
-the ground. The same forces give the measured ZMP of the telemetry.
+over-determined). A foot is in contact when its normal force is above `on_n` or its sole is back within `touch_m` of
+the ground, out of contact
+below `off_n` AND its sole is `lift_m` above the other sole (hysteresis; an unloaded foot still on the
+ground is being released, not lifted), and never while its sole is estimated more than
+`max_height_m` above the ground. The same forces give the measured ZMP of the telemetry.
 """
 
 from __future__ import annotations
@@ -24,11 +26,12 @@ _SAGITTAL = np.array([0, 2, 4])
 
 class ContactEstimator:
     def __init__(self, robot: RobotDescription, on_n: float = 40.0, off_n: float = 15.0,
-                 max_height_m: float = 0.02) -> None:
+                 max_height_m: float = 0.02, lift_m: float = 0.002, touch_m: float = 0.0002) -> None:
         self.robot = robot
         self.model = robot.model
         self.data = robot.new_data()
-        self.on_n, self.off_n, self.max_height = on_n, off_n, max_height_m
+        self.on_n, self.off_n, self.max_height, self.lift_m = on_n, off_n, max_height_m, lift_m
+        self.touch_m = touch_m
         self.sole = tuple(robot.sole_frame[s] for s in SIDES)
         nv = robot.nv
         self._J6 = np.zeros((6, nv))
@@ -65,12 +68,20 @@ class ContactEstimator:
         self.force[:] = np.linalg.lstsq(self._JT, rhs, rcond=None)[0]
         for i in (0, 1):
             fz = self.force[3 * i + 1]
-            if self.sole_height[i] > self.max_height:
+            other = 1 - i
+            # Height above the other sole when that one is down (flat ground: the other sole is the
+            # reference the kinematics know best), else above the estimated ground.
+            height = self.sole_height[i] - self.sole_height[other] if self.contact[other] else self.sole_height[i]
+            if height > self.max_height:
                 self.contact[i] = False
             elif self.contact[i]:
-                self.contact[i] = fz > self.off_n
+                # Lift-off needs the foot unloaded AND off the ground: an unloaded foot that is still
+                # down (the controller is releasing it) stays a contact.
+                self.contact[i] = not (fz < self.off_n and height > self.lift_m)
             else:
-                self.contact[i] = fz > self.on_n
+                # Touchdown: loaded, or the sole is back at the ground (kinematics see the landing the
+                # tick it happens; the torques only once the controller has reacted to it).
+                self.contact[i] = fz > self.on_n or height < self.touch_m
         return self.contact
 
     def zmp(self) -> float:
