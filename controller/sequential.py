@@ -43,8 +43,7 @@ class SequentialController(ClfQpController):
             self.counters.mpc_failures += 1
             self._mpc_run += 1
             if self._mpc_run > self.config.qp.fallback_budget:
-                self.counters.faults += 1
-                self.faulted = True
+                self.faulted = True  # step() then reports the fault (zero torque)
         d = self.outputs.com_x_desired
         d[0] = self.x0[0]
         d[1] = self.x0[1]

@@ -22,16 +22,20 @@ Rows (l ≤ A z ≤ u; equalities have l = u):
 Cost: μᵀμ + ūᵀRū (14, plus a small regularisation, Hessian PD in double support) + p δ² +
 w·(½UᵀH_pU + f_pᵀU) (21); ½zᵀPz + qᵀz for the solver.
 
-The bridge's ZMP sample ([mpc] bridge_lead τ): the default τ = ΔT equates the LIP's instantaneous
-ZMP x_c − (z₀/g)ẍ_c with the plan's first sample x_z[1] = x_z0 + ΔT·U₀; the measured alternative is
-τ = the control period, the ZMP of the piecewise-linear plan at the next tick. x_z0, the plan's ZMP "now", is the previous
-tick's plan propagated by one period (x_z0 ← x_z0 + Δt·U₀), the COM (x_c, ẋ_c) of x₀ is measured.
+The bridge's ZMP sample ([mpc] bridge_lead τ, x_z(t + τ) = x_z0 + τ·U₀): this controller's default
+is τ = the control period, the plan's ZMP at the next tick, so the robot's LIP ZMP x_c − (z₀/g)ẍ_c
+IS the plan's continuous ZMP. The measured alternative, the plan's first sample x_z[1] (τ = ΔT =
+0.1 s, LipMpc's default), makes the robot's ZMP lead the plan by 0.1 s·U₀: with it the robot
+falls in the first single support (tip at 2.6 s, 105 QP failures, TABLE I, 30-step walk), with
+τ = 1 ms it walks 30 steps with no failure. x_z0, the plan's ZMP "now", is the previous tick's
+plan propagated by one period (x_z0 ← x_z0 + Δt·U₀); the COM (x_c, ẋ_c) of x₀ is measured.
 
 Failure handling (issue 4 item 5): the primary QP already has δ. If it is not solved, a second
 pre-built problem with the same rows plus ZMP slacks σ_f (foot ZMP rows) and σ_m (MPC ZMP rows),
 weighted `zmp_slack_weight`, is solved; if that fails too the last good ū is reused for at most
 `fallback_budget` consecutive ticks, then the controller reports a fault (zero torque, status
-"fault"): torques never come from an unsolved QP. Every case is counted in `counters`.
+"fault") and stays faulted until `reset`: torques never come from an unsolved QP. Every case is
+counted in `counters`.
 
 Setup happens once in the constructor; every tick is `update` + warm `solve` on value arrays
 filled in place (no scipy.sparse construction in the tick).
@@ -112,8 +116,8 @@ class _Pattern:
 class ClfQp:
     """The rows and cost above for one problem instance; `slack` adds the ZMP slacks (fallback)."""
 
-    def __init__(self, robot: RobotDescription, config: ControllerConfig, n_outputs: int, n_mpc: int,
-                 terminal: bool, slack: bool) -> None:
+    def __init__(self, robot: RobotDescription, config: ControllerConfig, n_mpc: int, terminal: bool,
+                 slack: bool) -> None:
         qp = config.qp
         self.n_mpc = N = n_mpc
         self.iU = slice(N_UBAR, N_UBAR + N)
@@ -255,8 +259,8 @@ class ClfQpController:
         self.N = config.mpc.n
         n_block = self.N if self.with_mpc_block else 0
         terminal = bool(config.mpc.terminal_constraints) and self.with_mpc_block
-        self.problem = ClfQp(robot, config, self.outputs.n, n_block, terminal, slack=False)
-        self.fallback_problem = ClfQp(robot, config, self.outputs.n, n_block, terminal, slack=True)
+        self.problem = ClfQp(robot, config, n_block, terminal, slack=False)
+        self.fallback_problem = ClfQp(robot, config, n_block, terminal, slack=True)
         self.counters = Counters()
         self.schedule: GaitSchedule | None = None
         # The plan's support region (eq. 18 bounds): the sole, cut to the CoP offset the ankle can
@@ -310,6 +314,7 @@ class ClfQpController:
         self.U.fill(0.0)
         self.ubar_good.fill(0.0)
         self._have_good = False
+        self.delta = 0.0
         self._fallback_run = 0
         self._lifted = False
         self._free_side = None
@@ -337,6 +342,8 @@ class ClfQpController:
             self._trailing_foot_bounds(horizon)
         self._planner_state(t)
         self._before_qp(horizon)
+        if self.faulted:
+            return self._fault(out)
         self.outputs.evaluate(self.terms, state.q, state.v, swing_side, self.swing)
         self.dyn.update(self.terms)
         self.outputs.affine(self.dyn)
@@ -371,12 +378,21 @@ class ClfQpController:
                 out.fallback = True
                 self.ubar[:] = self.ubar_good
             else:
-                c.faults += 1
-                self.faulted = True
-                out.status = "fault"
-                out.solved = False
-                self.ubar.fill(0.0)
+                return self._fault(out)
         self._publish(out, horizon)
+        return out
+
+    def _fault(self, out: ControlResult) -> ControlResult:
+        """No usable solution: zero torque, status "fault"; the loop's safe stop takes over."""
+        self.counters.faults += 1
+        self.faulted = True
+        self.ubar.fill(0.0)
+        out.torque.fill(0.0)
+        out.contact_force.fill(0.0)
+        out.acceleration.fill(0.0)
+        out.status = "fault"
+        out.solved = False
+        out.fallback = False
         return out
 
     # ----------------------------------------------------------------------- domain and gait
@@ -631,7 +647,7 @@ class ClfQpController:
         out.zmp = mom / fz if fz > 1e-9 else math.nan
         out.zmp_bounds[0], out.zmp_bounds[1] = lo, hi
         out.clf_value = self.clf.V
-        out.clf_relaxation = getattr(self, "delta", 0.0)
+        out.clf_relaxation = self.delta
         self._publish_plan(out)
         self._advance_plan_zmp()
 

@@ -153,7 +153,8 @@ def test_an_infeasible_qp_relaxes_then_falls_back_then_faults():
         assert np.all(np.isfinite(out.torque))
     assert statuses[:3] == ["fallback"] * 3
     assert statuses[3:] == ["fault", "fault"]
-    assert ctrl.counters.failures == 5 and ctrl.counters.fallbacks == 3 and ctrl.counters.faults == 2
+    # once faulted the controller stays faulted (no more solves) until reset()
+    assert ctrl.counters.failures == 4 and ctrl.counters.fallbacks == 3 and ctrl.counters.faults == 2
     assert ctrl.faulted
     np.testing.assert_array_equal(out.torque, 0.0)
     assert good.any()
