@@ -255,7 +255,7 @@ class ClfQpController:
         self.clf = RapidClf(self.outputs.n, config.clf.epsilon, config.clf.q_position,
                             config.clf.q_velocity, config.clf.rate_scale)
         self.swing = SwingTrajectory(SwingProfile(config.gait.stride_height, qp.touchdown_depth, qp.swing_x_fraction))
-        self.mpc = LipMpc(config.mpc)
+        self.mpc = LipMpc(config.mpc, solver=qp.solver)  # its own QP is used by the sequential baseline
         self.N = config.mpc.n
         n_block = self.N if self.with_mpc_block else 0
         terminal = bool(config.mpc.terminal_constraints) and self.with_mpc_block

@@ -67,7 +67,9 @@ def record_states(steps: int):
     return robot, config, states, plant.fallen
 
 
-def time_ticks(robot, config, states, name: str, solver: str) -> dict[str, float]:
+def time_ticks(robot, config, states, name: str, solver: str, gc_on: bool = True) -> dict[str, float]:
+    """Tick times of a fresh controller replaying `states`; gc_on=False measures without collection
+    pauses (what a loop that disables or freezes the collector would see)."""
     from controller import make_controller
     from controller.types import ControlResult
 
@@ -78,7 +80,8 @@ def time_ticks(robot, config, states, name: str, solver: str) -> dict[str, float
     tick = np.zeros(len(states))
     solve = np.zeros(len(states))
     gc.collect()
-    gc.disable()  # a collection pause is not the controller's cost; the loop disables gc too
+    if not gc_on:
+        gc.disable()
     try:
         for k, s in enumerate(states):
             t0 = time.perf_counter()
@@ -88,7 +91,7 @@ def time_ticks(robot, config, states, name: str, solver: str) -> dict[str, float
     finally:
         gc.enable()
     c = ctrl.counters
-    key = f"{name}_{solver}"
+    key = f"{name}_{solver}" + ("" if gc_on else "_nogc")
     res = {**percentiles_us(tick, f"{key}_tick"), **percentiles_us(solve, f"{key}_solve")}
     res[f"{key}_ticks_count"] = len(states)
     res[f"{key}_not_solved_count"] = c.failures
@@ -107,6 +110,7 @@ def run(args: argparse.Namespace) -> dict[str, float]:
     for solver in solvers:
         for name in ("unified", "sequential"):
             result.update(time_ticks(robot, config, states, name, solver))
+    result.update(time_ticks(robot, config, states, "unified", solvers[0], gc_on=False))
     return result
 
 
