@@ -1,0 +1,152 @@
+"""Realtime runs across processes: `amber-hil sim` (loop + plant process on udp_multicast) stopped by
+an e-stop sent over Zenoh from a third process (`amber-hil ctl`), and by SIGINT; `amber-hil run` on
+a robot file whose channels are served by a separately started plant (the loop without a plant of
+its own, as on the robot). Low rate (100 Hz, with a 1 s stale budget: other jobs share the 2 cores): this 2-core shared machine cannot carry a 1 kHz
+realtime exchange over udp_multicast (DESIGN section 7).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from amber_hil.robot.description import read_robot_file
+
+CLI = [sys.executable, "-c", "import sys; from amber_hil.cli import main; sys.exit(main(sys.argv[1:]))"]
+# This host is shared and slow: give realtime feedback most of the period and a long stale budget.
+LOOP_TABLE = "[loop]\nfeedback_fraction = 0.8\nstale_budget_cycles = 100\nenable_timeout_s = 3.0\n"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def env() -> dict:
+    return dict(os.environ, RERUN_ANALYTICS="0")
+
+
+def wait_for(predicate, timeout_s: float, what: str) -> None:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if predicate():
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def status(endpoint: str) -> dict | None:
+    r = subprocess.run([*CLI, "ctl", "--endpoint", endpoint, "--timeout", "2", "status"], capture_output=True,
+                       text=True, env=env(), timeout=60)
+    if r.returncode != 0:
+        return None
+    try:
+        return json.loads(r.stdout)
+    except ValueError:
+        return None
+
+
+@pytest.fixture()
+def loop_config(tmp_path: Path) -> Path:
+    path = tmp_path / "rt.toml"
+    path.write_text(LOOP_TABLE)
+    return path
+
+
+def test_estop_over_zenoh_stops_a_realtime_sim(tmp_path, loop_config):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    summary = tmp_path / "s.json"
+    sim = subprocess.Popen(
+        [*CLI, "sim", "--bus", "udp_multicast", "--mode", "realtime", "--rate", "100", "--controller", "hold",
+         "--duration", "120", "--config", str(loop_config), "--ops", endpoint, "--summary", str(summary),
+         "--rrd", str(tmp_path / "r.rrd")],
+        cwd=tmp_path, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        def standing():
+            st = status(endpoint)
+            return st is not None and st["status"].get("mode") == "STANDING"
+
+        wait_for(standing, 120, "the sim to stand")
+        time.sleep(1.0)
+        r = subprocess.run([*CLI, "ctl", "--endpoint", endpoint, "estop"], capture_output=True, text=True,
+                           env=env(), timeout=60)
+        assert r.returncode == 0, r.stdout + r.stderr
+        out, err = sim.communicate(timeout=120)
+    finally:
+        if sim.poll() is None:
+            sim.kill()
+    assert sim.returncode == 1, err
+    s = json.loads(summary.read_text())
+    assert s["stopped_by"] == "estop" and s["faults"][0]["source"] == "ops"
+    assert s["mode"] == "realtime" and s["bus"] == "udp_multicast"
+    assert set(s["plant"]["drive_states"].values()) == {"QUICK_STOP_ACTIVE"}
+    assert s["plant"]["fell"] is False
+
+
+def test_sigint_stops_a_realtime_sim_the_safe_way(tmp_path, loop_config):
+    summary = tmp_path / "s.json"
+    sim = subprocess.Popen(
+        [*CLI, "sim", "--bus", "udp_multicast", "--mode", "realtime", "--rate", "100", "--controller", "hold",
+         "--duration", "120", "--config", str(loop_config), "--summary", str(summary), "--rrd", str(tmp_path / "r.rrd")],
+        cwd=tmp_path, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: any(p.name.endswith(".rrd") for p in tmp_path.iterdir()) and (tmp_path / "r.rrd").stat().st_size > 0,
+                 120, "the recording to start")
+        time.sleep(3.0)
+        sim.send_signal(signal.SIGINT)
+        out, err = sim.communicate(timeout=120)
+    finally:
+        if sim.poll() is None:
+            sim.kill()
+    s = json.loads(summary.read_text())
+    assert sim.returncode == 1 and s["stopped_by"] == "signal", (s["stopped_by"], s["faults"], err[-2000:])
+    assert "SIGINT" in s["modes"][-2]["reason"]
+    assert set(s["plant"]["drive_states"].values()) == {"QUICK_STOP_ACTIVE"}
+
+
+def test_run_drives_a_robot_on_its_own_channels(tmp_path):
+    # A robot file whose channels are udp_multicast groups named for this test; a plant serves them.
+    raw = read_robot_file()
+    tag = f"t{os.getpid()}"
+    names = {c["name"]: f"{tag}{c['name']}" for c in raw["can"]["channels"]}
+    lines = ["[can]", "rate_hz = 100", "max_load_pct = 70.0"]
+    for c in raw["can"]["channels"]:
+        lines += ["[[can.channels]]", f'name = "{names[c["name"]]}"', 'interface = "udp_multicast"', "fd = true",
+                  f"bitrate = {c['bitrate']}", f"dbitrate = {c['dbitrate']}"]
+    lines += ["[imu]", f'channel = "{names[raw["imu"]["channel"]]}"', f"node_id = {raw['imu']['node_id']}"]
+    for d in raw["drives"]:
+        lines.append("[[drives]]")
+        for k, v in d.items():
+            v = names[v] if k == "channel" else v
+            lines.append(f"{k} = {json.dumps(v)}")
+    robot = tmp_path / "robot.toml"
+    robot.write_text("\n".join(lines) + "\n" + LOOP_TABLE)
+    # The stand-in robot advances one period per SYNC (lockstep), so it cannot collapse during the
+    # seconds `run` takes to start; `run` itself keeps the realtime period, as on the robot.
+    plant = subprocess.Popen([*CLI, "plant", "--bus", "udp_multicast", "--mode", "lockstep", "--config", str(robot),
+                              "--summary", str(tmp_path / "plant.json")],
+                             cwd=tmp_path, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = plant.stderr.readline()
+        assert line.startswith("amber-hil plant:"), line
+        r = subprocess.run([*CLI, "run", "--config", str(robot), "--controller", "hold", "--duration", "3",
+                            "--summary", str(tmp_path / "run.json"), "--rrd", str(tmp_path / "run.rrd")],
+                           cwd=tmp_path, env=env(), capture_output=True, text=True, timeout=300)
+    finally:
+        plant.send_signal(signal.SIGTERM)
+        plant.communicate(timeout=60)
+    s = json.loads((tmp_path / "run.json").read_text())
+    assert s["mode"] == "realtime" and s["plant"] is None and s["bus"] == "udp_multicast"
+    assert r.returncode == 0, (s["faults"], r.stderr[-2000:])
+    assert s["stopped_by"] == "completed" and s["sim_time_s"] == pytest.approx(3.0, abs=0.1)  # + the safe-stop cycles
+    plant_summary = json.loads((tmp_path / "plant.json").read_text())
+    assert set(plant_summary["drive_states"].values()) == {"QUICK_STOP_ACTIVE"}
