@@ -92,7 +92,7 @@ class DriveEmulationConfig:
     imu_pitch_noise_rad: float = 0.0
     imu_rate_noise_rad_s: float = 0.0
     tx_loss: float = 0.0  # probability a plant → master frame is lost
-    rx_loss: float = 0.0  # probability a master → plant frame is lost
+    rx_loss: float = 0.0  # probability a command (RPDO, MIT) is lost; SYNC/NMT are not (SYNC is the lockstep clock)
     tx_delay_cycles: int = 0  # feedback frames go out this many SYNCs late
 
     def __post_init__(self) -> None:
@@ -422,9 +422,6 @@ class DriveBank:
         if msg.is_extended_id:
             self.counters["unknown_id"] += 1
             return "unknown"
-        if self.emu.rx_loss and self.rng.random() < self.emu.rx_loss:
-            self.counters["rx_lost"] += 1
-            return "lost"
         self.counters["rx"] += 1
         if cob == cia402.SYNC_ID and channel in self.sync_channels:
             if msg.dlc > 1:  # CiA 301: SYNC has 0 bytes, or 1 with the counter
@@ -451,6 +448,9 @@ class DriveBank:
         if len(msg.data) != size:
             self.counters["bad_length"] += 1
             return "bad_length"
+        if self.emu.rx_loss and self.rng.random() < self.emu.rx_loss:
+            self.counters["rx_lost"] += 1
+            return "lost"
         if kind == "rpdo":
             drive.rpdo(part, msg.data, t)
         else:

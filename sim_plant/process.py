@@ -17,15 +17,16 @@ After a fall the plant's state is frozen (the run has ended) but the drives keep
 master sees the fallen robot and stops on its own; the summary says when and why it fell.
 Frames with unknown IDs or wrong lengths are counted, never fatal; a failed send is counted.
 
-Public API: `BusSpec(interface, channels, port=None)`, `open_buses(spec, can_config) -> dict[str, Bus]`,
+Public API: `BusSpec(interface, channels={}, port=None, namespace="")`, `open_buses(spec, can_config) -> dict[str, Bus]`,
 `PlantProcess(robot, can_config, buses, mode="lockstep", plant_config=None, drive_config=None, seed=0,
 rate_hz=None, q0=None, duration_s=None)` with `.run(stop_event=None) -> dict` (blocking),
 `.start()` / `.stop(timeout=5.0) -> dict` (as a thread), `.summary() -> dict`, `.plant`, `.bank`,
-`.t`, `.cycles`, `.done` (threading.Event set when the loop has ended), `.error`.
+`.t`, `.cycles`, `.cycles_served`, `.done` (threading.Event set when the loop has ended), `.error`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from dataclasses import dataclass, field
@@ -35,6 +36,7 @@ import can
 import numpy as np
 
 from amber_hil.robot.description import RobotDescription
+from drivers import bus as bus_io
 from drivers.config import CanConfig
 from sim_plant.drives import DriveBank, DriveEmulationConfig
 from sim_plant.dynamics import HybridPlant, PlantConfig
@@ -50,33 +52,45 @@ class PlantProcessError(ValueError):
 
 @dataclass(frozen=True)
 class BusSpec:
-    """How to open the buses: python-can interface and robot channel name → python-can channel."""
+    """How to open the buses.
+
+    `interface`: socketcan | virtual | udp_multicast. `channels`: robot channel name → python-can
+    channel (socketcan link, virtual bus name, or udp_multicast "group" / "group:port"); channels not
+    listed use `drivers.bus.open_bus` naming (the robot channel name, with `namespace` for virtual and
+    udp_multicast, so the loop and the plant pick the same group and port). `port`: udp_multicast
+    port for groups given without one.
+    """
 
     interface: str
     channels: Mapping[str, str] = field(default_factory=dict)
-    port: int | None = None  # udp_multicast
+    port: int | None = None
+    namespace: str = ""
 
 
 def open_buses(spec: BusSpec, can_config: CanConfig) -> dict[str, can.BusABC]:
     """One bus per configured channel (FD as configured). Closes what it opened if one fails."""
     if spec.interface not in INTERFACES:
         raise PlantProcessError(f"--bus must be one of {', '.join(INTERFACES)}, got {spec.interface!r}")
+    unknown = sorted(set(spec.channels) - {c.name for c in can_config.channels})
+    if unknown:
+        raise PlantProcessError(
+            f"channel(s) {unknown} are not in the robot file; configured: {[c.name for c in can_config.channels]}"
+        )
     buses: dict[str, can.BusABC] = {}
     try:
         for ch in can_config.channels:
-            name = spec.channels.get(ch.name, ch.name)
-            kwargs: dict[str, Any] = {"interface": spec.interface, "channel": name}
-            if spec.interface == "socketcan":
-                kwargs["fd"] = ch.fd
+            alias = spec.channels.get(ch.name)
+            if alias is None:
+                buses[ch.name] = bus_io.open_bus(ch, spec.interface, spec.namespace)
             elif spec.interface == "udp_multicast":
-                kwargs["fd"] = ch.fd
-                if spec.port is not None:
-                    kwargs["port"] = spec.port
-            buses[ch.name] = can.Bus(**kwargs)
+                group, _, port = alias.partition(":")
+                kwargs: dict[str, Any] = {"port": int(port)} if port else ({"port": spec.port} if spec.port else {})
+                buses[ch.name] = can.Bus(interface="udp_multicast", channel=group, fd=ch.fd, **kwargs)
+            else:
+                buses[ch.name] = bus_io.open_bus(dataclasses.replace(ch, name=alias), spec.interface, spec.namespace)
     except (OSError, can.CanError, ValueError, ImportError) as exc:
-        for bus in buses.values():
-            bus.shutdown()
-        raise PlantProcessError(f"cannot open {spec.interface} bus for channels {dict(spec.channels)}: {exc}") from None
+        bus_io.close_buses(buses)
+        raise PlantProcessError(f"cannot open {spec.interface} bus for channels {dict(spec.channels) or 'as configured'}: {exc}") from None
     return buses
 
 
@@ -115,6 +129,7 @@ class PlantProcess:
             raise PlantProcessError(f"control period {self.period} s is shorter than the plant sub-step")
         self.duration_s = duration_s
         self.cycles = 0
+        self.cycles_served = 0  # lockstep: cycles whose answers have been sent (tests wait on it)
         self.t = 0.0
         self.late_periods = 0
         self.tx_errors = 0
@@ -220,6 +235,7 @@ class PlantProcess:
                 self._advance()
                 bank.feedback(self.t, self._out)
                 self._housekeeping()
+                self.cycles_served = self.cycles
                 for c in synced:
                     synced[c] = False
                 mit_seen.clear()

@@ -1,0 +1,188 @@
+"""`amber-hil plant`: the simulated AMBER 3 as its own process on CAN (sim_plant.process).
+
+It serves the buses until SIGINT/SIGTERM (or `--duration` of simulated time), then prints a summary
+(fall, events, CAN counters, disturbances) and, with `--summary PATH`, writes it as JSON.
+Plant settings come from the robot file's `[plant]` and `[plant.drives]` tables (see
+sim_plant.dynamics.PlantConfig and sim_plant.drives.DriveEmulationConfig); the flags override them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+from amber_hil.robot.description import load_robot, read_robot_file
+
+INTERFACES = ("socketcan", "virtual", "udp_multicast")
+# Nominal sensor noise that --sensor-noise X multiplies: 1 encoder count, 0.1 mrad, 1 mrad/s.
+NOMINAL_ENCODER_NOISE_COUNTS = 1.0
+NOMINAL_IMU_PITCH_NOISE_RAD = 1e-4
+NOMINAL_IMU_RATE_NOISE_RAD_S = 1e-3
+
+
+class PlantArgumentError(ValueError):
+    """A `plant` flag is wrong; the message names it and what it accepts."""
+
+
+def _numbers(flag: str, text: str, names: str, count: tuple[int, ...]) -> list[float]:
+    parts = text.split(",")
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        raise PlantArgumentError(f"{flag} takes {names} (numbers separated by commas), got {text!r}") from None
+    if len(values) not in count:
+        raise PlantArgumentError(f"{flag} takes {names}, got {text!r}")
+    return values
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "plant", help="run the simulated AMBER 3 (drives + IMU) on CAN",
+        description="Serve the simulated AMBER 3 on CAN buses until SIGINT/SIGTERM or --duration.",
+    )
+    p.add_argument("--bus", choices=INTERFACES, default="virtual", help="python-can interface")
+    p.add_argument("--channels", default=None,
+                   help="python-can channel per robot channel, in [[can.channels]] order, comma separated "
+                        "(udp_multicast: GROUP or GROUP:PORT); default: the robot file's names")
+    p.add_argument("--port", type=int, default=None, help="udp_multicast port for groups given without one")
+    p.add_argument("--namespace", default="", help="run namespace for virtual/udp_multicast naming (drivers.bus)")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--config", type=Path, default=None, help="robot file merged over the packaged amber3.toml")
+    p.add_argument("--rate", type=float, default=None, help="control rate in Hz (default: [can] rate_hz)")
+    p.add_argument("--seed", type=int, default=0, help="seed of noise and frame loss")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many simulated seconds")
+    p.add_argument("--summary", type=Path, default=None, help="write the summary as JSON here")
+    d = p.add_argument_group("disturbances")
+    d.add_argument("--push", action="append", default=[], metavar="T,IMPULSE[,DURATION]",
+                   help="horizontal push on the torso: time s, impulse N*s (repeatable)")
+    d.add_argument("--mass-scale", type=float, default=None, help="scale the plant's masses (and inertias)")
+    d.add_argument("--inertia-scale", type=float, default=None, help="scale the plant's inertias (default: --mass-scale)")
+    d.add_argument("--ground-step", default=None, metavar="X,H", help="ground at height H m for x >= X m")
+    d.add_argument("--sensor-noise", type=float, default=None, metavar="X",
+                   help="factor on the nominal encoder (1 count) and IMU (0.1 mrad, 1 mrad/s) noise")
+    d.add_argument("--frame-loss", type=float, default=None, metavar="P", help="probability a frame is lost (each way)")
+    d.add_argument("--frame-delay", type=int, default=None, metavar="N", help="feedback frames go out N SYNCs late")
+    p.set_defaults(func=handle)
+
+
+def build(args: argparse.Namespace) -> dict[str, Any]:
+    """Validate everything and build the configs (nothing is opened): robot, can, plant, drives, bus spec."""
+    from drivers.config import parse_can_config
+    from sim_plant.drives import DriveEmulationConfig
+    from sim_plant.dynamics import PlantConfig, Push
+    from sim_plant.process import BusSpec
+
+    raw = read_robot_file(args.config)
+    robot = load_robot(raw=raw)
+    plant_table = dict(raw.get("plant", {}) or {})
+    drive_table = dict(plant_table.pop("drives", {}) or {})
+    plant_cfg = PlantConfig.from_toml(plant_table)
+    drive_cfg = DriveEmulationConfig.from_toml(drive_table)
+    can_raw = dict(raw)
+    if args.rate is not None:
+        if not args.rate > 0:
+            raise PlantArgumentError(f"--rate must be > 0 Hz, got {args.rate}")
+        can_raw["can"] = {**raw["can"], "rate_hz": args.rate}
+    can_cfg = parse_can_config(can_raw, robot.joint_names)
+
+    plant_over: dict[str, Any] = {}
+    pushes = list(plant_cfg.pushes)
+    for text in args.push:
+        v = _numbers("--push", text, "T,IMPULSE[,DURATION]", (2, 3))
+        pushes.append(Push(v[0], v[1], v[2] if len(v) == 3 else 0.0))
+    plant_over["pushes"] = tuple(pushes)
+    if args.mass_scale is not None:
+        plant_over["mass_scale"] = args.mass_scale
+        plant_over["inertia_scale"] = args.mass_scale
+    if args.inertia_scale is not None:
+        plant_over["inertia_scale"] = args.inertia_scale
+    if args.ground_step is not None:
+        x, h = _numbers("--ground-step", args.ground_step, "X,H", (2,))
+        plant_over["ground_step_x_m"], plant_over["ground_step_height_m"] = x, h
+    plant_cfg = dataclasses.replace(plant_cfg, **plant_over)
+
+    drive_over: dict[str, Any] = {}
+    if args.sensor_noise is not None:
+        if not args.sensor_noise >= 0:
+            raise PlantArgumentError(f"--sensor-noise is a factor >= 0, got {args.sensor_noise}")
+        drive_over["encoder_noise_counts"] = NOMINAL_ENCODER_NOISE_COUNTS * args.sensor_noise
+        drive_over["imu_pitch_noise_rad"] = NOMINAL_IMU_PITCH_NOISE_RAD * args.sensor_noise
+        drive_over["imu_rate_noise_rad_s"] = NOMINAL_IMU_RATE_NOISE_RAD_S * args.sensor_noise
+    if args.frame_loss is not None:
+        drive_over["tx_loss"] = drive_over["rx_loss"] = args.frame_loss
+    if args.frame_delay is not None:
+        drive_over["tx_delay_cycles"] = args.frame_delay
+    drive_cfg = dataclasses.replace(drive_cfg, **drive_over)
+
+    names = [c.name for c in can_cfg.channels]
+    channels: dict[str, str] = {}
+    if args.channels:
+        given = [c.strip() for c in args.channels.split(",") if c.strip()]
+        if len(given) != len(names):
+            raise PlantArgumentError(
+                f"--channels lists {len(given)} channel(s) {given}; the robot file has {len(names)}: {names} "
+                f"(give one per channel, in that order)"
+            )
+        channels = dict(zip(names, given))
+    if args.duration is not None and not args.duration > 0:
+        raise PlantArgumentError(f"--duration must be > 0 s, got {args.duration}")
+    spec = BusSpec(args.bus, channels, args.port, args.namespace)
+    return {"robot": robot, "can": can_cfg, "plant": plant_cfg, "drives": drive_cfg, "spec": spec}
+
+
+def handle(args: argparse.Namespace) -> int:
+    from sim_plant.process import PlantProcess, open_buses
+
+    built = build(args)
+    buses = open_buses(built["spec"], built["can"])
+    stop = threading.Event()
+
+    def on_signal(signum, frame):  # noqa: ARG001 (signal handler signature)
+        stop.set()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        process = PlantProcess(
+            built["robot"], built["can"], buses, mode=args.mode, plant_config=built["plant"],
+            drive_config=built["drives"], seed=args.seed, rate_hz=args.rate, duration_s=args.duration,
+        )
+        print(f"amber-hil plant: {args.mode} on {args.bus} {', '.join(f'{k}={b.channel_info}' for k, b in buses.items())}; "
+              f"stop with Ctrl-C", file=sys.stderr, flush=True)
+        summary = process.run(stop)
+        if stop.is_set() and summary["stopped_by"] == "stop":
+            summary["stopped_by"] = "signal"
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+        for bus in buses.values():
+            bus.shutdown()
+    print(_table(summary))
+    if args.summary is not None:
+        args.summary.parent.mkdir(parents=True, exist_ok=True)
+        args.summary.write_text(json.dumps(summary, indent=2, default=str))
+    return 0 if summary["error"] is None else 1
+
+
+def _table(s: dict[str, Any]) -> str:
+    fall = "no" if not s["fell"] else f"yes, at {s['fall']['t']:.3f} s: {s['fall']['reason']}"
+    ev = ", ".join(f"{k} {v}" for k, v in s["events"].items() if v)
+    can = s["can"]
+    lines = [
+        f"simulated {s['sim_time_s']:.3f} s in {s['cycles']} cycles ({s['mode']}, {s['rate_hz']:g} Hz), "
+        f"wall {s['wall_time_s']:.2f} s, stopped by {s['stopped_by']}",
+        f"fell: {fall}",
+        f"events: {ev or 'none'}",
+        f"CAN: rx {can['rx']}, tx {can['tx']}, unknown id {can['unknown_id']}, bad length {can['bad_length']}, "
+        f"lost tx/rx {can['tx_lost']}/{can['rx_lost']}, watchdog quick stops {can['watchdog_quick_stops']}, "
+        f"faults {can['faults']}",
+        f"drives: {', '.join(f'{j} {st}' for j, st in s['drive_states'].items())}",
+    ]
+    if s["emcy"]:
+        lines.append("EMCY: " + "; ".join(f"{e['joint']} 0x{e['code']:04X} at {e['t']:.3f} s ({e['reason']})" for e in s["emcy"][:10]))
+    return "\n".join(lines)

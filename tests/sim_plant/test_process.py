@@ -1,0 +1,294 @@
+"""The plant on CAN: lockstep exchange, determinism, watchdog, bad frames, NMT, faults, realtime, CLI."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from amber_hil.robot.description import load_robot
+from drivers import cia402
+from drivers.cia402 import State
+from drivers.config import parse_can_config
+from sim_plant.drives import EMCY_REFERENCE_LIMIT, DriveBank, DriveEmulationConfig
+from sim_plant.process import PlantProcess
+
+sys.path.insert(0, str(Path(__file__).parent))
+from can_master import TestMaster  # noqa: E402
+
+_names = itertools.count()
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return load_robot()
+
+
+@pytest.fixture(scope="module")
+def can_config(robot):
+    return parse_can_config(robot.raw, robot.joint_names)
+
+
+class Rig:
+    """Plant thread + test master on a fresh pair of virtual buses per channel."""
+
+    def __init__(self, robot, can_config, **kwargs):
+        tag = f"plant-test-{os.getpid()}-{next(_names)}-"
+        self.master_buses = {c.name: can.Bus(interface="virtual", channel=tag + c.name) for c in can_config.channels}
+        self.plant_buses = {c.name: can.Bus(interface="virtual", channel=tag + c.name) for c in can_config.channels}
+        self.process = PlantProcess(robot, can_config, self.plant_buses, **kwargs)
+        self.master = TestMaster(can_config, self.master_buses, robot)
+        self.process.start()
+
+    def close(self):
+        summary = self.process.stop()
+        for b in itertools.chain(self.master_buses.values(), self.plant_buses.values()):
+            b.shutdown()
+        return summary
+
+
+@pytest.fixture
+def rig(robot, can_config):
+    made = []
+
+    def make(**kwargs):
+        r = Rig(robot, can_config, **kwargs)
+        made.append(r)
+        return r
+
+    yield make
+    for r in made:
+        r.close()
+
+
+def enable(master, robot, cycles=8):
+    master.nmt_start()
+    for _ in range(cycles):
+        master.cycle(target=None)
+    assert all(s is State.OPERATION_ENABLED for s in master.states), master.states
+
+
+def test_enabled_drives_hold_the_squat_over_can(rig, robot):
+    r = rig()
+    enable(r.master, robot)
+    for _ in range(500):
+        assert r.master.cycle(target=robot.initial_pose_rad) == 7
+    s = r.close()
+    assert not s["fell"], s["fall"]
+    assert s["cycles"] == 508 and s["sim_time_s"] == pytest.approx(0.508)
+    assert all(v == "OPERATION_ENABLED" for v in s["drive_states"].values())
+    assert r.master.imu is not None and abs(r.master.imu[0]) < 0.1
+    np.testing.assert_allclose(r.master.position, r.process.plant.q[3:], atol=1e-4)  # counts, 26 µrad each
+    assert (0x01 + 0x700 - 0x700, 0x00) in r.master.heartbeats  # boot-up of node 1
+    assert (1, 0x05) in r.master.heartbeats  # then operational
+
+
+def test_with_the_drives_disabled_the_robot_falls_and_the_summary_says_why(rig):
+    r = rig()
+    r.master.nmt_start()
+    for _ in range(1500):
+        r.master.cycle(goal=State.SWITCH_ON_DISABLED)
+        if r.process.plant.fallen:
+            break
+    s = r.close()
+    assert s["fell"]
+    assert s["fall"]["reason"] and 0 < s["fall"]["t"] < 1.5
+    assert s["events"]["fall"] == 1
+    assert all(v == "SWITCH_ON_DISABLED" for v in s["drive_states"].values())
+
+
+def _run_lockstep(robot, can_config, seed, cycles=120):
+    drives = DriveEmulationConfig(encoder_noise_counts=3.0, imu_pitch_noise_rad=1e-3, tx_loss=0.05, rx_loss=0.02)
+    r = Rig(robot, can_config, seed=seed, drive_config=drives)
+    try:
+        r.master.nmt_start()
+        for k in range(cycles):
+            r.master.cycle(target=None if k < 8 else robot.initial_pose_rad,
+                           served=lambda k=k: r.process.cycles_served > k)
+    finally:
+        s = r.close()
+    # Each channel is one FIFO; the interleaving of two channels at the master is thread timing.
+    return {ch: [f for f in r.master.received if f[0] == ch] for ch in ("can0", "can1")}, s
+
+
+def test_two_lockstep_runs_with_one_seed_are_identical(robot, can_config):
+    a, sa = _run_lockstep(robot, can_config, seed=11)
+    b, sb = _run_lockstep(robot, can_config, seed=11)
+    c, _ = _run_lockstep(robot, can_config, seed=12)
+    assert sa["can"]["tx_lost"] > 0 and sa["can"]["rx_lost"] > 0  # the seed matters for something
+    assert a == b
+    assert sa["events"] == sb["events"] and sa["can"] == sb["can"]
+    assert a != c
+
+
+def test_the_watchdog_quick_stops_a_drive_whose_master_goes_quiet(rig, robot):
+    r = rig()
+    enable(r.master, robot)
+    r.master.silent.add(2)  # left ankle: no more RPDOs, SYNC goes on
+    watchdog = r.process.bank.emu.watchdog_s
+    for _ in range(int(watchdog * 1000) + 5):
+        r.master.cycle(target=robot.initial_pose_rad)
+    states = r.master.states
+    assert states[2] is State.QUICK_STOP_ACTIVE
+    assert all(s is State.OPERATION_ENABLED for i, s in enumerate(states) if i != 2)
+    node = r.process.bank.drives[2].node_id
+    assert ("can0", node, cia402.EMCY_COMMUNICATION_TIMEOUT) in r.master.emcy
+    s = r.close()
+    assert s["can"]["watchdog_quick_stops"] == 1
+    assert s["emcy"][0]["joint"] == "left_ankle" and "watchdog" in s["emcy"][0]["reason"]
+    # Quick stop holds (option 6): the joint still carries torque and the robot still stands.
+    assert not s["fell"]
+
+
+def test_unknown_ids_and_bad_lengths_are_counted_not_fatal(rig, robot, can_config):
+    r = rig()
+    enable(r.master, robot)
+    bus = r.master_buses["can0"]
+    bus.send(can.Message(arbitration_id=0x123, data=b"\x01\x02", is_extended_id=False))
+    bus.send(can.Message(arbitration_id=0x201, data=b"\x0f\x00\x00", is_extended_id=False))  # RPDO1, 3 bytes
+    bus.send(can.Message(arbitration_id=0x000, data=b"\x01", is_extended_id=False))  # NMT, 1 byte
+    bus.send(can.Message(arbitration_id=0x080, data=b"\x01\x02", is_extended_id=False))  # SYNC, 2 bytes
+    bus.send(can.Message(arbitration_id=0x1ABCDE, data=b"", is_extended_id=True))
+    for _ in range(5):
+        assert r.master.cycle(target=robot.initial_pose_rad) == 7
+    s = r.close()
+    assert s["can"]["unknown_id"] == 2
+    assert s["can"]["bad_length"] == 3
+    assert s["error"] is None and s["cycles"] == 8 + 5
+
+
+def test_nmt_stop_while_enabled_quick_stops_and_reset_node_reboots(rig, robot):
+    r = rig()
+    enable(r.master, robot)
+    bus = r.master_buses["can1"]
+    bus.send(can.Message(arbitration_id=0, data=cia402.encode_nmt(cia402.NmtCommand.STOP, 4), is_extended_id=False))
+    r.master.cycle(target=robot.initial_pose_rad)
+    bank = r.process.bank
+    assert bank.drives[3].state is State.QUICK_STOP_ACTIVE and bank.drives[3].nmt == cia402.NmtState.STOPPED
+    bus.send(can.Message(arbitration_id=0, data=cia402.encode_nmt(cia402.NmtCommand.RESET_NODE, 4), is_extended_id=False))
+    r.master.cycle(target=robot.initial_pose_rad)
+    r.master.cycle(target=robot.initial_pose_rad)
+    assert bank.drives[3].state is State.SWITCH_ON_DISABLED
+    assert r.master.heartbeats.count((4, 0x00)) == 2  # boot-up at start and after the reset
+
+
+def _enabled_bank(robot, can_config, **emu):
+    bank = DriveBank(robot, can_config, DriveEmulationConfig(**emu))
+    for d in bank.cia:
+        d.nmt = cia402.NmtState.OPERATIONAL
+        for word in (0x06, 0x07, 0x0F):
+            d.sm.controlword(word)
+        d.target = float(robot.initial_pose_rad[d.index])
+    bank._dirty = True
+    return bank
+
+
+def test_torque_only_in_operation_enabled_and_saturated(robot, can_config):
+    bank = _enabled_bank(robot, can_config)
+    q = robot.squat_configuration()
+    v = np.zeros(9)
+    out = np.zeros(6)
+    bank.drives[0].target += 1.0  # 1 rad error × kp 200 = 200 N·m demanded
+    bank._dirty = True
+    bank.joint_torque(0.0, q, v, out)
+    assert out[0] == pytest.approx(30.0)  # saturated at the joint limit
+    np.testing.assert_allclose(out[1:], 0.0, atol=200 / 39113.9)  # encoder quantisation only
+    bank.drives[0].sm.controlword(0x07)  # disable operation: switched on
+    bank._dirty = True
+    bank.joint_torque(0.0, q, v, out)
+    assert out[0] == 0.0
+
+
+def test_over_limit_position_faults_with_emcy(robot, can_config):
+    bank = _enabled_bank(robot, can_config)
+    q = robot.squat_configuration()
+    q[4] = robot.limits.position_rad[1, 1] + 0.1  # left knee past its upper limit + margin
+    out = np.zeros(6)
+    bank.joint_torque(0.01, q, np.zeros(9), out)
+    assert bank.drives[1].state is State.FAULT
+    frames: list = []
+    bank.housekeeping(0.01, frames)
+    emcy = [m for _, m in frames if m.arbitration_id == cia402.EMCY_BASE + bank.drives[1].node_id]
+    assert emcy and cia402.decode_emcy(emcy[0].data)[0] == EMCY_REFERENCE_LIMIT
+    bank.joint_torque(0.0105, q, np.zeros(9), out)
+    assert out[1] == 0.0
+
+
+def test_long_torque_saturation_faults(robot, can_config):
+    bank = _enabled_bank(robot, can_config, torque_fault_time_s=0.01)
+    bank.drives[5].target += 1.0
+    bank._dirty = True
+    q, v, out = robot.squat_configuration(), np.zeros(9), np.zeros(6)
+    for k in range(30):
+        bank.joint_torque(k * 0.0005, q, v, out)
+    assert bank.drives[5].state is State.FAULT and bank.drives[5].fault_code == cia402.EMCY_OVER_CURRENT
+
+
+def test_realtime_keeps_simulating_when_the_master_is_late(robot, can_config):
+    r = Rig(robot, can_config, mode="realtime", rate_hz=200.0)
+    try:
+        time.sleep(0.7)  # the master says nothing at all (a limp robot falls at ≈ 0.47 s)
+        t_quiet = r.process.t
+        r.master.nmt_start()
+        r.master.cycle(timeout=0.5)
+    finally:
+        s = r.close()
+    assert 0.5 < t_quiet <= 0.75
+    assert s["sim_time_s"] >= t_quiet and s["fell"]  # limp drives: it fell while nobody commanded it
+    assert r.master.imu is not None
+
+
+def test_cli_plant_exits_on_sigterm_with_a_summary(tmp_path):
+    summary = tmp_path / "s.json"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(
+        [sys.executable, "-c", "import sys; from amber_hil.cli import main; sys.exit(main(sys.argv[1:]))", "plant", "--bus", "virtual", "--mode", "realtime", "--rate", "100",
+         "--push", "0.1,5", "--sensor-noise", "1", "--summary", str(summary)],
+        stderr=subprocess.PIPE, stdout=subprocess.PIPE, env=env, text=True,
+    )
+    try:
+        line = proc.stderr.readline()
+        assert "stop with Ctrl-C" in line, line
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=20)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    s = json.loads(summary.read_text())
+    assert s["stopped_by"] == "signal" and s["mode"] == "realtime"
+    assert s["sim_time_s"] > 0.2 and s["fell"]
+    assert s["disturbances"]["pushes"][0]["impulse_ns"] == 5.0 and s["disturbances"]["encoder_noise_counts"] == 1.0
+    assert "fell: yes" in out
+
+
+def test_cli_plant_rejects_bad_flags_clearly(capsys):
+    from amber_hil.cli import main
+
+    assert main(["plant", "--channels", "a,b,c"]) == 2
+    assert "--channels lists 3" in capsys.readouterr().err
+    assert main(["plant", "--push", "1"]) == 2
+    assert "--push takes T,IMPULSE" in capsys.readouterr().err
+    assert main(["plant", "--mass-scale", "-1"]) == 2
+    assert "mass_scale must be a positive number" in capsys.readouterr().err
+
+
+def test_drive_config_errors_name_the_key():
+    from sim_plant.drives import DriveConfigError
+
+    with pytest.raises(DriveConfigError, match="quick_stop_option"):
+        DriveEmulationConfig(quick_stop_option=9)
+    with pytest.raises(DriveConfigError, match="unknown key"):
+        DriveEmulationConfig.from_toml({"watchdog": 1})
+    with pytest.raises(DriveConfigError, match="tx_loss"):
+        dataclasses.replace(DriveEmulationConfig(), tx_loss=1.5)
