@@ -261,6 +261,9 @@ class ClfQpController:
         terminal = bool(config.mpc.terminal_constraints) and self.with_mpc_block
         self.problem = ClfQp(robot, config, n_block, terminal, slack=False)
         self.fallback_problem = ClfQp(robot, config, n_block, terminal, slack=True)
+        if n_block:
+            self._constant_mpc_blocks(self.problem)
+            self._constant_mpc_blocks(self.fallback_problem)
         self.counters = Counters()
         self.schedule: GaitSchedule | None = None
         # The plan's support region (eq. 18 bounds): the sole, cut to the CoP offset the ankle can
@@ -555,17 +558,24 @@ class ClfQpController:
         if P.n_mpc:
             self._fill_mpc(P, horizon)
 
+    def _constant_mpc_blocks(self, P: ClfQp) -> None:
+        """H_p (21), B_zmp (18), the terminal rows (17) and the bridge's U row never change: set once."""
+        b = self.mpc.blocks
+        P.Ppat.dense[P.iU, P.iU] = self.config.qp.mpc_weight * b.H
+        P.Apat.dense[P.r_mpc, P.iU] = b.G
+        P.Apat.dense[P.r_term, P.iU] = b.T[:P.r_term.stop - P.r_term.start]
+        P.Apat.dense[P.r_bridge, P.iU] = b.bridge_row
+        if P.r_mpc2.stop > P.r_mpc2.start:
+            P.Apat.dense[P.r_mpc2, P.iU] = b.G
+
     def _fill_mpc(self, P: ClfQp, horizon) -> None:
         blocks = self.mpc.qp_blocks(self.x0, horizon)
         w = self.config.qp.mpc_weight
-        Ad, Pd = P.Apat.dense, P.Ppat.dense
-        np.multiply(blocks.H, w, out=Pd[P.iU, P.iU])
+        Ad = P.Apat.dense
         np.multiply(blocks.f, w, out=P.q[P.iU])
-        Ad[P.r_mpc, P.iU] = blocks.G
         P.l[P.r_mpc] = blocks.lower
         P.u[P.r_mpc] = blocks.upper
         if P.r_term.stop > P.r_term.start:
-            Ad[P.r_term, P.iU] = blocks.T
             P.l[P.r_term] = blocks.t_rhs
             P.u[P.r_term] = blocks.t_rhs
         # bridge (22): (z₀/g)(J̇_xc q̇ − J_xc D⁻¹H + J_xc D⁻¹B̄ ū) + x_z(U) = x_c
@@ -573,12 +583,10 @@ class ClfQpController:
         np.dot(self.terms.com_jacobian[0], self.dyn.M, out=self._com_row)
         rb = P.r_bridge
         np.multiply(self._com_row[:N_UBAR], k, out=Ad[rb, :N_UBAR])
-        Ad[rb, P.iU] = blocks.bridge_row
         lf2_xc = self.terms.com_drift[0] - self._com_row[N_UBAR]
         rhs = self.terms.com[0] - k * lf2_xc - blocks.bridge_const[0]
         P.l[rb] = rhs
         P.u[rb] = rhs
-        self._blocks = blocks
 
     def _fill_fallback(self, horizon) -> None:
         """Copy the primary's data into the slack problem (same rows first, then slack entries)."""
@@ -590,7 +598,6 @@ class ClfQpController:
         F.l[:m] = P.l
         F.u[:m] = P.u
         if P.n_mpc:
-            F.Apat.dense[F.r_mpc2, F.iU] = P.Apat.dense[P.r_mpc, P.iU]
             F.l[F.r_mpc] = P.l[P.r_mpc]
             F.u[F.r_mpc] = INF
             F.l[F.r_mpc2] = -INF
