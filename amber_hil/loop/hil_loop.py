@@ -155,10 +155,11 @@ class HilLoop:
         wall0 = time.perf_counter()
         self.clock.start()
         try:
-            if self.stop_request.is_set():
-                raise RuntimeError("the run was stopped before the loop started")
-            # NMT start goes out before the first SYNC, so the first SYNC is already answered.
-            self._start(0.0)
+            if self.stop_request.is_set():  # a signal during start-up: never enable, stop the safe way
+                self._stop("signal", f"stop requested ({self.stop_reason}) before the loop started", 0.0)
+            else:
+                # NMT start goes out before the first SYNC, so the first SYNC is already answered.
+                self._start(0.0)
             while self.modes.mode not in (Mode.STOPPING, Mode.FAULT, Mode.DISABLED):
                 self._tick()
         except BaseException as exc:  # noqa: BLE001 (any failure of the tick must end in a safe stop)

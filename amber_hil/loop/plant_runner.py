@@ -85,6 +85,7 @@ class PlantSubprocess:
         self._lines: deque[str] = deque(maxlen=40)
         self._ready = threading.Event()
         self._reader: threading.Thread | None = None
+        self._ready_line: str | None = None
         self.description = "plant process"
 
     def start(self) -> None:
@@ -95,7 +96,7 @@ class PlantSubprocess:
                                      text=True, env=env, start_new_session=True)
         self._reader = threading.Thread(target=self._read, name="plant-stderr", daemon=True)
         self._reader.start()
-        if not self._ready.wait(START_TIMEOUT_S) or self.proc.poll() is not None:
+        if not self._ready.wait(START_TIMEOUT_S) or self.proc.poll() is not None or self._ready_line is None:
             self.stop()
             raise PlantStartError(
                 f"the plant process did not start (exit {self.proc.returncode}); its output:\n" + "\n".join(self._lines)

@@ -112,12 +112,13 @@ class Session:
         plant_summary: dict[str, Any] | None = None
         prepared, go = threading.Event(), threading.Event()
         thread = threading.Thread(target=loop.run, args=(prepared, go), name="hil-loop")
+        restore_signals = self._signals(loop)
         try:
             if self.on_parts is not None:
                 self.on_parts(parts)
             thread.start()
             prepared.wait()
-            if o.plant:
+            if o.plant and not self.stop_request.is_set():
                 from amber_hil.loop.plant_runner import make_plant
 
                 plant = make_plant(o, interface, namespace, app.rate_hz)
@@ -132,9 +133,12 @@ class Session:
                 self.stop_request.set()
                 go.set()
             thread.join()
-            if plant is not None:
-                plant_summary = plant.stop()
-            summary.extra["telemetry"] = parts.close()
+            try:
+                if plant is not None:
+                    plant_summary = plant.stop()
+                summary.extra["telemetry"] = parts.close()
+            finally:
+                restore_signals()
         summary.plant = plant_summary
         if plant_summary and plant_summary.get("fell") and not summary.fell:
             fall = plant_summary.get("fall") or {}
@@ -165,16 +169,8 @@ class Session:
 
     # ------------------------------------------------------------------------------ running
     def _wait_loop(self, thread: threading.Thread, loop) -> None:
-        """Main thread while the loop runs: SIGINT/SIGTERM become a stop request; the progress line."""
+        """Main thread while the loop runs: the progress line (signals: see `_signals`)."""
         o = self.options
-
-        def on_signal(signum, frame):  # noqa: ARG001
-            loop.stop_reason = signal.Signals(signum).name
-            self.stop_request.set()
-
-        previous = {}
-        if threading.current_thread() is threading.main_thread():
-            previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         progress = Progress(o.progress)
         wall0 = time.perf_counter()
         try:
@@ -185,10 +181,22 @@ class Session:
                                             time.perf_counter() - wall0, loop.modes.mode.value))
         finally:
             progress.close()
+
+    def _signals(self, loop):
+        """SIGINT/SIGTERM become a stop request for the whole run (start-up included); returns a restorer."""
+        def on_signal(signum, frame):  # noqa: ARG001
+            loop.stop_reason = signal.Signals(signum).name
+            self.stop_request.set()
+
+        if threading.current_thread() is not threading.main_thread():
+            return lambda: None
+        previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+
+        def restore() -> None:
             for s, h in previous.items():
                 signal.signal(s, h)
-            if thread.is_alive():  # only if the main thread itself was interrupted
-                self.stop_request.set()
+
+        return restore
 
 
 def run_session(options: RunOptions) -> int:

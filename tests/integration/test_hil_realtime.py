@@ -1,7 +1,7 @@
 """Realtime runs across processes: `amber-hil sim` (loop + plant process on udp_multicast) stopped by
 an e-stop sent over Zenoh from a third process (`amber-hil ctl`), and by SIGINT; `amber-hil run` on
 a robot file whose channels are served by a separately started plant (the loop without a plant of
-its own, as on the robot). Low rate (100 Hz, with a 1 s stale budget: other jobs share the 2 cores): this 2-core shared machine cannot carry a 1 kHz
+its own, as on the robot). Low rate (200 Hz, with a 0.5 s stale budget: other jobs share the 2 cores): this 2-core shared machine cannot carry a 1 kHz
 realtime exchange over udp_multicast (DESIGN section 7).
 """
 
@@ -66,7 +66,7 @@ def test_estop_over_zenoh_stops_a_realtime_sim(tmp_path, loop_config):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     summary = tmp_path / "s.json"
     sim = subprocess.Popen(
-        [*CLI, "sim", "--bus", "udp_multicast", "--mode", "realtime", "--rate", "100", "--controller", "hold",
+        [*CLI, "sim", "--bus", "udp_multicast", "--mode", "realtime", "--rate", "200", "--controller", "hold",
          "--duration", "120", "--config", str(loop_config), "--ops", endpoint, "--summary", str(summary),
          "--rrd", str(tmp_path / "r.rrd")],
         cwd=tmp_path, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -75,11 +75,17 @@ def test_estop_over_zenoh_stops_a_realtime_sim(tmp_path, loop_config):
             st = status(endpoint)
             return st is not None and st["status"].get("mode") == "STANDING"
 
-        wait_for(standing, 120, "the sim to stand")
+        try:
+            wait_for(standing, 120, "the sim to stand")
+        except AssertionError:
+            sim.kill()
+            raise AssertionError("the sim did not stand: " + sim.communicate()[1][-3000:]) from None
         time.sleep(1.0)
         r = subprocess.run([*CLI, "ctl", "--endpoint", endpoint, "estop"], capture_output=True, text=True,
                            env=env(), timeout=60)
-        assert r.returncode == 0, r.stdout + r.stderr
+        if r.returncode != 0:
+            sim.kill()
+            raise AssertionError(f"estop not taken: {r.stdout}{r.stderr}; the sim said: {sim.communicate()[1][-3000:]}")
         out, err = sim.communicate(timeout=120)
     finally:
         if sim.poll() is None:
@@ -95,18 +101,21 @@ def test_estop_over_zenoh_stops_a_realtime_sim(tmp_path, loop_config):
 def test_sigint_stops_a_realtime_sim_the_safe_way(tmp_path, loop_config):
     summary = tmp_path / "s.json"
     sim = subprocess.Popen(
-        [*CLI, "sim", "--bus", "udp_multicast", "--mode", "realtime", "--rate", "100", "--controller", "hold",
+        [*CLI, "sim", "--bus", "udp_multicast", "--mode", "realtime", "--rate", "200", "--controller", "hold",
          "--duration", "120", "--config", str(loop_config), "--summary", str(summary), "--rrd", str(tmp_path / "r.rrd")],
         cwd=tmp_path, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        wait_for(lambda: any(p.name.endswith(".rrd") for p in tmp_path.iterdir()) and (tmp_path / "r.rrd").stat().st_size > 0,
-                 120, "the recording to start")
+        line = ""
+        while "plant process" not in line:  # the plant is up: the loop is running
+            line = sim.stderr.readline()
+            assert line, "the sim ended before its plant started"
         time.sleep(3.0)
         sim.send_signal(signal.SIGINT)
         out, err = sim.communicate(timeout=120)
     finally:
         if sim.poll() is None:
             sim.kill()
+    assert summary.exists(), err[-3000:]
     s = json.loads(summary.read_text())
     assert sim.returncode == 1 and s["stopped_by"] == "signal", (s["stopped_by"], s["faults"], err[-2000:])
     assert "SIGINT" in s["modes"][-2]["reason"]
@@ -118,7 +127,7 @@ def test_run_drives_a_robot_on_its_own_channels(tmp_path):
     raw = read_robot_file()
     tag = f"t{os.getpid()}"
     names = {c["name"]: f"{tag}{c['name']}" for c in raw["can"]["channels"]}
-    lines = ["[can]", "rate_hz = 100", "max_load_pct = 70.0"]
+    lines = ["[can]", "rate_hz = 200", "max_load_pct = 70.0"]
     for c in raw["can"]["channels"]:
         lines += ["[[can.channels]]", f'name = "{names[c["name"]]}"', 'interface = "udp_multicast"', "fd = true",
                   f"bitrate = {c['bitrate']}", f"dbitrate = {c['dbitrate']}"]
