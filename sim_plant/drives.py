@@ -374,28 +374,23 @@ class DriveBank:
             c for c in self.channels if any(d.channel == c for d in self.cia) or (self.imu and self.imu.channel == c)
         )
         n = len(self.drives)
-        self.kp = np.array([d.cfg.kp for d in self.drives])
-        self.kd = np.array([d.cfg.kd for d in self.drives])
-        self.offset = np.array([d.cfg.offset_rad for d in self.drives])
-        self.limit = np.array([d.torque_limit if isinstance(d, Cia402Drive) else 0.0 for d in self.drives])
-        # Encoder scale on the drive's side; MIT motors report their float positions (1: no rounding used).
-        self._scale = np.array([d.cfg.direction * d.cfg.counts_per_rad if isinstance(d, Cia402Drive) else 1.0
-                                for d in self.drives])
-        self._sat_since = np.full(n, np.nan)
-        self._sat_tracking = False
-        self._no_fault = np.zeros(n, dtype=bool)
+        # The CSP law's constants per joint, as Python floats (see joint_torque).
+        self._kp = [float(d.cfg.kp) for d in self.drives]
+        self._kd = [float(d.cfg.kd) for d in self.drives]
+        self._lim = [d.torque_limit if isinstance(d, Cia402Drive) else 0.0 for d in self.drives]
+        self._off = [float(d.cfg.offset_rad) for d in self.drives]
+        self._scale = [d.cfg.direction * d.cfg.counts_per_rad if isinstance(d, Cia402Drive) else 1.0 for d in self.drives]
+        self._pos_lo_list = (robot.limits.position_rad[:, 0] - self.emu.position_margin_rad).tolist()
+        self._pos_hi_list = (robot.limits.position_rad[:, 1] + self.emu.position_margin_rad).tolist()
+        self._vel_max_list = (robot.limits.velocity_rad_s * self.emu.velocity_fault_factor).tolist()
+        self._on_list = [0.0] * n
+        self._saturated = [False] * n
+        self._sat_since: list[float | None] = [None] * n
+        self._tau_list = [0.0] * n
+        self._loop: tuple = ()
         self._any_on = False
-        self._on = np.zeros(n)
-        self._qd = np.zeros(n)
-        self._vd = np.zeros(n)
-        self._toff = np.zeros(n)
-        self._qhat = np.zeros(n)
-        self._tau = np.zeros(n)
-        self._pos_lo = robot.limits.position_rad[:, 0] - self.emu.position_margin_rad
-        self._pos_hi = robot.limits.position_rad[:, 1] + self.emu.position_margin_rad
-        self._vel_max = robot.limits.velocity_rad_s * self.emu.velocity_fault_factor
-        self._q = np.zeros(n)
-        self._v = np.zeros(n)
+        self._qlist = [0.0] * n
+        self._vlist = [0.0] * n
         self._pitch = 0.0
         self._rate = 0.0
         self._delayed: list[list[can.Message]] = []
@@ -409,8 +404,8 @@ class DriveBank:
     # ----------------------------------------------------------------------------- frames in
     def set_plant_state(self, q: np.ndarray, v: np.ndarray, pitch: float, rate: float) -> None:
         """The state the next feedback reports (the plant's state after its last step)."""
-        self._q[:] = q[3:]
-        self._v[:] = v[3:]
+        self._qlist = q[3:].tolist()
+        self._vlist = v[3:].tolist()
         self._pitch, self._rate = pitch, rate
 
     def handle(self, channel: str, msg: can.Message, t: float) -> str:
@@ -437,7 +432,7 @@ class DriveBank:
             self.counters["nmt"] += 1
             for d in self.cia:
                 if d.channel == channel and node in (0, d.node_id):
-                    d.nmt_command(command, t, float(self._q[d.index]))
+                    d.nmt_command(command, t, self._qlist[d.index])
                     self._dirty = True
             return "nmt"
         route = self._routes.get((channel, cob))
@@ -456,7 +451,7 @@ class DriveBank:
         else:
             i = drive.index
             was = drive.enabled
-            reply = drive.frame(msg.data, t, float(self._q[i]), float(self._v[i]))
+            reply = drive.frame(msg.data, t, self._qlist[i], self._vlist[i])
             self._dirty = self._dirty or was != drive.enabled
             self._pending.append((channel, _copy(reply)))
         return kind
@@ -466,7 +461,7 @@ class DriveBank:
         """SYNC on `channel` (None: every channel): the drives there take their latched RPDOs."""
         for d in self.cia:
             if channel is None or d.channel == channel:
-                d.commit(t, float(self._q[d.index]))
+                d.commit(t, self._qlist[d.index])
         self.counters["watchdog_quick_stops"] = sum(d.watchdog_trips for d in self.cia)
         self._dirty = True  # targets and states may have changed
 
@@ -479,7 +474,7 @@ class DriveBank:
             if channel is None or d.channel == channel:
                 n = self.rng.normal(0.0, noise) if noise else 0.0
                 i = d.index
-                for m in d.feedback(float(self._q[i]), float(self._v[i]), float(self._tau[i]), n):
+                for m in d.feedback(self._qlist[i], self._vlist[i], self._tau_list[i], n):
                     frames.append((d.channel, m))
         if self.imu is not None and (channel is None or self.imu.channel == channel):
             pn, rn = self.emu.imu_pitch_noise_rad, self.emu.imu_rate_noise_rad_s
@@ -525,71 +520,80 @@ class DriveBank:
 
     # ---------------------------------------------------------------------- torque, every sub-step
     def _refresh(self) -> None:
+        loop = []
         for d in self.cia:
-            self._on[d.index], self._qd[d.index], self._vd[d.index], self._toff[d.index] = d.loop_terms()
-        self._any_on = bool(self._on.any())
+            i = d.index
+            on, qd, vd, toff = d.loop_terms()
+            self._on_list[i] = on
+            loop.append((i, on, qd, vd, toff, self._kp[i], self._kd[i], self._lim[i], self._off[i], self._scale[i]))
+        self._loop = tuple(loop)
+        self._any_on = any(self._on_list)
         self._dirty = False
 
     def joint_torque(self, t: float, q: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
-        """The drives' position loops at this sub-step (the `TorqueSource` of `HybridPlant.advance`)."""
-        qj, vj = q[3:], v[3:]
-        self._q[:] = qj
-        self._v[:] = vj
+        """The drives' position loops at this sub-step (the `TorqueSource` of `HybridPlant.advance`).
+
+        Six scalars: plain Python floats are faster here than numpy on 6-vectors.
+        """
+        qj = q[3:].tolist()
+        vj = v[3:].tolist()
+        self._qlist, self._vlist = qj, vj
         if self._dirty:
             self._refresh()
-        # Encoder quantisation: the drive sees whole counts on its own side of the gear.
-        qhat = self._qhat
-        np.subtract(qj, self.offset, out=qhat)
-        qhat *= self._scale
-        np.round(qhat, out=qhat)
-        qhat /= self._scale
-        qhat += self.offset
-        tau = self.kp * (self._qd - qhat) + self.kd * (self._vd - vj) + self._toff
-        saturated = (np.abs(tau) > self.limit) & (self._on > 0)
-        np.clip(tau, -self.limit, self.limit, out=tau)
-        tau *= self._on
+        tau = self._tau_list
+        for i, on, qd, vd, toff, kp, kd, lim, off, scale in self._loop:
+            if not on:
+                tau[i] = 0.0
+                continue
+            # Encoder quantisation: the drive sees whole counts on its own side of the gear.
+            qhat = round((qj[i] - off) * scale) / scale + off
+            x = kp * (qd - qhat) + kd * (vd - vj[i]) + toff
+            if x > lim or x < -lim:
+                x = lim if x > 0 else -lim
+                self._saturated[i] = True
+            else:
+                self._saturated[i] = False
+            tau[i] = x
         for d in self.mit:
             i = d.index
-            d.torque = d.scaling.motor_to_torque(d.motor_torque(t, float(qj[i]), float(vj[i])))
+            d.torque = d.scaling.motor_to_torque(d.motor_torque(t, qj[i], vj[i]))
             tau[i] = d.torque
-        self._tau[:] = tau
         out[:] = tau
         if self._any_on:
-            self._check_limits(t, qj, vj, saturated)
+            self._check_limits(t, qj, vj)
 
-    def _check_limits(self, t: float, qj: np.ndarray, vj: np.ndarray, saturated: np.ndarray) -> None:
-        powered = self._on > 0
-        pos = powered & ((qj < self._pos_lo) | (qj > self._pos_hi))
-        vel = powered & (np.abs(vj) > self._vel_max)
-        # I²t-style: how long each drive has been saturated without a break (nan: not saturated).
-        over = self._no_fault
-        if saturated.any() or self._sat_tracking:
-            self._sat_since[~saturated] = np.nan
-            self._sat_since[saturated & np.isnan(self._sat_since)] = t
-            self._sat_tracking = bool(saturated.any())
-            over = saturated & (t - self._sat_since > self.emu.torque_fault_time_s)
-        if not (pos.any() or vel.any() or over.any()):
-            return
+    def _check_limits(self, t: float, qj: list[float], vj: list[float]) -> None:
         for d in self.cia:
             i = d.index
-            if pos[i]:
+            if not self._on_list[i]:
+                continue
+            if qj[i] < self._pos_lo_list[i] or qj[i] > self._pos_hi_list[i]:
                 d.fault(t, EMCY_REFERENCE_LIMIT, EMCY_REGISTER_GENERIC, f"position {qj[i]:.3f} rad beyond limits")
-            elif vel[i]:
+            elif abs(vj[i]) > self._vel_max_list[i]:
                 d.fault(t, EMCY_VELOCITY_CONTROLLER, EMCY_REGISTER_GENERIC, f"velocity {vj[i]:.2f} rad/s over limit")
-            elif over[i]:
+            elif self._saturated[i]:
+                # I²t-style: how long this drive has been saturated without a break.
+                since = self._sat_since[i]
+                if since is None:
+                    self._sat_since[i] = t
+                    continue
+                if t - since <= self.emu.torque_fault_time_s:
+                    continue
                 d.fault(t, cia402.EMCY_OVER_CURRENT, EMCY_REGISTER_CURRENT,
                         f"torque saturated at {d.torque_limit} N*m for more than {self.emu.torque_fault_time_s} s")
             else:
+                self._sat_since[i] = None
                 continue
+            self._sat_since[i] = None
             self.counters["faults"] += 1
-        self._dirty = True  # the fault reaction cuts the torque from the next sub-step
+            self._dirty = True  # the fault reaction cuts the torque from the next sub-step
 
     # ------------------------------------------------------------------------------- reporting
     def drive_states(self) -> dict[str, str]:
         return {d.cfg.joint: (d.state.name if isinstance(d, Cia402Drive) else d.state) for d in self.drives}
 
     def applied_torque(self) -> np.ndarray:
-        return self._tau.copy()
+        return np.array(self._tau_list)
 
 
 def _copy(msg: can.Message) -> can.Message:

@@ -254,6 +254,7 @@ class HybridPlant:
         self._terms = ModelTerms.empty(self.robot)  # only sole Jacobians are filled: for impact_map
         nv = self._model.nv
         self._h = float(self.config.substep_s)
+        self._has_step = math.isfinite(self.config.ground_step_x_m) and self.config.ground_step_height_m != 0.0
         self._sole = [self.robot.sole_frame[s] for s in SIDES]
         self._toe = [self.robot.toe_frame[s] for s in SIDES]
         self._heel = [self.robot.heel_frame[s] for s in SIDES]
@@ -424,7 +425,7 @@ class HybridPlant:
     def _contact_rows(self, i: int) -> None:
         m, d = self._model, self._data
         fid = self._sole[i]
-        self._J[i][:] = pin.getFrameJacobian(m, d, fid, _LWA)[_SAGITTAL]
+        self._J[i][:] = pin.getFrameJacobian(m, d, fid, _LWA)[0::2]  # rows x, z, pitch (0, 2, 4)
         acc = pin.getFrameClassicalAcceleration(m, d, fid, _LWA)
         self._drift[i][0] = acc.linear[0]
         self._drift[i][1] = acc.linear[2]
@@ -536,6 +537,8 @@ class HybridPlant:
             return True
         landing = []
         for i in range(2):
+            if self._contact[i] and not self._has_step:
+                continue  # a flat stance foot on flat ground is where its constraint holds it
             toe = d.oMf[self._toe[i]].translation
             heel = d.oMf[self._heel[i]].translation
             if self._contact[i]:

@@ -1,0 +1,167 @@
+"""Speed of the simulated plant in lockstep: simulated seconds per wall second, and step times.
+
+Three measurements, AMBER 3 holding its squat with every drive enabled (1 kHz control, the plant's
+configured sub-step, 0.5 ms by default):
+
+- ``plant``: the plant alone, one lockstep cycle as `sim_plant.process` runs it but without a bus:
+  commit the RPDOs, advance one period (dynamics + the six drives' position loops at every sub-step),
+  encode the TPDOs and the IMU frame, heartbeats. This is the number the issue's ≥ 5× target is about.
+- ``dynamics``: `HybridPlant.step` alone (torques held over the period, no drive emulation).
+- ``lockstep_can``: the whole `PlantProcess` thread on python-can's virtual bus (two FD channels)
+  against a minimal master thread in this process (SYNC, wait for the 7 replies, 6 RPDOs): the
+  round trip a lockstep test sees, on 2 shared cores including the master's own Python.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+from amber_hil.bench import main, percentiles_us
+
+NAME = "plant"
+DESCRIPTION = "simulated plant in lockstep: sim s per wall s (plant alone, dynamics only, over virtual CAN)"
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--plant-seconds", type=float, default=5.0, help="simulated seconds per measurement")
+
+
+def _setup():
+    from amber_hil.robot.description import load_robot
+    from drivers.config import parse_can_config
+
+    robot = load_robot()
+    return robot, parse_can_config(robot.raw, robot.joint_names)
+
+
+def _enabled_bank(robot, can_config):
+    from drivers import cia402
+    from sim_plant.drives import DriveBank
+
+    bank = DriveBank(robot, can_config)
+    for d in bank.cia:
+        d.nmt = cia402.NmtState.OPERATIONAL
+        for word in (0x06, 0x07, 0x0F):
+            d.sm.controlword(word)
+        d.target = float(robot.initial_pose_rad[d.index])
+    bank.commit(0.0)
+    return bank
+
+
+def _plant_alone(robot, can_config, seconds: float, period: float) -> dict:
+    from sim_plant.dynamics import HybridPlant
+
+    plant = HybridPlant(robot)
+    bank = _enabled_bank(robot, can_config)
+    out: list = []
+    times = []
+    n = round(seconds / period)
+    wall0 = time.perf_counter()
+    for _ in range(n):
+        t0 = time.perf_counter()
+        bank.commit(plant.t)
+        plant.advance(period, bank)
+        bank.set_plant_state(plant.q, plant.v, plant.torso_pitch, plant.torso_pitch_rate)
+        bank.feedback(plant.t, out)
+        bank.housekeeping(plant.t, out)
+        out.clear()
+        times.append(time.perf_counter() - t0)
+    wall = time.perf_counter() - wall0
+    if plant.fallen:
+        raise RuntimeError(f"benchmark invalid: the holding plant fell ({plant.fall})")
+    return {"plant_sim_s_per_wall_s": plant.t / wall, **percentiles_us(times, "plant_cycle"),
+            "plant_substep_us_mean": wall / (n * plant.substeps(period)) * 1e6}
+
+
+def _dynamics_alone(robot, seconds: float, period: float) -> dict:
+    import numpy as np
+
+    from sim_plant.dynamics import HybridPlant
+
+    plant = HybridPlant(robot)
+    target = robot.initial_pose_rad
+    tau = np.zeros(6)
+    times = []
+    n = round(seconds / period)
+    wall0 = time.perf_counter()
+    for _ in range(n):
+        t0 = time.perf_counter()
+        np.clip(200.0 * (target - plant.q[3:]) - 5.0 * plant.v[3:], -30.0, 30.0, out=tau)
+        plant.step(tau, period)
+        times.append(time.perf_counter() - t0)
+    wall = time.perf_counter() - wall0
+    if plant.fallen:
+        raise RuntimeError(f"benchmark invalid: the holding plant fell ({plant.fall})")
+    return {"dynamics_sim_s_per_wall_s": plant.t / wall, **percentiles_us(times, "dynamics_cycle")}
+
+
+def _lockstep_can(robot, can_config, seconds: float) -> dict:
+    import os
+
+    import can
+
+    from drivers import cia402
+    from sim_plant.process import PlantProcess
+
+    tag = f"bench-plant-{os.getpid()}-"
+    master = {c.name: can.Bus(interface="virtual", channel=tag + c.name) for c in can_config.channels}
+    plant_buses = {c.name: can.Bus(interface="virtual", channel=tag + c.name) for c in can_config.channels}
+    process = PlantProcess(robot, can_config, plant_buses, mode="lockstep")
+    frames = [cia402.Cia402Frames(d.node_id, can_config.channel(d.channel).fd) for d in can_config.drives]
+    scaling = [cia402.Cia402Scaling.from_drive(d) for d in can_config.drives]
+    cmd = [cia402.PdoValues() for _ in can_config.drives]
+    expected = sum(f.n_tpdo for f in frames) + 1
+    sync = can.Message(arbitration_id=cia402.SYNC_ID, data=b"", is_extended_id=False)
+    process.start()
+    try:
+        for name, bus in master.items():
+            bus.send(can.Message(arbitration_id=0, data=cia402.encode_nmt(cia402.NmtCommand.START), is_extended_id=False))
+        n = round(seconds * process.rate_hz)
+        times = []
+        wall0 = time.perf_counter()
+        for k in range(n):
+            t0 = time.perf_counter()
+            for bus in master.values():
+                bus.send(sync)
+            got = 0
+            while got < expected:
+                for bus in master.values():
+                    msg = bus.recv(timeout=0.0005)
+                    if msg is not None and (0x181 <= msg.arbitration_id <= 0x1FF):
+                        got += 1
+                if time.perf_counter() - t0 > 1.0:
+                    raise RuntimeError("benchmark invalid: the plant stopped answering")
+            word = (0x06, 0x07)[k] if k < 2 else 0x0F
+            for i, (d, f) in enumerate(zip(can_config.drives, frames)):
+                cmd[i].word = word
+                cmd[i].position = scaling[i].position_to_counts(float(robot.initial_pose_rad[i]))
+                for m in f.rpdo_messages(cmd[i]):
+                    master[d.channel].send(m)
+            times.append(time.perf_counter() - t0)
+        wall = time.perf_counter() - wall0
+    finally:
+        summary = process.stop()
+        for b in list(master.values()) + list(plant_buses.values()):
+            b.shutdown()
+    if summary["fell"]:
+        raise RuntimeError(f"benchmark invalid: the holding plant fell ({summary['fall']})")
+    return {"lockstep_can_sim_s_per_wall_s": summary["sim_time_s"] / wall, **percentiles_us(times, "lockstep_can_cycle"),
+            "lockstep_can_plant_step_us_p50": summary["step_us_p50"], "lockstep_can_plant_step_us_p99": summary["step_us_p99"]}
+
+
+def run(args) -> dict:
+    robot, can_config = _setup()
+    seconds = 0.5 if getattr(args, "quick", False) else float(getattr(args, "plant_seconds", 5.0))
+    period = 1.0 / can_config.rate_hz
+    from sim_plant.dynamics import PlantConfig
+
+    result = {"control_rate_hz": can_config.rate_hz, "substep_us": PlantConfig().substep_s * 1e6}
+    result.update(_plant_alone(robot, can_config, seconds, period))
+    result.update(_dynamics_alone(robot, seconds, period))
+    result.update(_lockstep_can(robot, can_config, min(seconds, 2.0)))
+    return result
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.modules[__name__]))
