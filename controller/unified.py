@@ -320,7 +320,9 @@ class ClfQpController:
         self.delta = 0.0
         self._fallback_run = 0
         self._lifted = False
+        self._landed = False
         self._free_side = None
+        self._swing_side = None
         self._swing_started = -1
         self._impact_dv = 0.0
         self._impact_t = -INF
