@@ -26,6 +26,7 @@ REPO = Path(__file__).resolve().parents[2]
 HARNESS_PATH = REPO / "deploy" / "vcan-vm" / "vcan_vm.py"
 CAN_SETUP = REPO / "deploy" / "can-setup.sh"
 RUNNER_NAME = "test_vcan_group_in_vm"
+RUNNER_PATH = Path(__file__).with_name("test_vm_runner.py")
 VM_NODEIDS = pytest.StashKey[list]()
 VM_TIMING = pytest.StashKey[dict]()
 
@@ -60,6 +61,14 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     if vcan_mode() == "vm":
         moved = vcan_tests
         config.stash[VM_NODEIDS] = [item.nodeid for item in vcan_tests]
+        if vcan_tests and not runners:
+            # Only some vcan files were named on the command line: collect the runner ourselves.
+            # Parented to this directory's collector, so the fixtures of this conftest are visible.
+            here = next((node for item in vcan_tests for node in item.listchain()
+                         if isinstance(node, pytest.Dir) and node.path == RUNNER_PATH.parent), None)
+            here = here or pytest.Dir.from_parent(vcan_tests[0].session, path=RUNNER_PATH.parent)
+            module = pytest.Module.from_parent(here, path=RUNNER_PATH)
+            items.extend(i for i in module.collect() if getattr(i, "originalname", None) == RUNNER_NAME)
     else:
         moved = runners
     if moved:

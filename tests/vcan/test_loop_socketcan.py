@@ -1,0 +1,47 @@
+"""The whole loop over SocketCAN: `amber-hil sim --bus socketcan --mode lockstep`, controller and plant
+as two processes sharing only vcan0/vcan1 (the session maps the robot's can0/can1 onto the up links).
+"""
+
+from __future__ import annotations
+
+import can
+import pytest
+
+from amber_hil.loop.options import RunOptions, validate
+from amber_hil.loop.session import Session
+from drivers import cia402
+
+pytestmark = pytest.mark.vcan
+
+# Lockstep does not depend on wall time; these only bound a lost frame and a slow start in a TCG guest
+# (about 30x slower than native), where the default 0.5 s could pass while the plant still computes.
+PATIENT_LOOP = "[loop]\nlockstep_timeout_s = 5.0\nenable_timeout_s = 1.0\n"
+
+
+def test_hold_stands_over_socketcan_between_two_processes(vcan_links, tmp_path):
+    config = tmp_path / "patient.toml"
+    config.write_text(PATIENT_LOOP)
+    candump = tmp_path / "frames.log"
+    options = validate(RunOptions(bus="socketcan", controller="hold", duration_s=0.3, mode="lockstep",
+                                  config=config, rrd=tmp_path / "hold.rrd", candump=candump))
+    session = Session(options)
+    code = session.run()
+    s = session.summary_dict
+    assert code == 0, (s["faults"], s.get("plant", {}).get("error"))
+    assert s["bus"] == "socketcan" and s["stopped_by"] == "completed" and not s["fell"]
+    assert s["sim_time_s"] == pytest.approx(0.3, abs=0.01)
+    assert [m["to"] for m in s["modes"]] == ["ENABLING", "STANDING", "STOPPING", "DISABLED"]
+    plant = s["plant"]
+    assert plant["exit_status"] == 0 and plant["fell"] is False
+    assert set(plant["drive_states"].values()) == {"QUICK_STOP_ACTIVE"} and s["quick_stop_confirmed"] is True
+    assert s["loop"]["late_feedback"] == 0 and s["can"]["lost"] == 0
+    assert s["can"]["unknown"] == 0 and s["can"]["bad_length"] == 0
+    assert plant["can"]["unknown_id"] == 0 and plant["can"]["bad_length"] == 0
+
+    # Every frame went through the kernel: the candump shows one SYNC per cycle on each channel.
+    syncs: dict[str, int] = {}
+    for msg in can.LogReader(str(candump)):
+        if msg.arbitration_id == cia402.SYNC_ID and not msg.is_extended_id:
+            syncs[msg.channel] = syncs.get(msg.channel, 0) + 1
+    cycles = round(s["sim_time_s"] * s["rate_hz"])
+    assert len(syncs) == 2 and all(n >= cycles for n in syncs.values()), (syncs, cycles)
