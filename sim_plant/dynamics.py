@@ -74,7 +74,6 @@ from amber_hil.robot.model_terms import ModelTerms, impact_map
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _ACTIONS = ("fall", "continue")
-_SAGITTAL = [0, 2, 4]  # x, z, pitch rows of a 6-D LOCAL_WORLD_ALIGNED quantity
 EVENT_KINDS = ("touchdown", "liftoff", "slip", "tip", "fall", "push")
 # Numerical slack on the unilateral checks: forces come from a linear solve (~1e-10 relative).
 _FORCE_TOL_N = 1e-6

@@ -292,3 +292,33 @@ def test_drive_config_errors_name_the_key():
         DriveEmulationConfig.from_toml({"watchdog": 1})
     with pytest.raises(DriveConfigError, match="tx_loss"):
         dataclasses.replace(DriveEmulationConfig(), tx_loss=1.5)
+
+
+def test_an_mit_motor_answers_every_frame_and_runs_its_pd(robot):
+    from drivers import mit
+
+    raw = dict(robot.raw)
+    raw["drives"] = [dict(d) for d in robot.raw["drives"]]
+    raw["drives"][0].update(protocol="mit", reply_id=0x7F0)
+    cfg = parse_can_config(raw, robot.joint_names)
+    bank = DriveBank(robot, cfg, DriveEmulationConfig(watchdog_s=0.01))
+    q, v, out = robot.squat_configuration(), np.zeros(9), np.zeros(6)
+    bank.set_plant_state(q, v, 0.0, 0.0)
+    node = cfg.drives[0].node_id
+    assert bank.handle("can0", can.Message(arbitration_id=node, data=mit.ENTER_MOTOR_MODE, is_extended_id=False), 0.0) == "mit"
+    frames: list = []
+    bank.housekeeping(0.0, frames)
+    replies = [m for _, m in frames if m.arbitration_id == 0x7F0]
+    assert len(replies) == 1 and len(replies[0].data) == mit.REPLY_LEN
+    ranges = cfg.drives[0].mit_ranges
+    _, p, _, _ = mit.unpack_reply(replies[0].data, ranges)
+    assert p == pytest.approx(q[3], abs=25.0 / 65535 + 1e-9)  # 16-bit position over ±12.5 rad
+    buf = bytearray(8)
+    mit.pack_command(buf, q[3] + 0.1, 0.0, 50.0, 1.0, 2.0, ranges)
+    bank.handle("can0", can.Message(arbitration_id=node, data=bytes(buf), is_extended_id=False), 0.0)
+    bank.joint_torque(0.001, q, v, out)
+    assert out[0] == pytest.approx(50.0 * 0.1 + 2.0, abs=0.1)  # kp·Δp + τ_ff, quantised on the wire
+    bank.joint_torque(0.05, q, v, out)  # no command for longer than the firmware watchdog
+    assert out[0] == 0.0
+    bad = can.Message(arbitration_id=node, data=b"\x00\x01", is_extended_id=False)
+    assert bank.handle("can0", bad, 0.05) == "bad_length" and bank.counters["bad_length"] == 1
