@@ -99,7 +99,7 @@ def multicast_loops_back(group: str = MULTICAST_GROUP_PREFIX + "250", port: int 
 
 def _channels(interface: str, names: Sequence[str], run_id: int, can_links: Sequence[str]) -> dict[str, str]:
     if interface == "socketcan":
-        return dict(zip(names, can_links))
+        return {name: name for name in names}
     if interface == "udp_multicast":
         return {name: f"{MULTICAST_GROUP_PREFIX}{10 + i}" for i, name in enumerate(names)}
     return {name: f"amber-{run_id}-{name}" for name in names}
@@ -127,14 +127,16 @@ def select_bus(
         if why is not None:
             return why, []
         up = links()
-        if len(up) < len(channel_names):
+        # The driver layer opens SocketCAN links by the robot file's channel names (drivers.bus).
+        missing = [n for n in channel_names if n not in up]
+        if missing:
+            first = missing[0]
             return (
-                f"{len(channel_names)} CAN links needed, found {up or 'none'} up "
-                f"(create them: ip link add dev vcan0 type vcan; ip link set up vcan0)",
+                f"no CAN link up named {', '.join(missing)} (up: {up or 'none'}); for a simulation create vcan "
+                f"links with those names: ip link add dev {first} type vcan; ip link set up {first}",
                 up,
             )
-        return None, up
-
+        return None, list(channel_names)
     if requested == "socketcan":
         why, up = socketcan_problem()
         if why is not None:

@@ -7,14 +7,14 @@ from amber_hil.loop.bus_select import BusSelectError, can_interfaces, multicast_
 CH = ("can0", "can1")
 
 
-def probes(af_can=None, links=("vcan0", "vcan1"), multicast=None):
+def probes(af_can=None, links=("can0", "can1"), multicast=None):
     return {"af_can": lambda: af_can, "links": lambda: list(links), "multicast": lambda: multicast}
 
 
 def test_auto_picks_socketcan_when_vcan_links_are_up():
     c = select_bus("auto", CH, run_id=7, **probes())
-    assert c.interface == "socketcan" and c.channels == {"can0": "vcan0", "can1": "vcan1"}
-    assert "vcan0" in c.reason and c.separate_process
+    assert c.interface == "socketcan" and c.channels == {"can0": "can0", "can1": "can1"}
+    assert "can0" in c.reason and c.separate_process
 
 
 def test_auto_falls_back_to_multicast_then_virtual_with_reasons():
@@ -27,8 +27,8 @@ def test_auto_falls_back_to_multicast_then_virtual_with_reasons():
 
 
 def test_auto_with_too_few_can_links_does_not_pick_socketcan():
-    c = select_bus("auto", CH, run_id=7, **probes(links=("vcan0",)))
-    assert c.interface == "udp_multicast" and "2 CAN links needed" in c.reason
+    c = select_bus("auto", CH, run_id=7, **probes(links=("can0", "vcan0")))
+    assert c.interface == "udp_multicast" and "no CAN link up named can1" in c.reason
 
 
 def test_runs_get_their_own_channels_so_concurrent_runs_do_not_cross_talk():
