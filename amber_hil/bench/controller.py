@@ -5,7 +5,9 @@ dynamics, 1 kHz) of `--controller-steps` steps; they are then replayed through a
 each kind with `time.perf_counter` around `step` only (no plant, no telemetry), so every controller
 sees the same states. The tick includes the model terms, the gait horizon, the MPC blocks, the QP
 update + warm solve and the result; the QP's own share is reported separately (`solve` = the
-backend's update-free solve time as the solver reports it).
+backend's update-free solve time as the solver reports it). `tick` is wall time (what a loop
+sees, including being descheduled on a shared machine); `tick_cpu` is the thread's CPU time for
+the same tick (the controller's own cost, independent of other processes' load).
 
     python -m amber_hil.bench.controller [--quick] [--json PATH]
     amber-hil bench controller
@@ -78,21 +80,25 @@ def time_ticks(robot, config, states, name: str, solver: str, gc_on: bool = True
     out = ControlResult()
     ctrl.reset(states[0], 0.0)
     tick = np.zeros(len(states))
+    cpu = np.zeros(len(states))
     solve = np.zeros(len(states))
     gc.collect()
     if not gc_on:
         gc.disable()
     try:
         for k, s in enumerate(states):
+            c0 = time.thread_time()
             t0 = time.perf_counter()
             ctrl.step(s, out)
             tick[k] = time.perf_counter() - t0
+            cpu[k] = time.thread_time() - c0
             solve[k] = out.solve_time_s
     finally:
         gc.enable()
     c = ctrl.counters
     key = f"{name}_{solver}" + ("" if gc_on else "_nogc")
-    res = {**percentiles_us(tick, f"{key}_tick"), **percentiles_us(solve, f"{key}_solve")}
+    res = {**percentiles_us(tick, f"{key}_tick"), **percentiles_us(cpu, f"{key}_tick_cpu"),
+           **percentiles_us(solve, f"{key}_solve")}
     res[f"{key}_ticks_count"] = len(states)
     res[f"{key}_not_solved_count"] = c.failures
     res[f"{key}_fallbacks_count"] = c.fallbacks
