@@ -75,7 +75,8 @@ class ClfParams:
 class QpParams:
     """The instantaneous rows (10, 11), the bridge (22) and the solver ([controller] table)."""
 
-    solver: str = "osqp"  # QP backend, one of SOLVERS
+    # DAQP by default: on recorded walk QPs p99 140 µs vs OSQP 226 µs with a >1 ms tail (amber-hil bench solvers).
+    solver: str = "daqp"  # QP backend, one of SOLVERS
     regularisation_torque: float = 1.0e-4  # weight on uᵀu: makes the Hessian positive definite (DS)
     regularisation_force: float = 1.0e-6  # weight on each foot's (Fx, Fz, τy)
     mpc_weight: float = 1.0  # scale of the MPC cost (21) against the CLF cost (14) in (22)
