@@ -4,8 +4,12 @@ Three measurements, AMBER 3 holding its squat with every drive enabled (1 kHz co
 configured sub-step, 0.5 ms by default):
 
 - ``plant``: the plant alone, one lockstep cycle as `sim_plant.process` runs it but without a bus:
-  commit the RPDOs, advance one period (dynamics + the six drives' position loops at every sub-step),
-  encode the TPDOs and the IMU frame, heartbeats. This is the number the issue's ≥ 5× target is about.
+  route the master's six RPDOs and its SYNC (`DriveBank.handle`), commit them, advance one period
+  (dynamics + the six drives' position loops at every sub-step), encode the TPDOs and the IMU frame,
+  heartbeats. This is the number the issue's ≥ 5× target is about. Besides the wall-clock factor it
+  reports the CPU-time factor (sim s per CPU s of this process) and how many cycles took > 1 ms of
+  wall time, and the garbage collections during the run: on a shared machine the gap between the
+  wall factor and 1 / p50 is time the process was not on a CPU, not work it did.
 - ``dynamics``: `HybridPlant.step` alone (torques held over the period, no drive emulation).
 - ``lockstep_can``: the whole `PlantProcess` thread on python-can's virtual bus (two FD channels)
   against a minimal master thread in this process (SYNC, wait for the 7 replies, 6 RPDOs): the
@@ -49,17 +53,54 @@ def _enabled_bank(robot, can_config):
     return bank
 
 
+def _master_frames(robot, can_config) -> list:
+    """The frames a holding master sends every cycle: each drive's RPDO(s) (enabled, initial pose), SYNC."""
+    import can
+
+    from drivers import cia402
+
+    frames = []
+    for i, d in enumerate(can_config.drives):
+        codec = cia402.Cia402Frames(d.node_id, can_config.channel(d.channel).fd)
+        scaling = cia402.Cia402Scaling.from_drive(d)
+        values = cia402.PdoValues(word=0x0F, position=scaling.position_to_counts(float(robot.initial_pose_rad[i])))
+        frames.extend((d.channel, _owned(m)) for m in codec.rpdo_messages(values))
+    sync = can.Message(arbitration_id=cia402.SYNC_ID, data=b"", is_extended_id=False)
+    frames.extend((c.name, sync) for c in can_config.channels)
+    return frames
+
+
+def _owned(msg):
+    import can
+
+    return can.Message(arbitration_id=msg.arbitration_id, data=bytes(msg.data), is_extended_id=False,
+                       is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch)
+
+
 def _plant_alone(robot, can_config, seconds: float, period: float) -> dict:
+    import gc
+
     from sim_plant.dynamics import HybridPlant
 
     plant = HybridPlant(robot)
     bank = _enabled_bank(robot, can_config)
+    rx = _master_frames(robot, can_config)
     out: list = []
     times = []
     n = round(seconds / period)
+    collections = []
+
+    def count_collections(phase: str, info: dict) -> None:
+        if phase == "start":
+            collections.append(info["generation"])
+
+    gc.callbacks.append(count_collections)
+    cpu0 = time.process_time()
     wall0 = time.perf_counter()
     for _ in range(n):
         t0 = time.perf_counter()
+        for channel, msg in rx:
+            bank.handle(channel, msg, plant.t)
         bank.commit(plant.t)
         plant.advance(period, bank)
         bank.set_plant_state(plant.q, plant.v, plant.torso_pitch, plant.torso_pitch_rate)
@@ -68,10 +109,17 @@ def _plant_alone(robot, can_config, seconds: float, period: float) -> dict:
         out.clear()
         times.append(time.perf_counter() - t0)
     wall = time.perf_counter() - wall0
+    cpu = time.process_time() - cpu0
+    gc.callbacks.remove(count_collections)
     if plant.fallen:
         raise RuntimeError(f"benchmark invalid: the holding plant fell ({plant.fall})")
-    return {"plant_sim_s_per_wall_s": plant.t / wall, **percentiles_us(times, "plant_cycle"),
-            "plant_substep_us_mean": wall / (n * plant.substeps(period)) * 1e6}
+    if any(s != "OPERATION_ENABLED" for s in bank.drive_states().values()):
+        raise RuntimeError(f"benchmark invalid: a drive left operation enabled ({bank.drive_states()})")
+    return {"plant_sim_s_per_wall_s": plant.t / wall, "plant_sim_s_per_cpu_s": plant.t / cpu,
+            **percentiles_us(times, "plant_cycle"),
+            "plant_substep_us_mean": wall / (n * plant.substeps(period)) * 1e6,
+            "plant_cycles_over_1ms_count": sum(1 for x in times if x > 1e-3),
+            "plant_gc_collections_count": len(collections)}
 
 
 def _dynamics_alone(robot, seconds: float, period: float) -> dict:
