@@ -72,6 +72,11 @@ EMCY_REGISTER_GENERIC = 0x01
 EMCY_REGISTER_CURRENT = 0x02
 EMCY_REGISTER_COMMUNICATION = 0x10
 
+# Statusword of each state, as the driver layer encodes it (looked up per TPDO instead of re-encoded).
+_STATUSWORD = {state: cia402.encode_statusword(state) for state in State if state is not State.UNKNOWN}
+# Which `PdoValues` quantity a mapped object carries (the order the codec's `pack` reads them in).
+_QUANTITY = {cia402.STATUSWORD: 0, cia402.POSITION_ACTUAL: 1, cia402.VELOCITY_ACTUAL: 2, cia402.TORQUE_ACTUAL: 3}
+
 
 class DriveConfigError(ValueError):
     """A [plant.drives] setting is wrong; the message names the key and the allowed values."""
@@ -143,7 +148,17 @@ class Cia402Drive:
         self.position_limits = position_limits
         self.velocity_limit = velocity_limit
         self._rx = cia402.PdoValues()
-        self._tx = cia402.PdoValues()
+        # TPDOs are packed straight into the codec's own preallocated message(s), with each frame's
+        # struct from the layout and its objects in mapping order: the bytes `frames.tpdo_messages`
+        # would produce (tests compare), without building a PdoValues and looking fields up by name.
+        self._tpdo = self.frames.tpdo_messages(cia402.PdoValues())
+        self._tpdo_packers = tuple(
+            (frame.struct.pack_into, msg.data, tuple(_QUANTITY[f] for f in frame.fields))
+            for frame, msg in zip(self.frames.layout.tpdo, self._tpdo)
+        )
+        self._to_counts = self.scaling.position_to_counts
+        self._to_counts_s = self.scaling.velocity_to_counts
+        self._to_permille = self.scaling.torque_to_permille
         self._rx_parts = [False] * self.frames.n_rpdo
         self._fd = fd
         self._heartbeat = can.Message(arbitration_id=cia402.HEARTBEAT_BASE + cfg.node_id, data=bytearray(1),
@@ -226,15 +241,16 @@ class Cia402Drive:
             self.sm.event(Event.QUICK_STOP_DONE)  # option 1-4: the stop ramp is over, disable
 
     def feedback(self, q: float, v: float, torque: float, noise: float) -> tuple[can.Message, ...]:
-        """The TPDO(s) answering a SYNC (only in NMT operational)."""
+        """The TPDO(s) answering a SYNC (only in NMT operational); the messages are refilled in place."""
         if self.nmt != NmtState.OPERATIONAL:
             return ()
-        s = self.scaling
-        self._tx.word = self.sm.statusword()
-        self._tx.position = cia402.saturate(s.position_to_counts(q) + int(round(noise)), "i")
-        self._tx.velocity = s.velocity_to_counts(v)
-        self._tx.torque = s.torque_to_permille(torque)
-        return self.frames.tpdo_messages(self._tx)
+        position = self._to_counts(q)
+        if noise:
+            position = cia402.saturate(position + int(round(noise)), "i")
+        values = (_STATUSWORD[self.sm.state], position, self._to_counts_s(v), self._to_permille(torque))
+        for pack_into, buf, order in self._tpdo_packers:
+            pack_into(buf, 0, *[values[k] for k in order])
+        return self._tpdo
 
     def _entered(self, before: State, t: float, q: float) -> None:
         if self.sm.state is State.QUICK_STOP_ACTIVE and before is not State.QUICK_STOP_ACTIVE:
@@ -383,12 +399,9 @@ class DriveBank:
         self._pos_lo_list = (robot.limits.position_rad[:, 0] - self.emu.position_margin_rad).tolist()
         self._pos_hi_list = (robot.limits.position_rad[:, 1] + self.emu.position_margin_rad).tolist()
         self._vel_max_list = (robot.limits.velocity_rad_s * self.emu.velocity_fault_factor).tolist()
-        self._on_list = [0.0] * n
-        self._saturated = [False] * n
         self._sat_since: list[float | None] = [None] * n
         self._tau_list = [0.0] * n
         self._loop: tuple = ()
-        self._any_on = False
         self._qlist = [0.0] * n
         self._vlist = [0.0] * n
         self._pitch = 0.0
@@ -468,7 +481,10 @@ class DriveBank:
     def feedback(self, t: float, out: list[tuple[str, can.Message]], channel: str | None = None) -> None:
         """The answers to a SYNC on `channel` (None: all): TPDOs and the IMU frame, maybe lost or delayed."""
         self.counters["syncs"] += 1
-        frames: list[tuple[str, can.Message]] = []
+        # Without loss or delay the frames go straight to `out` (same frames, same order, same draws).
+        direct = not (self.emu.tx_loss or self.emu.tx_delay_cycles)
+        frames: list[tuple[str, can.Message]] = out if direct else []
+        first = len(out)
         noise = self.emu.encoder_noise_counts
         for d in self.cia:
             if channel is None or d.channel == channel:
@@ -481,6 +497,9 @@ class DriveBank:
             pitch = self._pitch + (self.rng.normal(0.0, pn) if pn else 0.0)
             rate = self._rate + (self.rng.normal(0.0, rn) if rn else 0.0)
             frames.append((self.imu.channel, self.imu.sync(pitch, rate)))
+        if direct:
+            self.counters["tx"] += len(out) - first
+            return
         if self.emu.tx_delay_cycles:
             # The codecs refill their messages in place: a frame held back must own its bytes.
             self._delayed.append([(c, _copy(m)) for c, m in frames])
@@ -520,20 +539,25 @@ class DriveBank:
 
     # ---------------------------------------------------------------------- torque, every sub-step
     def _refresh(self) -> None:
+        """The CSP law's terms of every powered drive (after a state or command change)."""
         loop = []
         for d in self.cia:
             i = d.index
             on, qd, vd, toff = d.loop_terms()
-            self._on_list[i] = on
-            loop.append((i, on, qd, vd, toff, self._kp[i], self._kd[i], self._lim[i], self._off[i], self._scale[i]))
+            if on:
+                loop.append((d, i, qd, vd, toff, self._kp[i], self._kd[i], self._lim[i], self._off[i], self._scale[i],
+                             self._pos_lo_list[i], self._pos_hi_list[i], self._vel_max_list[i]))
+            else:
+                self._tau_list[i] = 0.0
         self._loop = tuple(loop)
-        self._any_on = any(self._on_list)
         self._dirty = False
 
     def joint_torque(self, t: float, q: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
         """The drives' position loops at this sub-step (the `TorqueSource` of `HybridPlant.advance`).
 
-        Six scalars: plain Python floats are faster here than numpy on 6-vectors.
+        Six scalars: plain Python floats are faster here than numpy on 6-vectors. Each powered drive
+        also checks its own limits here (position, velocity, how long it has been saturated); a fault
+        cuts its torque from the next sub-step, as a drive's fault reaction would.
         """
         qj = q[3:].tolist()
         vj = v[3:].tolist()
@@ -541,52 +565,41 @@ class DriveBank:
         if self._dirty:
             self._refresh()
         tau = self._tau_list
-        for i, on, qd, vd, toff, kp, kd, lim, off, scale in self._loop:
-            if not on:
-                tau[i] = 0.0
-                continue
+        sat_since = self._sat_since
+        for d, i, qd, vd, toff, kp, kd, lim, off, scale, lo, hi, vmax in self._loop:
+            qi, vi = qj[i], vj[i]
             # Encoder quantisation: the drive sees whole counts on its own side of the gear.
-            qhat = round((qj[i] - off) * scale) / scale + off
-            x = kp * (qd - qhat) + kd * (vd - vj[i]) + toff
-            if x > lim or x < -lim:
+            qhat = round((qi - off) * scale) / scale + off
+            x = kp * (qd - qhat) + kd * (vd - vi) + toff
+            saturated = x > lim or x < -lim
+            if saturated:
                 x = lim if x > 0 else -lim
-                self._saturated[i] = True
-            else:
-                self._saturated[i] = False
             tau[i] = x
-        for d in self.mit:
-            i = d.index
-            d.torque = d.scaling.motor_to_torque(d.motor_torque(t, qj[i], vj[i]))
-            tau[i] = d.torque
-        out[:] = tau
-        if self._any_on:
-            self._check_limits(t, qj, vj)
-
-    def _check_limits(self, t: float, qj: list[float], vj: list[float]) -> None:
-        for d in self.cia:
-            i = d.index
-            if not self._on_list[i]:
-                continue
-            if qj[i] < self._pos_lo_list[i] or qj[i] > self._pos_hi_list[i]:
-                d.fault(t, EMCY_REFERENCE_LIMIT, EMCY_REGISTER_GENERIC, f"position {qj[i]:.3f} rad beyond limits")
-            elif abs(vj[i]) > self._vel_max_list[i]:
-                d.fault(t, EMCY_VELOCITY_CONTROLLER, EMCY_REGISTER_GENERIC, f"velocity {vj[i]:.2f} rad/s over limit")
-            elif self._saturated[i]:
+            if qi < lo or qi > hi:
+                d.fault(t, EMCY_REFERENCE_LIMIT, EMCY_REGISTER_GENERIC, f"position {qi:.3f} rad beyond limits")
+            elif abs(vi) > vmax:
+                d.fault(t, EMCY_VELOCITY_CONTROLLER, EMCY_REGISTER_GENERIC, f"velocity {vi:.2f} rad/s over limit")
+            elif saturated:
                 # I²t-style: how long this drive has been saturated without a break.
-                since = self._sat_since[i]
+                since = sat_since[i]
                 if since is None:
-                    self._sat_since[i] = t
+                    sat_since[i] = t
                     continue
                 if t - since <= self.emu.torque_fault_time_s:
                     continue
                 d.fault(t, cia402.EMCY_OVER_CURRENT, EMCY_REGISTER_CURRENT,
                         f"torque saturated at {d.torque_limit} N*m for more than {self.emu.torque_fault_time_s} s")
             else:
-                self._sat_since[i] = None
+                sat_since[i] = None
                 continue
-            self._sat_since[i] = None
+            sat_since[i] = None
             self.counters["faults"] += 1
             self._dirty = True  # the fault reaction cuts the torque from the next sub-step
+        for d in self.mit:
+            i = d.index
+            d.torque = d.scaling.motor_to_torque(d.motor_torque(t, qj[i], vj[i]))
+            tau[i] = d.torque
+        out[:] = tau
 
     # ------------------------------------------------------------------------------- reporting
     def drive_states(self) -> dict[str, str]:

@@ -79,6 +79,7 @@ EVENT_KINDS = ("touchdown", "liftoff", "slip", "tip", "fall", "push")
 _FORCE_TOL_N = 1e-6
 # A stance sole's toe/heel may sit this far below its anchor height (Baumgarte transients).
 _EDGE_TOL_M = 1e-3
+_NO_FORCE = [0.0, 0.0, 0.0]
 
 
 class PlantConfigError(ValueError):
@@ -242,6 +243,29 @@ def scaled_robot(robot: RobotDescription, mass_scale: float, inertia_scale: floa
     return dataclasses.replace(robot, model=model, total_mass=float(sum(x.mass for x in model.inertias)))
 
 
+def _reach_from_hip(model: pin.Model, joint: int, offset: np.ndarray) -> float:
+    """Upper bound on the distance from the hip point (x, z) = (q_x, q_z) to a point `offset` on `joint`.
+
+    The planar base is PX → PZ → RY at the origin (q = x, z, pitch, ...), so the RY joint's origin is
+    the hip point; every joint from there to `joint` is revolute, so the distance is at most the sum
+    of the link offsets (triangle inequality). Raises if the model is not built that way.
+    """
+    base = [model.joints[i].shortname() for i in (1, 2, 3)]
+    if base != ["JointModelPX", "JointModelPZ", "JointModelRY"] or any(
+        np.any(model.jointPlacements[i].translation != 0.0) for i in (1, 2, 3)
+    ):
+        raise ValueError(f"the plant needs a planar base PX -> PZ -> RY at the origin (q = x, z, pitch, ...), got {base}")
+    reach = float(np.linalg.norm(offset))
+    while joint > 3:
+        if not model.joints[joint].shortname().startswith("JointModelR"):
+            raise ValueError(f"joint {model.names[joint]!r} between the hip and a leg point must be revolute")
+        reach += float(np.linalg.norm(model.jointPlacements[joint].translation))
+        joint = model.parents[joint]
+    if joint != 3:
+        raise ValueError("the legs must hang from the base's pitch joint")
+    return reach
+
+
 class HybridPlant:
     """AMBER 3 with rigid flat-foot contacts; see the module docstring for the model and the API."""
 
@@ -260,23 +284,39 @@ class HybridPlant:
         self._knee_joint = [self._model.getJointId(f"{s}_knee") for s in SIDES]
         self._torso = self.robot.torso_frame
         self._imu = self.robot.imu_frame
-        self._zero = np.zeros(nv)
+        # The knees and the hip can only touch the ground once the hip point is within their reach
+        # of it: below that height they are checked exactly, above it the check cannot fail.
+        self._ground_max = max(0.0, self.config.ground_step_height_m) if self._has_step else 0.0
+        self._knee_reach = max(_reach_from_hip(self._model, jid, np.zeros(3)) for jid in self._knee_joint)
+        torso = self._model.frames[self._torso]
+        self._torso_reach = _reach_from_hip(self._model, torso.parentJoint, torso.placement.translation)
+        # Generalised forces: the torque source writes the six joint torques straight into rows 3:9.
         self._tau_full = np.zeros(nv)
-        self._tau = np.zeros(6)
+        self._tau = self._tau_full[3:]
+        self._tau_push = np.zeros(nv)  # plus the force of a push being applied over a window
+        self._kd_v = np.zeros(nv)
+        self._dv = np.zeros(nv)
         # Both feet stacked (left rows 0:3, right 3:6); per-side views are contiguous slices, so a
         # single-support solve uses the side's rows as they are and double support the whole stack.
         self._J_all = np.zeros((6, nv))
-        self._drift_all = np.zeros(6)
-        self._pose_all = np.zeros(6)
-        self._anchor_all = np.zeros(6)
         self._gamma_all = np.zeros(6)
+        self._pose_all = np.zeros(6)
         self._J = [self._J_all[0:3], self._J_all[3:6]]
-        self._drift = [self._drift_all[0:3], self._drift_all[3:6]]
+        self._gamma = [self._gamma_all[0:3], self._gamma_all[3:6]]
         self._pose = [self._pose_all[0:3], self._pose_all[3:6]]
-        self._anchor = [self._anchor_all[0:3], self._anchor_all[3:6]]
+        # (left, right) in contact → the stacked rows of that support (no slicing per sub-step).
+        self._support_rows = {
+            (True, True): (self._J_all, self._gamma_all),
+            (True, False): (self._J[0], self._gamma[0]),
+            (False, True): (self._J[1], self._gamma[1]),
+        }
+        self._pose_list = [0.0] * 6  # the same sole poses as Python floats, for the scalar checks
+        self._anchor = [0.0] * 6  # (x, z, pitch) where each contact is held, left then right
         self._force = np.zeros(6)
         self._violating = {"slip": [False, False], "tip": [False, False]}
         self._pushes = sorted(self.config.pushes, key=lambda p: p.time_s)
+        self._windowed_pushes = [p for p in self._pushes if p.duration_s > 0]
+        self._run_duration, self._run_substeps = math.nan, 0
         self.reset(robot.squat_configuration())
 
     # ----------------------------------------------------------------------------------- state
@@ -302,10 +342,11 @@ class HybridPlant:
         for flags in self._violating.values():
             flags[:] = [False, False]
         self._kinematics()
+        p = self._pose_list
         if contact is None:
             contact = tuple(
-                abs(self._pose[i][1] - self.ground_height(self._pose[i][0])) < 1e-3
-                and abs(self._pose[i][2]) < self.config.touchdown_pitch_tol_rad
+                abs(p[3 * i + 1] - self.ground_height(p[3 * i])) < 1e-3
+                and abs(p[3 * i + 2]) < self.config.touchdown_pitch_tol_rad
                 for i in range(2)
             )
         self._contact = [bool(c) for c in contact]
@@ -398,9 +439,11 @@ class HybridPlant:
         return n
 
     def _run(self, duration_s: float, source: TorqueSource | None) -> list[PlantEvent]:
-        n = self.substeps(duration_s)
+        if duration_s != self._run_duration:  # one control period, every call: validate it once
+            self._run_substeps = self.substeps(duration_s)
+            self._run_duration = duration_s
         first = len(self.events)
-        for _ in range(n):
+        for _ in range(self._run_substeps):
             if self._fall is not None:
                 break
             if source is not None:
@@ -410,31 +453,40 @@ class HybridPlant:
 
     # --------------------------------------------------------------------------------- physics
     def _kinematics(self) -> None:
-        """Forward kinematics at (q, v) with zero q̈: placements, Jacobians, sole drifts and poses."""
+        """Forward kinematics at (q, q̇, q̈ = k_d q̇), joint Jacobians, the sole poses.
+
+        The acceleration argument is not a guess of q̈: it makes each sole's classical acceleration
+        J (k_d q̇) + J̇ q̇, i.e. the drift and the Baumgarte damping term of the contact constraint in
+        one pass (read by `_contact_rows`). Only the sole frames' placements are updated here; other
+        frames are placed where they are read (`_ground_checks`).
+        """
         m, d = self._model, self._data
-        pin.forwardKinematics(m, d, self._q, self._v, self._zero)
-        pin.updateFramePlacements(m, d)
+        np.multiply(self._v, self.config.baumgarte_kd, out=self._kd_v)
+        pin.forwardKinematics(m, d, self._q, self._v, self._kd_v)
         pin.computeJointJacobians(m, d)
-        for i, fid in enumerate(self._sole):
-            R = d.oMf[fid].rotation
-            t = d.oMf[fid].translation
-            pose = self._pose[i]
-            pose[0], pose[1], pose[2] = t[0], t[2], math.atan2(R[0, 2], R[0, 0])
+        p = self._pose_list
+        for k, fid in ((0, self._sole[0]), (3, self._sole[1])):
+            r = pin.updateFramePlacement(m, d, fid).homogeneous.tolist()
+            p[k], p[k + 1], p[k + 2] = r[0][3], r[2][3], math.atan2(r[0][2], r[0][0])
+        self._pose_all[:] = p
 
     def _contact_rows(self, i: int) -> None:
+        """Side `i`'s constraint rows (x, z, pitch) and γ with J q̈ = −γ (Pinocchio's KKT convention).
+
+        Baumgarte (eq. 13 plus drift stabilisation): J q̈ + J̇ q̇ = −(k_d J q̇ + k_p e), e = pose − anchor,
+        so γ = J̇ q̇ + k_d J q̇ + k_p e; the first two are the sole's classical acceleration at q̈ = k_d q̇.
+        """
         m, d = self._model, self._data
         fid = self._sole[i]
         self._J[i][:] = pin.getFrameJacobian(m, d, fid, _LWA)[0::2]  # rows x, z, pitch (0, 2, 4)
-        acc = pin.getFrameClassicalAcceleration(m, d, fid, _LWA)
-        self._drift[i][0] = acc.linear[0]
-        self._drift[i][1] = acc.linear[2]
-        self._drift[i][2] = acc.angular[1]
+        ax, _, az, _, wy, _ = pin.getFrameClassicalAcceleration(m, d, fid, _LWA).vector.tolist()
+        kp = self.config.baumgarte_kp
+        p, a, k = self._pose_list, self._anchor, 3 * i
+        self._gamma[i][:] = (ax + kp * (p[k] - a[k]), az + kp * (p[k + 1] - a[k + 1]), wy + kp * (p[k + 2] - a[k + 2]))
 
     def _set_anchor(self, i: int) -> None:
-        a = self._anchor[i]
-        a[0] = self._pose[i][0]
-        a[1] = self.ground_height(self._pose[i][0])
-        a[2] = 0.0
+        x = self._pose_list[3 * i]
+        self._anchor[3 * i : 3 * i + 3] = [x, self.ground_height(x), 0.0]
 
     def _event(self, kind: str, side: str, detail: str) -> None:
         self.events.append(PlantEvent(self._t, kind, side, detail))
@@ -446,26 +498,32 @@ class HybridPlant:
 
     def _substep(self) -> None:
         self._kinematics()
-        self._apply_instant_pushes()
+        if self._next_push < len(self._pushes):
+            self._apply_instant_pushes()
         if self._ground_checks():
             return
         qdd = self._solve()
         if qdd is None:
             return
-        h = self._h
-        self._v += h * qdd
-        self._q += h * self._v
+        h, dv = self._h, self._dv
+        np.multiply(qdd, h, out=dv)
+        self._v += dv
+        np.multiply(self._v, h, out=dv)
+        self._q += dv
         self._t = (self._steps + 1) * h  # no accumulated round-off: t is exact multiples of h
         self._steps += 1
 
-    def _external_force(self) -> None:
-        """Joint torques plus any push being applied over a window (a force on the torso COM)."""
-        self._tau_full[:3] = 0.0
-        self._tau_full[3:] = self._tau
-        for p in self._pushes:
-            if p.duration_s > 0 and p.time_s <= self._t < p.time_s + p.duration_s:
+    def _generalised_force(self) -> np.ndarray:
+        """Joint torques (rows 3:9), plus any push being applied over a window (a force on the torso COM)."""
+        if not self._windowed_pushes:
+            return self._tau_full
+        f = self._tau_push
+        f[:] = self._tau_full
+        for p in self._windowed_pushes:
+            if p.time_s <= self._t < p.time_s + p.duration_s:
                 Jp = pin.getFrameJacobian(self._model, self._data, self._imu, _LWA)
-                self._tau_full += Jp[0] * (p.impulse_ns / p.duration_s)
+                f += Jp[0] * (p.impulse_ns / p.duration_s)
+        return f
 
     def _apply_instant_pushes(self) -> None:
         while self._next_push < len(self._pushes) and self._pushes[self._next_push].time_s <= self._t + 0.5 * self._h:
@@ -514,32 +572,34 @@ class HybridPlant:
 
     def _ground_checks(self) -> bool:
         """Falls, edge contacts and touchdowns at the current kinematics. True when the run ended."""
-        d = self._data
-        q = self._q
+        m, d = self._model, self._data
+        x, z, pitch = self._q[:3].tolist()
         lo, hi = self.config.torso_height_range_m
-        height = q[1] - self.ground_height(q[0])
+        height = z - self.ground_height(x)
         if not lo <= height <= hi:
             self._end(f"torso height {height:.3f} m outside [{lo}, {hi}]")
             return True
         lo, hi = self.config.torso_pitch_range_rad
-        if not lo <= q[2] <= hi:
-            self._end(f"torso pitch {q[2]:.3f} rad outside [{lo}, {hi}]")
+        if not lo <= pitch <= hi:
+            self._end(f"torso pitch {pitch:.3f} rad outside [{lo}, {hi}]")
             return True
-        for i, jid in enumerate(self._knee_joint):
-            p = d.oMi[jid].translation
-            if p[2] < self.ground_height(p[0]):
-                self._end("knee touched the ground", SIDES[i])
+        if z - self._knee_reach <= self._ground_max:
+            for i, jid in enumerate(self._knee_joint):
+                p = d.oMi[jid].translation
+                if p[2] < self.ground_height(p[0]):
+                    self._end("knee touched the ground", SIDES[i])
+                    return True
+        if z - self._torso_reach <= self._ground_max:
+            hip = pin.updateFramePlacement(m, d, self._torso).translation
+            if hip[2] < self.ground_height(hip[0]):
+                self._end("hip touched the ground")
                 return True
-        hip = d.oMf[self._torso].translation
-        if hip[2] < self.ground_height(hip[0]):
-            self._end("hip touched the ground")
-            return True
         landing = []
         for i in range(2):
             if self._contact[i] and not self._has_step:
                 continue  # a flat stance foot on flat ground is where its constraint holds it
-            toe = d.oMf[self._toe[i]].translation
-            heel = d.oMf[self._heel[i]].translation
+            toe = pin.updateFramePlacement(m, d, self._toe[i]).translation
+            heel = pin.updateFramePlacement(m, d, self._heel[i]).translation
             if self._contact[i]:
                 # A flat stance foot is at its ground height; only a ground step can cut into it.
                 if toe[2] < self.ground_height(toe[0]) - _EDGE_TOL_M or heel[2] < self.ground_height(heel[0]) - _EDGE_TOL_M:
@@ -547,11 +607,11 @@ class HybridPlant:
                     self._end("tip: stance sole over a ground step edge", SIDES[i])
                     return True
                 continue
-            sole = self._pose[i]
+            sole = self._pose_list[3 * i : 3 * i + 3]
             g_toe, g_heel, g_sole = self.ground_height(toe[0]), self.ground_height(heel[0]), self.ground_height(sole[0])
             if toe[2] > g_toe and heel[2] > g_heel and sole[1] > g_sole:
                 continue
-            vz = pin.getFrameVelocity(self._model, d, self._sole[i], _LWA).linear[2]
+            vz = pin.getFrameVelocity(m, d, self._sole[i], _LWA).linear[2]
             flat = abs(sole[2]) <= self.config.touchdown_pitch_tol_rad and g_toe == g_heel
             if flat and vz < 0.0:
                 landing.append(i)
@@ -564,7 +624,7 @@ class HybridPlant:
             for i in landing:
                 self._contact[i] = True
                 self._set_anchor(i)
-                self._event("touchdown", SIDES[i], f"sole x {self._pose[i][0]:.4f} m")
+                self._event("touchdown", SIDES[i], f"sole x {self._pose_list[3 * i]:.4f} m")
             ok = self._impact([i for i in range(2) if self._contact[i]], "touchdown")
             self._kinematics()
             if not ok:
@@ -572,50 +632,46 @@ class HybridPlant:
         return False
 
     def _solve(self) -> np.ndarray | None:
-        """q̈ of eq. (2) with the current contacts, releasing pulling feet; None if a violation ended the run."""
-        self._external_force()
+        """q̈ of eq. (2) with the current contacts, releasing pulling feet; None if a violation ended the run.
+
+        Pinocchio's KKT solve (M, h and the Cholesky of M inside one call) on the stacked rows of the
+        support; its multipliers are the contact forces, checked as Python floats (two feet × three
+        inequalities: cheaper than numpy on arrays this small).
+        """
+        tau = self._generalised_force()
         m, d = self._model, self._data
         cfg = self.config
-        for i in range(2):
-            if self._contact[i]:
+        contact = self._contact
+        for i in (0, 1):
+            if contact[i]:
                 self._contact_rows(i)
         while True:
-            active = [i for i in range(2) if self._contact[i]]
-            if not active:
+            left, right = contact
+            if not (left or right):
                 self._force[:] = 0.0
-                return pin.aba(m, d, self._q, self._v, self._tau_full)
-            rows = slice(0, 6) if len(active) == 2 else slice(3 * active[0], 3 * active[0] + 3)
-            Jc = self._J_all[rows]
-            gamma = self._gamma_all[rows]
-            # Baumgarte: J q̈ + J̇ q̇ = −(k_d J q̇ + k_p e), e = pose − anchor (eq. 13 plus drift
-            # stabilisation); Pinocchio's KKT takes γ with J q̈ = −γ (as model_terms.constrained_dynamics).
-            np.subtract(self._pose_all[rows], self._anchor_all[rows], out=gamma)
-            gamma *= cfg.baumgarte_kp
-            gamma += self._drift_all[rows]
-            gamma += cfg.baumgarte_kd * (Jc @ self._v)
-            qdd = pin.forwardDynamics(m, d, self._q, self._v, self._tau_full, Jc, gamma, 0.0)
-            lam = d.lambda_c
+                return pin.aba(m, d, self._q, self._v, tau)
+            Jc, gamma = self._support_rows[(left, right)]
+            qdd = pin.forwardDynamics(m, d, self._q, self._v, tau, Jc, gamma, 0.0)
+            lam = d.lambda_c.tolist()
+            f = lam if left and right else (lam + _NO_FORCE if left else _NO_FORCE + lam)
             worst, side = cfg.liftoff_force_n, -1
-            for r, i in enumerate(active):
-                if lam[3 * r + 1] < worst:
-                    worst, side = lam[3 * r + 1], i
+            if left and f[1] < worst:
+                worst, side = f[1], 0
+            if right and f[4] < worst:
+                worst, side = f[4], 1
             if side < 0:
                 break
-            self._contact[side] = False
+            contact[side] = False
             self._event("liftoff", SIDES[side], f"normal force would be {worst:.2f} N")
-        self._force[:] = 0.0
-        self._force[rows] = lam
+        self._force[:] = f
         mu, tol = cfg.friction_mu, _FORCE_TOL_N
-        for i in active:
-            fx, fz, ty = self._force[3 * i : 3 * i + 3].tolist()
-            inside = abs(fx) <= mu * fz + tol and -ty <= SOLE_TOE_M * fz + tol and ty <= SOLE_HEEL_M * fz + tol
-            if inside:
-                self._violating["slip"][i] = self._violating["tip"][i] = False
+        slipping, tipping = self._violating["slip"], self._violating["tip"]
+        for i in (0, 1):
+            fx, fz, ty = f[3 * i : 3 * i + 3]
+            if not contact[i] or (abs(fx) <= mu * fz + tol and -ty <= SOLE_TOE_M * fz + tol and ty <= SOLE_HEEL_M * fz + tol):
+                slipping[i] = tipping[i] = False
             elif not self._unilateral(i, self._force[3 * i : 3 * i + 3], "contact force", per_substep=True):
                 return None
-        for i in range(2):
-            if not self._contact[i]:
-                self._violating["slip"][i] = self._violating["tip"][i] = False
         return qdd
 
     def _unilateral(self, i: int, f: np.ndarray, what: str, per_substep: bool = False) -> bool:

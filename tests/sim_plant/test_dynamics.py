@@ -230,3 +230,13 @@ def test_config_from_toml_and_its_errors():
     with pytest.raises(PlantConfigError, match="push 0"):
         PlantConfig(pushes=(Push(-1.0, 1.0),))
     assert math.isinf(PlantConfig().ground_step_x_m)
+
+
+def test_a_knee_on_the_ground_ends_the_run(robot):
+    # Wide torso ranges and "continue" on slip/tip: the limp robot collapses until a knee is down.
+    cfg = PlantConfig(torso_height_range_m=(0.0, 1.6), torso_pitch_range_rad=(-3.0, 3.0),
+                      slip_action="continue", tip_action="continue")
+    plant = HybridPlant(robot, cfg)
+    plant.step(np.zeros(6), 3.0)
+    assert plant.fallen and plant.fall.reason == "knee touched the ground"
+    assert 0.0 < plant.fall.t < 3.0

@@ -224,6 +224,33 @@ def test_over_limit_position_faults_with_emcy(robot, can_config):
     assert out[1] == 0.0
 
 
+@pytest.mark.parametrize("fd", [True, False])
+def test_feedback_frames_are_the_codecs_bytes(robot, can_config, fd):
+    """The TPDOs the plant fills in place carry exactly what the driver layer's codec would pack."""
+    channels = [dataclasses.replace(c, fd=fd, dbitrate=c.dbitrate if fd else None) for c in can_config.channels]
+    cfg = dataclasses.replace(can_config, channels=tuple(channels))
+    bank = _enabled_bank(robot, cfg)
+    bank.drives[4].sm.controlword(0x07)  # one drive in another state: its own statusword
+    rng = np.random.default_rng(5)
+    for k in range(20):
+        q = robot.squat_configuration() + rng.normal(0.0, 0.3, 9)
+        v = rng.normal(0.0, 3.0, 9) * (1e6 if k == 0 else 1.0)  # k = 0: beyond int32 counts/s, saturated
+        bank.set_plant_state(q, v, 0.0, 0.0)
+        bank._tau_list[:] = rng.uniform(-60.0, 60.0, 6).tolist()
+        frames: list = []
+        bank.feedback(0.0, frames)
+        got = [(c, m.arbitration_id, bytes(m.data)) for c, m in frames if m.arbitration_id != cia402.TPDO1_BASE + cfg.imu.node_id]
+        expected = []
+        for d in bank.cia:
+            codec = cia402.Cia402Frames(d.node_id, fd)
+            s = cia402.Cia402Scaling.from_drive(d.cfg)
+            values = cia402.PdoValues(cia402.encode_statusword(d.state), s.position_to_counts(q[3 + d.index]),
+                                      s.velocity_to_counts(v[3 + d.index]), s.torque_to_permille(bank._tau_list[d.index]))
+            expected.extend((d.channel, m.arbitration_id, bytes(m.data)) for m in codec.tpdo_messages(values))
+        assert len(got) == 6 * (1 if fd else 2)
+        assert got == expected
+
+
 def test_long_torque_saturation_faults(robot, can_config):
     bank = _enabled_bank(robot, can_config, torque_fault_time_s=0.01)
     bank.drives[5].target += 1.0
