@@ -1,8 +1,15 @@
 """The whole loop over SocketCAN: `amber-hil sim --bus socketcan --mode lockstep`, controller and plant
-as two processes sharing only vcan0/vcan1 (the session maps the robot's can0/can1 onto the up links).
+as two processes sharing only the kernel's CAN links.
+
+`--bus socketcan` opens the links named as the robot file's channels (can0, can1), as on the robot PC,
+so this test makes vcan links with those names (deploy/can-setup.sh --vcan) and deletes them after.
 """
 
 from __future__ import annotations
+
+import os
+import subprocess
+from pathlib import Path
 
 import can
 import pytest
@@ -16,9 +23,21 @@ pytestmark = pytest.mark.vcan
 # Lockstep does not depend on wall time; these only bound a lost frame and a slow start in a TCG guest
 # (about 30x slower than native), where the default 0.5 s could pass while the plant still computes.
 PATIENT_LOOP = "[loop]\nlockstep_timeout_s = 5.0\nenable_timeout_s = 1.0\n"
+CAN_SETUP = Path(__file__).resolve().parents[2] / "deploy" / "can-setup.sh"
+ROBOT_LINKS = ("can0", "can1")
 
 
-def test_hold_stands_over_socketcan_between_two_processes(vcan_links, tmp_path):
+@pytest.fixture
+def robot_named_links(vcan_links):
+    if os.geteuid() != 0:
+        pytest.fail(f"making vcan links {ROBOT_LINKS} needs root: sudo {CAN_SETUP} --vcan can0 can1", pytrace=False)
+    made = subprocess.run(["bash", str(CAN_SETUP), "--vcan", *ROBOT_LINKS], capture_output=True, text=True)
+    assert made.returncode == 0, made.stdout + made.stderr
+    yield ROBOT_LINKS
+    subprocess.run(["bash", str(CAN_SETUP), "--down", "--vcan", *ROBOT_LINKS], capture_output=True, check=False)
+
+
+def test_hold_stands_over_socketcan_between_two_processes(robot_named_links, tmp_path):
     config = tmp_path / "patient.toml"
     config.write_text(PATIENT_LOOP)
     candump = tmp_path / "frames.log"
@@ -44,4 +63,4 @@ def test_hold_stands_over_socketcan_between_two_processes(vcan_links, tmp_path):
         if msg.arbitration_id == cia402.SYNC_ID and not msg.is_extended_id:
             syncs[msg.channel] = syncs.get(msg.channel, 0) + 1
     cycles = round(s["sim_time_s"] * s["rate_hz"])
-    assert len(syncs) == 2 and all(n >= cycles for n in syncs.values()), (syncs, cycles)
+    assert sorted(syncs) == list(robot_named_links) and all(n >= cycles for n in syncs.values()), (syncs, cycles)
