@@ -43,8 +43,11 @@ class TestMaster:
             bus.send(can.Message(arbitration_id=cia402.NMT_ID, data=cia402.encode_nmt(cia402.NmtCommand.START, 0),
                                  is_extended_id=False))
 
-    def cycle(self, goal=State.OPERATION_ENABLED, target=None, timeout=2.0, served=None):
+    def cycle(self, goal=State.OPERATION_ENABLED, target=None, timeout=20.0, served=None):
         """SYNC on every channel, collect the replies, then send RPDOs toward `goal` (target: model order).
+
+        `timeout`: a generous deadline for the replies (a loaded machine is slow, not wrong); a cycle
+        normally ends as soon as every reply is in.
 
         `served`: a callable true once the plant has sent this cycle's answers (lockstep): then the
         replies are drained exactly, whatever was lost, instead of waiting for all of them.

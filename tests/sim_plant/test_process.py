@@ -71,6 +71,15 @@ def rig(robot, can_config):
         r.close()
 
 
+def wait_for(condition, what, deadline_s=20.0):
+    """Poll `condition` until true; the deadline only catches a plant that stopped (no timing is asserted)."""
+    end = time.monotonic() + deadline_s
+    while not condition():
+        if time.monotonic() > end:
+            raise AssertionError(f"gave up after {deadline_s} s waiting for {what}")
+        time.sleep(0.005)
+
+
 def enable(master, robot, cycles=8):
     master.nmt_start()
     for _ in range(cycles):
@@ -171,13 +180,17 @@ def test_nmt_stop_while_enabled_quick_stops_and_reset_node_reboots(rig, robot):
     r = rig()
     enable(r.master, robot)
     bus = r.master_buses["can1"]
+
+    def cycle(n):  # node 4 does not answer now: drain when the plant has served cycle n, not on 7 replies
+        r.master.cycle(target=robot.initial_pose_rad, served=lambda: r.process.cycles_served >= n)
+
     bus.send(can.Message(arbitration_id=0, data=cia402.encode_nmt(cia402.NmtCommand.STOP, 4), is_extended_id=False))
-    r.master.cycle(target=robot.initial_pose_rad)
+    cycle(9)
     bank = r.process.bank
     assert bank.drives[3].state is State.QUICK_STOP_ACTIVE and bank.drives[3].nmt == cia402.NmtState.STOPPED
     bus.send(can.Message(arbitration_id=0, data=cia402.encode_nmt(cia402.NmtCommand.RESET_NODE, 4), is_extended_id=False))
-    r.master.cycle(target=robot.initial_pose_rad)
-    r.master.cycle(target=robot.initial_pose_rad)
+    cycle(10)
+    cycle(11)
     assert bank.drives[3].state is State.SWITCH_ON_DISABLED
     assert r.master.heartbeats.count((4, 0x00)) == 2  # boot-up at start and after the reset
 
@@ -262,39 +275,60 @@ def test_long_torque_saturation_faults(robot, can_config):
 
 
 def test_realtime_keeps_simulating_when_the_master_is_late(robot, can_config):
+    wall0 = time.perf_counter()
     r = Rig(robot, can_config, mode="realtime", rate_hz=200.0)
+    p = r.process
     try:
-        time.sleep(0.7)  # the master says nothing at all (a limp robot falls at ≈ 0.47 s)
-        t_quiet = r.process.t
+        # The master says nothing at all: the plant's clock runs on its own, so the limp robot falls
+        # (≈ 0.47 s) and simulated time goes on past the fall. Waited for, however slow the machine.
+        wait_for(lambda: p.plant.fallen and p.t >= p.plant.fall.t + 0.1, "the silent plant to fall and go on")
+        t_quiet, fall, counters_quiet = p.t, p.plant.fall, dict(p.bank.counters)
+        wall_quiet = time.perf_counter() - wall0
         r.master.nmt_start()
-        r.master.cycle(timeout=0.5)
+        r.master.cycle(timeout=20.0)
     finally:
         s = r.close()
-    assert 0.5 < t_quiet <= 0.75
-    assert s["sim_time_s"] >= t_quiet and s["fell"]  # limp drives: it fell while nobody commanded it
-    assert r.master.imu is not None
+    assert counters_quiet["rx"] == 0 and counters_quiet["syncs"] == 0  # not one frame, not one SYNC...
+    assert 0.0 < fall.t < t_quiet  # ...and still the robot fell and the plant's time went on past it
+    # Realtime follows the wall clock: on a loaded machine it lags (caught up later), it never leads.
+    assert t_quiet <= wall_quiet + 1e-6
+    assert s["fell"] and s["fall"]["t"] == fall.t and s["sim_time_s"] >= t_quiet
+    assert r.master.imu is not None  # a master that turns up late is answered
 
 
-def test_cli_plant_exits_on_sigterm_with_a_summary(tmp_path):
+def test_cli_plant_exits_on_sigterm_with_a_summary(tmp_path, can_config):
+    from drivers.bus import open_bus
+
     summary = tmp_path / "s.json"
+    namespace = f"plant-cli-test-{os.getpid()}"
+    drive = can_config.drives[0]
+    # The plant's own heartbeats (every 0.1 s of its simulated time) say how far it has got.
+    listener = open_bus(can_config.channel(drive.channel), "udp_multicast", namespace)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(
-        [sys.executable, "-c", "import sys; from amber_hil.cli import main; sys.exit(main(sys.argv[1:]))", "plant", "--bus", "virtual", "--mode", "realtime", "--rate", "100",
+        [sys.executable, "-c", "import sys; from amber_hil.cli import main; sys.exit(main(sys.argv[1:]))", "plant",
+         "--bus", "udp_multicast", "--namespace", namespace, "--mode", "realtime", "--rate", "100",
          "--push", "0.1,5", "--sensor-noise", "1", "--summary", str(summary)],
         stderr=subprocess.PIPE, stdout=subprocess.PIPE, env=env, text=True,
     )
     try:
         line = proc.stderr.readline()
         assert "stop with Ctrl-C" in line, line
-        time.sleep(0.5)
+        beats, end = 0, time.monotonic() + 20.0
+        while beats < 11 and time.monotonic() < end:  # boot-up + 10 periodic: 1 s simulated, past the fall
+            msg = listener.recv(timeout=0.1)
+            if msg is not None and msg.arbitration_id == cia402.HEARTBEAT_BASE + drive.node_id:
+                beats += 1
+        assert beats == 11, f"{beats} heartbeats of node {drive.node_id} in 20 s"
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=20)
     finally:
         proc.kill()
+        listener.shutdown()
     assert proc.returncode == 0, err
     s = json.loads(summary.read_text())
     assert s["stopped_by"] == "signal" and s["mode"] == "realtime"
-    assert s["sim_time_s"] > 0.2 and s["fell"]
+    assert s["sim_time_s"] >= 0.99 and s["fell"]
     assert s["disturbances"]["pushes"][0]["impulse_ns"] == 5.0 and s["disturbances"]["encoder_noise_counts"] == 1.0
     assert "fell: yes" in out
 
