@@ -300,17 +300,15 @@ class HybridPlant:
         # single-support solve uses the side's rows as they are and double support the whole stack.
         self._J_all = np.zeros((6, nv))
         self._gamma_all = np.zeros(6)
-        self._pose_all = np.zeros(6)
         self._J = [self._J_all[0:3], self._J_all[3:6]]
         self._gamma = [self._gamma_all[0:3], self._gamma_all[3:6]]
-        self._pose = [self._pose_all[0:3], self._pose_all[3:6]]
         # (left, right) in contact → the stacked rows of that support (no slicing per sub-step).
         self._support_rows = {
             (True, True): (self._J_all, self._gamma_all),
             (True, False): (self._J[0], self._gamma[0]),
             (False, True): (self._J[1], self._gamma[1]),
         }
-        self._pose_list = [0.0] * 6  # the same sole poses as Python floats, for the scalar checks
+        self._pose_list = [0.0] * 6  # sole poses (x, z, pitch), left then right, as Python floats
         self._anchor = [0.0] * 6  # (x, z, pitch) where each contact is held, left then right
         self._force = np.zeros(6)
         self._violating = {"slip": [False, False], "tip": [False, False]}
@@ -396,11 +394,12 @@ class HybridPlant:
         fz = self._force[3 * i + 1]
         if not self._contact[i] or fz <= 0.0:
             return math.nan
-        return float(self._pose[i][0] - self._force[3 * i + 2] / fz)
+        return float(self._pose_list[3 * i] - self._force[3 * i + 2] / fz)
 
     def sole_pose(self, side: str) -> np.ndarray:
         """(x, z, pitch) of the sole point, at the current state."""
-        return self._pose[SIDES.index(side)].copy()
+        i = SIDES.index(side)
+        return np.array(self._pose_list[3 * i : 3 * i + 3])
 
     def ground_height(self, x: float) -> float:
         return self.config.ground_step_height_m if x >= self.config.ground_step_x_m else 0.0
@@ -468,7 +467,6 @@ class HybridPlant:
         for k, fid in ((0, self._sole[0]), (3, self._sole[1])):
             r = pin.updateFramePlacement(m, d, fid).homogeneous.tolist()
             p[k], p[k + 1], p[k + 2] = r[0][3], r[2][3], math.atan2(r[0][2], r[0][0])
-        self._pose_all[:] = p
 
     def _contact_rows(self, i: int) -> None:
         """Side `i`'s constraint rows (x, z, pitch) and γ with J q̈ = −γ (Pinocchio's KKT convention).

@@ -44,6 +44,7 @@ from sim_plant.dynamics import HybridPlant, PlantConfig
 MODES = ("lockstep", "realtime")
 INTERFACES = ("socketcan", "virtual", "udp_multicast")
 _POLL_S = 0.005  # how long one blocking receive waits before the stop flag is looked at again
+_STEP_TIMES_KEPT = 1 << 16  # the step-time percentiles are over the latest 65536 cycles (fixed memory)
 
 
 class PlantProcessError(ValueError):
@@ -140,7 +141,7 @@ class PlantProcess:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._out: list[tuple[str, can.Message]] = []
-        self._step_times: list[float] = []
+        self._step_times = np.zeros(_STEP_TIMES_KEPT)  # ring buffer, written in place every cycle
         self.bank.set_plant_state(self.plant.q, self.plant.v, self.plant.torso_pitch, self.plant.torso_pitch_rate)
 
     # ------------------------------------------------------------------------------- control
@@ -197,7 +198,7 @@ class PlantProcess:
     def _advance(self) -> None:
         t0 = time.perf_counter()
         self.plant.advance(self.period, self.bank)
-        self._step_times.append(time.perf_counter() - t0)
+        self._step_times[self.cycles % _STEP_TIMES_KEPT] = time.perf_counter() - t0
         self.cycles += 1
         self.t = self.cycles * self.period  # the CAN side's clock goes on after a fall
         p = self.plant
@@ -288,7 +289,7 @@ class PlantProcess:
     # -------------------------------------------------------------------------------- summary
     def summary(self) -> dict[str, Any]:
         p, b = self.plant, self.bank
-        steps = np.array(self._step_times) if self._step_times else np.zeros(1)
+        steps = self._step_times[: min(self.cycles, _STEP_TIMES_KEPT)] if self.cycles else np.zeros(1)
         return {
             "mode": self.mode,
             "seed": self.seed,
