@@ -123,6 +123,16 @@ class SetpointSmoother:
         self._prev_v = np.zeros(6)
         self._step = np.zeros(6)
         self._dv_max = np.array(config.max_acceleration) * self.period
+        self._j_max = np.array(config.max_jerk)
+        # The output stream as the drives see it: last position and its backward differences.
+        self._out_p = np.zeros(6)
+        self._out_v = np.zeros(6)
+        self._out_a = np.zeros(6)
+        self._step_v = np.zeros(6)
+        self._step_a = np.zeros(6)
+        self._step_j = np.zeros(6)
+        self._ok = np.zeros(6, dtype=bool)
+        self.passed = 0  # ticks the raw q_d was within every limit and went out unchanged
         try:
             self._ruckig.validate_input(self._input, False, True)
         except ruckig.RuckigError as exc:
@@ -139,6 +149,9 @@ class SetpointSmoother:
         self._input.current_acceleration = [0.0] * 6
         np.copyto(self._last_target_p, q)
         np.clip(v, self._v_min, self._v_max, out=self._last_target_v)
+        np.copyto(self._out_p, q)
+        np.copyto(self._out_v, self._last_target_v)
+        self._out_a[:] = 0.0
         self._primed = True
 
     def filter(self, setpoints: Setpoints) -> Setpoints:
@@ -148,24 +161,76 @@ class SetpointSmoother:
             return setpoints
         if not self._primed:
             raise SmoothingError("SetpointSmoother.filter called before reset(q, v)")
+        self.updates += 1
+        if self._within_limits(setpoints.position):
+            # The raw q_d is one step the limits allow: it goes out unchanged, and Ruckig's state
+            # follows the stream so a later re-plan starts where the drives are.
+            self.passed += 1
+            inp = self._input
+            inp.current_position = setpoints.position
+            inp.current_velocity = np.clip(self._step_v, self._v_min, self._v_max, out=self._step_v)
+            inp.current_acceleration = np.clip(self._step_a, self._a_min, self._a_max, out=self._step_a)
+            self._follow_target(setpoints.position)
+        else:
+            self._replan(setpoints)
+        self._record_output(setpoints.position)
+        np.greater(np.abs(setpoints.velocity, out=self._speed), self._v_max, out=self._clipped)
+        np.add(self.velocity_clip_counts, self._clipped, out=self.velocity_clip_counts)
+        np.clip(setpoints.velocity, self._v_min, self._v_max, out=setpoints.velocity)
+        return setpoints
+
+    def _within_limits(self, position: np.ndarray) -> bool:
+        """Is `position` one period from the last output within the velocity, acceleration and jerk
+        limits (backward differences of the output stream, as a drive sampling it sees them)?"""
         dt = self.period
-        # Target velocity and acceleration: backward differences of the q_d stream, so the target is
-        # a state the stream actually passes through (clipped: Ruckig rejects targets beyond limits).
-        # (A half-period correction a·Δt/2 on the velocity was tried: worse in the bench, 6.4 N·m
-        # peak in mode "feedforward", and it made Ruckig fail.)
-        np.subtract(setpoints.position, self._last_target_p, out=self._target_v)
+        v, a, j, ok = self._step_v, self._step_a, self._step_j, self._ok
+        np.subtract(position, self._out_p, out=v)
+        v /= dt
+        np.subtract(v, self._out_v, out=a)
+        a /= dt
+        np.subtract(a, self._out_a, out=j)
+        j /= dt
+        np.less_equal(np.abs(v, out=self._speed), self._v_max, out=ok)
+        if not ok.all():
+            return False
+        np.less_equal(np.abs(a, out=self._speed), self._a_max, out=ok)
+        if not ok.all():
+            return False
+        np.less_equal(np.abs(j, out=self._speed), self._j_max, out=ok)
+        return bool(ok.all())
+
+    def _record_output(self, position: np.ndarray) -> None:
+        dt = self.period
+        np.subtract(position, self._out_p, out=self._step_v)
+        self._step_v /= dt
+        np.subtract(self._step_v, self._out_v, out=self._out_a)
+        self._out_a /= dt
+        np.copyto(self._out_v, self._step_v)
+        np.copyto(self._out_p, position)
+
+    def _follow_target(self, position: np.ndarray) -> None:
+        """Target velocity and acceleration: backward differences of the q_d stream, so the target is
+        a state the stream actually passes through (clipped: Ruckig rejects targets beyond limits)."""
+        dt = self.period
+        np.subtract(position, self._last_target_p, out=self._target_v)
         np.divide(self._target_v, dt, out=self._target_v)
         np.clip(self._target_v, self._v_min, self._v_max, out=self._target_v)
         np.subtract(self._target_v, self._last_target_v, out=self._target_a)
         np.divide(self._target_a, dt, out=self._target_a)
         np.clip(self._target_a, self._a_min, self._a_max, out=self._target_a)
-        np.copyto(self._last_target_p, setpoints.position)
+        np.copyto(self._last_target_p, position)
         np.copyto(self._last_target_v, self._target_v)
+
+    def _replan(self, setpoints: Setpoints) -> None:
+        """One step of the time-optimal trajectory from the filter's state to the stream's state.
+
+        (A half-period correction a·Δt/2 on the target velocity was tried: worse in the bench,
+        6.4 N·m peak in mode "feedforward", and it made Ruckig fail.)"""
+        self._follow_target(setpoints.position)
         inp, out = self._input, self._output
         inp.target_position = setpoints.position
         inp.target_velocity = self._target_v
         inp.target_acceleration = self._target_a
-        self.updates += 1
         try:
             result = self._ruckig.update(inp, out)
         except ruckig.RuckigError:
@@ -175,10 +240,6 @@ class SetpointSmoother:
             out.pass_to_input(inp)
         else:
             self._rate_limit(setpoints)
-        np.greater(np.abs(setpoints.velocity, out=self._speed), self._v_max, out=self._clipped)
-        np.add(self.velocity_clip_counts, self._clipped, out=self.velocity_clip_counts)
-        np.clip(setpoints.velocity, self._v_min, self._v_max, out=setpoints.velocity)
-        return setpoints
 
     def _rate_limit(self, setpoints: Setpoints) -> None:
         """One tick without Ruckig: its profile calculation can fail numerically on tiny moves with a

@@ -6,12 +6,27 @@ The drives report the torque they apply; with the model, the ground forces follo
 of motion (paper eq. 2), D q̈ + H = B τ + Σ J_iᵀ F_i: with q̈ the QP's predicted acceleration of the
 last tick (zero when there is none) the six unknowns F = (F_left, F_right) are the least-squares
 solution of the nine rows [J_Lᵀ J_Rᵀ] F = D q̈ + H − B τ (the three base rows make it
-over-determined). A foot is in contact when its normal force is above `on_n` or its sole is back within `touch_m` of
-the ground, out of contact
-below `off_n` AND its sole is `lift_m` above the other sole (hysteresis; an unloaded foot still on the
-ground is being released, not lifted), and never while its sole is estimated more than
-`max_height_m` above the ground. The same forces give the measured ZMP of the telemetry.
+over-determined). The same forces give the measured ZMP of the telemetry.
+
+Kinematics decide most transitions; the torque estimate is weak exactly when it matters (in the tick
+after an impact the measured torques are still the swing torques). With `height` the lowest of a
+sole's heel, toe and sole point above the other sole when that one is down (flat ground: the other
+sole is the reference the kinematics know best; else above the estimated ground) and `rising` its
+vertical velocity relative to the other sole (the base columns of the two sole Jacobians cancel, so
+no base velocity estimate enters):
+- two soles flat on the ground do not move apart: when both are believed down and one rises
+  relative to the other faster than `separation_mps`, that one has left the ground. This is what
+  sees the trailing foot that a touchdown impulse lifts (plastic impact, DESIGN section 5: the
+  trailing sole's normal impulse pulls), the tick it happens, and a swing foot lifting at the start
+  of single support long before it is `lift_m` up;
+- a foot on the ground comes off also when its normal force is below `off_n` AND its sole is
+  `lift_m` above the other sole (an unloaded foot still on the ground is being released, not lifted);
+- a foot in the air touches down when it is not rising and either its lowest point is back within
+  `touch_m` of the ground (the kinematics see the landing the tick it happens) or its normal force
+  is above `on_n` (a landing the kinematics cannot see, e.g. on a raised ground step);
+- never a contact while its lowest point is estimated more than `max_height_m` above the ground.
 """
+
 
 from __future__ import annotations
 
@@ -26,13 +41,20 @@ _SAGITTAL = np.array([0, 2, 4])
 
 class ContactEstimator:
     def __init__(self, robot: RobotDescription, on_n: float = 40.0, off_n: float = 15.0,
-                 max_height_m: float = 0.02, lift_m: float = 0.002, touch_m: float = 0.0002) -> None:
+                 max_height_m: float = 0.02, lift_m: float = 0.002, touch_m: float = 2.0e-5,
+                 separation_mps: float = 0.008) -> None:
         self.robot = robot
         self.model = robot.model
         self.data = robot.new_data()
         self.on_n, self.off_n, self.max_height, self.lift_m = on_n, off_n, max_height_m, lift_m
+        # touch_m: a few encoder counts of leg kinematics (1 count ≈ 2.6e-5 rad); the swing foot
+        # lands at ≈ 0.02 m/s, so the landing is seen at most ~1 ms early.
         self.touch_m = touch_m
+        # separation_mps: the trailing foot leaves at ≈ 0.017 m/s after a touchdown (plant impact
+        # map); two planted soles differ by µm/s.
+        self.separation_mps = separation_mps
         self.sole = tuple(robot.sole_frame[s] for s in SIDES)
+        self.edges = tuple((robot.toe_frame[s], robot.heel_frame[s]) for s in SIDES)
         nv = robot.nv
         self._J6 = np.zeros((6, nv))
         self._JT = np.zeros((nv, 6))  # [J_Lᵀ J_Rᵀ]
@@ -40,8 +62,11 @@ class ContactEstimator:
         self._btau = np.zeros(nv)
         self.force = np.zeros(6)  # (Fx, Fz, τy) left, right, world axes at the sole points
         self.contact = np.ones(2, dtype=bool)
-        self.sole_height = np.zeros(2)
+        self.sole_height = np.zeros(2)  # sole points, world z (estimated base)
+        self.low_height = np.zeros(2)  # lowest of sole point, toe, heel, world z (estimated base)
+        self.sole_rate = np.zeros(2)  # sole points' vertical velocity, world (estimated base velocity)
         self.sole_x = np.zeros(2)
+        self._was = np.ones(2, dtype=bool)
 
     def reset(self) -> None:
         self.contact[:] = True
@@ -56,6 +81,9 @@ class ContactEstimator:
             self._JT[:, 3 * i:3 * i + 3] = self._J6[_SAGITTAL].T
             p = data.oMf[fid].translation
             self.sole_x[i], self.sole_height[i] = p[0], p[2]
+            toe, heel = self.edges[i]
+            self.low_height[i] = min(p[2], data.oMf[toe].translation[2], data.oMf[heel].translation[2])
+            self.sole_rate[i] = self._J6[2] @ v
         h = pin.nonLinearEffects(model, data, q, v)
         rhs = self._rhs
         if qdd is not None:
@@ -66,22 +94,30 @@ class ContactEstimator:
         self._btau[3:] = torque
         rhs -= self._btau
         self.force[:] = np.linalg.lstsq(self._JT, rhs, rcond=None)[0]
+        was = self._was
+        was[:] = self.contact
         for i in (0, 1):
             fz = self.force[3 * i + 1]
             other = 1 - i
-            # Height above the other sole when that one is down (flat ground: the other sole is the
-            # reference the kinematics know best), else above the estimated ground.
-            height = self.sole_height[i] - self.sole_height[other] if self.contact[other] else self.sole_height[i]
+            ref, ref_rate = (self.sole_height[other], self.sole_rate[other]) if was[other] else (0.0, 0.0)
+            height = self.low_height[i] - ref
+            rising = self.sole_rate[i] - ref_rate
             if height > self.max_height:
                 self.contact[i] = False
-            elif self.contact[i]:
+            elif was[i]:
                 # Lift-off needs the foot unloaded AND off the ground: an unloaded foot that is still
                 # down (the controller is releasing it) stays a contact.
-                self.contact[i] = not (fz < self.off_n and height > self.lift_m)
+                self.contact[i] = not (fz < self.off_n and self.sole_height[i] - ref > self.lift_m)
             else:
-                # Touchdown: loaded, or the sole is back at the ground (kinematics see the landing the
-                # tick it happens; the torques only once the controller has reacted to it).
-                self.contact[i] = fz > self.on_n or height < self.touch_m
+                # Touchdown: back at the ground (kinematics see the landing the tick it happens;
+                # the torques only once the controller has reacted to it) or loaded, and not leaving.
+                self.contact[i] = rising < self.separation_mps and (height < self.touch_m or fz > self.on_n)
+        if self.contact[0] and self.contact[1]:
+            # Two flat soles on the ground do not move apart: the one rising relative to the other
+            # has left it (the trailing foot after a touchdown impulse, a swing foot lifting).
+            rising = self.sole_rate[0] - self.sole_rate[1]
+            if abs(rising) > self.separation_mps:
+                self.contact[0 if rising > 0 else 1] = False
         return self.contact
 
     def zmp(self) -> float:
