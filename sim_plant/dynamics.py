@@ -33,15 +33,31 @@ Physics, and what happens after a violation
   touched down: J q̈ + J̇ q̇ = −(k_d J q̇ + k_p e), e = sole pose − anchor (Baumgarte).
 - Lift-off: a contact whose normal force F_z would be below ``liftoff_force_n`` is released (the most
   negative first) and the sub-step re-solved without it: F_z ≥ 0 therefore holds for every force
-  the plant applies.
+  the plant applies. A nearly unloaded contact — F_z below ``unloaded_weight_fraction`` of the
+  robot's weight (default 1 %) — whose force is outside the friction cone or whose CoP is outside
+  the sole is released too (a lift-off whose event gives the reason): with almost no load a foot
+  cannot hold friction and simply unloads (F_z goes to 0 continuously at a lift-off, F_x need not).
 - Touchdown: a swing foot whose sole, toe or heel reaches the ground moving down, with the sole pitch
   within ``touchdown_pitch_tol_rad`` of the (flat) ground and toe and heel over the same ground
   height, becomes a contact through the plastic impact map (restitution 0), jointly with the feet
-  already in contact; a stance foot whose impulse would pull is released and the impact re-solved.
+  already in contact. A real impact is not instantaneous: it lasts ``impact_duration_s`` = T, and over
+  T each stance foot keeps carrying its pre-impact contact force F. So a foot's *net* impulse is
+  Λ + F·T (Λ the rigid map's impulse; F = 0 for the landing foot). A stance foot stays in contact
+  only if its net impulse is compressive, inside the friction cone and has its CoP inside the sole;
+  otherwise it lifts off and the impact is re-solved without it (as does a landing foot whose net
+  impulse would pull, or a nearly unloaded one outside cone/sole; a loaded landing foot outside them
+  is a slip/tip). No net pulling impulse is ever applied. The touchdown event reports v_z and the
+  net impulses; `Impact.net_impulse` holds them. Default T = 5 ms: a rubber-soled foot on a hard
+  floor is a spring of order 10⁵–10⁶ N/m per sole; with the landing's effective mass (a few to
+  ~20 kg in this chain: Λ_z / |v_z|) the contact's half-period π√(m/k) is ≈ 5–40 ms, and 5 ms is
+  its short end, i.e. the least stance load credited. With it a swing-only landing of the
+  squat keeps the stance foot up to ≈ 0.035 m/s, a 0.5 m/s landing still lifts it (tests).
+  The velocity jump is Λ alone; F·T is the continuous contact force the integrator applies and
+  checks over the following sub-steps. A pushed robot's contacts go through the same rule.
 - Any other ground penetration by a foot (landing on the heel/toe edge, a sole not flat enough,
   a toe against the riser of a ground step) is a *tip* — the foot would rotate about its edge, which
   this flat-foot model does not represent.
-- Every sub-step (and every impact impulse) checks the friction cone |F_x| ≤ μ F_z (*slip*) and
+- Every sub-step (and every impact's net impulse) checks the friction cone |F_x| ≤ μ F_z (*slip*) and
   the CoP inside [heel, toe] of that sole, a·F_z ≤ −τ_y ≤ b·F_z (*tip*). A violation is an event
   (recorded at its onset, its duration counted in sub-steps). Then ``slip_action``/``tip_action``
   decides: ``"fall"`` (default) ends the run, reason ``"slip"``/``"tip"`` — this plant does not model
@@ -104,6 +120,8 @@ class PlantConfig:
     baumgarte_kp: float = 1.0e4  # 1/s²: (100 rad/s)², critically damped with kd = 2·100
     baumgarte_kd: float = 200.0  # 1/s
     liftoff_force_n: float = 0.0
+    impact_duration_s: float = 5.0e-3
+    unloaded_weight_fraction: float = 0.01
     touchdown_pitch_tol_rad: float = 0.05
     torso_height_range_m: tuple[float, float] = (0.45, 1.6)
     torso_pitch_range_rad: tuple[float, float] = (-0.8, 0.8)
@@ -143,6 +161,10 @@ class PlantConfig:
         non_negative("baumgarte_kp")
         non_negative("baumgarte_kd")
         non_negative("liftoff_force_n")
+        positive("impact_duration_s", 0.05)
+        non_negative("unloaded_weight_fraction")
+        if self.unloaded_weight_fraction > 0.1:
+            raise PlantConfigError(f"[plant] unloaded_weight_fraction must be <= 0.1, got {self.unloaded_weight_fraction!r}")
         positive("touchdown_pitch_tol_rad", 0.5)
         positive("mass_scale")
         positive("inertia_scale")
@@ -215,6 +237,8 @@ class Impact:
     """One plastic impact at configuration q: D (v⁺ − v⁻) = J_hᵀ Λ (+ J_pᵀ p for a push), J_h v⁺ = 0.
 
     `sides` are the feet in contact after it; Λ has 3 entries (Fx, Fz, τy impulses) per side.
+    `net_impulse` is what the ground gives each of those feet over the impact's duration T:
+    Λ plus T times the foot's pre-impact contact force (zero for a landing foot).
     """
 
     t: float
@@ -224,6 +248,7 @@ class Impact:
     v_minus: np.ndarray
     v_plus: np.ndarray
     impulse: np.ndarray
+    net_impulse: np.ndarray
 
 
 class TorqueSource(Protocol):
@@ -277,6 +302,10 @@ class HybridPlant:
         self._terms = ModelTerms.empty(self.robot)  # only sole Jacobians are filled: for impact_map
         nv = self._model.nv
         self._h = float(self.config.substep_s)
+        # Below this normal force a foot cannot hold friction or a CoP: it unloads (lift-off), it
+        # does not end the run (issue: a foot's Fz goes to 0 continuously at lift-off, Fx need not).
+        self._unloaded_n = self.config.unloaded_weight_fraction * self.robot.total_mass * float(-self._model.gravity.linear[2])
+        self._impulse_tol = _FORCE_TOL_N * self.config.impact_duration_s
         self._has_step = math.isfinite(self.config.ground_step_x_m) and self.config.ground_step_height_m != 0.0
         self._sole = [self.robot.sole_frame[s] for s in SIDES]
         self._toe = [self.robot.toe_frame[s] for s in SIDES]
@@ -538,35 +567,78 @@ class HybridPlant:
             D = self._data.M
             v_before = self._v.copy()
             self._v += np.linalg.solve(D, Jp[0] * p.impulse_ns)
-            self._impact([i for i in range(2) if self._contact[i]], "push", v_before)
+            self._impact([i for i in range(2) if self._contact[i]], (), "push", v_before)
             self._kinematics()
 
-    def _impact(self, sides: list[int], why: str, v_before: np.ndarray | None = None) -> bool:
-        """Plastic impact onto `sides`; a contact whose impulse would pull is released. False if a fall."""
+    def _impact(self, sides: list[int], landing: tuple[int, ...], why: str, v_before: np.ndarray | None = None) -> bool:
+        """Plastic impact onto `sides` (`landing` of them just touched down). False if it ended the run.
+
+        The impact lasts `impact_duration_s` = T, not zero: over T every stance foot keeps carrying its
+        pre-impact contact force F, so the ground gives it the net impulse Λ + F·T (Λ: the rigid impact
+        map's impulse). A foot stays in contact only if that net impulse is one the ground can give:
+        compressive, inside the friction cone, its CoP inside the sole. A stance foot that fails any of
+        these lifts off; so does any foot whose net impulse would pull, or whose net normal impulse is
+        below the unloaded threshold times T while friction or CoP fail (nothing to hold friction
+        with). The impact is then re-solved without it. A loaded landing foot outside the cone or the
+        sole is a slip/tip. The velocity jump is Λ alone: F·T is the continuous contact force, which
+        the integrator applies (and checks) over the following sub-steps.
+        """
+        T = self.config.impact_duration_s
+        preload = {i: [0.0, 0.0, 0.0] if i in landing else (self._force[3 * i : 3 * i + 3] * T).tolist() for i in sides}
+        unloaded = self._unloaded_n * T
         while sides:
             for i in sides:
                 self._contact_rows(i)
                 self._terms.sole_jacobian[SIDES[i]][:] = self._J[i]
             names = [SIDES[i] for i in sides]
             v_plus, impulse = impact_map(self.robot, self._data, self._q, self._v, self._terms, names)
-            pulling = [(impulse[3 * k + 1], i) for k, i in enumerate(sides) if impulse[3 * k + 1] < -_FORCE_TOL_N * self._h]
-            if pulling:
-                _, i = min(pulling)
+            net = impulse.copy()
+            release: tuple[float, int, str] | None = None
+            for k, i in enumerate(sides):
+                net[3 * k : 3 * k + 3] += preload[i]
+                why_bad = self._inadmissible(net[3 * k : 3 * k + 3], self._impulse_tol)
+                if why_bad is None:
+                    continue
+                nz = float(net[3 * k + 1])
+                if i not in landing or why_bad == "pull" or nz < unloaded:
+                    lam = impulse[3 * k : 3 * k + 3]
+                    detail = (
+                        f"{why} net impulse (Λ + F·T, T {T * 1e3:.1f} ms) inadmissible ({why_bad}): "
+                        f"Fz {nz:+.4f} (Λz {lam[1]:+.4f}, F·T {preload[i][1]:+.4f}), Fx {float(net[3 * k]):+.4f}, "
+                        f"τy {float(net[3 * k + 2]):+.4f} N·s"
+                    )
+                    if release is None or nz < release[0]:
+                        release = (nz, i, detail)
+            if release is not None:
+                _, i, detail = release
                 sides = [s for s in sides if s != i]
                 if self._contact[i]:
                     self._contact[i] = False
-                    self._event("liftoff", SIDES[i], f"impulse would pull at {why}")
+                    self._event("liftoff", SIDES[i], detail)
                 continue
             self.last_impact = Impact(
                 self._t, why, tuple(names), self._q.copy(),
-                self._v.copy() if v_before is None else v_before, v_plus.copy(), impulse.copy(),
+                self._v.copy() if v_before is None else v_before, v_plus.copy(), impulse.copy(), net,
             )
             self._v[:] = v_plus
             for k, i in enumerate(sides):
-                if not self._unilateral(i, impulse[3 * k : 3 * k + 3], f"{why} impulse"):
+                if not self._unilateral(i, net[3 * k : 3 * k + 3], f"{why} net impulse", tol=self._impulse_tol):
                     return False
             return True
         return True
+
+    def _inadmissible(self, f: np.ndarray, tol: float) -> str | None:
+        """Why a foot's force (or impulse) is not one a ground can give, or None: pull, friction, toe, heel."""
+        fx, fz, ty = f.tolist()
+        if fz < -tol:
+            return "pull"
+        if abs(fx) > self.config.friction_mu * fz + tol:
+            return "friction"
+        if -ty > SOLE_TOE_M * fz + tol:
+            return "CoP past the toe"
+        if ty > SOLE_HEEL_M * fz + tol:
+            return "CoP past the heel"
+        return None
 
     def _ground_checks(self) -> bool:
         """Falls, edge contacts and touchdowns at the current kinematics. True when the run ended."""
@@ -619,11 +691,24 @@ class HybridPlant:
                 self._end("tip: landed on a foot edge", SIDES[i])
                 return True
         if landing:
+            first = len(self.events)
+            vz = {}
             for i in landing:
                 self._contact[i] = True
                 self._set_anchor(i)
-                self._event("touchdown", SIDES[i], f"sole x {self._pose_list[3 * i]:.4f} m")
-            ok = self._impact([i for i in range(2) if self._contact[i]], "touchdown")
+                vz[i] = pin.getFrameVelocity(m, d, self._sole[i], _LWA).linear[2]
+            ok = self._impact([i for i in range(2) if self._contact[i]], tuple(landing), "touchdown")
+            impact = self.last_impact
+            net = ""
+            if impact is not None and impact.t == self._t and impact.cause == "touchdown":
+                net = "; net impulses (Fx, Fz, τy) N·s: " + ", ".join(
+                    f"{s} ({impact.net_impulse[3 * k]:+.4f}, {impact.net_impulse[3 * k + 1]:+.4f}, {impact.net_impulse[3 * k + 2]:+.4f})"
+                    for k, s in enumerate(impact.sides)
+                )
+            for n, i in enumerate(landing):
+                self.events.insert(first + n, PlantEvent(
+                    self._t, "touchdown", SIDES[i], f"sole x {self._pose_list[3 * i]:.4f} m, v_z {vz[i]:+.4f} m/s{net}"))
+                self.counters["touchdown"] += 1
             self._kinematics()
             if not ok:
                 return True
@@ -639,6 +724,7 @@ class HybridPlant:
         tau = self._generalised_force()
         m, d = self._model, self._data
         cfg = self.config
+        mu, tol = cfg.friction_mu, _FORCE_TOL_N
         contact = self._contact
         for i in (0, 1):
             if contact[i]:
@@ -657,27 +743,37 @@ class HybridPlant:
                 worst, side = f[1], 0
             if right and f[4] < worst:
                 worst, side = f[4], 1
+            if side >= 0:
+                contact[side] = False
+                self._event("liftoff", SIDES[side], f"normal force would be {worst:.2f} N")
+                continue
+            # Friction cone and CoP in the sole, with the solve's slack; a nearly unloaded foot that
+            # fails them unloads (lift-off) and the support is re-solved.
+            ok0 = not left or (abs(f[0]) <= mu * f[1] + tol and -f[2] <= SOLE_TOE_M * f[1] + tol and f[2] <= SOLE_HEEL_M * f[1] + tol)
+            ok1 = not right or (abs(f[3]) <= mu * f[4] + tol and -f[5] <= SOLE_TOE_M * f[4] + tol and f[5] <= SOLE_HEEL_M * f[4] + tol)
+            if ok0 and ok1:
+                break
+            side = 0 if not ok0 and f[1] < self._unloaded_n else (1 if not ok1 and f[4] < self._unloaded_n else -1)
             if side < 0:
                 break
+            fx, fz, _ = f[3 * side : 3 * side + 3]
+            why = self._inadmissible(np.array(f[3 * side : 3 * side + 3]), tol)
             contact[side] = False
-            self._event("liftoff", SIDES[side], f"normal force would be {worst:.2f} N")
+            self._event("liftoff", SIDES[side], f"nearly unloaded: Fz {fz:.3f} N < {self._unloaded_n:.2f} N and {why} (|Fx| {abs(fx):.3f} N)")
         self._force[:] = f
-        mu, tol = cfg.friction_mu, _FORCE_TOL_N
         slipping, tipping = self._violating["slip"], self._violating["tip"]
-        for i in (0, 1):
-            fx, fz, ty = f[3 * i : 3 * i + 3]
-            if not contact[i] or (abs(fx) <= mu * fz + tol and -ty <= SOLE_TOE_M * fz + tol and ty <= SOLE_HEEL_M * fz + tol):
+        for i, ok in ((0, ok0), (1, ok1)):
+            if ok or not contact[i]:
                 slipping[i] = tipping[i] = False
             elif not self._unilateral(i, self._force[3 * i : 3 * i + 3], "contact force", per_substep=True):
                 return None
         return qdd
 
-    def _unilateral(self, i: int, f: np.ndarray, what: str, per_substep: bool = False) -> bool:
-        """Friction cone and CoP-in-sole of one foot's force (or impulse). False if the run ended."""
+    def _unilateral(self, i: int, f: np.ndarray, what: str, per_substep: bool = False, tol: float = _FORCE_TOL_N) -> bool:
+        """Friction cone and CoP-in-sole of one foot's force (or impulse, with its `tol`). False if the run ended."""
         fx, fz, ty = float(f[0]), float(f[1]), float(f[2])
-        tol = _FORCE_TOL_N if per_substep else _FORCE_TOL_N * self._h
         checks = (
-            ("slip", abs(fx) > self.config.friction_mu * fz + tol, f"{what}: |Fx| {abs(fx):.2f} > mu*Fz {self.config.friction_mu * fz:.2f}"),
+            ("slip", abs(fx) > self.config.friction_mu * fz + tol, f"{what}: |Fx| {abs(fx):.4g} > mu*Fz {self.config.friction_mu * fz:.4g}"),
             ("tip", -ty > SOLE_TOE_M * fz + tol, f"{what}: CoP past the toe ({-ty / fz if fz > 0 else math.inf:+.4f} m > {SOLE_TOE_M})"),
             ("tip", ty > SOLE_HEEL_M * fz + tol, f"{what}: CoP past the heel ({-ty / fz if fz > 0 else -math.inf:+.4f} m < {-SOLE_HEEL_M})"),
         )

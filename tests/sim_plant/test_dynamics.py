@@ -240,3 +240,99 @@ def test_a_knee_on_the_ground_ends_the_run(robot):
     plant.step(np.zeros(6), 3.0)
     assert plant.fallen and plant.fall.reason == "knee touched the ground"
     assert 0.0 < plant.fall.t < 3.0
+
+
+def _swing_state(robot, height, vz):
+    """The squat with the right sole lifted `height` (flat) and moving straight down at `vz`; left in stance."""
+    q = robot.squat_configuration()
+    data, terms = robot.new_data(), ModelTerms.empty(robot)
+    compute_terms(robot, data, q, np.zeros(robot.nv), terms)
+    goal = terms.sole_pose["right"] + [0.0, height, 0.0]
+    for _ in range(20):
+        compute_terms(robot, data, q, np.zeros(robot.nv), terms)
+        q[6:9] += np.linalg.solve(terms.sole_jacobian["right"][:, 6:9], goal - terms.sole_pose["right"])
+    v = np.zeros(robot.nv)
+    v[6:9] = np.linalg.solve(terms.sole_jacobian["right"][:, 6:9], [0.0, vz, 0.0])
+    return q, v
+
+
+def test_a_slow_touchdown_ends_in_a_stable_double_support(robot):
+    plant = HybridPlant(robot)
+    q, v = _swing_state(robot, 0.0001, -0.01)  # lands at ≈ 0.025 m/s (the controller's walk: ≈ 0.02)
+    plant.reset(q, v, contact=(True, False))
+    hold = HoldPD(robot.initial_pose_rad)
+    plant.advance(0.02, hold)
+    td = [e for e in plant.events if e.kind == "touchdown"]
+    assert len(td) == 1 and td[0].side == "right" and "net impulses" in td[0].detail
+    assert plant.contact.all(), plant.events
+    impact = plant.last_impact
+    assert impact.cause == "touchdown" and impact.sides == ("left", "right")
+    # The rigid map alone would pull the stance foot; its load over T makes the net impulse compressive.
+    assert impact.impulse[1] < 0 < impact.net_impulse[1] and impact.net_impulse[4] > 0
+    stance_load = (impact.net_impulse[1] - impact.impulse[1]) / plant.config.impact_duration_s
+    assert 0.5 * robot.total_mass * 9.81 < stance_load < robot.total_mass * 9.81
+    for _ in range(200):  # the following 100 ms
+        plant.advance(0.0005, hold)
+        assert plant.contact.all() and not plant.fallen, plant.events
+        assert plant.contact_force[1] > 0 and plant.contact_force[4] > 0
+        for side in ("left", "right"):
+            assert abs(plant.sole_pose(side)[2]) < 1e-4 and abs(plant.sole_pose(side)[1]) < 1e-4
+    assert plant.counters["liftoff"] == 0
+
+
+def test_a_fast_touchdown_still_lifts_the_trailing_foot(robot):
+    plant = HybridPlant(robot)
+    q, v = _swing_state(robot, 0.0005, -0.5)
+    plant.reset(q, v, contact=(True, False))
+    plant.advance(0.002, HoldPD(robot.initial_pose_rad))
+    lift = [e for e in plant.events if e.kind == "liftoff"]
+    assert lift and lift[0].side == "left" and "pull" in lift[0].detail
+    assert plant.contact.tolist() == [False, True]
+    assert plant.last_impact.sides == ("right",)
+
+
+def test_a_short_impact_duration_lifts_the_stance_foot_even_on_a_slow_touchdown(robot):
+    plant = HybridPlant(robot, PlantConfig(impact_duration_s=0.5e-3))
+    q, v = _swing_state(robot, 0.0001, -0.01)
+    plant.reset(q, v, contact=(True, False))
+    plant.advance(0.02, HoldPD(robot.initial_pose_rad))
+    assert [e.kind for e in plant.events][:2] == ["touchdown", "liftoff"]
+
+
+def _forces_after_one_substep(plant, robot, tau):
+    plant.reset(robot.squat_configuration(), contact=(True, True))
+    plant.step(tau, plant.config.substep_s)
+    return plant.contact_force.copy()
+
+
+def _torque_for_right_foot_force(robot, want):
+    """Joint torques giving the right sole the contact force `want` in double support (forces are affine in τ)."""
+    plant = HybridPlant(robot)
+    f0 = _forces_after_one_substep(plant, robot, np.zeros(6))
+    A = np.column_stack([_forces_after_one_substep(plant, robot, e) - f0 for e in np.eye(6)])
+    return np.linalg.lstsq(A[3:], np.asarray(want) - f0[3:], rcond=None)[0]
+
+
+def test_a_nearly_unloaded_foot_outside_the_cone_lifts_off_instead_of_slipping(robot):
+    tau = _torque_for_right_foot_force(robot, [0.6, 1.0, 0.0])  # Fz 1 N < 1 % of the weight (2.76 N)
+    plant = HybridPlant(robot, PlantConfig(friction_mu=0.3))
+    probe = HybridPlant(robot, PlantConfig(friction_mu=0.3, unloaded_weight_fraction=0.0, slip_action="continue"))
+    np.testing.assert_allclose(_forces_after_one_substep(probe, robot, tau)[3:], [0.6, 1.0, 0.0], atol=1e-6)
+    _forces_after_one_substep(plant, robot, tau)
+    assert not plant.fallen
+    assert plant.contact.tolist() == [True, False]
+    (lift,) = [e for e in plant.events if e.kind == "liftoff"]
+    assert lift.side == "right" and "nearly unloaded" in lift.detail and "friction" in lift.detail
+    assert plant.contact_force[3:].tolist() == [0.0, 0.0, 0.0] and plant.counters["slip"] == 0
+    # Without the unloaded threshold the same force is a slip, and ends the run.
+    strict = HybridPlant(robot, PlantConfig(friction_mu=0.3, unloaded_weight_fraction=0.0))
+    _forces_after_one_substep(strict, robot, tau)
+    assert strict.fallen and strict.fall.reason.startswith("slip")
+
+
+def test_a_loaded_foot_outside_the_cone_is_still_a_slip(robot):
+    tau = _torque_for_right_foot_force(robot, [6.0, 10.0, 0.0])  # Fz 10 N > 2.76 N
+    plant = HybridPlant(robot, PlantConfig(friction_mu=0.3))
+    _forces_after_one_substep(plant, robot, tau)
+    assert plant.fallen and plant.fall.reason.startswith("slip")
+    assert plant.counters["liftoff"] == 0
