@@ -149,3 +149,47 @@ def test_a_ruckig_calculation_failure_falls_back_to_a_counted_rate_limit():
     f.filter(sp)
     assert f.failures == 2
     assert np.allclose(sp.position, 3 * 100.0 * DT * DT)
+
+
+def test_a_stream_inside_the_limits_goes_out_unchanged():
+    """Bit for bit, also with encoder-count jitter on it (1 count ≈ 2.6e-5 rad) when the jerk limit
+    admits it: the filter only acts on a stream that breaks a limit."""
+    cfg = SmoothingConfig(max_velocity=200.0, max_acceleration=2.0e5, max_jerk=1.0e9)
+    f = SetpointSmoother(cfg, DT)
+    t = np.arange(2001) * DT
+    rng = np.random.default_rng(3)
+    p = 0.2 * np.sin(2 * np.pi * t)[:, None] * np.ones(6) + rng.integers(-1, 2, (len(t), 6)) * 2.6e-5
+    f.reset(p[0], np.zeros(6))
+    pos, _ = run(f, p[1:], np.zeros((2000, 6)))
+    assert np.array_equal(pos, p[1:])
+    assert f.passed == f.updates == 2000 and f.failures == 0
+
+
+def test_a_jump_beyond_the_limits_is_replanned_then_the_stream_passes_again():
+    cfg = SmoothingConfig(max_velocity=2.0, max_acceleration=100.0, max_jerk=1.0e4)
+    f = SetpointSmoother(cfg, DT)
+    f.reset(np.zeros(6), np.zeros(6))
+    stream = np.zeros((1000, 6))
+    stream[10:] = 0.05  # a 0.05 rad step: 50 rad/s in one period
+    pos, _ = run(f, stream, np.zeros((1000, 6)))
+    assert np.array_equal(pos[:10], stream[:10])  # passed while inside the limits
+    assert 0.0 < pos[10, 0] < 0.001  # not the jump
+    v = np.diff(np.vstack([np.zeros(6), pos]), axis=0) / DT
+    assert np.all(np.abs(v) <= 2.0 + 1e-9)
+    assert np.allclose(pos[-1], 0.05, atol=1e-12)
+    assert f.passed >= 10 and f.passed < f.updates
+
+
+def test_the_robot_file_limits_admit_the_touchdown_torque_step():
+    """Mode "setpoints": a 24 N·m step of u* at K_p = 200 is a 0.12 rad step of q_d in one period;
+    the robot file's [smoothing] passes it (the package defaults ramp it, which fails the walk)."""
+    from amber_hil.robot.description import read_robot_file
+
+    step = np.zeros((3, 6))
+    step[1:, 1] = 24.0 / 200.0
+    robot_file = SmoothingConfig.from_toml(read_robot_file(None)["smoothing"])
+    for cfg, unchanged in ((robot_file, True), (SmoothingConfig(), False)):
+        f = SetpointSmoother(cfg, DT)
+        f.reset(np.zeros(6), np.zeros(6))
+        pos, _ = run(f, step, np.zeros((3, 6)))
+        assert np.array_equal(pos, step) is unchanged

@@ -1,0 +1,127 @@
+"""The loop's contact belief (amber_hil.loop.contact) on states built from the model.
+
+What the HIL walk over CAN needs from it (and what the in-process walk gets from the plant): the
+landing seen the tick the sole reaches the ground (also a pitched sole whose heel gets there first),
+the trailing foot that a touchdown impulse lifts seen leaving at once (though its measured torques
+still look loaded), and no spurious touchdown of a foot rising just above the ground.
+"""
+
+import numpy as np
+import pinocchio as pin
+
+from amber_hil.loop.contact import ContactEstimator
+from amber_hil.robot import load_robot
+from amber_hil.robot.model_terms import frame_pitch
+
+ROBOT = load_robot()
+LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+SIDES = ("left", "right")
+LEG = {"left": slice(3, 6), "right": slice(6, 9)}
+
+
+def sole_pose(q, side):
+    data = ROBOT.new_data()
+    pin.framesForwardKinematics(ROBOT.model, data, q)
+    fid = ROBOT.sole_frame[side]
+    t = data.oMf[fid].translation
+    return np.array([t[0], t[2], frame_pitch(data, fid)])
+
+
+def sole_jacobian(q, side):
+    data = ROBOT.new_data()
+    pin.computeJointJacobians(ROBOT.model, data, q)
+    pin.updateFramePlacements(ROBOT.model, data)
+    return pin.getFrameJacobian(ROBOT.model, data, ROBOT.sole_frame[side], LWA)[[0, 2, 4]]
+
+
+def place_foot(q, side, dz, pitch):
+    """q with `side`'s leg joints moved so its sole is dz above where it is now, at sole pitch `pitch`."""
+    q = q.copy()
+    target = sole_pose(q, side) + np.array([0.0, dz, 0.0])
+    target[2] = pitch
+    for _ in range(20):
+        err = target - sole_pose(q, side)
+        q[LEG[side]] += np.linalg.solve(sole_jacobian(q, side)[:, LEG[side]], err)
+    assert np.allclose(sole_pose(q, side), target, atol=1e-12)
+    return q
+
+
+def leg_rates(q, side, sole_rate):
+    """Joint rates of `side`'s leg that move its sole at `sole_rate` (x, z, pitch) with the base still."""
+    v = np.zeros(ROBOT.nv)
+    v[LEG[side]] = np.linalg.solve(sole_jacobian(q, side)[:, LEG[side]], sole_rate)
+    return v
+
+
+def hold_torque(q, sides=SIDES):
+    """Joint torques that hold q still on `sides` (least norm): those feet look loaded."""
+    data = ROBOT.new_data()
+    h = pin.rnea(ROBOT.model, data, q, np.zeros(ROBOT.nv), np.zeros(ROBOT.nv))
+    J = np.hstack([sole_jacobian(q, s).T for s in sides])
+    x = np.linalg.lstsq(np.hstack([ROBOT.actuation, J]), h, rcond=None)[0]
+    return x[:6]
+
+
+def belief(est, contact, q, v, torque, ticks=1):
+    est.contact[:] = contact
+    for _ in range(ticks):
+        est.update(q, v, torque, np.zeros(ROBOT.nv))
+    return tuple(bool(c) for c in est.contact)
+
+
+Q0 = ROBOT.squat_configuration()
+TAU0 = hold_torque(Q0)
+V0 = np.zeros(ROBOT.nv)
+
+
+def test_standing_on_both_feet_stays_double_support():
+    est = ContactEstimator(ROBOT)
+    assert belief(est, (True, True), Q0, V0, TAU0, ticks=50) == (True, True)
+    assert est.force[1] > 100 and est.force[4] > 100  # the hold torques load both feet
+
+
+def test_the_trailing_foot_lifted_by_a_touchdown_is_seen_leaving_the_same_tick():
+    """After a touchdown the plant's plastic impact sends the trailing sole up at ~0.017 m/s while the
+    drives still report stance torques for that leg: the soles moving apart give it away."""
+    est = ContactEstimator(ROBOT)
+    v = leg_rates(Q0, "right", [0.0, 0.017, 0.0])
+    assert belief(est, (True, True), Q0, v, TAU0) == (True, False)
+    assert est.force[4] > est.on_n  # the torque estimate alone would have kept it loaded
+    v = leg_rates(Q0, "left", [0.0, 0.017, 0.0])
+    assert belief(est, (True, True), Q0, v, TAU0) == (False, True)
+
+
+def test_soles_that_barely_move_apart_stay_in_contact():
+    est = ContactEstimator(ROBOT)
+    v = leg_rates(Q0, "right", [0.0, 0.002, 0.0])
+    assert belief(est, (True, True), Q0, v, TAU0) == (True, True)
+
+
+def test_a_landing_is_seen_when_the_lowest_point_of_the_sole_reaches_the_ground():
+    est = ContactEstimator(ROBOT)
+    # Heel first: the sole pitched toe-up by 0.02 rad with its heel edge 0.01 mm above the ground
+    # (the sole point, under the ankle, is then 1 mm up).
+    heel_up = 0.0508 * np.sin(0.02)
+    q = place_foot(Q0, "left", heel_up + 1e-5, -0.02)
+    assert sole_pose(q, "left")[1] > 0.5e-3
+    assert belief(est, (False, True), q, V0, hold_torque(q, ("right",))) == (True, True)
+    # 2 mm up, flat, the right leg carrying the robot: still in the air.
+    q = place_foot(Q0, "left", 2e-3, 0.0)
+    assert belief(est, (False, True), q, V0, hold_torque(q, ("right",))) == (False, True)
+    # ... unless the torques say the left foot is loaded (a landing the kinematics miss: ground step)
+    assert belief(est, (False, True), q, V0, hold_torque(q)) == (True, True)
+
+
+def test_a_foot_rising_just_above_the_ground_is_not_taken_for_a_landing():
+    est = ContactEstimator(ROBOT)
+    q = place_foot(Q0, "right", 1e-5, 0.0)
+    rising = leg_rates(q, "right", [0.0, 0.02, 0.0])
+    assert belief(est, (True, False), q, rising, TAU0) == (True, False)
+    still = np.zeros(ROBOT.nv)
+    assert belief(est, (True, False), q, still, TAU0) == (True, True)
+
+
+def test_a_lifted_foot_far_from_the_ground_is_never_a_contact_whatever_the_torques():
+    est = ContactEstimator(ROBOT)
+    q = place_foot(Q0, "left", 0.03, 0.0)
+    assert belief(est, (True, True), q, V0, TAU0) == (False, True)
