@@ -63,9 +63,23 @@ Physics, and what happens after a violation
   decides: ``"fall"`` (default) ends the run, reason ``"slip"``/``"tip"`` — this plant does not model
   sliding or foot rotation, so continuing would apply forces no ground could; ``"continue"`` keeps
   the rigid contact (for debugging a controller), the forces it needed being reported and counted.
+- Impact window: for T after an impact each foot in it is judged by its cumulative impulse
+  C = Λ + F_pre·T + ∫(F − F_pre) dt instead of its instantaneous force (a landing foot's
+  continuous force may pull for a moment while the impact still presses it); C must stay
+  compressive, in the cone and the sole, else the foot lifts off. At the window's end C is the
+  whole impulse the ground gave over it, so no net pull is applied over any impact.
 - Fall: hip height above the ground under it outside ``torso_height_range_m``, torso pitch outside
   ``torso_pitch_range_rad``, or a knee or the hip below the ground end the run (reason, time).
-  After a fall `step`/`advance` do nothing.
+- After a fall (reported once: reason, time; no more events) the plant goes on simulating a simple
+  honest fall, so the IMU and encoders show it as on the robot: the joints lock where they are
+  (as held), and the robot is one rigid body pivoting on a sole edge on the ground — the front-most
+  toe to fall forward, the rear-most heel to fall backward. At the fall, the pivot is a plastic
+  impact: ω = L_P / I_P (angular momentum about P kept; the direction whose ω the momentum keeps,
+  else the one gravity's moment about the edge turns it to; neither: it rests on its soles, e.g. a
+  collapse absorbed by the flat soles). Then I_P θ̈ = m g (x_com − x_P) (semi-implicit Euler), until
+  a knee, the hip or the torso's IMU point reaches the ground: it lies still there. Back onto the
+  flat sole, or another sole edge touching, is a new pivot impact. Not modelled: limp joints
+  folding further, bouncing, sliding.
 
 Disturbances (each reported as an event of kind ``"push"`` or listed in the plant's `describe()`):
 ``pushes`` (time, horizontal impulse in N·s on the torso COM; ``duration_s`` 0 → a velocity jump
@@ -251,6 +265,23 @@ class Impact:
     net_impulse: np.ndarray
 
 
+@dataclass
+class _FallMotion:
+    """The fallen robot, joints locked, rotating by `theta` about `pivot` (x, z) (see `_start_fall_motion`)."""
+
+    pivot: np.ndarray
+    sign: float  # +1 forward (pitch increasing), -1 backward, 0 at rest
+    inertia: float  # about the pivot, kg·m²
+    mg: float
+    omega: float
+    theta: float
+    hip0: np.ndarray  # hip point − pivot at theta = 0
+    pitch0: float
+    com0: np.ndarray
+    points0: np.ndarray  # (k, 2) body points, then other sole edges, − pivot
+    n_bodies: int = 0
+
+
 class TorqueSource(Protocol):
     """Joint torques at every sub-step (the emulated drives' own loop, sim_plant.drives)."""
 
@@ -306,6 +337,8 @@ class HybridPlant:
         # does not end the run (issue: a foot's Fz goes to 0 continuously at lift-off, Fx need not).
         self._unloaded_n = self.config.unloaded_weight_fraction * self.robot.total_mass * float(-self._model.gravity.linear[2])
         self._impulse_tol = _FORCE_TOL_N * self.config.impact_duration_s
+        self._window_credit = np.zeros(6)  # per foot: Λ + F_pre·T + ∫(F − F_pre) dt since the impact
+        self._window_preload = np.zeros(6)  # per foot: F_pre (0 for a landing foot)
         self._has_step = math.isfinite(self.config.ground_step_x_m) and self.config.ground_step_height_m != 0.0
         self._sole = [self.robot.sole_frame[s] for s in SIDES]
         self._toe = [self.robot.toe_frame[s] for s in SIDES]
@@ -359,6 +392,8 @@ class HybridPlant:
         self._t = 0.0
         self._steps = 0
         self._fall: Fall | None = None
+        self._falling: _FallMotion | None = None
+        self._window_end = -math.inf
         self.events: list[PlantEvent] = []
         self.counters: dict[str, int] = {k: 0 for k in EVENT_KINDS}
         self.counters.update({"slip_substeps": 0, "tip_substeps": 0})
@@ -473,7 +508,8 @@ class HybridPlant:
         first = len(self.events)
         for _ in range(self._run_substeps):
             if self._fall is not None:
-                break
+                self._fall_substep()
+                continue
             if source is not None:
                 source.joint_torque(self._t, self._q, self._v, self._tau)
             self._substep()
@@ -522,6 +558,104 @@ class HybridPlant:
     def _end(self, reason: str, side: str = "") -> None:
         self._fall = Fall(reason, self._t)
         self._event("fall", side, reason)
+        self._start_fall_motion()
+
+    # ------------------------------------------------------------------------- after a fall
+    def _start_fall_motion(self) -> None:
+        """Lock the joints and pin the robot on the ground edge its momentum turns it about (a plastic impact).
+
+        Candidate pivots are the toes and heels on (or within 5 mm of) the ground: rotating forward
+        (pitch up) needs the front-most of them as pivot, backward the rear-most. About a pivot P
+        the locked robot's rotation rate is ω = L_P / I_P (angular momentum about P is conserved by
+        an impulse through P; locking the joints is internal), I_P = sᵀ D s, L_P = sᵀ D q̇ with s the
+        generalised velocity of a unit rotation about P. The direction that keeps its ω is taken
+        (the larger kinetic energy if both do); with neither, gravity's moment about each edge
+        decides; with none either, the locked robot rests on its soles.
+        """
+        m, d, q = self._model, self._data, self._q
+        pin.forwardKinematics(m, d, q)
+        pin.updateFramePlacements(m, d)
+        edges = [d.oMf[f].translation[[0, 2]] for f in self._toe + self._heel]
+        low = min(e[1] - self.ground_height(e[0]) for e in edges)
+        near = [e for e in edges if e[1] - self.ground_height(e[0]) <= max(low, 0.0) + 5e-3]
+        front = max(near, key=lambda e: e[0])
+        rear = min(near, key=lambda e: e[0])
+        D = pin.crba(m, d, q)
+        com = pin.centerOfMass(m, d, q)[[0, 2]]
+        mg = self.robot.total_mass * float(-m.gravity.linear[2])
+        hip = q[:2]
+        choices = []
+        for pivot, sign in ((front, 1.0), (rear, -1.0)):
+            s = np.zeros(m.nv)
+            s[0], s[1], s[2] = hip[1] - pivot[1], -(hip[0] - pivot[0]), 1.0
+            inertia = float(s @ D @ s)
+            omega = float(s @ D @ self._v) / inertia
+            choices.append((pivot, sign, inertia, omega, mg * (com[0] - pivot[0])))
+        moving = [c for c in choices if c[1] * c[3] > 1e-9]
+        if moving:
+            pivot, sign, inertia, omega, _ = max(moving, key=lambda c: c[2] * c[3] ** 2)
+        else:
+            tipping = [c for c in choices if c[1] * c[4] > 0.0]
+            if not tipping:
+                self._falling = _FallMotion(pivot=front, sign=0.0, inertia=1.0, mg=mg, omega=0.0, theta=0.0,
+                                            hip0=hip - front, pitch0=float(q[2]), com0=com - front, points0=np.zeros((0, 2)))
+                self._v[:] = 0.0
+                return
+            pivot, sign, inertia, _, _ = tipping[0]
+            omega = 0.0
+        # Points that end the fall when they reach the ground: knees, hip, torso (IMU), the other edges.
+        bodies = [d.oMi[j].translation[[0, 2]] for j in self._knee_joint]
+        bodies += [d.oMf[self._torso].translation[[0, 2]], d.oMf[self._imu].translation[[0, 2]]]
+        others = [e for e in edges if e is not pivot]
+        self._falling = _FallMotion(
+            pivot=pivot.copy(), sign=sign, inertia=inertia, mg=mg, omega=omega, theta=0.0, hip0=hip - pivot,
+            pitch0=float(q[2]), com0=com - pivot, points0=np.array([p - pivot for p in bodies + others]),
+            n_bodies=len(bodies),
+        )
+        self._set_fall_state()
+
+    def _set_fall_state(self) -> None:
+        f = self._falling
+        c, s = math.cos(f.theta), math.sin(f.theta)
+        dx, dz = f.hip0
+        rx, rz = dx * c + dz * s, -dx * s + dz * c
+        q, v = self._q, self._v
+        q[0], q[1], q[2] = f.pivot[0] + rx, f.pivot[1] + rz, f.pitch0 + f.theta
+        v[:] = 0.0
+        v[0], v[1], v[2] = f.omega * rz, -f.omega * rx, f.omega
+
+    def _fall_substep(self) -> None:
+        """One sub-step of the locked robot rotating about its pivot under gravity (I_P θ̈ = m g (x_com − x_P))."""
+        f = self._falling
+        h = self._h
+        self._t = (self._steps + 1) * h
+        self._steps += 1
+        if f.sign == 0.0:
+            return
+        c, s = math.cos(f.theta), math.sin(f.theta)
+        alpha = f.mg * (f.com0[0] * c + f.com0[1] * s) / f.inertia
+        f.omega += h * alpha
+        f.theta += h * f.omega
+        if f.sign * f.theta < 0.0:  # back onto the flat sole: a new impact on its edges
+            f.theta = 0.0
+            self._set_fall_state()
+            self._start_fall_motion()
+            return
+        c, s = math.cos(f.theta), math.sin(f.theta)
+        pts = f.points0
+        x = f.pivot[0] + pts[:, 0] * c + pts[:, 1] * s
+        z = f.pivot[1] - pts[:, 0] * s + pts[:, 1] * c
+        below = [k for k in range(len(x)) if z[k] < self.ground_height(float(x[k]))]
+        if not below:
+            self._set_fall_state()
+            return
+        if min(below) < f.n_bodies:  # a knee, the hip or the torso is on the ground: it lies there
+            f.omega = 0.0
+            f.sign = 0.0
+            self._set_fall_state()
+            return
+        self._set_fall_state()  # another sole edge touched: pivot again
+        self._start_fall_motion()
 
     def _substep(self) -> None:
         self._kinematics()
@@ -624,6 +758,15 @@ class HybridPlant:
             for k, i in enumerate(sides):
                 if not self._unilateral(i, net[3 * k : 3 * k + 3], f"{why} net impulse", tol=self._impulse_tol):
                     return False
+            # The impact window: until it ends, each of these feet is judged by its cumulative
+            # impulse (see `_window_check`), which starts at the net impulse just admitted.
+            self._window_end = self._t + T - 0.5 * self._h
+            self._window_credit[:] = 0.0
+            self._window_preload[:] = 0.0
+            for k, i in enumerate(sides):
+                self._window_credit[3 * i : 3 * i + 3] = net[3 * k : 3 * k + 3]
+                self._window_preload[3 * i : 3 * i + 3] = preload[i]
+            self._window_preload /= T
             return True
         return True
 
@@ -738,6 +881,12 @@ class HybridPlant:
             qdd = pin.forwardDynamics(m, d, self._q, self._v, tau, Jc, gamma, 0.0)
             lam = d.lambda_c.tolist()
             f = lam if left and right else (lam + _NO_FORCE if left else _NO_FORCE + lam)
+            if self._t < self._window_end:
+                side = self._window_check(f)
+                if side < 0:
+                    ok0 = ok1 = True
+                    break
+                continue
             worst, side = cfg.liftoff_force_n, -1
             if left and f[1] < worst:
                 worst, side = f[1], 0
@@ -768,6 +917,31 @@ class HybridPlant:
             elif not self._unilateral(i, self._force[3 * i : 3 * i + 3], "contact force", per_substep=True):
                 return None
         return qdd
+
+    def _window_check(self, f: list[float]) -> int:
+        """Inside an impact's window: release the first foot whose cumulative impulse is inadmissible.
+
+        The impact lasts T; its admission assumed each stance foot keeps its pre-impact force F_pre
+        over T. Over the window the ground's impulse on foot k so far plus what remains of that
+        assumption is C_k = Λ_k + F_pre·T + ∫(F_k − F_pre) dt (this sub-step included): C_k must stay
+        compressive, in the cone and the sole. At the window's end C_k is the whole impulse the ground
+        gave over it (Λ + ∫F dt); a landing foot's continuous force may pull for a moment while the
+        impact still presses it. Returns the side released (its event logged) or -1; when -1, the
+        credits are advanced by this sub-step.
+        """
+        h = self._h
+        c = (self._window_credit + (np.array(f) - self._window_preload) * h)
+        for i in (0, 1):
+            if not self._contact[i]:
+                continue
+            why = self._inadmissible(c[3 * i : 3 * i + 3], self._impulse_tol)
+            if why is not None:
+                self._contact[i] = False
+                self._event("liftoff", SIDES[i], f"impact window: cumulative impulse inadmissible ({why}): "
+                            f"Fz {c[3 * i + 1]:+.4f}, Fx {c[3 * i]:+.4f}, τy {c[3 * i + 2]:+.4f} N·s")
+                return i
+        self._window_credit[:] = c
+        return -1
 
     def _unilateral(self, i: int, f: np.ndarray, what: str, per_substep: bool = False, tol: float = _FORCE_TOL_N) -> bool:
         """Friction cone and CoP-in-sole of one foot's force (or impulse, with its `tol`). False if the run ended."""
