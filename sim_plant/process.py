@@ -12,6 +12,12 @@ Clock modes (DESIGN section 5)
   or not the master keeps up, so lateness shows as it would on the robot; a SYNC on a channel
   commits that channel's latched RPDOs and is answered at once with the current state. Periods the
   plant itself could not simulate in time are counted (``late_periods``) and caught up.
+  Like a robot hanging in its gantry until the operator starts, the plant holds still until the
+  master's first SYNC (or, with only MIT motors, its first motor command): until then no simulated
+  time passes (frames are served: boot-ups, NMT, latched RPDOs), so a limp robot does not collapse
+  before the controller has connected. The realtime clock starts at that first SYNC (t = 0, which
+  is answered at once); ``held_wall_s`` in the summary is how long it waited. Lockstep is unaffected
+  (its clock is the SYNC anyway).
 
 After a fall the plant's state is frozen (the run has ended) but the drives keep answering, so the
 master sees the fallen robot and stops on its own; the summary says when and why it fell.
@@ -135,6 +141,7 @@ class PlantProcess:
         self.late_periods = 0
         self.tx_errors = 0
         self.wall_time_s = 0.0
+        self.held_wall_s = 0.0  # realtime: wall time spent holding still before the first SYNC
         self.stopped_by = "running"
         self.done = threading.Event()
         self.error: BaseException | None = None
@@ -176,7 +183,7 @@ class PlantProcess:
             else:
                 self._realtime(stop, start)
         finally:
-            self.wall_time_s = time.perf_counter() - start
+            self.wall_time_s = time.perf_counter() - start - self.held_wall_s
             if self.stopped_by == "running":
                 self.stopped_by = "stop"
             self.done.set()
@@ -253,10 +260,40 @@ class PlantProcess:
                     mit_seen.add(msg.arbitration_id)
                     self._housekeeping()
 
+    def _hold_until_first_sync(self, stop: threading.Event) -> bool:
+        """Serve frames without advancing time until the first SYNC (or MIT command). False if stopped first."""
+        bank = self.bank
+        channels = tuple(self.buses)
+        while not stop.is_set():
+            got = False
+            for c in channels:
+                msg = self.buses[c].recv(timeout=0.0)
+                while msg is not None:
+                    got = True
+                    kind = bank.handle(c, msg, self.t)
+                    if kind == "sync":
+                        bank.commit(self.t, c)
+                        bank.feedback(self.t, self._out, c)
+                        self._send()
+                        return True
+                    if kind == "mit":
+                        self._housekeeping()
+                        return True
+                    msg = self.buses[c].recv(timeout=0.0)
+            self._housekeeping()
+            if not got:
+                time.sleep(0.0005)
+        return False
+
     def _realtime(self, stop: threading.Event, start: float) -> None:
         bank = self.bank
         channels = tuple(self.buses)
-        deadline = start + self.period
+        if not self._hold_until_first_sync(stop):
+            self.held_wall_s = time.perf_counter() - start
+            return
+        now = time.perf_counter()
+        self.held_wall_s = now - start
+        deadline = now + self.period
         while not stop.is_set():
             # Serve frames until this period's deadline, then simulate the period.
             while True:
@@ -305,6 +342,7 @@ class PlantProcess:
             "step_us_p50": float(np.percentile(steps, 50) * 1e6),
             "step_us_p99": float(np.percentile(steps, 99) * 1e6),
             "late_periods": self.late_periods,
+            "held_wall_s": self.held_wall_s,
             "fell": p.fallen,
             "fall": None if p.fall is None else {"reason": p.fall.reason, "t": p.fall.t},
             "events": {k: v for k, v in p.counters.items()},

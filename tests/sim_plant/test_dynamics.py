@@ -257,6 +257,10 @@ def test_config_from_toml_and_its_errors():
     with pytest.raises(PlantConfigError, match="push 0"):
         PlantConfig(pushes=(Push(-1.0, 1.0),))
     assert math.isinf(PlantConfig().ground_step_x_m)
+    with pytest.raises(PlantConfigError, match="impact_duration_s must be a positive number"):
+        PlantConfig(impact_duration_s=0.0)
+    with pytest.raises(PlantConfigError, match="unloaded_weight_fraction must be <= 0.1"):
+        PlantConfig.from_toml({"unloaded_weight_fraction": 0.5})
 
 
 def test_a_knee_on_the_ground_ends_the_run(robot):

@@ -274,25 +274,35 @@ def test_long_torque_saturation_faults(robot, can_config):
     assert bank.drives[5].state is State.FAULT and bank.drives[5].fault_code == cia402.EMCY_OVER_CURRENT
 
 
-def test_realtime_keeps_simulating_when_the_master_is_late(robot, can_config):
-    wall0 = time.perf_counter()
+def test_realtime_holds_still_until_the_first_sync_then_keeps_simulating_when_the_master_is_late(robot, can_config):
     r = Rig(robot, can_config, mode="realtime", rate_hz=200.0)
     p = r.process
+    q0 = p.plant.q.copy()
     try:
-        # The master says nothing at all: the plant's clock runs on its own, so the limp robot falls
-        # (≈ 0.47 s) and simulated time goes on past the fall. Waited for, however slow the machine.
-        wait_for(lambda: p.plant.fallen and p.t >= p.plant.fall.t + 0.1, "the silent plant to fall and go on")
-        t_quiet, fall, counters_quiet = p.t, p.plant.fall, dict(p.bank.counters)
-        wall_quiet = time.perf_counter() - wall0
+        # Before the master's first SYNC the robot hangs as in its gantry: frames are served (NMT,
+        # boot-ups) but no simulated time passes, however long the master takes to turn up.
         r.master.nmt_start()
-        r.master.cycle(timeout=20.0)
+        wait_for(lambda: p.bank.counters["nmt"] >= 1, "the plant to take the NMT start")
+        time.sleep(0.3)  # 60 periods of wall time in which a running clock would have advanced
+        held_t, held_fallen, held_q = p.t, p.plant.fallen, p.plant.q.copy()
+        held_syncs = p.bank.counters["syncs"]
+        wall0 = time.perf_counter()
+        assert r.master.cycle(goal=State.SWITCH_ON_DISABLED, timeout=20.0) == 7  # the first SYNC: answered at t = 0
+        # From the first SYNC on the clock runs on its own: the master goes quiet, the limp robot
+        # falls (≈ 0.47 s) and simulated time goes on past the fall. Waited for, however slow the machine.
+        wait_for(lambda: p.plant.fallen and p.t >= p.plant.fall.t + 0.1, "the silent plant to fall and go on")
+        t_quiet, fall, syncs_quiet = p.t, p.plant.fall, p.bank.counters["syncs"]
+        wall_quiet = time.perf_counter() - wall0
+        r.master.cycle(goal=State.SWITCH_ON_DISABLED, timeout=20.0)
     finally:
         s = r.close()
-    assert counters_quiet["rx"] == 0 and counters_quiet["syncs"] == 0  # not one frame, not one SYNC...
-    assert 0.0 < fall.t < t_quiet  # ...and still the robot fell and the plant's time went on past it
-    # Realtime follows the wall clock: on a loaded machine it lags (caught up later), it never leads.
+    assert held_t == 0.0 and not held_fallen and np.array_equal(held_q, q0) and held_syncs == 0
+    assert syncs_quiet == len(can_config.channels)  # one SYNC per channel only, and still the robot fell and the plant's time went on
+    assert 0.0 < fall.t < t_quiet
+    # Realtime follows the wall clock from the first SYNC: on a loaded machine it lags, it never leads.
     assert t_quiet <= wall_quiet + 1e-6
     assert s["fell"] and s["fall"]["t"] == fall.t and s["sim_time_s"] >= t_quiet
+    assert s["held_wall_s"] >= 0.3
     assert r.master.imu is not None  # a master that turns up late is answered
 
 
@@ -314,6 +324,9 @@ def test_cli_plant_exits_on_sigterm_with_a_summary(tmp_path, can_config):
     try:
         line = proc.stderr.readline()
         assert "stop with Ctrl-C" in line, line
+        # A realtime plant holds still until the first SYNC; one SYNC starts its clock.
+        listener.send(can.Message(arbitration_id=cia402.SYNC_ID, data=b"", is_extended_id=False,
+                                  is_fd=can_config.channel(drive.channel).fd))
         beats, end = 0, time.monotonic() + 20.0
         while beats < 11 and time.monotonic() < end:  # boot-up + 10 periodic: 1 s simulated, past the fall
             msg = listener.recv(timeout=0.1)
