@@ -9,8 +9,10 @@ sim_plant.dynamics.PlantConfig and sim_plant.drives.DriveEmulationConfig); the f
 from __future__ import annotations
 
 import argparse
+import ctypes
 import dataclasses
 import json
+import os
 import signal
 import sys
 import threading
@@ -90,6 +92,14 @@ def build(args: argparse.Namespace) -> dict[str, Any]:
             raise PlantArgumentError(f"--rate must be > 0 Hz, got {args.rate}")
         can_raw["can"] = {**raw["can"], "rate_hz": args.rate}
     can_cfg = parse_can_config(can_raw, robot.joint_names)
+    period = 1.0 / can_cfg.rate_hz
+    substeps = period / plant_cfg.substep_s
+    if abs(substeps - round(substeps)) > 1e-6 or round(substeps) < 1:
+        fitting = ", ".join(f"{1.0 / (k * plant_cfg.substep_s):g}" for k in (1, 2, 4, 5, 8, 10))
+        raise PlantArgumentError(
+            f"a control rate of {can_cfg.rate_hz:g} Hz gives a {period * 1e3:g} ms period, not a whole number of "
+            f"the plant's {plant_cfg.substep_s * 1e3:g} ms sub-steps ([plant] substep_s); use e.g. {fitting} Hz"
+        )
 
     plant_over: dict[str, Any] = {}
     pushes = list(plant_cfg.pushes)
@@ -136,6 +146,23 @@ def build(args: argparse.Namespace) -> dict[str, Any]:
     return {"robot": robot, "can": can_cfg, "plant": plant_cfg, "drives": drive_cfg, "spec": spec}
 
 
+def _exit_with_parent() -> None:
+    """Ask Linux to SIGTERM this process when its parent dies (prctl PR_SET_PDEATHSIG).
+
+    A plant started by `amber-hil sim` must not outlive a sim that was killed (SIGKILL leaves no chance
+    to stop it): it would keep a CPU busy and answer on the bus. The SIGTERM ends it the clean way.
+    """
+    if not sys.platform.startswith("linux"):
+        return
+    parent = os.getppid()
+    pr_set_pdeathsig = 1
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0) != 0:
+        return
+    if os.getppid() != parent:  # the parent died before prctl took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 def handle(args: argparse.Namespace) -> int:
     from sim_plant.process import PlantProcess, open_buses
 
@@ -147,6 +174,7 @@ def handle(args: argparse.Namespace) -> int:
         stop.set()
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    _exit_with_parent()
     try:
         process = PlantProcess(
             built["robot"], built["can"], buses, mode=args.mode, plant_config=built["plant"],

@@ -28,6 +28,16 @@ ANKLE_HEIGHT_M = 0.0508
 N_BASE = 3  # x, z, pitch
 
 
+# Every top-level table of a robot file and who reads it; anything else is a typo and is refused.
+ROBOT_FILE_TABLES = {
+    "robot": "amber_hil.robot", "limits": "amber_hil.robot", "initial_pose": "amber_hil.robot",
+    "can": "drivers", "imu": "drivers", "drives": "drivers",
+    "gait": "controller", "mpc": "controller", "clf": "controller", "controller": "controller",
+    "setpoints": "controller", "smoothing": "controller",
+    "plant": "sim_plant", "loop": "amber_hil.loop",
+}
+
+
 class ConfigError(ValueError):
     """A robot file field is missing or out of range; the message names the field and what is allowed."""
 
@@ -147,6 +157,12 @@ def read_robot_file(path: Path | str | None = None) -> dict[str, Any]:
             raise ConfigError(f"robot file {path} does not exist") from None
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"robot file {path} is not valid TOML: {exc}") from None
+        unknown = sorted(set(override) - set(ROBOT_FILE_TABLES))
+        if unknown:
+            raise ConfigError(
+                f"robot file {path}: unknown table(s) {', '.join(f'[{k}]' for k in unknown)}; "
+                f"allowed: {', '.join(f'[{k}]' for k in ROBOT_FILE_TABLES)}"
+            )
         raw = merge_robot_files(raw, override)
     return raw
 

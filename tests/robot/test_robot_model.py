@@ -158,3 +158,10 @@ def test_bad_robot_files_name_the_problem(tmp_path):
     pose = merge_robot_files(read_robot_file(), {"initial_pose": {"knee_deg": -40.0}})
     with pytest.raises(ConfigError, match=r"outside \[limits\]"):
         load_robot(raw=pose)
+
+
+def test_unknown_tables_in_a_robot_file_are_refused(tmp_path):
+    typo = tmp_path / "typo.toml"
+    typo.write_text("[limts]\ntorque_nm = 20.0\n")
+    with pytest.raises(ConfigError, match=r"unknown table\(s\) \[limts\]; allowed: \[robot\]"):
+        read_robot_file(typo)
