@@ -29,7 +29,8 @@ from sim_plant.dynamics import HybridPlant, PlantConfig
 class WalkResult:
     controller: str
     steps_commanded: int
-    touchdowns: int  # plant touchdown events (one per completed step)
+    touchdowns: int  # plant touchdown events (a step's landing, plus any re-landing of the trailing foot)
+    steps_landed: int  # landings of a foot that had been in the air at least STEP_AIR_TIME_S: completed steps
     fell: bool
     fall_reason: str | None
     fall_time_s: float | None
@@ -47,11 +48,30 @@ class WalkResult:
     trace: dict[str, np.ndarray] = field(default_factory=dict)
 
     def summary(self) -> str:
-        return (f"{self.controller}: {self.touchdowns}/{self.steps_commanded} touchdowns, "
+        return (f"{self.controller}: {self.steps_landed}/{self.steps_commanded} steps "
+                f"({self.touchdowns} touchdowns), "
                 f"{'FELL ' + str(self.fall_reason) + f' at {self.fall_time_s:.3f} s' if self.fell else 'no fall'}"
                 f"{', CONTROLLER FAULT' if self.faulted else ''}; min ZMP margin {self.min_zmp_margin_m * 1e3:.1f} mm, "
                 f"max |u| {self.max_abs_torque_nm:.2f}/{self.torque_limit_nm:.0f} N·m, counters {self.counters}, "
                 f"tick p50 {self.tick_time_p50_s * 1e6:.0f} µs p99 {self.tick_time_p99_s * 1e6:.0f} µs")
+
+
+# A swing lasts most of T_SS; the trailing foot's re-landing right after a touchdown (the impact's
+# net impulse lifted it for a sub-step or two) is not a step.
+STEP_AIR_TIME_S = 0.1
+
+
+def _steps_landed(events) -> int:
+    """Touchdowns of a foot after at least STEP_AIR_TIME_S in the air since its lift-off."""
+    lifted: dict[str, float] = {}
+    steps = 0
+    for e in events:
+        if e.kind == "liftoff":
+            lifted[e.side] = e.t
+        elif e.kind == "touchdown" and e.side in lifted:
+            if e.t - lifted.pop(e.side) >= STEP_AIR_TIME_S:
+                steps += 1
+    return steps
 
 
 def _sole_margin(plant: HybridPlant) -> float:
@@ -149,6 +169,7 @@ def walk(controller_name: str = "unified", steps: int = 30, config: ControllerCo
         controller=controller_name,
         steps_commanded=steps,
         touchdowns=plant.counters["touchdown"],
+        steps_landed=_steps_landed(plant.events),
         fell=plant.fallen,
         fall_reason=fall.reason if fall else None,
         fall_time_s=fall.t if fall else None,

@@ -16,7 +16,8 @@ def test_walks_30_steps_table_i(name):
     print(r.summary())
     assert not r.fell, r.fall_reason
     assert not r.faulted
-    assert r.touchdowns == STEPS
+    assert r.steps_landed == STEPS
+    assert r.touchdowns >= STEPS
     c = r.counters
     assert c["failures"] == 0 and c["relaxations"] == 0 and c["fallbacks"] == 0 and c["faults"] == 0
     assert c["mpc_failures"] == 0
