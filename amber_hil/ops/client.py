@@ -10,7 +10,7 @@ from typing import Any, Callable
 import zenoh
 
 from amber_hil.ops.commands import encode_command
-from amber_hil.ops.session import DEFAULT_ENDPOINT, DEFAULT_ROBOT, check_endpoint, keys, make_config
+from amber_hil.ops.session import DEFAULT_ENDPOINT, DEFAULT_ROBOT, check_endpoint, check_timeout, keys, make_config
 from amber_hil.ops.state import decode_state
 
 
@@ -37,7 +37,7 @@ class OpsClient:
         self.endpoint = check_endpoint(endpoint)
         self.robot_name = robot_name
         self.keys = keys(robot_name)
-        self.timeout_s = timeout_s
+        self.timeout_s = check_timeout(timeout_s)
         self._session = zenoh.open(make_config(connect=[endpoint], scouting=scouting))
         self._subscribers: list = []
         deadline = time.monotonic() + timeout_s

@@ -97,6 +97,15 @@ def parse_command(payload: bytes, ranges: Mapping[str, ParameterRange] = GAIT_PA
         raise CommandError(
             f"command 'set' needs a non-empty 'params' object; the parameters are {', '.join(ranges)}"
         )
+    return name, check_parameters(params, ranges)
+
+
+def check_parameters(params: Mapping[str, Any], ranges: Mapping[str, ParameterRange] = GAIT_PARAMETERS) -> dict:
+    """Validate `set` parameters → {name: float | int}; raises CommandError for the first bad one.
+
+    The server runs this on every `set`; `amber-hil ctl` runs it before connecting, so an operator
+    gets the same verdict and text with or without a robot at the other end.
+    """
     checked = {}
     for key, value in params.items():
         rng = ranges.get(key)
@@ -104,7 +113,7 @@ def parse_command(payload: bytes, ranges: Mapping[str, ParameterRange] = GAIT_PA
             allowed = "; ".join(f"{k} ({r.describe()})" for k, r in ranges.items())
             raise CommandError(f"unknown parameter {key!r}; the parameters are: {allowed}")
         checked[key] = _check_value(key, value, rng)
-    return name, checked
+    return checked
 
 
 def encode_command(name: str, params: Mapping[str, Any] | None = None) -> bytes:

@@ -7,6 +7,7 @@ it (DESIGN section 6 "Ops").
 from __future__ import annotations
 
 import json
+import math
 import re
 from typing import Sequence
 
@@ -17,6 +18,9 @@ DEFAULT_ROBOT = "amber3"
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream)/\S+$")
 _NETWORK_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic)/(\[[0-9a-fA-F:]+\]|[^\s:/\[\]]+):(\d{1,5})$")
 _ROBOT = re.compile(r"^[A-Za-z0-9_-]+$")
+# A client waits at most this long for a peer or a reply: an operator command is interactive, and
+# Zenoh turns the timeout into a Rust Duration, which a huge float would overflow.
+MAX_TIMEOUT_S = 3600.0
 
 
 class OpsConfigError(ValueError):
@@ -41,6 +45,19 @@ def check_robot(name: str) -> str:
     if not _ROBOT.match(name):
         raise OpsConfigError(f"robot name {name!r} must be letters, digits, '_' or '-' (it is a key expression chunk)")
     return name
+
+
+def check_timeout(timeout_s: float, name: str = "timeout_s") -> float:
+    """A client's wait in seconds: finite, > 0, at most MAX_TIMEOUT_S. `name` is what the user typed."""
+    if (
+        isinstance(timeout_s, bool)
+        or not isinstance(timeout_s, (int, float))
+        or not math.isfinite(timeout_s)
+        or not 0 < timeout_s <= MAX_TIMEOUT_S
+    ):
+        got = f"{timeout_s:g}" if isinstance(timeout_s, (int, float)) else repr(timeout_s)
+        raise OpsConfigError(f"{name} must be a number of seconds > 0 and <= {MAX_TIMEOUT_S:g}, got {got}")
+    return float(timeout_s)
 
 
 def keys(robot: str) -> dict[str, str]:

@@ -60,21 +60,48 @@ def test_set_sends_typed_gait_parameters(server):
     assert command.params == {"step_length": 0.12, "n_steps": 20, "t_ds": 0.4}
 
 
-@pytest.mark.parametrize(
-    "assignments, reason",
-    [
-        (["step_length=0.5"], "step_length = 0.5 is out of range; allowed: a number from 0 to 0.2 m"),
-        (["stride_height=-0.01"], "stride_height = -0.01 is out of range; allowed: a number from 0 to 0.1 m"),
-        (["speed=1"], "unknown parameter 'speed'"),
-        (["t_ss=fast"], "t_ss = 'fast' is not a number"),
-        (["t_ss=1.0", "n_steps=3.5"], "n_steps = 3.5 is not an integer"),
-    ],
-)
+BAD_SETS = [
+    (["step_length=0.5"], "step_length = 0.5 is out of range; allowed: a number from 0 to 0.2 m"),
+    (["stride_height=-0.01"], "stride_height = -0.01 is out of range; allowed: a number from 0 to 0.1 m"),
+    (["speed=1"], "unknown parameter 'speed'"),
+    (["t_ss=fast"], "t_ss = 'fast' is not a number"),
+    (["t_ss=1.0", "n_steps=3.5"], "n_steps = 3.5 is not an integer"),
+    (["t_ds=NaN"], "t_ds = nan is not finite"),
+]
+
+
+@pytest.mark.parametrize("assignments, reason", BAD_SETS)
 def test_bad_set_is_rejected_exit_1_with_the_reason_and_changes_nothing(server, assignments, reason):
     done = ctl("--endpoint", server.endpoint, "--robot", ROBOT, "set", *assignments)
     assert done.returncode == 1
     assert "rejected" in done.stderr and reason in done.stderr
     assert server.poll_command() is None
+
+
+@pytest.mark.parametrize("assignments, reason", BAD_SETS)
+def test_bad_set_is_rejected_before_connecting_with_the_servers_text(assignments, reason):
+    # Nothing listens here: a ctl that connected first would wait out the timeout and say so.
+    done = ctl("--endpoint", f"tcp/127.0.0.1:{free_port()}", "--timeout", "30", "set", *assignments)
+    assert done.returncode == 1, done.stderr
+    assert done.stderr.strip() == f"amber-hil ctl: rejected: {_server_text(assignments)}"
+    assert reason in done.stderr and "nothing is listening" not in done.stderr
+
+
+def _server_text(assignments: list[str]) -> str:
+    """What the server replies to the same `set` (its own validation, called directly)."""
+    from amber_hil.cli.ctl import parse_assignments
+    from amber_hil.ops.commands import CommandError, encode_command, parse_command
+
+    with pytest.raises(CommandError) as caught:
+        parse_command(encode_command("set", parse_assignments(assignments)))
+    return str(caught.value)
+
+
+@pytest.mark.parametrize("timeout", ["-1", "0", "nan", "inf", "1e9"])
+def test_bad_timeout_is_a_usage_error(timeout):
+    done = ctl("--endpoint", f"tcp/127.0.0.1:{free_port()}", "--timeout", timeout, "status")
+    assert done.returncode == 2
+    assert done.stderr.strip().startswith("amber-hil ctl: --timeout must be a number of seconds > 0 and <= 3600, got")
 
 
 @pytest.mark.parametrize(

@@ -12,9 +12,9 @@ import time
 
 import pytest
 
-from amber_hil.ops.commands import CommandError, encode_command, parse_command
+from amber_hil.ops.commands import CommandError, check_parameters, encode_command, parse_command
 from amber_hil.ops.server import OpsServer
-from amber_hil.ops.session import OpsConfigError, check_endpoint
+from amber_hil.ops.session import OpsConfigError, check_endpoint, check_timeout
 from amber_hil.ops.state import STATE_DTYPE, decode_state, new_state
 
 ROBOT = "testbot"
@@ -99,6 +99,27 @@ def test_endpoints_are_checked():
             check_endpoint(bad)
     with pytest.raises(OpsConfigError, match="robot name"):
         OpsServer("amber/3", "tcp/127.0.0.1:7447")
+
+
+def test_check_parameters_is_the_servers_set_check():
+    assert check_parameters({"n_steps": 4.0, "t_ss": 1}) == {"n_steps": 4, "t_ss": 1.0}
+    for params in ({"step_length": 0.5}, {"speed": 1}, {"t_ss": "1"}, {"n_steps": 2.5}):
+        with pytest.raises(CommandError) as direct:
+            check_parameters(params)
+        with pytest.raises(CommandError) as via_server:
+            parse_command(encode_command("set", params))
+        assert str(direct.value) == str(via_server.value)
+
+
+def test_client_timeouts_are_checked_before_opening_a_session():
+    assert check_timeout(0.5) == 0.5
+    for bad in (0, -1, float("nan"), float("inf"), 1e9, True, "2"):
+        with pytest.raises(OpsConfigError, match="timeout_s must be a number of seconds > 0"):
+            check_timeout(bad)
+    from amber_hil.ops.client import OpsClient
+
+    with pytest.raises(OpsConfigError, match="timeout_s"):
+        OpsClient(f"tcp/127.0.0.1:{free_port()}", ROBOT, timeout_s=-1)
 
 
 def test_state_message_round_trips_and_refuses_wrong_sizes():
