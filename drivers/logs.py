@@ -4,11 +4,13 @@ signals, with the CiA 402 state words spelled out, using the stack's own codecs.
 from __future__ import annotations
 
 import struct
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
 import can
+from can.io.blf import BLFParseError
 
 from drivers import cia402, imu, mit
 from drivers.config import CanConfig
@@ -157,16 +159,82 @@ class LogDecoder:
                                             "torque_nm": s.motor_to_torque(t)}
 
 
+ACCEPTED_FORMATS = (
+    "candump -l text, one frame a line `(ts) iface id#data` (.log), Vector ASCII (.asc), Vector binary (.blf); "
+    "python-can also reads .csv and .trc, and any of them gzipped (.gz)"
+)
+# What python-can's readers raise on a file that is not what its suffix says (text readers: bad
+# UTF-8 or a line that does not split/parse; BLF: a bad header, a short or corrupt object).
+_READER_ERRORS = (ValueError, IndexError, KeyError, struct.error, zlib.error, EOFError, BLFParseError)
+
+
+class LogFormatError(ValueError):
+    """The file is not a CAN log of a format python-can reads; the message names the file, what was
+    found and the accepted formats."""
+
+
+def _not_a_log(path: Path, found: str) -> LogFormatError:
+    return LogFormatError(f"{path} is not a readable CAN log: {found}. Accepted: {ACCEPTED_FORMATS}")
+
+
+def _nth_text_line(path: Path, n: int) -> tuple[int, str] | None:
+    """(line number, short repr) of the n-th (0-based) non-blank line of a text file: the candump
+    reader makes one frame of every non-blank line, so after n good frames it is the one it choked on."""
+    with open(path, "rb") as f:
+        k = 0
+        for number, raw in enumerate(f, start=1):
+            if raw.strip():
+                if k == n:
+                    text = raw.decode("utf-8", "backslashreplace").rstrip("\r\n")
+                    return number, repr(text if len(text) <= 60 else text[:57] + "...")
+                k += 1
+    return None
+
+
+def _what_was_found(path: Path, frames_read: int, exc: BaseException) -> str:
+    after = f" after {frames_read} good frame(s)" if frames_read else ""
+    suffix = path.suffix.lower()
+    if isinstance(exc, UnicodeDecodeError):
+        return f"binary data, not text{after} (byte 0x{exc.object[exc.start]:02x} is not UTF-8)"
+    if isinstance(exc, BLFParseError) or suffix == ".blf":
+        return f"no valid BLF data{after} (a wrong file signature, or truncated or corrupt objects)"
+    if suffix == ".log":
+        found = _nth_text_line(path, frames_read)
+        if found is not None:
+            number, line = found
+            return f"line {number} {line} is not a candump line{after}"
+    return f"data python-can's {suffix or 'log'} reader cannot parse{after} ({exc})"
 def decode_log(path: str | Path, cfg: CanConfig) -> Iterator[DecodedFrame]:
-    """Every frame of a log file, decoded. Raises ValueError for a missing or unreadable file."""
+    """Every frame of a log file, decoded. Raises ValueError for a missing file and LogFormatError
+    (a ValueError) for one that is not a CAN log, naming what was found and the accepted formats."""
     path = Path(path)
     if not path.exists():
         raise ValueError(f"CAN log {path} does not exist")
+    if path.is_dir():
+        raise _not_a_log(path, "a directory")
     decoder = LogDecoder(cfg)
     try:
         reader = can.LogReader(path)
-    except (ValueError, NotImplementedError) as exc:
-        raise ValueError(f"CAN log {path}: cannot read it ({exc}); formats: .log (candump -l), .asc, .blf, .csv, .trc") from None
+    except NotImplementedError as exc:
+        raise _not_a_log(path, f"a format python-can cannot read here ({exc})") from None
+    except ValueError as exc:
+        if "No read support" not in str(exc):
+            raise _not_a_log(path, _what_was_found(path, 0, exc)) from None
+        raise _not_a_log(path, f"a file name ending {''.join(path.suffixes) or '(no suffix)'!r}, which names no log format") from None
+    except _READER_ERRORS as exc:
+        raise _not_a_log(path, _what_was_found(path, 0, exc)) from None
+    frames_read = 0
     with reader:
-        for msg in reader:
+        messages = iter(reader)
+        while True:
+            try:
+                msg = next(messages)
+            except StopIteration:
+                break
+            except _READER_ERRORS as exc:
+                raise _not_a_log(path, _what_was_found(path, frames_read, exc)) from None
+            frames_read += 1
             yield decoder.decode(msg)
+    if frames_read == 0:
+        size = path.stat().st_size
+        raise _not_a_log(path, "an empty file" if size == 0 else f"{size} bytes and no CAN frame in them")

@@ -1,6 +1,7 @@
 """Logs written by python-can (candump .log, .asc, .blf) decode into named signals, state words spelled out."""
 
 import copy
+import re
 
 import can
 import pytest
@@ -8,7 +9,7 @@ import pytest
 from amber_hil.robot import read_robot_file
 from drivers import cia402, imu
 from drivers.config import parse_can_config
-from drivers.logs import decode_log, spell_controlword, spell_statusword
+from drivers.logs import ACCEPTED_FORMATS, LogFormatError, decode_log, spell_controlword, spell_statusword
 
 RAW = read_robot_file()
 CFG = parse_can_config(RAW, tuple(RAW["robot"]["joints"]))
@@ -68,3 +69,40 @@ def test_spelling():
 def test_missing_log_is_a_clear_error(tmp_path):
     with pytest.raises(ValueError, match="does not exist"):
         list(decode_log(tmp_path / "nope.log", CFG))
+
+
+def _random_bytes() -> bytes:
+    return bytes([0xC9, 0x00, 0xFF, 0x13] * 64)
+
+
+@pytest.mark.parametrize(
+    "name, content, found",
+    [
+        ("noise.log", _random_bytes(), r"binary data, not text \(byte 0xc9 is not UTF-8\)"),
+        ("noise.asc", _random_bytes(), r"binary data, not text \(byte 0xc9 is not UTF-8\)"),
+        ("noise.blf", _random_bytes(), r"no valid BLF data"),
+        ("notes.log", b"hello world\nsecond line\n", r"line 1 'hello world' is not a candump line"),
+        ("notes.asc", b"hello world\nsecond line\n", r"24 bytes and no CAN frame in them"),
+        ("empty.log", b"", r"an empty file"),
+        ("late.log", b"(1.0) can0 702#7F\n\n(2.0) can0 12G#00\n",
+         r"line 3 '\(2.0\) can0 12G#00' is not a candump line after 1 good frame\(s\)"),
+        ("robot.toml", b"[can]\n", r"a file name ending '.toml', which names no log format"),
+    ],
+)
+def test_a_file_that_is_not_a_can_log_is_one_clear_error(tmp_path, name, content, found):
+    path = tmp_path / name
+    path.write_bytes(content)
+    with pytest.raises(LogFormatError) as caught:
+        list(decode_log(path, CFG))
+    message = str(caught.value)
+    assert message.startswith(f"{path} is not a readable CAN log: ")
+    assert re.search(found, message), message
+    assert message.endswith(f"Accepted: {ACCEPTED_FORMATS}")
+    assert "(ts) iface id#data" in message and ".asc" in message and ".blf" in message
+    assert "codec" not in message and "unpack" not in message  # no raw Python exception text
+
+
+def test_a_directory_is_not_a_can_log(tmp_path):
+    (tmp_path / "run.log").mkdir()
+    with pytest.raises(LogFormatError, match="run.log is not a readable CAN log: a directory"):
+        list(decode_log(tmp_path / "run.log", CFG))
