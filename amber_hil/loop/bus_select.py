@@ -6,7 +6,8 @@ host (two processes, no kernel CAN), else the in-process virtual bus (plant as a
 and the reason are returned so the run can say it.
 
 Channel names are per run: several runs (tests, people) share one host, so udp_multicast runs get
-their own port and virtual runs their own bus names, and nobody hears another run's SYNC.
+their own port (`sim_namespace`: one no socket on the host is bound to) and virtual runs their own
+bus names, and nobody hears another run's SYNC.
 """
 
 from __future__ import annotations
@@ -160,3 +161,45 @@ def select_bus(
                          _channels("udp_multicast", channel_names, run_id, []), port)
     return BusChoice("virtual", f"auto: no SocketCAN ({why_not_can}), no multicast ({why_not_mc}); plant in-process",
                      _channels("virtual", channel_names, run_id, []))
+
+
+def bound_udp_ports(proc_net: Path = Path("/proc/net")) -> set[int]:
+    """Local ports of every UDP socket on this host (Linux /proc/net/udp{,6}); empty where unreadable."""
+    ports: set[int] = set()
+    for name in ("udp", "udp6"):
+        try:
+            lines = (proc_net / name).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            fields = line.split()
+            if len(fields) > 1 and ":" in fields[1]:
+                ports.add(int(fields[1].rsplit(":", 1)[1], 16))
+    return ports
+
+
+def sim_namespace(interface: str, channel_names: Sequence[str], run_id: int,
+                  address: Callable[[str, str], tuple[str, int]] | None = None,
+                  in_use: Callable[[], set[int]] = bound_udp_ports, tries: int = 64) -> str:
+    """The channel namespace of one sim run (loop and plant open their buses under it).
+
+    On udp_multicast only the port keeps runs apart: Linux hands a multicast datagram to every socket
+    bound to its port whatever group that socket joined (IP_MULTICAST_ALL is on by default; measured
+    here: a python-can bus on 239.74.163.21:43500 receives the SYNC sent to 239.74.163.20:43500). A
+    run whose port another run already uses walks the other's SYNCs (seen: the plant stepping twice
+    per loop period, 62k unknown frames, a fall). So the namespace is the first of amber<id>-,
+    amber<id>-1-, ... whose ports are distinct and bound by no socket on this host.
+    """
+    base = f"amber{run_id}-"
+    if interface != "udp_multicast":
+        return base
+    if address is None:
+        from drivers.bus import udp_multicast_address as address
+    used = in_use()
+    for k in range(tries):
+        namespace = base if k == 0 else f"{base}{k}-"
+        ports = {address(name, namespace)[1] for name in channel_names}
+        if len(ports) == len(channel_names) and not ports & used:
+            return namespace
+    raise BusSelectError(f"no free UDP ports for the channels {list(channel_names)} after {tries} namespaces "
+                         "(udp_multicast); stop other runs or use --bus virtual")

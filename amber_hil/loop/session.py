@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from amber_hil.config import AppConfig, BusOverride, load_app_config
-from amber_hil.loop.bus_select import BusChoice, select_bus
+from amber_hil.loop.bus_select import BusChoice, select_bus, sim_namespace
 from amber_hil.loop.options import RunOptions
 from amber_hil.loop.progress import Progress, progress_line
 from amber_hil.loop.summary import RunSummary, format_table, write_summary
@@ -98,7 +98,7 @@ class Session:
             bus=BusOverride(interface) if interface else None,
         )
         # A sim run's buses are its own (several runs share a host); `run` uses the real channel names.
-        namespace = f"amber{os.getpid()}-" if o.plant else ""
+        namespace = sim_namespace(interface or "", names, os.getpid()) if o.plant else ""
         _say(f"bus {bus_text}; {o.controller} controller, {o.mode} at {app.rate_hz:g} Hz")
         summary = RunSummary(
             controller=o.controller, bus=interface or ",".join(sorted({c.interface for c in app.can.channels})),

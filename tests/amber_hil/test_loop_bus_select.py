@@ -2,7 +2,8 @@
 
 import pytest
 
-from amber_hil.loop.bus_select import BusSelectError, can_interfaces, multicast_loops_back, select_bus
+from amber_hil.loop.bus_select import (BusSelectError, bound_udp_ports, can_interfaces, multicast_loops_back, select_bus,
+                                       sim_namespace)
 
 CH = ("can0", "can1")
 
@@ -51,3 +52,33 @@ def test_host_probes_run_here():
     # Facts of this host, not assumptions: the probes answer without raising.
     assert isinstance(can_interfaces(), list)
     assert multicast_loops_back() in (None,) or isinstance(multicast_loops_back(), str)
+
+
+def test_bound_udp_ports_reads_proc_net(tmp_path):
+    (tmp_path / "udp").write_text(
+        "  sl  local_address rem_address   st tx_queue rx_queue tr tm->when retrnsmt   uid  timeout inode\n"
+        "   1: 00000000:A8AC 00000000:0000 07 00000000:00000000 00:00000000 00000000     0        0 1 2 0\n"
+        "   2: 0100007F:0035 00000000:0000 07 00000000:00000000 00:00000000 00000000     0        0 1 2 0\n")
+    assert bound_udp_ports(tmp_path) == {0xA8AC, 53}  # udp6 missing: skipped
+
+
+def test_bound_udp_ports_sees_a_socket_of_this_process():
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("0.0.0.0", 0))
+        assert s.getsockname()[1] in bound_udp_ports()
+
+
+def test_sim_namespace_skips_ports_another_run_is_bound_to():
+    from drivers.bus import udp_multicast_address
+
+    names = ["can0", "can1"]
+    first = {udp_multicast_address(n, "amber7-")[1] for n in names}
+    assert sim_namespace("udp_multicast", names, 7, in_use=set) == "amber7-"
+    chosen = sim_namespace("udp_multicast", names, 7, in_use=lambda: {min(first)})
+    assert chosen != "amber7-" and chosen.startswith("amber7-")
+    assert not {udp_multicast_address(n, chosen)[1] for n in names} & first
+    assert sim_namespace("virtual", names, 7, in_use=lambda: set(range(65536))) == "amber7-"
+    with pytest.raises(BusSelectError, match="no free UDP ports"):
+        sim_namespace("udp_multicast", names, 7, in_use=lambda: set(range(65536)))

@@ -37,3 +37,32 @@ def test_ten_steps_over_can_without_fall_or_fault(controller):
     assert s["torque_max_nm"] <= s["torque_limit_nm"]
     assert s["zmp_margin_min_m"] > 0
     assert s["stopped_by"] == "completed" and code == 0
+
+
+@pytest.mark.slow
+def test_the_main_job_walks_ten_steps_between_two_processes(tmp_path):
+    """`amber-hil sim --steps 10` as the README runs it (`make sim`): --bus auto picks a bus two processes
+    share (socketcan with vcan links, else udp_multicast), the plant runs as its own process, and the
+    run ends with exit 0, 10 steps, no fall or fault, and a recording `rerun rrd verify` accepts."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from amber_hil.telemetry.rrd import verify
+
+    summary, rrd = tmp_path / "summary.json", tmp_path / "walk.rrd"
+    cli = [sys.executable, "-c", "import sys; from amber_hil.cli import main; sys.exit(main(sys.argv[1:]))"]
+    r = subprocess.run([*cli, "sim", "--steps", "10", "--summary", str(summary), "--rrd", str(rrd)],
+                       capture_output=True, text=True, timeout=900, env=dict(os.environ, RERUN_ANALYTICS="0"))
+    assert summary.exists(), r.stdout + r.stderr
+    s = json.loads(summary.read_text())
+    why = {k: s.get(k) for k in ("faults", "fall_reason", "stopped_by", "loop", "can", "modes")}
+    assert r.returncode == 0, f"{r.stderr}\n{why}"
+    assert s["bus"] in ("socketcan", "udp_multicast") and "plant process" in r.stderr
+    assert s["controller"] == "unified" and s["mode"] == "lockstep"
+    assert s["steps_completed"] == 10 and s["fell"] is False and s["faults"] == []
+    assert s["plant"]["fell"] is False and s["plant"]["events"]["slip"] == 0 and s["plant"]["events"]["tip"] == 0
+    assert s["stopped_by"] == "completed"
+    check = verify(rrd)
+    assert check.returncode == 0, check.stdout + check.stderr
