@@ -5,21 +5,27 @@
     amber-hil can dbc [--config F] [--channel NAME] [-o FILE]
     amber-hil can decode LOG [--config F]
 
-`budget` exits 0 when every channel fits under the threshold, 1 when one does not.
+`budget` exits 0 when every channel fits under the threshold, 1 when one does not; every tool exits
+2 for a bad flag, robot file, log or output path (one line naming it and what would be right).
 """
 
 from __future__ import annotations
 
-import argparse
+import functools
+import math
+import os
 import sys
+from pathlib import Path
 
-from amber_hil.robot import read_robot_file
+from amber_hil.robot import load_robot, read_robot_file
 from drivers import budget
-from drivers.config import CanConfig, parse_can_config
+from drivers.cia402 import NODE_ID_MAX, NODE_ID_MIN
+from drivers.config import BITRATES, DATA_BITRATES, CanConfig, parse_can_config
 from drivers.dbc import dbc_text
 from drivers.logs import decode_log
 
-IMU_NODE_FOR_FLAGS = 127
+# Flags mode puts the IMU on the last node id, the drives on 1, 2, ... below it.
+IMU_NODE_FOR_FLAGS = NODE_ID_MAX
 
 
 def register(subparsers) -> None:
@@ -50,25 +56,66 @@ def register(subparsers) -> None:
 
 
 def _robot_can_config(path: str | None, check_budget: bool) -> CanConfig:
+    """The [can] layout of the robot file, after the whole file is validated the way sim/run load it
+    (load_robot: [robot], [limits], [initial_pose], the URDF), so a broken file never reads as "fits"."""
     raw = read_robot_file(path)
-    return parse_can_config(raw, tuple(raw["robot"]["joints"]), check_budget=check_budget)
+    try:
+        robot = load_robot(raw=raw)
+        return parse_can_config(raw, robot.joint_names, check_budget=check_budget)
+    except ValueError as exc:
+        if path is None:
+            raise
+        raise ValueError(f"--config {path}: {exc}") from None
+
+
+def _allowed(values) -> str:
+    return ", ".join(map(str, values))
+
+
+def _check_max_load(value: float | None) -> None:
+    if value is not None and not (math.isfinite(value) and 0 < value <= 100):
+        raise ValueError(f"--max-load must be a percentage > 0 and <= 100, got {value:g}")
+
+
+def _check_flags(args) -> None:
+    """Each layout flag against what parse_can_config would accept, named as the user typed it."""
+    if not (math.isfinite(args.rate) and args.rate > 0):
+        raise ValueError(f"--rate must be > 0 Hz, got {args.rate:g}")
+    with_imu = not args.no_imu
+    most = NODE_ID_MAX - NODE_ID_MIN + 1 - (1 if with_imu else 0)
+    if not 1 <= args.drives <= most:
+        raise ValueError(
+            f"--drives {args.drives}: need 1..{most}; at most {most} drives fit node ids {NODE_ID_MIN}..{NODE_ID_MAX}"
+            + (f" with the IMU (node {IMU_NODE_FOR_FLAGS}; --no-imu frees it)" if with_imu else "")
+        )
+    if args.bitrate not in BITRATES:
+        raise ValueError(f"--bitrate {args.bitrate}: not a standard CAN bit rate; allowed {_allowed(BITRATES)}")
+    if args.dbitrate is not None and not args.fd:
+        raise ValueError("--dbitrate is for CAN FD: add --fd")
+    if args.fd:
+        if args.dbitrate is None:
+            raise ValueError(f"--fd needs --dbitrate (the data-phase bit rate), one of {_allowed(DATA_BITRATES)}")
+        if args.dbitrate not in DATA_BITRATES:
+            raise ValueError(f"--dbitrate {args.dbitrate}: allowed {_allowed(DATA_BITRATES)}")
+        if args.dbitrate < args.bitrate:
+            raise ValueError(
+                f"--dbitrate {args.dbitrate} is below --bitrate {args.bitrate}: the data phase must be at least as fast"
+            )
 
 
 def _flags_config(args) -> CanConfig:
     given = {k: getattr(args, k) for k in ("drives", "rate", "bitrate")}
     missing = [f"--{k}" for k, v in given.items() if v is None]
     if missing:
-        raise ValueError(f"can budget: layout flags need {', '.join(missing)} (or use --config)")
-    if args.drives < 1:
-        raise ValueError(f"--drives {args.drives}: need at least 1")
-    if args.dbitrate is not None and not args.fd:
-        raise ValueError("--dbitrate is for CAN FD: add --fd")
+        raise ValueError(f"layout flags need {', '.join(missing)} (or use --config)")
+    _check_flags(args)
     channel = {"name": "bus", "interface": "virtual", "fd": bool(args.fd), "bitrate": args.bitrate}
     if args.dbitrate is not None:
         channel["dbitrate"] = args.dbitrate
     joints = tuple(f"joint{i + 1}" for i in range(args.drives))
     raw = {
-        "can": {"rate_hz": args.rate, "max_load_pct": args.max_load or 70.0, "channels": [channel]},
+        "can": {"rate_hz": args.rate, "max_load_pct": 70.0 if args.max_load is None else args.max_load,
+                "channels": [channel]},
         "drives": [
             {"joint": j, "channel": "bus", "node_id": i + 1, "protocol": "cia402", "counts_per_rad": 1.0,
              "rated_torque_nm": 1.0, "kp": 0.0, "kd": 0.0}
@@ -80,10 +127,49 @@ def _flags_config(args) -> CanConfig:
     return parse_can_config(raw, joints, check_budget=False)
 
 
+def _write_text(path: str, text: str) -> None:
+    """Write `text` to `path`; a path that cannot be written is a user error naming it and why."""
+    if not path:
+        raise ValueError("-o needs a file name, e.g. -o amber3.dbc (leave -o out to write to stdout)")
+    target = Path(path)
+    if target.is_dir():
+        raise ValueError(f"-o {path}: is a directory; give a file name, e.g. {target / 'amber3.dbc'}")
+    parent = target.parent
+    if not parent.exists():
+        raise ValueError(f"-o {path}: cannot write it: the directory {parent} does not exist (create it first)")
+    if not parent.is_dir():
+        raise ValueError(f"-o {path}: cannot write it: {parent} is a file, not a directory")
+    try:
+        with open(target, "w") as f:
+            f.write(text)
+    except OSError as exc:
+        raise ValueError(f"-o {path}: cannot write it: {exc.strerror or exc}") from None
+
+
+def _stdout_may_close(handler):
+    """A reader of our stdout that goes away (`| head`) stops the tool quietly, exit 1, as cat would,
+    instead of a BrokenPipeError traceback; stdout then points at /dev/null so the interpreter's
+    final flush has somewhere to go."""
+    @functools.wraps(handler)
+    def run(args) -> int:
+        try:
+            rc = handler(args)
+            sys.stdout.flush()
+            return rc
+        except BrokenPipeError:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+            return 1
+
+    return run
+
+
+@_stdout_may_close
 def run_budget(args) -> int:
     flags = any(getattr(args, k) is not None for k in ("drives", "rate", "bitrate", "dbitrate")) or args.fd
     if flags and args.config:
-        raise ValueError("can budget: give either --config or the layout flags, not both")
+        raise ValueError("give either --config or the layout flags (--drives, --rate, --bitrate, ...), not both")
+    _check_max_load(args.max_load)
     cfg = _flags_config(args) if flags else _robot_can_config(args.config, check_budget=False)
     threshold = args.max_load if args.max_load is not None else cfg.max_load_pct
     fits = True
@@ -99,18 +185,19 @@ def run_budget(args) -> int:
     return 0 if fits else 1
 
 
+@_stdout_may_close
 def run_dbc(args) -> int:
     cfg = _robot_can_config(args.config, check_budget=False)
     text = dbc_text(cfg, args.channel)
-    if args.output:
-        with open(args.output, "w") as f:
-            f.write(text)
+    if args.output is not None:
+        _write_text(args.output, text)
         print(f"wrote {args.output}", file=sys.stderr)
     else:
         sys.stdout.write(text)
     return 0
 
 
+@_stdout_may_close
 def run_decode(args) -> int:
     cfg = _robot_can_config(args.config, check_budget=False)
     for frame in decode_log(args.log, cfg):
