@@ -14,16 +14,20 @@ sole's heel, toe and sole point above the other sole when that one is down (flat
 sole is the reference the kinematics know best; else above the estimated ground) and `rising` its
 vertical velocity relative to the other sole (the base columns of the two sole Jacobians cancel, so
 no base velocity estimate enters):
-- two soles flat on the ground do not move apart: when both are believed down and one rises
-  relative to the other faster than `separation_mps`, that one has left the ground. This is what
-  sees the trailing foot that a touchdown impulse lifts (plastic impact, DESIGN section 5: the
-  trailing sole's normal impulse pulls), the tick it happens, and a swing foot lifting at the start
-  of single support long before it is `lift_m` up;
+- two soles flat on the ground do not move apart: when both have been believed down for
+  `settle_ticks` updates and one
+  rises relative to the other faster than `separation_mps`, that one has left the ground. This is
+  what sees the trailing foot that a touchdown impulse lifts (plastic impact, DESIGN section 5: the
+  trailing sole's normal impulse can pull) `settle_ticks` after the landing, and a swing foot
+  lifting at the start of single support long before it is `lift_m` up. Right after a landing the
+  landing foot is the one still moving, so the rule waits;
 - a foot on the ground comes off also when its normal force is below `off_n` AND its sole is
   `lift_m` above the other sole (an unloaded foot still on the ground is being released, not lifted);
 - a foot in the air touches down when it is not rising and either its lowest point is back within
-  `touch_m` of the ground (the kinematics see the landing the tick it happens) or its normal force
-  is above `on_n` (a landing the kinematics cannot see, e.g. on a raised ground step);
+  `touch_m` of the ground (the kinematics see the landing the tick it happens), or it has stopped
+  (|rising| < `rest_mps`) within `rest_band_m` of it (encoder quantisation blurs the height by
+  ~0.1 mm), or its normal force is above `on_n` (a landing the kinematics cannot see, e.g. on a
+  raised ground step);
 - never a contact while its lowest point is estimated more than `max_height_m` above the ground.
 """
 
@@ -42,7 +46,8 @@ _SAGITTAL = np.array([0, 2, 4])
 class ContactEstimator:
     def __init__(self, robot: RobotDescription, on_n: float = 40.0, off_n: float = 15.0,
                  max_height_m: float = 0.02, lift_m: float = 0.002, touch_m: float = 2.0e-5,
-                 separation_mps: float = 0.008) -> None:
+                 separation_mps: float = 0.008, settle_ticks: int = 2, rest_band_m: float = 3.0e-4,
+                 rest_mps: float = 0.005) -> None:
         self.robot = robot
         self.model = robot.model
         self.data = robot.new_data()
@@ -50,9 +55,16 @@ class ContactEstimator:
         # touch_m: a few encoder counts of leg kinematics (1 count ≈ 2.6e-5 rad); the swing foot
         # lands at ≈ 0.02 m/s, so the landing is seen at most ~1 ms early.
         self.touch_m = touch_m
-        # separation_mps: the trailing foot leaves at ≈ 0.017 m/s after a touchdown (plant impact
-        # map); two planted soles differ by µm/s.
+        # separation_mps: the trailing foot left at ≈ 0.017 m/s after a touchdown with the plant's
+        # instantaneous impact map; two planted soles differ by µm/s.
         self.separation_mps = separation_mps
+        # settle_ticks: the landing foot is still stopping in the first tick after the plant's
+        # touchdown (measured: soles +24.6 mm/s apart 1 ms after it, +0.6 mm/s 2 ms after).
+        self.settle_ticks = settle_ticks
+        # rest_band_m, rest_mps: a sole that stopped this close to the ground is on it; encoder
+        # quantisation leaves ~0.1 mm of error in the sole height (measured in the walk: a landed
+        # foot estimated 0.08 mm up), which touch_m alone would miss. (A hovering foot is 2 mm up.)
+        self.rest_band_m, self.rest_mps = rest_band_m, rest_mps
         self.sole = tuple(robot.sole_frame[s] for s in SIDES)
         self.edges = tuple((robot.toe_frame[s], robot.heel_frame[s]) for s in SIDES)
         nv = robot.nv
@@ -67,10 +79,13 @@ class ContactEstimator:
         self.sole_rate = np.zeros(2)  # sole points' vertical velocity, world (estimated base velocity)
         self.sole_x = np.zeros(2)
         self._was = np.ones(2, dtype=bool)
+        self._both_down = settle_ticks  # updates in a row with both soles believed down
 
-    def reset(self) -> None:
-        self.contact[:] = True
+    def reset(self, contact: tuple[bool, bool] = (True, True)) -> None:
+        """Start from the belief `contact` (left, right), as if it had held for a while."""
+        self.contact[:] = contact
         self.force[:] = 0.0
+        self._both_down = self.settle_ticks if all(contact) else 0
 
     def update(self, q: np.ndarray, v: np.ndarray, torque: np.ndarray, qdd: np.ndarray | None) -> np.ndarray:
         model, data = self.model, self.data
@@ -111,13 +126,17 @@ class ContactEstimator:
             else:
                 # Touchdown: back at the ground (kinematics see the landing the tick it happens;
                 # the torques only once the controller has reacted to it) or loaded, and not leaving.
-                self.contact[i] = rising < self.separation_mps and (height < self.touch_m or fz > self.on_n)
-        if self.contact[0] and self.contact[1]:
+                stopped_near = height < self.rest_band_m and abs(rising) < self.rest_mps
+                self.contact[i] = rising < self.separation_mps and (height < self.touch_m or stopped_near
+                                                                     or fz > self.on_n)
+        if self._both_down >= self.settle_ticks and self.contact[0] and self.contact[1]:
             # Two flat soles on the ground do not move apart: the one rising relative to the other
-            # has left it (the trailing foot after a touchdown impulse, a swing foot lifting).
+            # has left it (the trailing foot after a touchdown impulse, a swing foot lifting). Not
+            # right after a landing: then the landing foot is the one still moving.
             rising = self.sole_rate[0] - self.sole_rate[1]
             if abs(rising) > self.separation_mps:
                 self.contact[0 if rising > 0 else 1] = False
+        self._both_down = self._both_down + 1 if self.contact[0] and self.contact[1] else 0
         return self.contact
 
     def zmp(self) -> float:

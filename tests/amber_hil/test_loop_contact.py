@@ -63,7 +63,7 @@ def hold_torque(q, sides=SIDES):
 
 
 def belief(est, contact, q, v, torque, ticks=1):
-    est.contact[:] = contact
+    est.reset(contact)
     for _ in range(ticks):
         est.update(q, v, torque, np.zeros(ROBOT.nv))
     return tuple(bool(c) for c in est.contact)
@@ -89,6 +89,20 @@ def test_the_trailing_foot_lifted_by_a_touchdown_is_seen_leaving_the_same_tick()
     assert est.force[4] > est.on_n  # the torque estimate alone would have kept it loaded
     v = leg_rates(Q0, "left", [0.0, 0.017, 0.0])
     assert belief(est, (True, True), Q0, v, TAU0) == (False, True)
+
+
+def test_the_landing_tick_keeps_the_trailing_foot():
+    """Right after a foot lands it is still moving down relative to the trailing sole: that is the
+    landing, not the trailing foot leaving (whether the impact lifts it shows once both have settled)."""
+    est = ContactEstimator(ROBOT)
+    q = place_foot(Q0, "left", 1e-5, 0.0)
+    landing = leg_rates(q, "left", [0.0, -0.023, 0.0])
+    tau = hold_torque(q, ("right",))
+    assert belief(est, (False, True), q, landing, tau) == (True, True)
+    est.update(q, landing, tau, np.zeros(ROBOT.nv))  # the first tick after the landing: still stopping
+    assert tuple(est.contact) == (True, True)
+    est.update(q, landing, tau, np.zeros(ROBOT.nv))  # settled, and still apart: the trailing foot left
+    assert tuple(est.contact) == (True, False)
 
 
 def test_soles_that_barely_move_apart_stay_in_contact():
@@ -119,6 +133,18 @@ def test_a_foot_rising_just_above_the_ground_is_not_taken_for_a_landing():
     assert belief(est, (True, False), q, rising, TAU0) == (True, False)
     still = np.zeros(ROBOT.nv)
     assert belief(est, (True, False), q, still, TAU0) == (True, True)
+
+
+def test_a_foot_that_stopped_just_above_the_estimated_ground_has_landed():
+    """Encoder quantisation leaves ~0.1 mm in the estimated sole height: a foot at rest 0.1 mm "up" is
+    down; one still descending there is not yet, one at rest at the 2 mm hover height is not."""
+    est = ContactEstimator(ROBOT)
+    q = place_foot(Q0, "left", 1e-4, 0.0)
+    tau = hold_torque(q, ("right",))
+    assert belief(est, (False, True), q, V0, tau) == (True, True)
+    assert belief(est, (False, True), q, leg_rates(q, "left", [0.0, -0.02, 0.0]), tau) == (False, True)
+    q = place_foot(Q0, "left", 2e-3, 0.0)
+    assert belief(est, (False, True), q, V0, hold_torque(q, ("right",))) == (False, True)
 
 
 def test_a_lifted_foot_far_from_the_ground_is_never_a_contact_whatever_the_torques():
