@@ -60,21 +60,27 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_common_arguments(p)
     p.add_argument("--seed", type=int, default=0, help="seed of the plant's noise and frame loss")
     d = p.add_argument_group("plant disturbances")
-    d.add_argument("--push", type=parse_push, default=None, metavar="T,IMPULSE", help="push the torso at T s with IMPULSE N*s")
-    d.add_argument("--mass-scale", type=parse_mass_scale, default=1.0, metavar="X", help="scale the plant's masses/inertias")
-    d.add_argument("--frame-loss", type=parse_frame_loss, default=0.0, metavar="P", help="drop each CAN frame with probability P")
-    d.add_argument("--sensor-noise", type=parse_sensor_noise, default=0.0, metavar="X", help="encoder/IMU noise factor")
-    d.add_argument("--ground-step", type=parse_ground_step, default=None, metavar="X,H", help="ground height H m from x = X m on")
+    d.add_argument("--push", default=None, metavar="T,IMPULSE", help="push the torso at T s with IMPULSE N*s (+ forward, - backward; within ±200)")
+    d.add_argument("--mass-scale", default=None, metavar="X", help="scale the plant's masses/inertias")
+    d.add_argument("--frame-loss", default=None, metavar="P", help="drop each CAN frame with probability P")
+    d.add_argument("--sensor-noise", default=None, metavar="X", help="encoder/IMU noise factor")
+    d.add_argument("--ground-step", default=None, metavar="X,H", help="ground height H m from x = X m on")
     p.set_defaults(func=handle)
 
 
 def options_from_args(args: argparse.Namespace, *, plant: bool = True) -> RunOptions:
+    # The disturbance flags are parsed here, not by argparse `type=`: argparse would replace their
+    # messages (what was wrong, what is accepted) with "invalid parse_push value".
+    def flag(name, parse, default):
+        text = getattr(args, name, None)
+        return default if text is None else parse(text)
+
     disturbances = Disturbances(
-        push=getattr(args, "push", None),
-        mass_scale=getattr(args, "mass_scale", 1.0),
-        frame_loss=getattr(args, "frame_loss", 0.0),
-        sensor_noise=getattr(args, "sensor_noise", 0.0),
-        ground_step=getattr(args, "ground_step", None),
+        push=flag("push", parse_push, None),
+        mass_scale=flag("mass_scale", parse_mass_scale, 1.0),
+        frame_loss=flag("frame_loss", parse_frame_loss, 0.0),
+        sensor_noise=flag("sensor_noise", parse_sensor_noise, 0.0),
+        ground_step=flag("ground_step", parse_ground_step, None),
     )
     return validate(RunOptions(
         bus=getattr(args, "bus", "config"),

@@ -51,12 +51,6 @@ def test_hold_and_limp_have_no_steps_and_a_default_duration():
 @pytest.mark.parametrize(
     "argv, flag",
     [
-        (["--push", "2"], "--push"),
-        (["--push", "a,b"], "--push"),
-        (["--mass-scale", "0"], "--mass-scale"),
-        (["--frame-loss", "1.5"], "--frame-loss"),
-        (["--sensor-noise", "-1"], "--sensor-noise"),
-        (["--ground-step", "0.3,1"], "--ground-step"),
         (["--controller", "pid"], "--controller"),
         (["--bus", "pcan"], "--bus"),
         (["--mode", "fast"], "--mode"),
@@ -80,6 +74,26 @@ def test_bad_values_caught_after_parsing_exit_2_with_one_line(argv, word, capsys
     assert main(["sim", *argv]) == 2
     err = capsys.readouterr().err.strip()
     assert word in err and "\n" not in err
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--push", "1"], "--push takes T,IMPULSE (two numbers separated by a comma), got '1'"),
+        (["--push", "a,b"], "--push: 'a' is not a number"),
+        (["--mass-scale", "0"], "--mass-scale must be within 0.2..5"),
+        (["--mass-scale", "nan"], "--mass-scale: 'nan' must be finite"),
+        (["--frame-loss", "1.5"], "--frame-loss is a probability in [0, 1), got 1.5"),
+        (["--ground-step", "0.3"], "--ground-step takes X,H"),
+        (["--ground-step", "0.3,1"], "--ground-step: height must be within ±0.2 m"),
+        (["--sensor-noise", "-1"], "--sensor-noise is a factor >= 0"),
+    ],
+)
+def test_disturbance_flags_print_their_own_message_on_one_line(argv, message, capsys):
+    """Not argparse's "invalid parse_push value": the message says what was wrong and what is accepted."""
+    assert main(["sim", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err and "parse_" not in err
 
 
 def test_run_needs_a_config_and_refuses_lockstep(tmp_path, capsys):
