@@ -15,15 +15,13 @@ from amber_hil.loop.options import OptionError
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("run", help="run the walking loop on the robot's real CAN buses (no plant)",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_common_arguments(p)
+    add_common_arguments(p, modes=("realtime",))
     p.set_defaults(func=handle)
 
 
 def handle(args: argparse.Namespace) -> int:
     if args.config is None:
         raise OptionError("amber-hil run needs --config FILE (the robot's channels, e.g. deploy/robot.toml)")
-    if args.mode == "lockstep":
-        raise OptionError("--mode lockstep needs a plant that advances per SYNC; real drives run --mode realtime")
     options = options_from_args(args, plant=False)
     from amber_hil.loop.session import run_session  # heavy (pinocchio, rerun): after the flags are checked
 

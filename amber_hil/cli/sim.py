@@ -1,8 +1,17 @@
-"""`amber-hil sim`: the main job. The plant and the controller on a CAN bus, walking (issue 5 item 3).
+"""Walk the simulated AMBER 3: the walking controller drives a simulated robot over CAN.
 
-The plant runs as its own process (`amber-hil plant ...`) on socketcan or udp_multicast, or as a
-thread on the in-process virtual bus; the controller side talks to it through CAN frames only.
-Exit status 0 only when the run completed its steps (hold/limp: its duration) without fall or fault.
+The simulated robot (`amber-hil plant`) runs as its own process on SocketCAN (vcan) or UDP multicast,
+or as a thread on the in-process virtual bus; the controller reaches it through CAN frames only, as it
+would the real drives. Lockstep mode (the default) is deterministic and runs as fast as the CPU allows;
+realtime mode follows the wall clock (Ctrl-C stops it safely: every drive is quick-stopped).
+
+Examples:
+  amber-hil sim                                  walk 10 steps, recording in runs/
+  amber-hil sim --controller hold --duration 3   stand in the squat for 3 s
+  amber-hil sim --push 2.0,15 --summary s.json   push the torso forward at 2 s
+
+Exit status: 0 when the run completed its steps (hold/limp: its duration) without a fall or a fault,
+1 when it fell or faulted (the table says why), 2 for a bad flag or robot file (nothing was started).
 """
 
 from __future__ import annotations
@@ -26,8 +35,9 @@ from amber_hil.loop.options import (
 )
 
 
-def add_common_arguments(p: argparse.ArgumentParser) -> None:
-    """Flags shared by `sim` and `run` (the same loop; `run` has real drives instead of a plant)."""
+def add_common_arguments(p: argparse.ArgumentParser, modes: tuple[str, ...] = MODES) -> None:
+    """Flags shared by `sim` and `run` (the same loop; `run` has real drives instead of a plant, so
+    only realtime: real drives do not wait for SYNC to advance)."""
     p.add_argument("--steps", type=int, default=10, help="steps to walk (default 10)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="cap on simulated seconds; for hold/limp the run length (default 5 s)")
@@ -38,8 +48,9 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
                     help="MPC terminal equalities on x_c, x_c' (paper eq. 17-18)")
     tc.add_argument("--no-terminal-constraints", dest="terminal_constraints", action="store_false",
                     help="no terminal equalities (the unified QP's default, paper section IV)")
-    p.add_argument("--mode", choices=MODES, default=None,
-                   help="lockstep (deterministic, as fast as the CPU allows) or realtime (wall clock)")
+    p.add_argument("--mode", choices=modes, default=None,
+                   help="lockstep (deterministic, as fast as the CPU allows) or realtime (wall clock)"
+                   if len(modes) > 1 else "realtime only (the robot's own clock)")
     p.add_argument("--rate", type=float, default=None, metavar="HZ", help="loop rate (default: the robot file's [can] rate_hz)")
     p.add_argument("--config", type=Path, default=None, metavar="FILE", help="robot file merged over the packaged amber3.toml")
     p.add_argument("--rrd", type=Path, default=None, metavar="PATH", help="Rerun recording (default runs/<name>.rrd)")

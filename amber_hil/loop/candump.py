@@ -43,7 +43,6 @@ class RecordingBus:
 class CandumpWriter:
     def __init__(self, path: Path | str) -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self._queue: collections.deque = collections.deque()
         self._writer = can.io.CanutilsLogWriter(str(self.path))
         self._stop = threading.Event()

@@ -80,26 +80,15 @@ class Session:
         if not o.plant:
             return None, "robot file channels"
         choice = select_bus(o.bus, channel_names)
-        return choice, f"{choice.interface} ({choice.reason})"
+        return choice, f"{choice.interface}, {choice.reason}"
 
     def run(self) -> int:
         o = self.options
-        from amber_hil.robot.description import read_robot_file
-
-        raw = read_robot_file(o.config)
-        names = [c.get("name") for c in raw.get("can", {}).get("channels", []) if isinstance(c, dict)]
-        choice, bus_text = self._bus(names)
-        if o.rrd is None:
-            o = self.options = dataclasses.replace(o, rrd=default_rrd(o))
+        app, choice, bus_text, namespace, notes = self._preflight()
+        o = self.options
         interface = choice.interface if choice else None
-        app = load_app_config(
-            o.config, rate_hz=o.rate_hz, steps=o.steps if o.walking else None,
-            terminal_constraints=o.terminal_constraints,
-            bus=BusOverride(interface) if interface else None,
-        )
-        # A sim run's buses are its own (several runs share a host); `run` uses the real channel names.
-        namespace = sim_namespace(interface or "", names, os.getpid()) if o.plant else ""
-        _say(f"bus {bus_text}; {o.controller} controller, {o.mode} at {app.rate_hz:g} Hz")
+        note = "".join(f"; {n}" for n in notes)
+        _say(f"bus {bus_text}; {o.controller} controller, {o.mode} at {app.rate_hz:g} Hz{note}")
         summary = RunSummary(
             controller=o.controller, bus=interface or ",".join(sorted({c.interface for c in app.can.channels})),
             mode=o.mode, rate_hz=app.rate_hz, steps_requested=o.steps_requested,
@@ -166,6 +155,60 @@ class Session:
 
         parts = build_parts(self.options, app, summary, namespace, interface, self.stop_request)
         return parts.loop, parts
+
+    def _preflight(self):
+        """Everything the run needs, checked before anything starts (no plant, bus or file yet):
+        output paths, the ops endpoint, the whole robot file (the controller tables too, whatever
+        the controller), and for sim the plant's own configuration and a rate it can step."""
+        from amber_hil.loop.preflight import (
+            check_output_path, check_rate_fits_substep, plant_substep_s, sim_realtime_stale_budget,
+        )
+        from amber_hil.robot.description import read_robot_file
+
+        o = self.options
+        for flag, path in (("--summary", o.summary), ("--rrd", o.rrd), ("--candump", o.candump)):
+            if path is not None:
+                check_output_path(flag, path)
+        if o.ops_endpoint is not None:
+            from amber_hil.ops.session import OpsConfigError, check_endpoint
+
+            try:
+                check_endpoint(o.ops_endpoint)
+            except OpsConfigError as exc:
+                raise OpsConfigError(f"--ops: {exc}") from None
+        raw = read_robot_file(o.config)
+        names = [c.get("name") for c in raw.get("can", {}).get("channels", []) if isinstance(c, dict)]
+        if o.plant:  # the robot file's own [[can.channels]] are checked too, although sim replaces the interface
+            load_app_config(o.config, rate_hz=o.rate_hz, check_budget=False)
+        choice, bus_text = self._bus(names)
+        interface = choice.interface if choice else None
+        app = load_app_config(
+            o.config, rate_hz=o.rate_hz, steps=o.steps if o.walking else None,
+            terminal_constraints=o.terminal_constraints,
+            bus=BusOverride(interface) if interface else None,
+        )
+        app.controller_config()  # validated for hold/limp too: a robot file is right or wrong as a whole
+        notes: list[str] = []
+        if o.plant:
+            from amber_hil.cli import build_parser
+            from amber_hil.cli.plant import build
+            from amber_hil.loop.plant_runner import plant_argv
+
+            check_rate_fits_substep(app.rate_hz, plant_substep_s(raw), "--rate" if o.rate_hz is not None else "[can] rate_hz")
+            build(build_parser().parse_args(["plant", *plant_argv(o, interface, "check", app.rate_hz, Path("unused.json"))]))
+            if o.mode == "realtime":
+                explicit = "stale_budget_cycles" in (raw.get("loop") or {})
+                cycles, note = sim_realtime_stale_budget(app.loop.stale_budget_cycles, app.rate_hz, interface, explicit)
+                if note is not None:
+                    app = dataclasses.replace(app, loop=dataclasses.replace(app.loop, stale_budget_cycles=cycles))
+                    notes.append(note)
+        if o.rrd is None:
+            RUNS_DIR.mkdir(exist_ok=True)  # the default folder, relative to the current directory
+            check_output_path("--rrd", RUNS_DIR / "x.rrd")
+            self.options = dataclasses.replace(o, rrd=default_rrd(o))
+        # A sim run's buses are its own (several runs share a host); `run` uses the real channel names.
+        namespace = sim_namespace(interface or "", names, os.getpid()) if o.plant else ""
+        return app, choice, bus_text, namespace, notes
 
     # ------------------------------------------------------------------------------ running
     def _wait_loop(self, thread: threading.Thread, loop) -> None:

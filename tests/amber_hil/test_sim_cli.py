@@ -1,6 +1,7 @@
 """The `sim` / `run` argument surface: every flag of issue 5 item 3, each bad value named."""
 
 import argparse
+from pathlib import Path
 
 import pytest
 
@@ -101,12 +102,20 @@ def test_run_needs_a_config_and_refuses_lockstep(tmp_path, capsys):
     assert "--config" in capsys.readouterr().err
     cfg = tmp_path / "robot.toml"
     cfg.write_text("")
-    assert main(["run", "--config", str(cfg), "--mode", "lockstep"]) == 2
-    assert "realtime" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:  # not even offered: `run --help` lists realtime only
+        main(["run", "--config", str(cfg), "--mode", "lockstep"])
+    assert exc.value.code == 2 and "realtime" in capsys.readouterr().err
+    run_help = build_parser()._subparsers._group_actions[0].choices["run"].format_help()
+    assert "lockstep" not in run_help.split("options:")[1]
     args = build_parser().parse_args(["run", "--config", str(cfg)])
     o = options_from_args(args, plant=False)
     assert o.mode == "realtime" and o.bus == "config" and not o.plant
     assert not hasattr(args, "push")  # plant disturbances belong to sim only
+
+
+def test_sim_help_is_written_for_a_user():
+    sim_help = build_parser()._subparsers._group_actions[0].choices["sim"].format_help()
+    assert "issue" not in sim_help and "main job" not in sim_help and "Exit status" in sim_help
 
 
 def test_loop_table_is_validated_field_by_field():
@@ -118,3 +127,40 @@ def test_loop_table_is_validated_field_by_field():
     with pytest.raises(LoopConfigError, match="fall_pitch_rad"):
         LoopSettings.from_toml({"fall_pitch_rad": "big"})
     assert LoopSettings(fifo_priority=0).rt_settings().fifo_priority is None
+
+
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["--rate", "300"], ["--rate 300 Hz", "0.5 ms sub-steps", "1000, 500, 400, 250, 200"]),
+        (["--summary", "/etc/hostname/s.json"], ["--summary", "/etc/hostname is not a directory"]),
+        (["--rrd", "/nonexistent-amber/x.rrd"], ["--rrd", "/nonexistent-amber does not exist"]),
+        (["--candump", "/etc/hostname/c.log"], ["--candump", "not a directory"]),
+        (["--ops", "garbage"], ["--ops", "not a Zenoh locator"]),
+        (["--controller", "hold", "--config", "GAIT"], ["[gait]", "bogus_key"]),
+        (["--controller", "limp", "--config", "SOLVER"], ["[controller] solver", "gurobi"]),
+        (["--config", "IFACE"], ["interface = 'foo'", "allowed"]),
+    ],
+)
+def test_sim_refuses_before_anything_starts(argv, words, tmp_path, monkeypatch, capsys):
+    """One line, exit 2, no banner, no plant, no recording: not even the default runs/ folder."""
+    files = {"GAIT": "[gait]\nbogus_key = 1\n", "SOLVER": '[controller]\nsolver = "gurobi"\n',
+             "IFACE": '[[can.channels]]\nname = "can0"\ninterface = "foo"\n'}
+    for key, text in files.items():
+        (tmp_path / f"{key}.toml").write_text(text)
+    argv = [str(tmp_path / f"{a}.toml") if a in files else a for a in argv]
+    monkeypatch.chdir(tmp_path)
+    assert main(["sim", "--bus", "virtual", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "bus virtual" not in err, err
+    for w in words:
+        assert w in err, err
+    assert not (tmp_path / "runs").exists() and not Path("/nonexistent-amber").exists()
+
+
+def test_run_validates_the_whole_robot_file_before_opening_a_bus(tmp_path, capsys):
+    cfg = tmp_path / "robot.toml"
+    cfg.write_text("[gait]\nt_ss = -1\n")
+    assert main(["run", "--config", str(cfg), "--controller", "hold", "--rrd", str(tmp_path / "r.rrd")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "t_ss" in err and "cannot open" not in err and not (tmp_path / "r.rrd").exists()

@@ -1,0 +1,80 @@
+"""Checks of a run that need the robot file, done before anything starts (no plant, no bus, no file).
+
+Bad input changes nothing (the project's standard): a rate the plant cannot step, an ops endpoint
+that is not a locator, an output path that cannot be written, or a broken robot table is refused
+with one message naming the flag or field and what would be accepted, before the banner is printed,
+the plant is started, a bus is opened or a recording is created.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+
+class PreflightError(ValueError):
+    """The run cannot start as asked; the message names the flag/field and what would work."""
+
+
+# Sub-step multiples offered when a rate does not fit (1 kHz, 500 Hz, ... at the default 0.5 ms).
+_FITTING_MULTIPLES = (1, 2, 4, 5, 8, 10, 20)
+
+
+def check_rate_fits_substep(rate_hz: float, substep_s: float, flag: str) -> None:
+    """The plant integrates a whole number of `substep_s` steps per loop period (sim_plant.dynamics)."""
+    period = 1.0 / rate_hz
+    substeps = period / substep_s
+    if abs(substeps - round(substeps)) <= 1e-6 and round(substeps) >= 1:
+        return
+    fitting = ", ".join(f"{1.0 / (k * substep_s):g}" for k in _FITTING_MULTIPLES if 10 <= 1.0 / (k * substep_s) <= 10000)
+    raise PreflightError(
+        f"{flag} {rate_hz:g} Hz gives a {period * 1e3:g} ms period, not a whole number of the plant's "
+        f"{substep_s * 1e3:g} ms sub-steps ([plant] substep_s); rates that fit: {fitting} Hz"
+    )
+
+
+def check_output_path(flag: str, path: Path) -> None:
+    """`path` can be created or overwritten: its directory exists and is writable, it is not a directory.
+
+    Directories are not created here (a typo must not create a tree, possibly as root); the
+    default runs/ folder is the caller's to create.
+    """
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    if path.is_dir():
+        raise PreflightError(f"{flag} {path}: is a directory; give a file path")
+    if not parent.is_dir():
+        what = "is not a directory" if parent.exists() else "does not exist"
+        raise PreflightError(f"{flag} {path}: the folder {parent} {what}; create it first or choose another path")
+    if not os.access(parent, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise PreflightError(f"{flag} {path}: not writable by this user; choose another path")
+
+
+def plant_substep_s(raw: Mapping[str, Any]) -> float:
+    """The plant's integration step from the robot file's [plant] table (validated by PlantConfig)."""
+    from sim_plant.dynamics import PlantConfig
+
+    table = dict(raw.get("plant", {}) or {})
+    table.pop("drives", None)
+    return float(PlantConfig.from_toml(table).substep_s)
+
+
+# Realtime over a simulated transport (udp_multicast, virtual) on a shared host: the plant and the
+# loop are ordinary processes competing for the CPU, so a feedback gap of some tens of ms is a
+# scheduling hiccup, not a dead drive. The stale budget is then at least this long in time.
+SIM_REALTIME_STALE_FLOOR_S = 0.05
+
+
+def sim_realtime_stale_budget(cycles: int, rate_hz: float, interface: str, explicit: bool) -> tuple[int, str | None]:
+    """The stale-feedback budget for a sim run: `[loop] stale_budget_cycles`, floored in time for a
+    realtime run over a non-kernel transport unless the robot file sets the budget itself.
+    Returns (cycles, a note for the start-up line or None)."""
+    if explicit or interface == "socketcan":
+        return cycles, None
+    floor = math.ceil(SIM_REALTIME_STALE_FLOOR_S * rate_hz - 1e-9)
+    if floor <= cycles:
+        return cycles, None
+    return floor, (f"stale-feedback budget {floor} cycles ({SIM_REALTIME_STALE_FLOOR_S * 1e3:g} ms) instead of "
+                   f"{cycles} on {interface} (set [loop] stale_budget_cycles to choose)")
