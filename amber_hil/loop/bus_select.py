@@ -149,7 +149,7 @@ def select_bus(
             raise BusSelectError(f"--bus udp_multicast: {why}; use --bus virtual on this host")
         return BusChoice("udp_multicast", "requested", _channels("udp_multicast", channel_names, run_id, []), port)
     if requested == "virtual":
-        return BusChoice("virtual", "requested (plant in-process, as a thread)", _channels("virtual", channel_names, run_id, []))
+        return BusChoice("virtual", "requested; plant in-process, as a thread", _channels("virtual", channel_names, run_id, []))
 
     why_not_can, up = socketcan_problem()
     if why_not_can is None:
@@ -157,9 +157,9 @@ def select_bus(
                          _channels("socketcan", channel_names, run_id, up))
     why_not_mc = multicast()
     if why_not_mc is None:
-        return BusChoice("udp_multicast", f"auto: no SocketCAN ({why_not_can}); IPv4 multicast works on this host",
+        return BusChoice("udp_multicast", f"auto: no SocketCAN, {why_not_can}; IPv4 multicast works on this host",
                          _channels("udp_multicast", channel_names, run_id, []), port)
-    return BusChoice("virtual", f"auto: no SocketCAN ({why_not_can}), no multicast ({why_not_mc}); plant in-process",
+    return BusChoice("virtual", f"auto: no SocketCAN, {why_not_can}; no multicast, {why_not_mc}; plant in-process",
                      _channels("virtual", channel_names, run_id, []))
 
 

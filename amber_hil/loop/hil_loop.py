@@ -181,6 +181,7 @@ class HilLoop:
         if self.controller is not None:
             c = self.controller.counters
             s.qp_solves = c.solves + c.relaxations
+            s.qp_relaxed = c.relaxations
             s.qp_failures = c.failures
             s.qp_fallbacks = c.fallbacks
             s.extra["qp_counters"] = c.as_dict()

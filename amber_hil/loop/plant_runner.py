@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -130,14 +131,15 @@ class PlantSubprocess:
             summary = json.loads(self.summary_path.read_text())
         except (OSError, ValueError):
             summary = {"error": f"no plant summary (exit {proc.returncode})", "output": list(self._lines)}
+        finally:
+            shutil.rmtree(self.summary_path.parent, ignore_errors=True)  # the run's own mkdtemp folder
         summary["exit_status"] = proc.returncode
         return summary
 
 
 def make_plant(options: RunOptions, interface: str, namespace: str, rate_hz: float):
     """A plant for this run: a thread on the virtual bus, a subprocess otherwise."""
+    if interface == "virtual":  # the thread's summary comes back as a value: no file is written
+        return PlantThread(plant_argv(options, interface, namespace, rate_hz, Path("plant-summary.json")))
     summary_path = Path(tempfile.mkdtemp(prefix="amber-plant-")) / "plant-summary.json"
-    argv = plant_argv(options, interface, namespace, rate_hz, summary_path)
-    if interface == "virtual":
-        return PlantThread(argv)
-    return PlantSubprocess(argv, summary_path)
+    return PlantSubprocess(plant_argv(options, interface, namespace, rate_hz, summary_path), summary_path)

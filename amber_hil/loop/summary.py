@@ -59,7 +59,10 @@ class RunSummary:
     fall_time_s: float | None = None
     stopped_by: str | None = None
     faults: list[Fault] = field(default_factory=list)
+    # Every tick's QP that gave a torque: the primary solved (qp_counters.solves) plus those solved only
+    # by the ZMP-slack problem (qp_counters.relaxations, also given here as qp.relaxed).
     qp_solves: int = 0
+    qp_relaxed: int = 0
     qp_failures: int = 0
     qp_fallbacks: int = 0
     qp_time: LatencyHistogram = field(default_factory=lambda: LatencyHistogram(bin_us=2.0, max_us=50_000.0))
@@ -112,6 +115,7 @@ class RunSummary:
             "faults": [{"time": round(f.time, 6), "source": f.source, "reason": f.reason} for f in self.faults],
             "qp": {
                 "solves": self.qp_solves,
+                "relaxed": self.qp_relaxed,
                 "failures": self.qp_failures,
                 "fallbacks": self.qp_fallbacks,
                 "solve_us_p50": self.qp_time.percentile(50) if qp_ran else None,
@@ -145,11 +149,15 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
+def _stopped_text(stopped_by: str | None) -> str:
+    return "completed" if stopped_by == "completed" else f"stopped by {stopped_by}"
+
+
 def format_table(s: dict[str, Any]) -> str:
     """The human-readable end-of-run table (the JSON has everything; this has what one looks at)."""
     qp, lp, can = s["qp"], s["loop"], s["can"]
     rows = [
-        ("result", f"{'OK' if s['ok'] else 'FAILED'} (stopped by {s['stopped_by']})"),
+        ("result", f"{'OK' if s['ok'] else 'FAILED'} ({_stopped_text(s['stopped_by'])})"),
         ("controller / bus / mode", f"{s['controller']} / {s['bus']} / {s['mode']} @ {_fmt(s['rate_hz'])} Hz"),
         ("steps", f"{s['steps_completed']} of {s['steps_requested']}"),
         ("sim time / wall time", f"{_fmt(s['sim_time_s'])} s / {_fmt(s['wall_time_s'])} s (RT factor {_fmt(s['realtime_factor'])})"),

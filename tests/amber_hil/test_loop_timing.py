@@ -61,4 +61,4 @@ def test_summary_has_every_key_of_the_issue(tmp_path):
     path = tmp_path / "sub" / "s.json"
     write_summary(path, d)
     assert json.loads(path.read_text())["controller"] == "hold"
-    assert "stopped by completed" in format_table(d)
+    assert "(completed)" in format_table(d) and "stopped by completed" not in format_table(d)
