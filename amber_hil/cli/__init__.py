@@ -11,7 +11,7 @@ import argparse
 import importlib
 import sys
 
-# Sub-command modules, in the order `--help` lists them. A module that is missing is an install error.
+# Sub-command modules, in the order `--help` lists them.
 COMMANDS = ("sim", "plant", "run", "ctl", "can", "bench")
 
 
@@ -22,13 +22,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMANDS:
-        try:
-            module = importlib.import_module(f"amber_hil.cli.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"amber_hil.cli.{name}":
-                raise
-            continue
-        module.register(sub)
+        importlib.import_module(f"amber_hil.cli.{name}").register(sub)
     return parser
 
 
