@@ -38,8 +38,12 @@ from drivers.cia402 import NmtCommand, State
 
 log = logging.getLogger("amber_hil.loop")
 
-# After the safe stop is requested: cycles to wait for every drive to report quick stop / disabled.
+# After the safe stop is requested: how long to keep asking every drive to report quick stop /
+# disabled before NMT stop: SAFE_STOP_S of loop time and at least SAFE_STOP_CYCLES cycles, at most
+# SAFE_STOP_WALL_S of wall time (a lockstep plant that no longer answers costs a timeout per cycle).
 SAFE_STOP_CYCLES = 200
+SAFE_STOP_S = 0.5
+SAFE_STOP_WALL_S = 3.0
 _STOPPED = (int(State.QUICK_STOP_ACTIVE), int(State.SWITCH_ON_DISABLED), int(State.FAULT),
             int(State.FAULT_REACTION_ACTIVE), int(State.READY_TO_SWITCH_ON), int(State.SWITCHED_ON))
 
@@ -518,40 +522,60 @@ class HilLoop:
 
     # ------------------------------------------------------------------------------ safe stop
     def _safe_stop(self) -> None:
-        """Quick stop every drive and cycle until each one that answers reports it (bounded); never raises.
-
-        A drive that does not answer cannot confirm: it is named in the report (its own command
-        watchdog quick-stops it once the RPDOs stop, CiA 402 / DESIGN section 5).
+        """Quick stop every drive, then keep cycling (SYNC, feedback, controlword toward quick stop
+        every cycle) until each drive has reported, in a fresh frame, quick stop active or a state
+        without torque (CiA 402), or the bound passed (SAFE_STOP_S of loop time, at least
+        SAFE_STOP_CYCLES cycles; SAFE_STOP_WALL_S of wall time when the plant does not answer).
+        A drive still unconfirmed then gets NMT stop (CiA 301: a node that leaves operational drops
+        its PDOs and reacts as to a lost master, i.e. quick stop), the last resort the bus has.
+        The summary names what was confirmed, per drive. Never raises.
         """
         bus, s, names = self.bus, self.summary, self.robot.joint_names
-        budget = self.settings.stale_budget_cycles
         # Lockstep: the plant answers as soon as it has stepped; do not wait the long start-up timeout.
         wait_s = min(self.settings.lockstep_timeout_s, 0.1)
+        cycles = max(SAFE_STOP_CYCLES, int(round(SAFE_STOP_S / self.clock.period_s)))
+        n = len(names)
+        confirmed = np.zeros(n, dtype=bool)
         try:
             bus.quick_stop()
-            confirmed = False
             fb = bus.feedback
-            for _ in range(SAFE_STOP_CYCLES):
+            wall0 = time.monotonic()
+            for _ in range(cycles):
                 bus.send_sync()
                 deadline = self.clock.feedback_deadline() if self.clock.realtime else time.monotonic() + wait_s
                 fb = bus.collect(deadline)
                 bus.send_setpoints(fb.position, self._zeros, self._zeros)
                 self._record_emcy(fb, self.clock.time_s)
-                answering = fb.stale_cycles < budget
-                stopped = np.isin(fb.state, _STOPPED)
-                if (stopped | ~answering).all() and (fb.fresh | ~answering).all():
-                    confirmed = True
+                # A drive's confirmation is what it last said in a fresh frame (a stale state proves nothing).
+                fresh = fb.fresh
+                confirmed[fresh] = np.isin(fb.state[fresh], _STOPPED)
+                if confirmed.all() or time.monotonic() - wall0 > SAFE_STOP_WALL_S:
                     break
                 self.clock.wait_next()
-            silent = [n for n, st in zip(names, fb.stale_cycles) if st >= budget]
-            s.extra["quick_stop_confirmed"] = confirmed and not silent
-            s.extra["quick_stop_unconfirmed_drives"] = silent
-            if not confirmed:
-                s.add_fault(self.clock.time_s, "drives", f"quick stop not confirmed within {SAFE_STOP_CYCLES} "
-                            "cycles: states " + ", ".join(f"{n} {State(int(v)).name}" for n, v in zip(names, fb.state)))
+            unconfirmed = [names[i] for i in np.flatnonzero(~confirmed)]
+            s.extra["quick_stop_confirmed"] = not unconfirmed
+            s.extra["quick_stop_unconfirmed_drives"] = unconfirmed
+            s.extra["quick_stop_drives"] = {
+                names[i]: ("confirmed " if confirmed[i] else "NOT confirmed, last seen ") + State(int(fb.state[i])).name
+                for i in range(n)
+            }
+            if unconfirmed:
+                s.add_fault(self.clock.time_s, "drives", "quick stop not confirmed by " + ", ".join(
+                    f"{names[i]} (last seen {State(int(fb.state[i])).name})" for i in np.flatnonzero(~confirmed))
+                    + "; NMT stop sent to their nodes")
+                self._nmt_stop(np.flatnonzero(~confirmed))
         except BaseException as exc:  # noqa: BLE001 (the bus itself failed: report, do not mask the first error)
             s.extra["quick_stop_confirmed"] = False
             s.add_fault(self.clock.time_s, "bus", f"quick stop could not be sent: {exc!r}")
         if self.modes.mode is Mode.STOPPING:
             self._to(Mode.DISABLED, "every drive in quick stop" if s.extra.get("quick_stop_confirmed")
                      else "quick stop requested (not confirmed by every drive)", self.clock.time_s)
+
+    def _nmt_stop(self, indices: np.ndarray) -> None:
+        """NMT stop to the nodes of the drives at `indices` (the bus sends it on every channel with
+        CANopen nodes, so a node with the same id on another channel stops too: it is already stopped)."""
+        drives = self.bus.cfg.drives
+        nodes = sorted({int(drives[i].node_id) for i in indices})
+        for node in nodes:
+            self.bus.nmt(NmtCommand.STOP, node)
+        self.summary.extra["nmt_stop_sent"] = {self.robot.joint_names[i]: int(drives[i].node_id) for i in indices}

@@ -153,6 +153,19 @@ def _stopped_text(stopped_by: str | None) -> str:
     return "completed" if stopped_by == "completed" else f"stopped by {stopped_by}"
 
 
+def _quick_stop_text(s: dict[str, Any]) -> str:
+    """The safe stop's outcome at the drives: confirmed by all, or which were not and what they last said."""
+    drives = s.get("quick_stop_drives") or {}
+    if s.get("quick_stop_confirmed"):
+        return f"confirmed by all {len(drives)} drives" if drives else "confirmed"
+    if not drives:
+        return "NOT confirmed (the bus failed)" if "quick_stop_confirmed" in s else "-"
+    bad = [f"{j} {state.split()[-1]}" for j, state in drives.items() if not state.startswith("confirmed")]
+    nmt = s.get("nmt_stop_sent") or {}
+    return f"NOT confirmed by {', '.join(bad)}" + ("; NMT stop sent to node(s) " + ", ".join(
+        str(v) for v in sorted(set(nmt.values()))) if nmt else "")
+
+
 def format_table(s: dict[str, Any]) -> str:
     """The human-readable end-of-run table (the JSON has everything; this has what one looks at)."""
     qp, lp, can = s["qp"], s["loop"], s["can"]
@@ -162,6 +175,7 @@ def format_table(s: dict[str, Any]) -> str:
         ("steps", f"{s['steps_completed']} of {s['steps_requested']}"),
         ("sim time / wall time", f"{_fmt(s['sim_time_s'])} s / {_fmt(s['wall_time_s'])} s (RT factor {_fmt(s['realtime_factor'])})"),
         ("fell", f"{s['fell']}" + (f": {s['fall_reason']}" if s["fall_reason"] else "")),
+        ("quick stop", _quick_stop_text(s)),
         ("faults", "; ".join(f"{f['time']:.3f}s {f['source']}: {f['reason']}" for f in s["faults"]) or "none"),
         ("qp solves / failures / fallbacks", f"{qp['solves']} / {qp['failures']} / {qp['fallbacks']}"),
         ("qp solve p50 / p99", f"{_fmt(qp['solve_us_p50'])} / {_fmt(qp['solve_us_p99'])} us"),

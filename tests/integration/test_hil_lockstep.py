@@ -179,3 +179,31 @@ def test_a_stop_request_stops_the_same_safe_way():
     assert code != 0 and s["stopped_by"] == "signal" and s["faults"] == []
     assert s["modes"][-2]["to"] == "STOPPING" and "SIGINT" in s["modes"][-2]["reason"]
     assert set(s["plant"]["drive_states"].values()) == {"QUICK_STOP_ACTIVE"}
+
+
+def _deaf_and_silent_drive(joint_index: int, after_s: float):
+    """The QA's unconfirmed case: a drive that stops reporting AND ignores the controlword (stays
+    OPERATION_ENABLED): only the NMT stop can end it."""
+    def hook(plant):
+        proc = plant.process
+        drive = proc.bank.cia[joint_index]
+        feedback, rpdo = drive.feedback, drive.rpdo
+
+        drive.feedback = lambda q, v, torque, noise: () if proc.t >= after_s else feedback(q, v, torque, noise)
+        drive.rpdo = lambda part, data, t: None if t >= after_s else rpdo(part, data, t)
+
+    return hook
+
+
+def test_an_unconfirmed_quick_stop_ends_in_nmt_stop_and_says_so():
+    from amber_hil.loop.summary import format_table
+
+    code, s = run("hold", duration=3.0, on_plant=_deaf_and_silent_drive(2, 0.5))
+    assert code != 0 and s["stopped_by"] == "fault"
+    assert s["quick_stop_confirmed"] is False and s["quick_stop_unconfirmed_drives"] == ["left_ankle"]
+    assert s["nmt_stop_sent"] == {"left_ankle": 3}
+    assert s["quick_stop_drives"]["left_hip"] == "confirmed QUICK_STOP_ACTIVE"
+    assert s["quick_stop_drives"]["left_ankle"].startswith("NOT confirmed")
+    # Truth at the plant: the deaf drive left operation enabled on the NMT stop.
+    assert s["plant"]["drive_states"]["left_ankle"] != "OPERATION_ENABLED"
+    assert "NOT confirmed by left_ankle" in format_table(s) and "NMT stop sent to node(s) 3" in format_table(s)
