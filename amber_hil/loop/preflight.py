@@ -67,6 +67,22 @@ def plant_substep_s(raw: Mapping[str, Any]) -> float:
 SIM_REALTIME_STALE_FLOOR_S = 0.05
 
 
+# Realtime over a simulated transport: the plant (a Python process or thread) and the loop cannot both
+# carry 1 kHz on a shared 2-core host (lockstep hold at 1 kHz runs at ~0.8x real time there), so a
+# realtime sim without --rate runs at most this fast. On socketcan (vcan, the robot) the file's rate holds.
+SIM_REALTIME_MAX_DEFAULT_RATE_HZ = 200.0
+
+
+def sim_realtime_rate(file_rate_hz: float, interface: str) -> tuple[float, str | None]:
+    """The loop rate of a realtime sim run without --rate: the robot file's, capped on a simulated
+    transport. Returns (rate, a note for the start-up line or None)."""
+    if interface == "socketcan" or file_rate_hz <= SIM_REALTIME_MAX_DEFAULT_RATE_HZ:
+        return file_rate_hz, None
+    rate = SIM_REALTIME_MAX_DEFAULT_RATE_HZ
+    return rate, (f"{rate:g} Hz, not the robot file's {file_rate_hz:g} Hz: a simulated {interface} bus on a shared "
+                  "host cannot carry more in realtime (give --rate to choose)")
+
+
 def sim_realtime_stale_budget(cycles: int, rate_hz: float, interface: str, explicit: bool) -> tuple[int, str | None]:
     """The stale-feedback budget for a sim run: `[loop] stale_budget_cycles`, floored in time for a
     realtime run over a non-kernel transport unless the robot file sets the budget itself.

@@ -161,7 +161,7 @@ class Session:
         output paths, the ops endpoint, the whole robot file (the controller tables too, whatever
         the controller), and for sim the plant's own configuration and a rate it can step."""
         from amber_hil.loop.preflight import (
-            check_output_path, check_rate_fits_substep, plant_substep_s, sim_realtime_stale_budget,
+            check_output_path, check_rate_fits_substep, plant_substep_s, sim_realtime_rate, sim_realtime_stale_budget,
         )
         from amber_hil.robot.description import read_robot_file
 
@@ -179,16 +179,21 @@ class Session:
         raw = read_robot_file(o.config)
         names = [c.get("name") for c in raw.get("can", {}).get("channels", []) if isinstance(c, dict)]
         if o.plant:  # the robot file's own [[can.channels]] are checked too, although sim replaces the interface
-            load_app_config(o.config, rate_hz=o.rate_hz, check_budget=False)
+            as_written = load_app_config(o.config, rate_hz=o.rate_hz, check_budget=False)
         choice, bus_text = self._bus(names)
         interface = choice.interface if choice else None
+        notes: list[str] = []
+        rate_hz = o.rate_hz
+        if o.plant and o.mode == "realtime" and rate_hz is None:
+            rate_hz, note = sim_realtime_rate(as_written.rate_hz, interface)
+            if note is not None:
+                notes.append(note)
         app = load_app_config(
-            o.config, rate_hz=o.rate_hz, steps=o.steps if o.walking else None,
+            o.config, rate_hz=rate_hz, steps=o.steps if o.walking else None,
             terminal_constraints=o.terminal_constraints,
             bus=BusOverride(interface) if interface else None,
         )
         app.controller_config()  # validated for hold/limp too: a robot file is right or wrong as a whole
-        notes: list[str] = []
         if o.plant:
             from amber_hil.cli import build_parser
             from amber_hil.cli.plant import build

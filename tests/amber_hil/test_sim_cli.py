@@ -164,3 +164,18 @@ def test_run_validates_the_whole_robot_file_before_opening_a_bus(tmp_path, capsy
     assert main(["run", "--config", str(cfg), "--controller", "hold", "--rrd", str(tmp_path / "r.rrd")]) == 2
     err = capsys.readouterr().err.strip()
     assert "t_ss" in err and "cannot open" not in err and not (tmp_path / "r.rrd").exists()
+
+
+def test_realtime_sim_on_a_simulated_bus_gets_a_rate_and_stale_budget_the_host_can_carry():
+    from amber_hil.loop.preflight import sim_realtime_rate, sim_realtime_stale_budget
+
+    rate, note = sim_realtime_rate(1000.0, "udp_multicast")
+    assert rate == 200.0 and "--rate" in note and "1000" in note
+    assert sim_realtime_rate(1000.0, "socketcan") == (1000.0, None)  # the robot PC / vcan keep the file's rate
+    assert sim_realtime_rate(100.0, "virtual") == (100.0, None)
+    cycles, note = sim_realtime_stale_budget(5, 200.0, "virtual", explicit=False)
+    assert cycles == 10 and "50 ms" in note and "stale_budget_cycles" in note
+    assert sim_realtime_stale_budget(5, 1000.0, "udp_multicast", explicit=False)[0] == 50
+    assert sim_realtime_stale_budget(5, 1000.0, "socketcan", explicit=False) == (5, None)
+    assert sim_realtime_stale_budget(5, 1000.0, "virtual", explicit=True) == (5, None)  # the file's choice wins
+    assert sim_realtime_stale_budget(20, 100.0, "virtual", explicit=False) == (20, None)

@@ -159,3 +159,18 @@ def test_run_drives_a_robot_on_its_own_channels(tmp_path):
     assert s["stopped_by"] == "completed" and s["sim_time_s"] == pytest.approx(3.0, abs=0.1)  # + the safe-stop cycles
     plant_summary = json.loads((tmp_path / "plant.json").read_text())
     assert set(plant_summary["drive_states"].values()) == {"QUICK_STOP_ACTIVE"}
+
+
+def test_realtime_hold_with_the_default_robot_file_completes(tmp_path):
+    """No [loop] relaxations: sim chooses a rate and a stale budget a simulated bus on this host can
+    carry, and says so in its start-up line (the robot file's 1 kHz / 5 cycles stay for socketcan)."""
+    summary = tmp_path / "s.json"
+    r = subprocess.run([*CLI, "sim", "--bus", "udp_multicast", "--mode", "realtime", "--controller", "hold",
+                        "--duration", "1", "--summary", str(summary), "--rrd", str(tmp_path / "r.rrd")],
+                       capture_output=True, text=True, env=env(), timeout=180, cwd=tmp_path)
+    banner = r.stderr.splitlines()[0]
+    assert "realtime at 200 Hz" in banner and "not the robot file's 1000 Hz" in banner, banner
+    assert "stale-feedback budget 10 cycles (50 ms)" in banner, banner
+    s = json.loads(summary.read_text())
+    assert r.returncode == 0, (s["faults"], r.stderr[-2000:])
+    assert s["rate_hz"] == 200.0 and s["stopped_by"] == "completed" and s["quick_stop_confirmed"] is True
