@@ -207,3 +207,16 @@ def test_an_unconfirmed_quick_stop_ends_in_nmt_stop_and_says_so():
     # Truth at the plant: the deaf drive left operation enabled on the NMT stop.
     assert s["plant"]["drive_states"]["left_ankle"] != "OPERATION_ENABLED"
     assert "NOT confirmed by left_ankle" in format_table(s) and "NMT stop sent to node(s) 3" in format_table(s)
+
+
+def test_a_pushed_over_robot_is_stopped_as_a_fall_soon_after_the_plant_fell():
+    """The plant keeps simulating after a fall (the robot topples; IMU and encoders show it), so the
+    loop's own check on the estimate trips: a fall, not a later QP or limit fault."""
+    from amber_hil.loop.options import Disturbances, Push
+
+    code, s = run("limp", duration=3.0, disturbances=Disturbances(push=Push(0.05, 30.0)))
+    assert code != 0 and s["stopped_by"] == "fall" and s["faults"][0]["source"] == "estimator"
+    plant_fall = s["plant"]["fall"]["t"]
+    assert plant_fall <= s["fall_time_s"] <= plant_fall + 0.5  # simulated seconds, loop after truth
+    assert s["sim_time_s"] - s["fall_time_s"] < 0.05  # acted on at once: the run ends at the fall
+    assert s["fall_detected_by"] == "estimate"
