@@ -45,10 +45,15 @@ def _can_summary(app: AppConfig, bus: Any, summary: RunSummary, plant: dict[str,
     from drivers.budget import layout_load
 
     counters = {name: c.as_dict() for name, c in bus.counters.items()}
-    total = {k: sum(c[k] for c in counters.values()) for k in ("frames_tx", "frames_rx", "unknown", "bad_length", "late")}
+    for c in counters.values():
+        # udp_multicast loops every frame back to its sender; the driver counts those in frames_rx and
+        # separately as echo. rx here is what others sent, so one run counts the same on every transport.
+        c["frames_rx"] -= c["echo"]
+    total = {k: sum(c[k] for c in counters.values())
+             for k in ("frames_tx", "frames_rx", "unknown", "bad_length", "late", "echo")}
     loads = {load.channel.name: round(load.load_pct, 2) for load in layout_load(app.can)}
     out = {
-        **{k: total[k] for k in ("frames_tx", "frames_rx", "unknown", "bad_length")},
+        **{k: total[k] for k in ("frames_tx", "frames_rx", "unknown", "bad_length", "echo")},
         # Feedback windows (drive x cycle) that did not complete by their deadline: lost or late frames.
         "lost": summary.timing.stale_drive_samples,
         "late": total["late"],

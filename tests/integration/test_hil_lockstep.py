@@ -220,3 +220,17 @@ def test_a_pushed_over_robot_is_stopped_as_a_fall_soon_after_the_plant_fell():
     assert plant_fall <= s["fall_time_s"] <= plant_fall + 0.5  # simulated seconds, loop after truth
     assert s["sim_time_s"] - s["fall_time_s"] < 0.05  # acted on at once: the run ends at the fall
     assert s["fall_detected_by"] == "estimate"
+
+
+def test_can_counters_are_the_same_on_virtual_and_udp_multicast():
+    """The loop's own multicast echo is counted as echo, not as received or unknown frames."""
+    def hold_on(bus):
+        session = Session(validate(RunOptions(bus=bus, controller="hold", duration_s=0.3, mode="lockstep")))
+        assert session.run() == 0
+        return session.summary_dict["can"]
+
+    virtual, udp = hold_on("virtual"), hold_on("udp_multicast")
+    # Echoes of the last few frames may still be in flight when the bus closes.
+    assert virtual["echo"] == 0 and 0.99 * udp["frames_tx"] <= udp["echo"] <= udp["frames_tx"]
+    for key in ("frames_tx", "frames_rx", "unknown", "bad_length"):
+        assert udp[key] == virtual[key], key
