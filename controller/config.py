@@ -92,7 +92,10 @@ class QpParams:
     touchdown_depth: float = 0.001  # the swing z polynomial ends this far below the ground (m)
     swing_x_fraction: float = 0.85  # the swing x reaches its target at this fraction of T_SS
     hover_height: float = 0.002  # a support foot the touchdown impulse lifted is held this high (m)
-    trailing_foot_unloaded: bool = True  # plan DS on the front sole only (the trailing foot hovers)
+    # True: plan DS on the front sole only, for a plant whose rigid touchdown throws the trailing foot
+    # off. The plant's finite impact (sim_plant impact_duration_s) keeps both feet down, so the default
+    # is the paper's DS support region (rear heel to front toe, eq. 18).
+    trailing_foot_unloaded: bool = False
     transfer_window_s: float = 0.5  # end of SS in which the plan's ZMP must already be on both soles
 
     def __post_init__(self) -> None:

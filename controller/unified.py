@@ -409,12 +409,14 @@ class ClfQpController:
         - SS: the swing foot follows its polynomial; while still on the ground at the start of SS
           it is lifting (its F is held at zero, so the ground releases it); back on the ground
           after lifting it has touched down and the step goes on in double support.
-        - A rigid plastic touchdown pulls the trailing sole off the ground for ANY landing velocity
-          with this robot's inertia (the 6×3 impulse map shows the trailing foot's normal impulse
-          ≈ −0.7× the landing foot's), so after a touchdown the trailing foot is usually in the
-          air. It is then held `hover_height` above the ground where it is (x held, flat): pressing
-          it back down would pull the other foot off in turn, every sub-step. The plan's double
-          support then lies on the front sole alone (see `_trailing_foot_bounds`).
+        - A purely rigid plastic touchdown pulls the trailing sole off the ground for any landing
+          velocity with this robot's inertia (the trailing foot's normal impulse is about −0.7 to
+          −1.4× the landing foot's); a real touchdown lasts milliseconds, during which the trailing
+          foot's load outweighs that pull (the plant's impact_duration_s), so usually it stays or
+          re-lands within a sub-step. A support foot the estimator sees in the air is held
+          `hover_height` above the ground where it is (x held, flat) rather than pressed down; with
+          `trailing_foot_unloaded` the plan's double support lies on the front sole alone (see
+          `_trailing_foot_bounds`).
         - A foot the clock wants down that has not reached the ground yet (late landing) keeps its
           swing outputs at the end of the polynomial, `touchdown_depth` below the ground.
         """
