@@ -384,6 +384,18 @@ class DriveBank:
             else:
                 for part, (cob, size) in enumerate(zip(drive.frames.rpdo_ids, drive.frames.rpdo_sizes)):
                     self._routes[(drive.channel, cob)] = ("rpdo", drive, part, size)
+        # Frames these nodes send themselves: udp_multicast loops every sent frame back to the sender,
+        # and those echoes are neither commands nor unknown traffic.
+        self._own: set[tuple[str, int]] = set()
+        for drive in self.drives:
+            if isinstance(drive, MitDrive):
+                self._own.add((drive.channel, drive.cfg.reply_id))
+            else:
+                self._own.update((drive.channel, cob) for cob in drive.frames.tpdo_ids)
+                self._own.add((drive.channel, cia402.EMCY_BASE + drive.node_id))
+                self._own.add((drive.channel, cia402.HEARTBEAT_BASE + drive.node_id))
+        if self.imu is not None:
+            self._own.add((self.imu.channel, self.imu.frames.cob_id))
         self.cia = [d for d in self.drives if isinstance(d, Cia402Drive)]
         self.mit = [d for d in self.drives if isinstance(d, MitDrive)]
         self.sync_channels = tuple(
@@ -409,7 +421,7 @@ class DriveBank:
         self._delayed: list[list[can.Message]] = []
         self._pending: list[tuple[str, can.Message]] = []
         self.emcy_log: list[dict[str, Any]] = []
-        self.counters = {"unknown_id": 0, "bad_length": 0, "rx": 0, "tx": 0, "tx_lost": 0, "rx_lost": 0,
+        self.counters = {"unknown_id": 0, "bad_length": 0, "echo": 0, "rx": 0, "tx": 0, "tx_lost": 0, "rx_lost": 0,
                          "syncs": 0, "nmt": 0, "watchdog_quick_stops": 0, "faults": 0}
         self._emcy_sent = [0] * n
         self._dirty = True
@@ -422,7 +434,7 @@ class DriveBank:
         self._pitch, self._rate = pitch, rate
 
     def handle(self, channel: str, msg: can.Message, t: float) -> str:
-        """Route one received frame. Returns its kind: sync, nmt, rpdo, mit, unknown, bad_length, lost, ignored."""
+        """Route one received frame. Returns its kind: sync, nmt, rpdo, mit, echo, unknown, bad_length, lost, ignored."""
         if msg.is_error_frame or msg.is_remote_frame:
             self.counters["unknown_id"] += 1
             return "unknown"
@@ -430,6 +442,9 @@ class DriveBank:
         if msg.is_extended_id:
             self.counters["unknown_id"] += 1
             return "unknown"
+        if (channel, cob) in self._own:
+            self.counters["echo"] += 1
+            return "echo"
         self.counters["rx"] += 1
         if cob == cia402.SYNC_ID and channel in self.sync_channels:
             if msg.dlc > 1:  # CiA 301: SYNC has 0 bytes, or 1 with the counter

@@ -176,6 +176,20 @@ def test_unknown_ids_and_bad_lengths_are_counted_not_fatal(rig, robot, can_confi
     assert s["error"] is None and s["cycles"] == 8 + 5
 
 
+def test_echoes_of_the_plants_own_frames_are_counted_apart_not_as_unknown(robot, can_config):
+    # udp_multicast loops every sent frame back to its sender: the plant hears its own TPDOs,
+    # heartbeats, EMCYs and IMU frames, which are neither commands nor unknown traffic.
+    bank = DriveBank(robot, can_config)
+    node = can_config.drives[0].node_id
+    own = [cia402.TPDO1_BASE + node, cia402.HEARTBEAT_BASE + node, cia402.EMCY_BASE + node,
+           cia402.TPDO1_BASE + can_config.imu.node_id]
+    for cob in own:
+        assert bank.handle("can0", can.Message(arbitration_id=cob, data=bytes(8), is_extended_id=False), 0.0) == "echo"
+    assert bank.handle("can0", can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False), 0.0) == "unknown"
+    assert bank.counters["echo"] == len(own)
+    assert bank.counters["unknown_id"] == 1 and bank.counters["rx"] == 1
+
+
 def test_nmt_stop_while_enabled_quick_stops_and_reset_node_reboots(rig, robot):
     r = rig()
     enable(r.master, robot)
