@@ -10,30 +10,15 @@ from controller import CONTROLLERS, make_controller
 from controller.config import ControllerConfig
 from controller.outputs import N_UBAR
 from controller.sequential import SequentialController
-from controller.types import ControlResult, RobotState
 from controller.unified import UnifiedController
-from sim_plant.dynamics import HybridPlant
+
+import plant_harness  # noqa: E402  (beside this file)
 
 ROBOT = load_robot()
 
 
-def run_until(ctrl, t_end):
-    plant = HybridPlant(ROBOT)
-    plant.reset(ROBOT.squat_configuration())
-    state, out = RobotState(), ControlResult()
-
-    def read():
-        state.t, state.q[:], state.v[:], state.contact[:] = plant.t, plant.q, plant.v, plant.contact
-
-    read()
-    ctrl.reset(state, 0.0)
-    while True:
-        read()
-        ctrl.step(state, out)
-        if state.t >= t_end - 1e-9:
-            return state, out, plant
-        plant.step(out.torque, 1e-3)
-        assert not plant.fallen, plant.fall
+def run_until(ctrl, t_end, plant=None):
+    return plant_harness.run_until(ROBOT, ctrl, t_end, plant)
 
 
 def config():

@@ -12,8 +12,9 @@ from amber_hil.robot import SOLE_HEEL_M, SOLE_TOE_M, ModelTerms, compute_terms, 
 from controller import make_controller
 from controller.config import ControllerConfig, ControllerConfigError, QpParams
 from controller.outputs import N_UBAR
-from controller.types import ControlResult, RobotState
-from sim_plant.dynamics import HybridPlant
+from controller.types import RobotState
+
+import plant_harness  # noqa: E402  (beside this file)
 
 ROBOT = load_robot()
 DATA = Path(__file__).with_name("data")
@@ -25,23 +26,7 @@ def config(**qp):
 
 
 def run_until(ctrl, t_end, plant=None):
-    """Closed loop on the plant up to t_end; returns (state, result, plant)."""
-    plant = plant or HybridPlant(ROBOT)
-    plant.reset(ROBOT.squat_configuration())
-    state, out = RobotState(), ControlResult()
-
-    def read():
-        state.t, state.q[:], state.v[:], state.contact[:] = plant.t, plant.q, plant.v, plant.contact
-
-    read()
-    ctrl.reset(state, 0.0)
-    while True:
-        read()
-        ctrl.step(state, out)
-        if state.t >= t_end - 1e-9:
-            return state, out, plant
-        plant.step(out.torque, 1e-3)
-        assert not plant.fallen, plant.fall
+    return plant_harness.run_until(ROBOT, ctrl, t_end, plant)
 
 
 @pytest.fixture(scope="module", params=[0.5, 1.7], ids=["double-support", "single-support"])

@@ -1,0 +1,25 @@
+"""A controller on the plant's dynamics for a fraction of a walk (the controller tests' closed loop)."""
+
+from amber_hil.robot import RobotDescription
+from controller.types import ControlResult, RobotState
+from sim_plant.dynamics import HybridPlant
+
+
+def run_until(robot: RobotDescription, ctrl, t_end: float, plant: HybridPlant | None = None):
+    """Closed loop from the squat up to t_end at 1 kHz, torques applied directly; returns (state, result, plant)."""
+    plant = plant or HybridPlant(robot)
+    plant.reset(robot.squat_configuration())
+    state, out = RobotState(), ControlResult()
+
+    def read():
+        state.t, state.q[:], state.v[:], state.contact[:] = plant.t, plant.q, plant.v, plant.contact
+
+    read()
+    ctrl.reset(state, 0.0)
+    while True:
+        read()
+        ctrl.step(state, out)
+        if state.t >= t_end - 1e-9:
+            return state, out, plant
+        plant.step(out.torque, 1e-3)
+        assert not plant.fallen, plant.fall
