@@ -17,6 +17,7 @@ stand `settle_s` in the final double support.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -131,6 +132,7 @@ class HilLoop:
 
             self.ops_state = new_state()
             self._ops_stride = max(1, int(round(1.0 / (clock.period_s * OPS_STATE_STRIDE_HZ))))
+        self.gait_sets: list[dict[str, Any]] = []  # every operator `set`: applied / held / refused
         self.estop_taken = False
         self.stopped_by: str | None = None
         self.error: BaseException | None = None
@@ -182,7 +184,12 @@ class HilLoop:
         s.timing.skipped_periods = self.clock.skipped_periods
         s.modes = [{"t": round(h.t, 6), "from": h.source.value, "to": h.target.value, "reason": h.reason}
                    for h in self.modes.history]
+        for e in self.gait_sets:
+            if e["status"] == "held":
+                e["reason"] += "; not applied: the run ended before the robot stood before another walk"
+        s.extra["gait_sets"] = self.gait_sets
         if self.controller is not None:
+            s.extra.setdefault("gait", _gait_dict(self.controller.config.gait))
             c = self.controller.counters
             s.qp_solves = c.solves + c.relaxations
             s.qp_relaxed = c.relaxations
@@ -336,7 +343,9 @@ class HilLoop:
             sp.velocity[:] = 0.0
             sp.torque_offset[:] = 0.0
             self.smoother.filter(sp)
-            if self.walking and elapsed >= self.settings.stand_s and self.start_requested:
+            if self.walking and any(e["status"] == "held" for e in self.gait_sets):
+                self._apply_gait(t)  # the safe point; the walk may start from the next tick
+            elif self.walking and elapsed >= self.settings.stand_s and self.start_requested:
                 self.walk_t0 = t
                 self.controller.reset(self.state, t)
                 self.phase = self.controller.schedule.phase(0.0)
@@ -393,6 +402,9 @@ class HilLoop:
         name = command.name
         if self.telemetry is not None:
             self.telemetry.event(t, f"operator command {name} {dict(command.params) or ''}".strip())
+        if name == "set":
+            self._gait_set(command, t)
+            return
         if self.modes.terminal or self.modes.mode is Mode.STOPPING:
             return
         if name == "estop":
@@ -402,10 +414,69 @@ class HilLoop:
             self._stop("operator", f"stop from the operator (command {command.id})", t)
         elif name == "start":
             self.start_requested = True
-        else:  # "set": the gait schedule is fixed for a walk in this version (see the summary)
-            self.summary.extra.setdefault("ignored_commands", []).append(
-                {"t": round(t, 6), "cmd": name, "params": dict(command.params),
-                 "why": "gait parameters cannot change during a walk in this version"})
+
+    # ------------------------------------------------------------------------------ gait sets
+    def _gait_set(self, command: Any, t: float) -> None:
+        """An operator `set` (validated by amber_hil.ops against GAIT_PARAMETERS): refused in FAULT /
+        DISABLED and by hold / limp (no gait), otherwise held and applied at the next safe point:
+        STANDING before the walk (`_apply_gait`), never during a walk or its final stand."""
+        entry = {"id": command.id, "t_received": round(t, 6), "params": dict(command.params),
+                 "status": "held", "mode_received": self.modes.mode.value}
+        self.gait_sets.append(entry)
+        if self.modes.terminal:
+            self._gait_outcome(entry, "refused", t, f"the loop is in {self.modes.mode.value}: no walk will follow")
+        elif not self.walking:
+            self._gait_outcome(entry, "refused", t, f"the {self.controller_name} controller has no gait")
+        elif self.modes.mode is Mode.STOPPING:
+            self._gait_outcome(entry, "refused", t, "the run is stopping: no walk will follow")
+        elif self.modes.mode is Mode.STANDING and self.phase is None:
+            self._gait_outcome(entry, "held", t, "standing: applied at the next tick, before the walk starts")
+        else:
+            where = "STANDING after the walk" if self.modes.mode is Mode.STANDING else self.modes.mode.value
+            self._gait_outcome(entry, "held", t, f"received in {where}: applied when the robot next stands before a walk")
+
+    def _gait_outcome(self, entry: dict, status: str, t: float, reason: str) -> None:
+        entry["status"] = status
+        entry["reason"] = reason
+        level = "WARN" if status == "refused" else "INFO"
+        self._announce(t, f"gait set {entry['id']} {entry['params']} {status}: {reason}", level)
+
+    def _apply_gait(self, t: float) -> None:
+        """Apply every held set, merged in arrival order (a later value wins), by building a new
+        controller on the replaced [gait] (its schedule, swing profile and QPs are built from the
+        config at construction). Runs on the loop thread in STANDING before the walk, where the tick
+        only holds the squat; its time is measured and a tick it made overrun is counted by the clock."""
+        from controller import make_controller
+
+        held = [e for e in self.gait_sets if e["status"] == "held"]
+        params: dict[str, Any] = {}
+        for e in held:
+            params.update(e["params"])
+        t0 = time.perf_counter()
+        try:
+            gait = dataclasses.replace(self.controller.config.gait, **params)
+            controller = make_controller(self.controller_name, self.robot,
+                                         dataclasses.replace(self.controller.config, gait=gait))
+        except ValueError as exc:  # the controller's own check (controller.gait.GaitConfigError)
+            for e in held:
+                self._gait_outcome(e, "refused", t, f"the controller refused {params}: {exc}")
+            return
+        rebuild_ms = (time.perf_counter() - t0) * 1e3
+        self.controller = controller
+        self.steps = gait.n_steps
+        self.summary.steps_requested = gait.n_steps
+        overran = rebuild_ms * 1e-3 > self.clock.period_s
+        for e in held:
+            e["t_applied"] = round(t, 6)
+            e["rebuild_ms"] = round(rebuild_ms, 3)
+            e["rebuild_overran_period"] = overran
+            self._gait_outcome(e, "applied", t, f"new {self.controller_name} controller with gait {params} "
+                               f"built in {rebuild_ms:.1f} ms"
+                               + (f" (longer than the {self.clock.period_s * 1e3:g} ms period: "
+                                  + ("the clock counts the overrun; the drives hold the squat meanwhile)"
+                                     if self.clock.realtime else "lockstep: the plant waits for the next SYNC)")
+                                  if overran else ""))
+        self.summary.extra["gait"] = _gait_dict(gait)
 
     # ------------------------------------------------------------------------------ telemetry, ops
     def _record_telemetry(self, t: float, fb: Any) -> None:
@@ -490,6 +561,7 @@ class HilLoop:
             "steps_completed": self.steps_completed,
             "steps_requested": self.steps,
             "faults": [{"time": f.time, "source": f.source, "reason": f.reason} for f in self.summary.faults],
+            "gait_sets": [dict(e) for e in self.gait_sets],
             "waiting_for_start": self.modes.mode is Mode.STANDING and self.walking and not self.start_requested,
         }
 
@@ -579,3 +651,10 @@ class HilLoop:
         for node in nodes:
             self.bus.nmt(NmtCommand.STOP, node)
         self.summary.extra["nmt_stop_sent"] = {self.robot.joint_names[i]: int(drives[i].node_id) for i in indices}
+
+
+def _gait_dict(gait: Any) -> dict[str, Any]:
+    """The gait parameters the operator may set (amber_hil.ops GAIT_PARAMETERS) as they were run."""
+    from amber_hil.ops.commands import GAIT_PARAMETERS
+
+    return {k: getattr(gait, k) for k in GAIT_PARAMETERS}
