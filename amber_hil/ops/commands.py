@@ -31,8 +31,8 @@ class ParameterRange:
         return f"{kind} from {self.low:g} to {self.high:g}{' ' + self.unit if self.unit else ''}"
 
 
-# Gait parameters the operator may change; the loop applies them at its next safe point (a step
-# boundary), never mid-step.
+# Gait parameters the operator may change; the loop applies them while the robot stands before a walk
+# (a set received while walking is held, never applied mid-walk; see docs/ops.md).
 GAIT_PARAMETERS: Mapping[str, ParameterRange] = {
     "step_length": ParameterRange(0.0, 0.2, "m", doc="forward length of one step"),
     "t_ss": ParameterRange(0.5, 4.0, "s", doc="single-support duration"),
