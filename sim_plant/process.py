@@ -260,34 +260,42 @@ class PlantProcess:
                     mit_seen.add(msg.arbitration_id)
                     self._housekeeping()
 
+    def _serve_waiting(self, until_first: bool) -> tuple[bool, bool]:
+        """Handle every frame waiting on the buses; a SYNC is answered at once, an MIT command gets
+        housekeeping. Returns (any frame came, a SYNC or MIT command came); with `until_first` it
+        returns right after the first SYNC or MIT command."""
+        bank = self.bank
+        got = clocked = False
+        for c, bus in self.buses.items():
+            msg = bus.recv(timeout=0.0)
+            while msg is not None:
+                got = True
+                kind = bank.handle(c, msg, self.t)
+                if kind == "sync":
+                    bank.commit(self.t, c)
+                    bank.feedback(self.t, self._out, c)
+                    self._send()
+                    clocked = True
+                elif kind == "mit":
+                    self._housekeeping()
+                    clocked = True
+                if clocked and until_first:
+                    return got, clocked
+                msg = bus.recv(timeout=0.0)
+        return got, clocked
+
     def _hold_until_first_sync(self, stop: threading.Event) -> bool:
         """Serve frames without advancing time until the first SYNC (or MIT command). False if stopped first."""
-        bank = self.bank
-        channels = tuple(self.buses)
         while not stop.is_set():
-            got = False
-            for c in channels:
-                msg = self.buses[c].recv(timeout=0.0)
-                while msg is not None:
-                    got = True
-                    kind = bank.handle(c, msg, self.t)
-                    if kind == "sync":
-                        bank.commit(self.t, c)
-                        bank.feedback(self.t, self._out, c)
-                        self._send()
-                        return True
-                    if kind == "mit":
-                        self._housekeeping()
-                        return True
-                    msg = self.buses[c].recv(timeout=0.0)
+            got, clocked = self._serve_waiting(until_first=True)
+            if clocked:
+                return True
             self._housekeeping()
             if not got:
                 time.sleep(0.0005)
         return False
 
     def _realtime(self, stop: threading.Event, start: float) -> None:
-        bank = self.bank
-        channels = tuple(self.buses)
         if not self._hold_until_first_sync(stop):
             self.held_wall_s = time.perf_counter() - start
             return
@@ -300,19 +308,7 @@ class PlantProcess:
                 remaining = deadline - time.perf_counter()
                 if remaining <= 0:
                     break
-                got = False
-                for c in channels:
-                    msg = self.buses[c].recv(timeout=0.0)
-                    while msg is not None:
-                        got = True
-                        kind = bank.handle(c, msg, self.t)
-                        if kind == "sync":
-                            bank.commit(self.t, c)
-                            bank.feedback(self.t, self._out, c)
-                            self._send()
-                        elif kind == "mit":
-                            self._housekeeping()
-                        msg = self.buses[c].recv(timeout=0.0)
+                got, _ = self._serve_waiting(until_first=False)
                 if not got:
                     time.sleep(min(remaining, 0.0002))
             self._advance()
