@@ -24,6 +24,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from amber_hil.robot.description import N_BASE, RobotDescription
+from controller.toml_table import checked_table
 from controller.types import ControlResult, RobotState, Setpoints
 
 MODES = ("setpoints", "feedforward")
@@ -59,15 +60,7 @@ class SetpointConfig:
     @classmethod
     def from_toml(cls, table: Mapping[str, Any] | None) -> "SetpointConfig":
         """Build from the `[setpoints]` table (None or {} gives the defaults)."""
-        table = {} if table is None else table
-        if not isinstance(table, Mapping):
-            raise SetpointConfigError(f"[setpoints] must be a table, got {type(table).__name__}")
-        unknown = sorted(set(table) - set(_CONFIG_KEYS))
-        if unknown:
-            raise SetpointConfigError(
-                f"[setpoints] unknown field(s) {', '.join(unknown)}; allowed: {', '.join(_CONFIG_KEYS)}"
-            )
-        return cls(**table)
+        return cls(**checked_table("setpoints", table, _CONFIG_KEYS, SetpointConfigError))
 
 
 def drive_gains(robot: RobotDescription) -> tuple[np.ndarray, np.ndarray]:

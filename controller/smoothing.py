@@ -44,6 +44,7 @@ from typing import Any, Mapping
 import numpy as np
 import ruckig
 
+from controller.toml_table import checked_table
 from controller.types import Setpoints
 
 _CONFIG_KEYS = ("enabled", "max_velocity", "max_acceleration", "max_jerk")
@@ -90,15 +91,7 @@ class SmoothingConfig:
     @classmethod
     def from_toml(cls, table: Mapping[str, Any] | None) -> "SmoothingConfig":
         """Build from the `[smoothing]` table (None or {} gives the defaults)."""
-        table = {} if table is None else table
-        if not isinstance(table, Mapping):
-            raise SmoothingConfigError(f"[smoothing] must be a table, got {type(table).__name__}")
-        unknown = sorted(set(table) - set(_CONFIG_KEYS))
-        if unknown:
-            raise SmoothingConfigError(
-                f"[smoothing] unknown field(s) {', '.join(unknown)}; allowed: {', '.join(_CONFIG_KEYS)}"
-            )
-        return cls(**table)
+        return cls(**checked_table("smoothing", table, _CONFIG_KEYS, SmoothingConfigError))
 
 
 class SetpointSmoother:
