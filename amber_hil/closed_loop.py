@@ -1,9 +1,9 @@
-"""In-process closed loop (issue 4 item 7): a controller walking the plant's hybrid dynamics, no CAN.
+"""In-process closed loop: a controller walking the plant's hybrid dynamics, no CAN.
 
 Every control period (1 ms default) the controller sees the plant's exact state (q, v, contact) and
 its torques are applied to `sim_plant.dynamics.HybridPlant` with a zero-order hold over the period.
 This proves the controller before the HIL loop exists; the `controller` package itself never imports
-`sim_plant`, this module wires the two (DESIGN §1).
+`sim_plant`, this module wires the two (docs/design.md §1).
 
 `walk(controller_name, steps, ...) -> WalkResult` runs the gait of `steps` steps from the squat and
 then `settle_s` of standing in the final double support.
@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 
 from amber_hil.robot.description import SIDES, SOLE_HEEL_M, SOLE_TOE_M, RobotDescription, load_robot
-from controller import make_controller
-from controller.config import ControllerConfig
-from controller.types import ControlResult, RobotState
-from sim_plant.dynamics import HybridPlant, PlantConfig
+from amber_hil.controller import make_controller
+from amber_hil.controller.config import ControllerConfig
+from amber_hil.controller.types import ControlResult, RobotState
+from amber_hil.sim_plant.dynamics import HybridPlant, PlantConfig
 
 
 @dataclass

@@ -48,7 +48,7 @@ class AppConfig:
 
     def controller_config(self) -> Any:
         """[controller]/[clf]/[gait]/[mpc] → controller.config.ControllerConfig (walking controllers only)."""
-        from controller.config import ControllerConfig
+        from amber_hil.controller.config import ControllerConfig
 
         return _build(self.source, ControllerConfig.from_toml, self.raw, self.robot)
 
@@ -110,9 +110,9 @@ def load_app_config(
     bus: BusOverride | None = None,
     check_budget: bool = True,
 ) -> AppConfig:
-    from controller.setpoints import SetpointConfig
-    from controller.smoothing import SmoothingConfig
-    from drivers.config import parse_can_config
+    from amber_hil.controller.setpoints import SetpointConfig
+    from amber_hil.controller.smoothing import SmoothingConfig
+    from amber_hil.drivers.config import parse_can_config
 
     source = "amber3.toml" if path is None else f"amber3.toml + {path}"
     raw = _build(source, read_robot_file, path)

@@ -1,4 +1,4 @@
-"""The loop's state estimate: base x, z and their rates from stance-foot kinematics (DESIGN §5, §6).
+"""The loop's state estimate: base x, z and their rates from stance-foot kinematics (docs/design.md §5, §6).
 
 The robot measures its six joints (encoders) and the torso pitch and pitch rate (the IMU); nothing
 measures where the base is. A stance sole is at rest, flat on the ground, at a point it reached at
@@ -32,7 +32,7 @@ import pinocchio as pin
 
 from amber_hil.robot.description import N_BASE, SIDES, RobotDescription
 from amber_hil.robot.model_terms import frame_pitch
-from controller.types import RobotState
+from amber_hil.controller.types import RobotState
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _XZ = np.array([0, 2])  # x, z rows of a translation / of a 6-D Jacobian's linear part

@@ -39,10 +39,10 @@ def add_arguments(group: argparse._ArgumentGroup) -> None:
 def record_states(steps: int):
     """States of an in-process unified walk (the plant's exact state each tick)."""
     from amber_hil.robot.description import load_robot
-    from controller import make_controller
-    from controller.config import ControllerConfig
-    from controller.types import ControlResult, RobotState
-    from sim_plant.dynamics import HybridPlant
+    from amber_hil.controller import make_controller
+    from amber_hil.controller.config import ControllerConfig
+    from amber_hil.controller.types import ControlResult, RobotState
+    from amber_hil.sim_plant.dynamics import HybridPlant
 
     robot = load_robot()
     base = ControllerConfig.from_toml({}, robot)
@@ -72,8 +72,8 @@ def record_states(steps: int):
 def time_ticks(robot, config, states, name: str, solver: str, gc_on: bool = True) -> dict[str, float]:
     """Tick times of a fresh controller replaying `states`; gc_on=False measures without collection
     pauses (what a loop that disables or freezes the collector would see)."""
-    from controller import make_controller
-    from controller.types import ControlResult
+    from amber_hil.controller import make_controller
+    from amber_hil.controller.types import ControlResult
 
     cfg = replace(config, qp=replace(config.qp, solver=solver))
     ctrl = make_controller(name, robot, cfg)

@@ -26,7 +26,7 @@ class _Device:
     """Minimal device side: CiA 402 drives that answer SYNC and obey controlwords, and the IMU."""
 
     def __init__(self, cfg, buses):
-        from drivers import cia402, imu
+        from amber_hil.drivers import cia402, imu
 
         self.cia402, self.buses, self.cfg = cia402, buses, cfg
         self.drives = []
@@ -65,9 +65,9 @@ def _rig():
     import copy
 
     from amber_hil.robot import read_robot_file
-    from drivers.actuator_bus import ActuatorBus
-    from drivers.bus import open_buses
-    from drivers.config import parse_can_config
+    from amber_hil.drivers.actuator_bus import ActuatorBus
+    from amber_hil.drivers.bus import open_buses
+    from amber_hil.drivers.config import parse_can_config
 
     raw = read_robot_file()
     cfg = parse_can_config(copy.deepcopy(raw), tuple(raw["robot"]["joints"]))

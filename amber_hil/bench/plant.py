@@ -33,15 +33,15 @@ def add_arguments(parser) -> None:
 
 def _setup():
     from amber_hil.robot.description import load_robot
-    from drivers.config import parse_can_config
+    from amber_hil.drivers.config import parse_can_config
 
     robot = load_robot()
     return robot, parse_can_config(robot.raw, robot.joint_names)
 
 
 def _enabled_bank(robot, can_config):
-    from drivers import cia402
-    from sim_plant.drives import DriveBank
+    from amber_hil.drivers import cia402
+    from amber_hil.sim_plant.drives import DriveBank
 
     bank = DriveBank(robot, can_config)
     for d in bank.cia:
@@ -57,7 +57,7 @@ def _master_frames(robot, can_config) -> list:
     """The frames a holding master sends every cycle: each drive's RPDO(s) (enabled, initial pose), SYNC."""
     import can
 
-    from drivers import cia402
+    from amber_hil.drivers import cia402
 
     frames = []
     for i, d in enumerate(can_config.drives):
@@ -80,7 +80,7 @@ def _owned(msg):
 def _plant_alone(robot, can_config, seconds: float, period: float) -> dict:
     import gc
 
-    from sim_plant.dynamics import HybridPlant
+    from amber_hil.sim_plant.dynamics import HybridPlant
 
     plant = HybridPlant(robot)
     bank = _enabled_bank(robot, can_config)
@@ -125,7 +125,7 @@ def _plant_alone(robot, can_config, seconds: float, period: float) -> dict:
 def _dynamics_alone(robot, seconds: float, period: float) -> dict:
     import numpy as np
 
-    from sim_plant.dynamics import HybridPlant
+    from amber_hil.sim_plant.dynamics import HybridPlant
 
     plant = HybridPlant(robot)
     target = robot.initial_pose_rad
@@ -149,8 +149,8 @@ def _lockstep_can(robot, can_config, seconds: float) -> dict:
 
     import can
 
-    from drivers import cia402
-    from sim_plant.process import PlantProcess
+    from amber_hil.drivers import cia402
+    from amber_hil.sim_plant.process import PlantProcess
 
     tag = f"bench-plant-{os.getpid()}-"
     master = {c.name: can.Bus(interface="virtual", channel=tag + c.name) for c in can_config.channels}
@@ -202,7 +202,7 @@ def run(args) -> dict:
     robot, can_config = _setup()
     seconds = 0.5 if getattr(args, "quick", False) else float(getattr(args, "plant_seconds", 5.0))
     period = 1.0 / can_config.rate_hz
-    from sim_plant.dynamics import PlantConfig
+    from amber_hil.sim_plant.dynamics import PlantConfig
 
     result = {"control_rate_hz": can_config.rate_hz, "substep_us": PlantConfig().substep_s * 1e6}
     result.update(_plant_alone(robot, can_config, seconds, period))

@@ -1,4 +1,4 @@
-"""What the Ruckig filter costs in torque tracking, and what it costs in time (DESIGN §3, issue 4 item 6).
+"""What the Ruckig filter costs in torque tracking, and what it costs in time (docs/design.md §3).
 
 Three synthetic 1 kHz u*/state streams from the model (no controller needed, nothing recorded):
 - ``hold``: the squat in double support, u* the least-norm torques (with the two feet's forces) that
@@ -126,9 +126,9 @@ def swing_stream(robot, seconds):
 
 def track(robot, stream, mode, smoothing, reset_at_state=False):
     """Setpoints for the whole stream; returns (position, velocity, offset) (n, 6) and filter times (s)."""
-    from controller.setpoints import SetpointConfig, SetpointConverter
-    from controller.smoothing import SetpointSmoother
-    from controller.types import ControlResult, RobotState, Setpoints
+    from amber_hil.controller.setpoints import SetpointConfig, SetpointConverter
+    from amber_hil.controller.smoothing import SetpointSmoother
+    from amber_hil.controller.types import ControlResult, RobotState, Setpoints
 
     conv = SetpointConverter(robot, SetpointConfig(mode=mode, period=DT))
     smoother = SetpointSmoother(smoothing, DT) if smoothing is not None else None
@@ -178,8 +178,8 @@ def torque_errors(kp, kd, stream, setpoints):
 
 def run(args: argparse.Namespace) -> dict[str, float]:
     from amber_hil.robot import load_robot
-    from controller.setpoints import drive_gains
-    from controller.smoothing import SmoothingConfig
+    from amber_hil.controller.setpoints import drive_gains
+    from amber_hil.controller.smoothing import SmoothingConfig
 
     robot = load_robot()
     kp, kd = drive_gains(robot)

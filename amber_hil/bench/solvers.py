@@ -1,4 +1,4 @@
-"""OSQP vs DAQP on the same sequences of QPs, solved as the controller solves them (issue 4 item 4).
+"""OSQP vs DAQP on the same sequences of QPs, solved as the controller solves them.
 
 Each source is a sequence of QPs ½zᵀPz + qᵀz, l ≤ Az ≤ u with one fixed sparsity pattern, as a tick
 sees them. Per backend (controller.qp_solver, default settings = what the controller runs): `setup`
@@ -75,8 +75,8 @@ def _walk_qps(steps: int, limit: int, record: str | None) -> tuple[list[dict], d
 
 def _mpc_qps(limit: int) -> list[dict]:
     from amber_hil.robot.description import load_robot
-    from controller.gait import GaitParams, GaitSchedule
-    from controller.lip_mpc import LipMpc, MpcParams, lip_discrete, squat_com_height
+    from amber_hil.controller.gait import GaitParams, GaitSchedule
+    from amber_hil.controller.lip_mpc import LipMpc, MpcParams, lip_discrete, squat_com_height
 
     mpc = LipMpc(MpcParams(z0=squat_com_height(load_robot())))
     g = GaitSchedule(GaitParams(n_steps=4), zmp_x0=0.03)
@@ -107,7 +107,7 @@ def _synthetic_qps(limit: int, seed: int = 0) -> list[dict]:
     import scipy.sparse as sp
 
     from amber_hil.robot.description import load_robot
-    from controller.lip_mpc import LipMpc, MpcParams, squat_com_height
+    from amber_hil.controller.lip_mpc import LipMpc, MpcParams, squat_com_height
 
     rng = np.random.default_rng(seed)
     n_u, N = 12, 30
@@ -196,7 +196,7 @@ def _reference(qps: list[dict], every: int) -> dict[int, np.ndarray]:
 
 
 def _run_backend(name: str, qps: list[dict], ref: dict[int, np.ndarray]) -> dict[str, float]:
-    from controller.qp_solver import make_solver
+    from amber_hil.controller.qp_solver import make_solver
 
     solver = make_solver(name)
     P, A = _csc(qps[0]["P"]), _csc(qps[0]["A"])

@@ -18,11 +18,11 @@ import sys
 from pathlib import Path
 
 from amber_hil.robot import load_robot, read_robot_file
-from drivers import budget
-from drivers.cia402 import NODE_ID_MAX, NODE_ID_MIN
-from drivers.config import BITRATES, DATA_BITRATES, CanConfig, parse_can_config
-from drivers.dbc import dbc_text
-from drivers.logs import decode_log
+from amber_hil.drivers import budget
+from amber_hil.drivers.cia402 import NODE_ID_MAX, NODE_ID_MIN
+from amber_hil.drivers.config import BITRATES, DATA_BITRATES, CanConfig, parse_can_config
+from amber_hil.drivers.dbc import dbc_text
+from amber_hil.drivers.logs import decode_log
 
 # Flags mode puts the IMU on the last node id, the drives on 1, 2, ... below it.
 IMU_NODE_FOR_FLAGS = NODE_ID_MAX

@@ -75,10 +75,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def build(args: argparse.Namespace) -> dict[str, Any]:
     """Validate everything and build the configs (nothing is opened): robot, can, plant, drives, bus spec."""
-    from drivers.config import parse_can_config
-    from sim_plant.drives import DriveEmulationConfig
-    from sim_plant.dynamics import PlantConfig, Push
-    from sim_plant.process import BusSpec
+    from amber_hil.drivers.config import parse_can_config
+    from amber_hil.sim_plant.drives import DriveEmulationConfig
+    from amber_hil.sim_plant.dynamics import PlantConfig, Push
+    from amber_hil.sim_plant.process import BusSpec
 
     raw = read_robot_file(args.config)
     robot = load_robot(raw=raw)
@@ -164,7 +164,7 @@ def _exit_with_parent() -> None:
 
 
 def handle(args: argparse.Namespace) -> int:
-    from sim_plant.process import PlantProcess, open_buses
+    from amber_hil.sim_plant.process import PlantProcess, open_buses
 
     built = build(args)
     buses = open_buses(built["spec"], built["can"])

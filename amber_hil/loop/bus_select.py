@@ -1,6 +1,6 @@
 """`--bus auto|socketcan|udp_multicast|virtual`: which python-can interface a sim run uses, and why.
 
-auto picks, in order (issue 5 item 3): SocketCAN on vcan when the host has AF_CAN and enough vcan
+auto picks, in order: SocketCAN on vcan when the host has AF_CAN and enough vcan
 interfaces up (the real kernel path), else udp_multicast when a multicast datagram loops back on this
 host (two processes, no kernel CAN), else the in-process virtual bus (plant as a thread). The choice
 and the reason are returned so the run can say it.
@@ -194,7 +194,7 @@ def sim_namespace(interface: str, channel_names: Sequence[str], run_id: int,
     if interface != "udp_multicast":
         return base
     if address is None:
-        from drivers.bus import udp_multicast_address as address
+        from amber_hil.drivers.bus import udp_multicast_address as address
     used = in_use()
     for k in range(tries):
         namespace = base if k == 0 else f"{base}{k}-"

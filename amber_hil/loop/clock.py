@@ -1,11 +1,11 @@
-"""The loop's period: absolute deadlines on a fixed grid, in lockstep or realtime (DESIGN section 6).
+"""The loop's period: absolute deadlines on a fixed grid, in lockstep or realtime (docs/design.md §6).
 
 Realtime: tick k starts at t0 + k·period on the monotonic clock, never "sleep period after waking",
 so jitter does not accumulate. A tick that ends after its deadline is an overrun; the next tick then
 starts at once (still on the grid's index), and whole periods that were missed entirely are skipped,
 not replayed in a burst, so the controller's time keeps following the wall clock like the plant does.
 
-Lockstep: the plant advances exactly one period per SYNC (DESIGN section 5), so there is nothing to
+Lockstep: the plant advances exactly one period per SYNC (docs/design.md §5), so there is nothing to
 wait for between ticks; controller time is k·period and the feedback deadline is a generous wall-clock
 timeout (a plant that is computing is not late; a plant that has gone is).
 """

@@ -17,7 +17,7 @@ no base velocity estimate enters):
 - two soles flat on the ground do not move apart: when both have been believed down for
   `settle_ticks` updates and one
   rises relative to the other faster than `separation_mps`, that one has left the ground. This is
-  what sees the trailing foot that a touchdown impulse lifts (plastic impact, DESIGN section 5: the
+  what sees the trailing foot that a touchdown impulse lifts (plastic impact, docs/design.md §5: the
   trailing sole's normal impulse can pull) `settle_ticks` after the landing, and a swing foot
   lifting at the start of single support long before it is `lift_m` up. Right after a landing the
   landing foot is the one still moving, so the rule waits;

@@ -1,4 +1,4 @@
-"""The HIL loop (DESIGN section 6, issue 5 items 1-2): one thread owns the period.
+"""The HIL loop (docs/design.md §6): one thread owns the period.
 
 Each tick:  SYNC → collect feedback by the deadline → drive checks (EMCY, fault, stale budget) →
 state estimate (encoders + IMU pitch + stance-foot kinematics: never simulator truth) → fall and
@@ -34,8 +34,8 @@ from amber_hil.loop.safety import SafetyMonitor
 from amber_hil.loop.settings import LoopSettings
 from amber_hil.loop.summary import RunSummary
 from amber_hil.robot.description import N_BASE, RobotDescription
-from controller.types import ControlResult, RobotState, Setpoints
-from drivers.cia402 import NmtCommand, State
+from amber_hil.controller.types import ControlResult, RobotState, Setpoints
+from amber_hil.drivers.cia402 import NmtCommand, State
 
 log = logging.getLogger("amber_hil.loop")
 
@@ -446,7 +446,7 @@ class HilLoop:
         controller on the replaced [gait] (its schedule, swing profile and QPs are built from the
         config at construction). Runs on the loop thread in STANDING before the walk, where the tick
         only holds the squat; its time is measured and a tick it made overrun is counted by the clock."""
-        from controller import make_controller
+        from amber_hil.controller import make_controller
 
         held = [e for e in self.gait_sets if e["status"] == "held"]
         params: dict[str, Any] = {}

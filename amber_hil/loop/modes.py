@@ -1,4 +1,4 @@
-"""The loop's operating modes and their transitions, as data (DESIGN section 6, issue 5 item 2).
+"""The loop's operating modes and their transitions, as data (docs/design.md §6).
 
 INIT → ENABLING (NMT start, CiA 402 shutdown / switch on / enable with the current position as the
 target) → STANDING (hold the squat) → WALKING → STANDING (gait finished, double support) →

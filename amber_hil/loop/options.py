@@ -1,7 +1,7 @@
 """The options of one run (`amber-hil sim` / `amber-hil run`), parsed and validated once.
 
 The CLI turns argv into a `RunOptions`; the session and the loop read only this typed value. Every
-check names the flag and what would be accepted (issue 5 item 3; bad input changes nothing).
+check names the flag and what would be accepted (bad input changes nothing).
 """
 
 from __future__ import annotations

@@ -37,7 +37,7 @@ class Parts:
 
     def close(self) -> dict[str, Any]:
         """Release everything; returns what telemetry reports about itself (rows, drops, errors)."""
-        from drivers.bus import close_buses
+        from amber_hil.drivers.bus import close_buses
 
         report: dict[str, Any] = {}
         try:
@@ -66,16 +66,16 @@ def build_parts(
     stop_request: threading.Event,
 ) -> Parts:
     from amber_hil.estimator import StateEstimator
-    from controller.setpoints import SetpointConverter
-    from controller.smoothing import SetpointSmoother
-    from drivers.actuator_bus import ActuatorBus
-    from drivers.bus import open_buses
+    from amber_hil.controller.setpoints import SetpointConverter
+    from amber_hil.controller.smoothing import SetpointSmoother
+    from amber_hil.drivers.actuator_bus import ActuatorBus
+    from amber_hil.drivers.bus import open_buses
 
     robot = app.robot
     controller = None
     converter = None
     if options.walking:
-        from controller import make_controller
+        from amber_hil.controller import make_controller
 
         controller = make_controller(options.controller, robot, app.controller_config())
         converter = SetpointConverter(robot, app.setpoints)
@@ -124,7 +124,7 @@ def build_parts(
 
 
 def _bus_load(app: AppConfig):
-    from drivers.budget import layout_load
+    from amber_hil.drivers.budget import layout_load
 
     return [load.load_pct for load in layout_load(app.can)]
 

@@ -55,7 +55,7 @@ class PlantThread:
     def __init__(self, argv: list[str]) -> None:
         from amber_hil.cli import build_parser
         from amber_hil.cli.plant import build
-        from sim_plant.process import PlantProcess, open_buses
+        from amber_hil.sim_plant.process import PlantProcess, open_buses
 
         args = build_parser().parse_args(["plant", *argv])
         built = build(args)

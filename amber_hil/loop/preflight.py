@@ -54,7 +54,7 @@ def check_output_path(flag: str, path: Path) -> None:
 
 def plant_substep_s(raw: Mapping[str, Any]) -> float:
     """The plant's integration step from the robot file's [plant] table (validated by PlantConfig)."""
-    from sim_plant.dynamics import PlantConfig
+    from amber_hil.sim_plant.dynamics import PlantConfig
 
     table = dict(raw.get("plant", {}) or {})
     table.pop("drives", None)

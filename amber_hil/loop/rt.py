@@ -1,4 +1,4 @@
-"""Real-time set-up of the loop thread: SCHED_FIFO, mlockall, CPU affinity (DESIGN section 6).
+"""Real-time set-up of the loop thread: SCHED_FIFO, mlockall, CPU affinity (docs/design.md §6).
 
 Each is attempted only when asked for, and a refusal is not an error: a development machine or a
 container may not allow it. What was applied and what was refused is returned, and `line()` says it

@@ -1,4 +1,4 @@
-"""Fault checks of every tick from what the loop measures (issue 5 item 2), never simulator truth.
+"""Fault checks of every tick from what the loop measures, never simulator truth.
 
 Fall: the estimate's torso pitch (IMU) beyond ±fall_pitch_rad, or its hip height (stance-foot
 kinematics) more than fall_height_drop_m below the start squat. Limits: a measured joint position
@@ -13,7 +13,7 @@ import numpy as np
 
 from amber_hil.loop.settings import LoopSettings
 from amber_hil.robot.description import N_BASE, RobotDescription
-from controller.types import RobotState
+from amber_hil.controller.types import RobotState
 
 
 class SafetyMonitor:

@@ -42,7 +42,7 @@ def default_rrd(options: RunOptions) -> Path:
 
 
 def _can_summary(app: AppConfig, bus: Any, summary: RunSummary, plant: dict[str, Any] | None) -> dict[str, Any]:
-    from drivers.budget import layout_load
+    from amber_hil.drivers.budget import layout_load
 
     counters = {name: c.as_dict() for name, c in bus.counters.items()}
     for c in counters.values():

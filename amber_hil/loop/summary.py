@@ -1,4 +1,4 @@
-"""The run's JSON summary (issue 5 item 4) and the final table printed after a run.
+"""The run's JSON summary and the final table printed after a run.
 
 `RunSummary` is filled by the loop as the run goes (counters, extremes) and turned into a plain
 dict at the end: every key of the issue is always present (null when a quantity does not apply, e.g.

@@ -1,4 +1,4 @@
-"""Loop timing: cycle-time histogram, overruns, late and missing feedback (DESIGN section 6).
+"""Loop timing: cycle-time histogram, overruns, late and missing feedback (docs/design.md §6).
 
 Everything is preallocated; recording one sample is an index and an increment, so the tick can call
 it every period. Percentiles come from the histogram (bin width = resolution), not from a growing

@@ -1,7 +1,7 @@
 """Zenoh sessions for ops: peer mode, explicit endpoints, multicast scouting off unless asked for.
 
 No router is needed: the robot's OpsServer listens on an endpoint, an operator's client connects to
-it (DESIGN section 6 "Ops").
+it (docs/design.md §6 "Ops").
 """
 
 from __future__ import annotations

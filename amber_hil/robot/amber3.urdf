@@ -2,7 +2,7 @@
 <!--
   AMBER 3, the planar 7-link biped of Chao, Powell, Ames and Hur (ACC 2016).
   Parameters: the first author's public model, repository KennethChao/Amber3_FlatFeet,
-  dynamics_embedding/body_struct.yaml and basic_Amber_3.0_v02.nb (see ../shared/DESIGN.md section 2):
+  dynamics_embedding/body_struct.yaml and basic_Amber_3.0_v02.nb:
     torso  10.41876 kg, COM 0.2511 m above the hip, I = 0.147542602 kg m^2
     thigh   3.86506 kg, length 0.4064 m, COM 0.18672 m from the hip, I = 0.028425222845823703
     shank   3.86506 kg, length 0.4064 m, COM 0.18672 m from the knee, I = 0.028425222845823703
@@ -16,7 +16,7 @@
   Frames: x forward, z up, pitch about +y (positive pitch leans the torso forward; positive hip
   swings the thigh backwards; positive knee folds the shank backwards, as a human knee).
   Planar base: three separate joints PX -> PZ -> RY (a composite joint gives a wrong
-  getFrameJacobianTimeVariation in Pinocchio 4.1, see ../shared/notes/apis.md).
+  getFrameJacobianTimeVariation in Pinocchio 4.1, docs/design.md §2).
   Limits below are this project's defaults and are overridden by the robot TOML ([limits]).
 -->
 <robot name="amber3">

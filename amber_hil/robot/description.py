@@ -21,7 +21,7 @@ SIDES = ("left", "right")
 JOINT_KINDS = ("hip", "knee", "ankle")
 # Reflected motor inertia of each joint ("largeMotors", Amber3_FlatFeet body_struct.yaml).
 ARMATURE_KGM2 = 0.4195543
-# Sole geometry relative to the sole point under the ankle (DESIGN section 2).
+# Sole geometry relative to the sole point under the ankle (docs/design.md §2).
 SOLE_TOE_M = 0.1524
 SOLE_HEEL_M = 0.0508
 ANKLE_HEIGHT_M = 0.0508

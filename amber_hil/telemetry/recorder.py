@@ -1,4 +1,4 @@
-"""Telemetry to Rerun, drained off the hot path (DESIGN section 6 "Telemetry").
+"""Telemetry to Rerun, drained off the hot path (docs/design.md §6 "Telemetry").
 
 The loop calls `TelemetryRecorder.record(snapshot)` once per tick: one structured-row copy into a
 preallocated ring, never a wait. A telemetry thread takes rows out in blocks (at most `block_rows`,

@@ -3,7 +3,7 @@
 The loop thread is the only writer of `_head`, the telemetry thread the only writer of `_tail`.
 Each is a plain int rebound after the row it guards is complete, and the GIL orders those stores, so
 neither side ever waits on the other. A full ring never blocks the loop: the row is dropped and
-counted (DESIGN section 6: telemetry must not cost the loop its period).
+counted (docs/design.md §6: telemetry must not cost the loop its period).
 """
 
 from __future__ import annotations

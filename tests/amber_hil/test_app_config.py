@@ -43,7 +43,7 @@ def test_one_bad_field_gives_one_error_naming_the_file_and_field(tmp_path, text,
 
 
 def test_a_layout_over_the_bus_budget_is_refused_at_load(tmp_path):
-    # Classic CAN cannot carry three CiA 402 drives per channel at 1 kHz (DESIGN section 4).
+    # Classic CAN cannot carry three CiA 402 drives per channel at 1 kHz (docs/design.md §4).
     channels = "".join(
         f"[[can.channels]]\nname = 'can{i}'\ninterface = 'socketcan'\nfd = false\nbitrate = 1000000\n" for i in (0, 1)
     )

@@ -8,7 +8,7 @@ from scipy.optimize import least_squares
 from amber_hil.estimator import EstimatorError, StateEstimator, stance_flags
 from amber_hil.robot import load_robot
 from amber_hil.robot.model_terms import frame_pitch
-from controller.types import RobotState
+from amber_hil.controller.types import RobotState
 
 ROBOT = load_robot()
 LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED

@@ -71,7 +71,7 @@ def test_bound_udp_ports_sees_a_socket_of_this_process():
 
 
 def test_sim_namespace_skips_ports_another_run_is_bound_to():
-    from drivers.bus import udp_multicast_address
+    from amber_hil.drivers.bus import udp_multicast_address
 
     names = ["can0", "can1"]
     first = {udp_multicast_address(n, "amber7-")[1] for n in names}

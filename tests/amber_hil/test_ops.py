@@ -238,7 +238,7 @@ def test_estop_over_zenoh_from_another_process_stops_a_realtime_loop(server):
     body = """
     seen = []
     client.subscribe_state(seen.append)
-    time.sleep(0.5)  # subscriber warm-up (notes/apis.md)
+    time.sleep(0.5)  # subscriber warm-up (docs/design.md §8)
     before = len(seen)
     sent = time.monotonic()
     r = client.command("estop")

@@ -1,4 +1,4 @@
-"""The `sim` / `run` argument surface: every flag of issue 5 item 3, each bad value named."""
+"""The `sim` / `run` argument surface: every flag, each bad value named."""
 
 import argparse
 from pathlib import Path

@@ -1,8 +1,8 @@
 """A controller on the plant's dynamics for a fraction of a walk (the controller tests' closed loop)."""
 
 from amber_hil.robot import RobotDescription
-from controller.types import ControlResult, RobotState
-from sim_plant.dynamics import HybridPlant
+from amber_hil.controller.types import ControlResult, RobotState
+from amber_hil.sim_plant.dynamics import HybridPlant
 
 
 def run_until(robot: RobotDescription, ctrl, t_end: float, plant: HybridPlant | None = None):

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from controller.clf import RapidClf
+from amber_hil.controller.clf import RapidClf
 
 
 @pytest.mark.parametrize("n", [2, 5, 6])

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from amber_hil.robot.description import SOLE_HEEL_M, SOLE_TOE_M
-from controller.gait import DS, SS, GaitConfigError, GaitParams, GaitSchedule
+from amber_hil.controller.gait import DS, SS, GaitConfigError, GaitParams, GaitSchedule
 
 N, DT = 30, 0.1
 

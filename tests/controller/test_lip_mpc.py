@@ -9,8 +9,8 @@ import scipy.linalg
 import scipy.sparse as sp
 
 from amber_hil.robot.description import load_robot
-from controller.gait import GaitParams, GaitSchedule
-from controller.lip_mpc import LipMpc, MpcConfigError, MpcParams, lip_discrete, squat_com_height
+from amber_hil.controller.gait import GaitParams, GaitSchedule
+from amber_hil.controller.lip_mpc import LipMpc, MpcConfigError, MpcParams, lip_discrete, squat_com_height
 
 ROBOT = load_robot()
 Z0 = squat_com_height(ROBOT)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from amber_hil.robot import ModelTerms, compute_terms, constrained_dynamics, load_robot
-from controller.outputs import (
+from amber_hil.controller.outputs import (
     N_UBAR,
     AffineDynamics,
     SwingProfile,

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from controller.qp_solver import QpShapeError, make_solver
+from amber_hil.controller.qp_solver import QpShapeError, make_solver
 
 BACKENDS = ["osqp", "daqp"]
 TIGHT = {"osqp": dict(eps_abs=1e-8, eps_rel=1e-8, max_iter=20000), "daqp": {}}

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from amber_hil.robot import load_robot
-from controller import CONTROLLERS, make_controller
-from controller.config import ControllerConfig
-from controller.outputs import N_UBAR
-from controller.sequential import SequentialController
-from controller.unified import UnifiedController
+from amber_hil.controller import CONTROLLERS, make_controller
+from amber_hil.controller.config import ControllerConfig
+from amber_hil.controller.outputs import N_UBAR
+from amber_hil.controller.sequential import SequentialController
+from amber_hil.controller.unified import UnifiedController
 
 import plant_harness  # noqa: E402  (beside this file)
 

@@ -1,4 +1,4 @@
-"""Torque → setpoints: the drive's PD law fed the setpoints gives back u* (DESIGN §3)."""
+"""Torque → setpoints: the drive's PD law fed the setpoints gives back u* (docs/design.md §3)."""
 
 import copy
 
@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 
 from amber_hil.robot import load_robot
-from controller.setpoints import (
+from amber_hil.controller.setpoints import (
     SetpointConfig,
     SetpointConfigError,
     SetpointConverter,
     drive_gains,
     drive_torque,
 )
-from controller.types import ControlResult, RobotState, Setpoints
+from amber_hil.controller.types import ControlResult, RobotState, Setpoints
 
 ROBOT = load_robot()
 DT = 0.001

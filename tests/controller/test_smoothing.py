@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import ruckig
 
-from controller.smoothing import SetpointSmoother, SmoothingConfig, SmoothingConfigError, SmoothingError
-from controller.types import Setpoints
+from amber_hil.controller.smoothing import SetpointSmoother, SmoothingConfig, SmoothingConfigError, SmoothingError
+from amber_hil.controller.types import Setpoints
 
 DT = 0.001
 

@@ -9,10 +9,10 @@ import pytest
 import scipy.sparse as sp
 
 from amber_hil.robot import SOLE_HEEL_M, SOLE_TOE_M, ModelTerms, compute_terms, constrained_dynamics, load_robot
-from controller import make_controller
-from controller.config import ControllerConfig, ControllerConfigError, QpParams
-from controller.outputs import N_UBAR
-from controller.types import RobotState
+from amber_hil.controller import make_controller
+from amber_hil.controller.config import ControllerConfig, ControllerConfigError, QpParams
+from amber_hil.controller.outputs import N_UBAR
+from amber_hil.controller.types import RobotState
 
 import plant_harness  # noqa: E402  (beside this file)
 
@@ -185,7 +185,7 @@ def _load_recorded():
 
 
 def test_osqp_matches_clarabel_on_recorded_walk_qps(reference_qp):
-    from controller.qp_solver import make_solver
+    from amber_hil.controller.qp_solver import make_solver
 
     n_checked = 0
     for tick, P, q, A, l, u, x_walk in _load_recorded():

@@ -1,4 +1,4 @@
-"""In-process walks (issue 4 Must-show): 30 steps with TABLE I parameters on the plant's hybrid
+"""In-process walks: 30 steps with TABLE I parameters on the plant's hybrid
 dynamics, unified and sequential, no fall, ZMP inside the soles, torques within limits, the QP solved
 every tick (no relaxation, no fallback)."""
 

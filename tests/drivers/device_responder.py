@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import can
 
-from drivers import cia402, imu, mit
-from drivers.bus import open_buses
-from drivers.cia402 import Event, State
+from amber_hil.drivers import cia402, imu, mit
+from amber_hil.drivers.bus import open_buses
+from amber_hil.drivers.cia402 import Event, State
 
 
 class Responder:

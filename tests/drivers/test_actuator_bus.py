@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from amber_hil.robot import read_robot_file
-from drivers import cia402
-from drivers.actuator_bus import ActuatorBus
-from drivers.bus import open_buses, udp_multicast_address
-from drivers.cia402 import State
-from drivers.config import parse_can_config
+from amber_hil.drivers import cia402
+from amber_hil.drivers.actuator_bus import ActuatorBus
+from amber_hil.drivers.bus import open_buses, udp_multicast_address
+from amber_hil.drivers.cia402 import State
+from amber_hil.drivers.config import parse_can_config
 
 RAW = read_robot_file()
 JOINTS = tuple(RAW["robot"]["joints"])

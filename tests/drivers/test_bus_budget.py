@@ -2,8 +2,8 @@
 
 import pytest
 
-from drivers import budget
-from drivers.config import ChannelConfig, DriveConfig, ImuConfig
+from amber_hil.drivers import budget
+from amber_hil.drivers.config import ChannelConfig, DriveConfig, ImuConfig
 
 
 # Classic, 11-bit id, n bytes: stuffed(19 + 8n + 16) + 9 + 3 with stuffed(x) = x + (x - 1) // 4.
@@ -30,7 +30,7 @@ def test_fd_without_brs_is_the_kernel_total():
 
 
 def test_fd_times_match_notes():
-    # notes/can.md at 1/5 Mbit/s: 8 B ~ 56 us, 16 B ~ 72 us, 32 B ~ 105 us, 64 B ~ 169 us.
+    # docs/design.md §4 at 1/5 Mbit/s: 8 B ~ 56 us, 16 B ~ 72 us, 32 B ~ 105 us, 64 B ~ 169 us.
     for n, us in ((8, 56.6), (16, 72.6), (32, 105.6), (64, 169.6)):
         assert budget.frame_bits(n, fd=True, brs=True).time_s(1_000_000, 5_000_000) * 1e6 == pytest.approx(us)
 

@@ -1,12 +1,12 @@
-"""Config errors name the field and the allowed values (issue 2, item 4)."""
+"""Config errors name the field and the allowed values."""
 
 import copy
 
 import pytest
 
 from amber_hil.robot import read_robot_file
-from drivers.budget import BusBudgetError
-from drivers.config import CanConfigError, parse_can_config
+from amber_hil.drivers.budget import BusBudgetError
+from amber_hil.drivers.config import CanConfigError, parse_can_config
 
 RAW = read_robot_file()
 JOINTS = tuple(RAW["robot"]["joints"])

@@ -5,8 +5,8 @@ import math
 import pytest
 from hypothesis import given, strategies as st
 
-from drivers import cia402
-from drivers.cia402 import Command, Event, State
+from amber_hil.drivers import cia402
+from amber_hil.drivers.cia402 import Command, Event, State
 
 i32 = st.integers(-(1 << 31), (1 << 31) - 1)
 i16 = st.integers(-(1 << 15), (1 << 15) - 1)

@@ -7,9 +7,9 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from amber_hil.robot import read_robot_file
-from drivers import cia402, imu, mit
-from drivers.config import parse_can_config
-from drivers.dbc import DbcError, dbc_text
+from amber_hil.drivers import cia402, imu, mit
+from amber_hil.drivers.config import parse_can_config
+from amber_hil.drivers.dbc import DbcError, dbc_text
 
 RAW = read_robot_file()
 JOINTS = tuple(RAW["robot"]["joints"])

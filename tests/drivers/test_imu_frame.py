@@ -1,6 +1,6 @@
 from hypothesis import given, strategies as st
 
-from drivers import imu
+from amber_hil.drivers import imu
 
 
 @given(node=st.integers(1, 127), pitch=st.floats(-3.2, 3.2), rate=st.floats(-100, 100))

@@ -5,7 +5,7 @@ import math
 import pytest
 from hypothesis import assume, given, strategies as st
 
-from drivers import mit
+from amber_hil.drivers import mit
 
 R = mit.MitRanges()
 finite = dict(allow_nan=False, allow_infinity=False)

@@ -2,7 +2,7 @@
 an e-stop sent over Zenoh from a third process (`amber-hil ctl`), and by SIGINT; `amber-hil run` on
 a robot file whose channels are served by a separately started plant (the loop without a plant of
 its own, as on the robot). Low rate (200 Hz, with a 0.5 s stale budget: other jobs share the 2 cores): this 2-core shared machine cannot carry a 1 kHz
-realtime exchange over udp_multicast (DESIGN section 7).
+realtime exchange over udp_multicast (docs/design.md §7).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""AMBER 3 model: the numbers of DESIGN section 2 and the model terms against finite differences."""
+"""AMBER 3 model: the numbers of docs/design.md §2 and the model terms against finite differences."""
 
 import numpy as np
 import pinocchio as pin
@@ -46,7 +46,7 @@ def test_straight_leg_com_height():
     pin.framesForwardKinematics(ROBOT.model, data, q)
     q[1] = -data.oMf[ROBOT.sole_frame["left"]].translation[2]
     _, t = terms_at(q, np.zeros(9))
-    # Hip at 2 * 0.4064 + 0.0508 = 0.8636 m; DESIGN section 2 quotes ~0.67 m for the COM.
+    # Hip at 2 * 0.4064 + 0.0508 = 0.8636 m; docs/design.md §2 quotes ~0.67 m for the COM.
     assert q[1] == pytest.approx(0.8636, abs=1e-9)
     assert t.com[1] == pytest.approx(0.6726, abs=5e-4)
 

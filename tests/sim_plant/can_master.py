@@ -7,9 +7,9 @@ import time
 import can
 import numpy as np
 
-from drivers import cia402
-from drivers.cia402 import State
-from drivers.imu import imu_cob_id, unpack_imu
+from amber_hil.drivers import cia402
+from amber_hil.drivers.cia402 import State
+from amber_hil.drivers.imu import imu_cob_id, unpack_imu
 
 
 class TestMaster:

@@ -10,7 +10,7 @@ import pytest
 
 from amber_hil.robot.description import SOLE_HEEL_M, SOLE_TOE_M, load_robot
 from amber_hil.robot.model_terms import ModelTerms, compute_terms, constrained_dynamics
-from sim_plant.dynamics import HybridPlant, PlantConfig, PlantConfigError, Push
+from amber_hil.sim_plant.dynamics import HybridPlant, PlantConfig, PlantConfigError, Push
 
 
 @pytest.fixture(scope="module")

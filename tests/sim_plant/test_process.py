@@ -17,11 +17,11 @@ import numpy as np
 import pytest
 
 from amber_hil.robot.description import load_robot
-from drivers import cia402
-from drivers.cia402 import State
-from drivers.config import parse_can_config
-from sim_plant.drives import EMCY_REFERENCE_LIMIT, DriveBank, DriveEmulationConfig
-from sim_plant.process import PlantProcess
+from amber_hil.drivers import cia402
+from amber_hil.drivers.cia402 import State
+from amber_hil.drivers.config import parse_can_config
+from amber_hil.sim_plant.drives import EMCY_REFERENCE_LIMIT, DriveBank, DriveEmulationConfig
+from amber_hil.sim_plant.process import PlantProcess
 
 sys.path.insert(0, str(Path(__file__).parent))
 from can_master import TestMaster  # noqa: E402
@@ -321,7 +321,7 @@ def test_realtime_holds_still_until_the_first_sync_then_keeps_simulating_when_th
 
 
 def test_cli_plant_exits_on_sigterm_with_a_summary(tmp_path, can_config):
-    from drivers.bus import open_bus
+    from amber_hil.drivers.bus import open_bus
 
     summary = tmp_path / "s.json"
     namespace = f"plant-cli-test-{os.getpid()}"
@@ -372,7 +372,7 @@ def test_cli_plant_rejects_bad_flags_clearly(capsys):
 
 
 def test_drive_config_errors_name_the_key():
-    from sim_plant.drives import DriveConfigError
+    from amber_hil.sim_plant.drives import DriveConfigError
 
     with pytest.raises(DriveConfigError, match="quick_stop_option"):
         DriveEmulationConfig(quick_stop_option=9)
@@ -383,7 +383,7 @@ def test_drive_config_errors_name_the_key():
 
 
 def test_an_mit_motor_answers_every_frame_and_runs_its_pd(robot):
-    from drivers import mit
+    from amber_hil.drivers import mit
 
     raw = dict(robot.raw)
     raw["drives"] = [dict(d) for d in robot.raw["drives"]]

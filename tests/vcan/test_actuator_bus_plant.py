@@ -16,13 +16,13 @@ import numpy as np
 import pytest
 
 from amber_hil.robot import load_robot, read_robot_file
-from drivers import cia402
-from drivers.actuator_bus import ActuatorBus
-from drivers.bus import close_buses, open_bus
-from drivers.cia402 import State
-from drivers.config import parse_can_config
-from sim_plant.process import BusSpec, PlantProcess
-from sim_plant.process import open_buses as open_plant_buses
+from amber_hil.drivers import cia402
+from amber_hil.drivers.actuator_bus import ActuatorBus
+from amber_hil.drivers.bus import close_buses, open_bus
+from amber_hil.drivers.cia402 import State
+from amber_hil.drivers.config import parse_can_config
+from amber_hil.sim_plant.process import BusSpec, PlantProcess
+from amber_hil.sim_plant.process import open_buses as open_plant_buses
 
 pytestmark = pytest.mark.vcan
 

@@ -16,7 +16,7 @@ import pytest
 
 from amber_hil.loop.options import RunOptions, validate
 from amber_hil.loop.session import Session
-from drivers import cia402
+from amber_hil.drivers import cia402
 
 pytestmark = pytest.mark.vcan
 

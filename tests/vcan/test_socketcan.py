@@ -1,7 +1,7 @@
 """python-can's `socketcan` interface on the kernel's vcan links: framing, FD, kernel filters.
 
 vcan has no bit timing or bus-off: these prove kernel I/O, framing, filters and FD, not electrical
-behaviour (notes/vcan-vm.md). Every receive has a timeout, so a lost frame fails instead of hanging.
+behaviour (deploy/README.md). Every receive has a timeout, so a lost frame fails instead of hanging.
 """
 
 from __future__ import annotations

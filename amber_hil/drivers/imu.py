@@ -12,7 +12,7 @@ import struct
 
 import can
 
-from drivers.cia402 import TPDO1_BASE, saturate
+from amber_hil.drivers.cia402 import TPDO1_BASE, saturate
 
 IMU_LEN = 8
 _IMU = struct.Struct("<ii")

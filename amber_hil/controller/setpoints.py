@@ -1,4 +1,4 @@
-"""Torque → drive setpoints (DESIGN section 3, "Torque → setpoints"; paper §V).
+"""Torque → drive setpoints (docs/design.md §3, "Torque → setpoints"; paper §V).
 
 The drives run their own position loop, τ = K_p (q_d − q) + K_d (q̇_d − q̇) + τ_off, so the QP's
 torques u* and accelerations q̈* reach the robot only as (q_d, q̇_d, τ_off). Two ways, one per run:
@@ -24,8 +24,8 @@ from typing import Any, Mapping
 import numpy as np
 
 from amber_hil.robot.description import N_BASE, RobotDescription
-from controller.toml_table import checked_table
-from controller.types import ControlResult, RobotState, Setpoints
+from amber_hil.controller.toml_table import checked_table
+from amber_hil.controller.types import ControlResult, RobotState, Setpoints
 
 MODES = ("setpoints", "feedforward")
 _CONFIG_KEYS = ("mode", "period")
@@ -100,7 +100,7 @@ def drive_torque(
     joint_position: np.ndarray,
     joint_velocity: np.ndarray,
 ) -> np.ndarray:
-    """The torque a drive's position loop produces for `setpoints` at the given joint state (DESIGN §3)."""
+    """The torque a drive's position loop produces for `setpoints` at the given joint state (docs/design.md §3)."""
     return (
         kp * (setpoints.position - joint_position)
         + kd * (setpoints.velocity - joint_velocity)

@@ -1,4 +1,4 @@
-"""Ruckig safety filter on the drive setpoint stream (DESIGN section 3, last paragraph).
+"""Ruckig safety filter on the drive setpoint stream (docs/design.md §3, last paragraph).
 
 A raw q_d that is one step within the limits from the filter's last output (its backward
 differences: velocity, acceleration and jerk as a drive sampling the stream sees them) goes out
@@ -44,8 +44,8 @@ from typing import Any, Mapping
 import numpy as np
 import ruckig
 
-from controller.toml_table import checked_table
-from controller.types import Setpoints
+from amber_hil.controller.toml_table import checked_table
+from amber_hil.controller.types import Setpoints
 
 _CONFIG_KEYS = ("enabled", "max_velocity", "max_acceleration", "max_jerk")
 _LIMIT_UNITS = {"max_velocity": "rad/s", "max_acceleration": "rad/s^2", "max_jerk": "rad/s^3"}

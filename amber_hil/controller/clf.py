@@ -8,7 +8,7 @@ The rate γ is chosen deliberately: γ = c₃/ε with c₃ = λmin(Q)/λmax(P) �
 of Ames et al. (for Q = I: c₃ = 1/(1 + √3) ≈ 0.366, so γ ≈ 3.66 s⁻¹ at ε = 0.1). It is the rate
 at which the optimal μ = −GᵀP_εη is guaranteed to shrink V_ε, so the row is always satisfiable with
 δ = 0 when the inputs are unconstrained. (The author's MATLAB value works out to ~0.01 s⁻¹ and is
-not used, notes/tuning-facts.md.) `rate_scale` multiplies it for tuning experiments.
+not used.) `rate_scale` multiplies it for tuning experiments.
 
 Q = diag(q_y I, q_dy I) keeps P output-decoupled (P = kron(P₂, I)), so zeroing an inactive output's
 η entries is exactly the same as removing that output: one CLF object serves every domain.

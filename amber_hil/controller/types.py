@@ -1,4 +1,4 @@
-"""Values that cross the controller's boundary (DESIGN section 1): small, typed, numpy inside.
+"""Values that cross the controller's boundary (docs/design.md §1): small, typed, numpy inside.
 
 The loop owns one instance of each and the controller fills them in place every tick, so the hot
 path does not allocate them; `copy()` is for telemetry and tests.
@@ -16,7 +16,7 @@ NJ = 6
 
 @dataclass
 class RobotState:
-    """The controller's view of the robot at time t (model order, DESIGN section 2).
+    """The controller's view of the robot at time t (model order, docs/design.md §2).
 
     q = (x, z, pitch, left hip, knee, ankle, right hip, knee, ankle); v likewise. On the robot x and z
     come from stance-foot kinematics and the pitch from the IMU, never from a simulator.
@@ -36,7 +36,7 @@ class RobotState:
 class Setpoints:
     """What the drives are told for one period, per joint in model order (SI units, joint side).
 
-    The drive applies τ = kp (position − q) + kd (velocity − q̇) + torque_offset (DESIGN section 3).
+    The drive applies τ = kp (position − q) + kd (velocity − q̇) + torque_offset (docs/design.md §3).
     """
 
     position: np.ndarray = field(default_factory=lambda: np.zeros(NJ))

@@ -27,10 +27,10 @@ from typing import Callable, Mapping
 import can
 import numpy as np
 
-from drivers import cia402, imu as imu_codec, mit
-from drivers.cia402 import State
-from drivers.config import CanConfig
-from drivers.feedback import JointFeedback
+from amber_hil.drivers import cia402, imu as imu_codec, mit
+from amber_hil.drivers.cia402 import State
+from amber_hil.drivers.config import CanConfig
+from amber_hil.drivers.feedback import JointFeedback
 
 _TPDO, _IMU, _MIT_REPLY, _EMCY, _HEARTBEAT, _ECHO = range(6)
 POLL_SLICE_S = 0.0002  # fallback polling of several buses that have no file descriptor (virtual)

@@ -1,6 +1,6 @@
 """The simulated AMBER 3 on CAN: `HybridPlant` + `DriveBank` behind python-can buses, as a thread or a process.
 
-Clock modes (DESIGN section 5)
+Clock modes (docs/design.md §5)
 - ``lockstep``: the master's SYNC is the clock. A cycle is complete when a SYNC has arrived on every
   channel that carries SYNC (channels are read in their own FIFO order and a channel is not read past
   its SYNC until the cycle is done, so the split of frames between cycles does not depend on thread
@@ -42,10 +42,10 @@ import can
 import numpy as np
 
 from amber_hil.robot.description import RobotDescription
-from drivers import bus as bus_io
-from drivers.config import CanConfig
-from sim_plant.drives import DriveBank, DriveEmulationConfig
-from sim_plant.dynamics import HybridPlant, PlantConfig
+from amber_hil.drivers import bus as bus_io
+from amber_hil.drivers.config import CanConfig
+from amber_hil.sim_plant.drives import DriveBank, DriveEmulationConfig
+from amber_hil.sim_plant.dynamics import HybridPlant, PlantConfig
 
 MODES = ("lockstep", "realtime")
 INTERFACES = ("socketcan", "virtual", "udp_multicast")

@@ -10,7 +10,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
-from drivers import cia402, mit
+from amber_hil.drivers import cia402, mit
 
 INTERFACES = ("socketcan", "virtual", "udp_multicast")
 PROTOCOLS = ("cia402", "mit")
@@ -298,7 +298,7 @@ def parse_can_config(raw: Mapping[str, Any], joint_order: Sequence[str], check_b
 
     cfg = CanConfig(tuple(channels.values()), drives, imu, rate, max_load)
     if check_budget:
-        from drivers.budget import check_budget as _check
+        from amber_hil.drivers.budget import check_budget as _check
 
         _check(cfg)
     return cfg

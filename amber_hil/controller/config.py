@@ -12,8 +12,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
-from controller.gait import GaitParams
-from controller.lip_mpc import MpcParams, squat_com_height
+from amber_hil.controller.gait import GaitParams
+from amber_hil.controller.lip_mpc import MpcParams, squat_com_height
 
 SOLVERS = ("osqp", "daqp")
 

@@ -1,4 +1,4 @@
-"""The walking controller (DESIGN §3): unified CLF-QP + LIP-MPC (paper eq. 22) and the sequential baseline.
+"""The walking controller (docs/design.md §3): unified CLF-QP + LIP-MPC (paper eq. 22) and the sequential baseline.
 
 `make_controller(name, robot, config)` builds one by name. The import is deferred so that
 `import controller.types` stays light for the loop and the drivers' tests.
@@ -13,13 +13,13 @@ def make_controller(name: str, robot, config=None):
     """A controller by name ("unified" | "sequential"): reset(state, t0), step(state, out), .counters."""
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}: choose one of {CONTROLLERS}")
-    from controller.config import ControllerConfig
+    from amber_hil.controller.config import ControllerConfig
 
     config = ControllerConfig.from_toml({}, robot) if config is None else config
     if name == "unified":
-        from controller.unified import UnifiedController
+        from amber_hil.controller.unified import UnifiedController
 
         return UnifiedController(robot, config)
-    from controller.sequential import SequentialController
+    from amber_hil.controller.sequential import SequentialController
 
     return SequentialController(robot, config)

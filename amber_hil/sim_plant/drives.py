@@ -9,7 +9,7 @@ The wire format is not re-implemented here: frames are packed and parsed by `dri
 `drivers.mit` and `drivers.imu` (device side of the same `PdoLayout`), and the CiA 402 state machine
 is `drivers.cia402.Cia402StateMachine` fed with the controlwords the master sends.
 
-Behaviour (CiA 301 / CiA 402; DESIGN section 5)
+Behaviour (CiA 301 / CiA 402; docs/design.md §5)
 - NMT: a node boots into pre-operational and sends its boot-up heartbeat (0x00); start → operational
   (PDOs are only received and sent in operational), stop → stopped, pre-operational, reset node /
   communication → boot-up again (reset node also resets the drive state machine). A heartbeat with the
@@ -60,10 +60,10 @@ import can
 import numpy as np
 
 from amber_hil.robot.description import RobotDescription
-from drivers import cia402, mit
-from drivers.cia402 import Command, Event, NmtCommand, NmtState, State
-from drivers.config import CanConfig, DriveConfig
-from drivers.imu import ImuFrames
+from amber_hil.drivers import cia402, mit
+from amber_hil.drivers.cia402 import Command, Event, NmtCommand, NmtState, State
+from amber_hil.drivers.config import CanConfig, DriveConfig
+from amber_hil.drivers.imu import ImuFrames
 
 # CiA 402 error codes used here beyond those `drivers.cia402` names (CiA 402-2 annex, error codes).
 EMCY_REFERENCE_LIMIT = 0x8612

@@ -6,7 +6,7 @@ The unified QP (paper eq. 22) and the MPC-QP (eq. 20) are set up ONCE; every 1 k
 values change (`update`) and the backend re-solves warm (`solve`). The sparsity pattern of P and A
 is fixed at `setup`: callers build csc matrices with explicit structural entries (value 0 allowed)
 and refill `.data` in place each tick. P is passed FULL and symmetric; the OSQP backend hands OSQP
-its upper triangle (notes/apis.md: full-P data in `update(Px=...)` is silently wrong).
+its upper triangle (docs/design.md §8: full-P data in `update(Px=...)` is silently wrong).
 
 Both backends share two guards that the solvers themselves lack (checked on this machine): OSQP 1.1.3
 and DAQP 0.11 both accept bounds with l > u after setup and return the *previous or an unrelated*
@@ -149,7 +149,7 @@ class _Base:
 class OsqpSolver(_Base):
     """OSQP 1.1 behind QpSolver. Warm-started ADMM; settings chosen for a 1 kHz tick.
 
-    max_iter bounds the tail (notes/apis.md: up to 475 iterations, ~1 ms p99 on the 43×55 QP); a hit
+    max_iter bounds the tail (docs/design.md §8: up to 475 iterations, ~1 ms p99 on the 43×55 QP); a hit
     is reported as unsolved, never as solved. time_limit (s) is off by default because a wall-clock
     stop makes results depend on machine load (tests and lockstep runs must be deterministic); the
     realtime loop should pass one below its period. check_termination=10 checks the residuals

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 from typing import Iterable, Sequence
 
-from drivers import cia402, imu, mit
-from drivers.config import CanConfig, ChannelConfig, DriveConfig
+from amber_hil.drivers import cia402, imu, mit
+from amber_hil.drivers.config import CanConfig, ChannelConfig, DriveConfig
 
 _FRAME_FORMATS = ["StandardCAN", "ExtendedCAN", "reserved", "J1939PG"] + ["reserved"] * 10 + [
     "StandardCAN_FD", "ExtendedCAN_FD",

@@ -30,7 +30,7 @@ falls in the first single support (tip at 2.6 s, 105 QP failures, TABLE I, 30-st
 τ = 1 ms it walks 30 steps with no failure. x_z0, the plan's ZMP "now", is the previous tick's
 plan propagated by one period (x_z0 ← x_z0 + Δt·U₀); the COM (x_c, ẋ_c) of x₀ is measured.
 
-Failure handling (issue 4 item 5): the primary QP already has δ. If it is not solved, a second
+Failure handling: the primary QP already has δ. If it is not solved, a second
 pre-built problem with the same rows plus ZMP slacks σ_f (foot ZMP rows) and σ_m (MPC ZMP rows),
 weighted `zmp_slack_weight`, is solved; if that fails too the last good ū is reused for at most
 `fallback_budget` consecutive ticks, then the controller reports a fault (zero torque, status
@@ -51,11 +51,11 @@ import scipy.sparse as sp
 
 from amber_hil.robot.description import SIDES, SOLE_HEEL_M, SOLE_TOE_M, RobotDescription
 from amber_hil.robot.model_terms import ModelTerms, compute_terms
-from controller.clf import RapidClf
-from controller.config import ControllerConfig
-from controller.gait import GaitSchedule
-from controller.lip_mpc import LipMpc
-from controller.outputs import (
+from amber_hil.controller.clf import RapidClf
+from amber_hil.controller.config import ControllerConfig
+from amber_hil.controller.gait import GaitSchedule
+from amber_hil.controller.lip_mpc import LipMpc
+from amber_hil.controller.outputs import (
     FORCE_SLICE,
     N_U,
     N_UBAR,
@@ -64,8 +64,8 @@ from controller.outputs import (
     SwingTrajectory,
     WalkingOutputs,
 )
-from controller.qp_solver import make_solver
-from controller.types import ControlResult, RobotState
+from amber_hil.controller.qp_solver import make_solver
+from amber_hil.controller.types import ControlResult, RobotState
 
 INF = math.inf
 
@@ -235,7 +235,7 @@ class ClfQp:
 
 
 class ClfQpController:
-    """Shared tick of the unified and the sequential controllers (DESIGN §3)."""
+    """Shared tick of the unified and the sequential controllers (docs/design.md §3)."""
 
     name = "clf-qp"
     com_x_output = False

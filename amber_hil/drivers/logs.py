@@ -12,8 +12,8 @@ from typing import Iterator
 import can
 from can.io.blf import BLFParseError
 
-from drivers import cia402, imu, mit
-from drivers.config import CanConfig
+from amber_hil.drivers import cia402, imu, mit
+from amber_hil.drivers.config import CanConfig
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""The MIT "mini cheetah" actuator protocol (notes/can.md), both sides of the wire.
+"""The MIT "mini cheetah" actuator protocol (docs/design.md §4), both sides of the wire.
 
 Command (master → motor, COB-ID = motor id, 8 bytes, big-endian bit fields):
     [p15..8][p7..0][v11..4][v3..0|kp11..8][kp7..0][kd11..4][kd3..0|t11..8][t7..0]

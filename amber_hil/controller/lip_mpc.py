@@ -47,8 +47,8 @@ import numpy as np
 import pinocchio as pin
 import scipy.sparse as sp
 
-from controller.gait import Horizon
-from controller.qp_solver import QpSolution, make_solver
+from amber_hil.controller.gait import Horizon
+from amber_hil.controller.qp_solver import QpSolution, make_solver
 
 DISCRETISATIONS = ("zoh", "euler")
 TERMINAL_GOALS = ("rest",)

@@ -13,7 +13,7 @@ from typing import Mapping
 
 import can
 
-from drivers.config import INTERFACES, CanConfig, CanConfigError, ChannelConfig
+from amber_hil.drivers.config import INTERFACES, CanConfig, CanConfigError, ChannelConfig
 
 UDP_GROUP_PREFIX = "239.74.163."  # python-can's administrative-scope IPv4 group, last octet per channel
 UDP_PORT_BASE = 43113

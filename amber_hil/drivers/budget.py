@@ -20,8 +20,8 @@ import math
 from dataclasses import dataclass
 from typing import Sequence
 
-from drivers import cia402, imu as imu_codec, mit
-from drivers.config import CanConfig, CanConfigError, ChannelConfig, DriveConfig, ImuConfig
+from amber_hil.drivers import cia402, imu as imu_codec, mit
+from amber_hil.drivers.config import CanConfig, CanConfigError, ChannelConfig, DriveConfig, ImuConfig
 
 # include/linux/can/length.h
 CAN_FRAME_HEADER_SFF_BITS = 19

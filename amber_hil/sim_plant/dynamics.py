@@ -1,7 +1,7 @@
 """Hybrid rigid-body dynamics of the simulated AMBER 3: flat-foot contacts, impacts, honest unilaterality.
 
 This is the plant's physics, usable in-process without CAN (the closed-loop walk of the controller
-runs it directly). DESIGN section 5; the contact model is the paper's eq. (2) with the holonomic
+runs it directly). docs/design.md §5; the contact model is the paper's eq. (2) with the holonomic
 constraints (11, 13) of every foot in contact, plus a Baumgarte drift term.
 
 Public API

@@ -17,7 +17,7 @@ from enum import Enum, IntEnum
 import can
 
 # ---------------------------------------------------------------------------------------------
-# Communication objects (CiA 301 predefined connection set; notes/can.md)
+# Communication objects (CiA 301 predefined connection set; docs/design.md §4)
 # ---------------------------------------------------------------------------------------------
 NMT_ID = 0x000
 SYNC_ID = 0x080
@@ -353,7 +353,7 @@ class Event(Enum):
     FAULT_REACTION_DONE = 5  # 14: fault reaction finished
 
 
-# The controlword to send for each command (notes/can.md). Disable operation = switch on = 0x07.
+# The controlword to send for each command (docs/design.md §4). Disable operation = switch on = 0x07.
 COMMAND_CONTROLWORD = {
     Command.SHUTDOWN: 0x0006,
     Command.SWITCH_ON: 0x0007,
