@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from amber_hil.robot.description import SIDES, SOLE_HEEL_M, SOLE_TOE_M, RobotDescription, load_robot
+from amber_hil.config import load_robot
+from amber_hil.robot.description import SIDES, RobotDescription
 from amber_hil.controller import make_controller
 from amber_hil.controller.config import ControllerConfig
 from amber_hil.controller.types import ControlResult, RobotState
@@ -83,7 +84,7 @@ def _sole_margin(plant: HybridPlant) -> float:
         if fz <= 1e-6:
             continue
         cop_rel = -f[3 * i + 2] / fz
-        margin = min(margin, cop_rel + SOLE_HEEL_M, SOLE_TOE_M - cop_rel)
+        margin = min(margin, cop_rel + plant.robot.sole.heel_m, plant.robot.sole.toe_m - cop_rel)
     return margin
 
 
@@ -97,8 +98,7 @@ def walk(controller_name: str = "unified", steps: int = 30, config: ControllerCo
     `record_qp_path` (npz) for solver benchmarks and cross-checks.
     """
     robot = robot or load_robot()
-    base = config or ControllerConfig.from_toml({}, robot)
-    config = replace(base, gait=replace(base.gait, n_steps=steps))
+    config = (config or ControllerConfig.build(robot)).with_gait(n_steps=steps)
     plant = HybridPlant(robot, plant_config or PlantConfig())
     q0 = robot.squat_configuration()
     v0 = np.zeros(robot.nv)
@@ -108,7 +108,7 @@ def walk(controller_name: str = "unified", steps: int = 30, config: ControllerCo
     ctrl = make_controller(controller_name, robot, config)
     state = RobotState()
     result = ControlResult()
-    dt = config.qp.control_period_s
+    dt = config.control_period_s
 
     def read_state() -> None:
         state.t = plant.t

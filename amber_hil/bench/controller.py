@@ -38,15 +38,14 @@ def add_arguments(group: argparse._ArgumentGroup) -> None:
 
 def record_states(steps: int):
     """States of an in-process unified walk (the plant's exact state each tick)."""
-    from amber_hil.robot.description import load_robot
+    from amber_hil.config import load_robot
     from amber_hil.controller import make_controller
     from amber_hil.controller.config import ControllerConfig
     from amber_hil.controller.types import ControlResult, RobotState
     from amber_hil.sim_plant.dynamics import HybridPlant
 
     robot = load_robot()
-    base = ControllerConfig.from_toml({}, robot)
-    config = replace(base, gait=replace(base.gait, n_steps=steps))
+    config = ControllerConfig.build(robot).with_gait(n_steps=steps)
     plant = HybridPlant(robot)
     plant.reset(robot.squat_configuration())
     ctrl = make_controller("unified", robot, config)
@@ -58,12 +57,12 @@ def record_states(steps: int):
 
     read()
     ctrl.reset(state, 0.0)
-    n = int(round((ctrl.schedule.t_end + 0.5) / config.qp.control_period_s))
+    n = int(round((ctrl.schedule.t_end + 0.5) / config.control_period_s))
     for _ in range(n):
         read()
         states.append(state.copy())
         ctrl.step(state, out)
-        plant.step(out.torque, config.qp.control_period_s)
+        plant.step(out.torque, config.control_period_s)
         if plant.fallen:
             break
     return robot, config, states, plant.fallen
@@ -75,7 +74,7 @@ def time_ticks(robot, config, states, name: str, solver: str, gc_on: bool = True
     from amber_hil.controller import make_controller
     from amber_hil.controller.types import ControlResult
 
-    cfg = replace(config, qp=replace(config.qp, solver=solver))
+    cfg = replace(config, qp=config.qp.updated(solver=solver))
     ctrl = make_controller(name, robot, cfg)
     out = ControlResult()
     ctrl.reset(states[0], 0.0)

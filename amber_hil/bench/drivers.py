@@ -62,15 +62,11 @@ class _Device:
 
 
 def _rig():
-    import copy
-
-    from amber_hil.robot import read_robot_file
+    from amber_hil.config import can_config, load_robot_file
     from amber_hil.drivers.actuator_bus import ActuatorBus
     from amber_hil.drivers.bus import open_buses
-    from amber_hil.drivers.config import parse_can_config
 
-    raw = read_robot_file()
-    cfg = parse_can_config(copy.deepcopy(raw), tuple(raw["robot"]["joints"]))
+    cfg = can_config(load_robot_file())
     ns = f"bench-{time.monotonic_ns()}-"
     dev_buses = open_buses(cfg, "virtual", ns)
     buses = open_buses(cfg, "virtual", ns)

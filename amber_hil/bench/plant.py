@@ -32,11 +32,10 @@ def add_arguments(parser) -> None:
 
 
 def _setup():
-    from amber_hil.robot.description import load_robot
-    from amber_hil.drivers.config import parse_can_config
+    from amber_hil.config import can_config, load_robot_file, robot_description
 
-    robot = load_robot()
-    return robot, parse_can_config(robot.raw, robot.joint_names)
+    file = load_robot_file()
+    return robot_description(file), can_config(file)
 
 
 def _enabled_bank(robot, can_config):

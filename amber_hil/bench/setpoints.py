@@ -126,11 +126,12 @@ def swing_stream(robot, seconds):
 
 def track(robot, stream, mode, smoothing, reset_at_state=False):
     """Setpoints for the whole stream; returns (position, velocity, offset) (n, 6) and filter times (s)."""
-    from amber_hil.controller.setpoints import SetpointConfig, SetpointConverter
+    from amber_hil.config import load_robot_file
+    from amber_hil.controller.setpoints import SetpointConfig, SetpointConverter, drive_gains
     from amber_hil.controller.smoothing import SetpointSmoother
     from amber_hil.controller.types import ControlResult, RobotState, Setpoints
 
-    conv = SetpointConverter(robot, SetpointConfig(mode=mode, period=DT))
+    conv = SetpointConverter(robot, drive_gains(robot, load_robot_file().drives), DT, SetpointConfig(mode=mode))
     smoother = SetpointSmoother(smoothing, DT) if smoothing is not None else None
     state, result, sp = RobotState(), ControlResult(), Setpoints()
     n = len(stream.t)
@@ -177,12 +178,12 @@ def torque_errors(kp, kd, stream, setpoints):
 
 
 def run(args: argparse.Namespace) -> dict[str, float]:
-    from amber_hil.robot import load_robot
+    from amber_hil.config import load_robot, load_robot_file
     from amber_hil.controller.setpoints import drive_gains
     from amber_hil.controller.smoothing import SmoothingConfig
 
     robot = load_robot()
-    kp, kd = drive_gains(robot)
+    kp, kd = drive_gains(robot, load_robot_file().drives)
     seconds = 0.5 if args.quick else args.setpoints_seconds
     limits = {
         f"max_{name}": value

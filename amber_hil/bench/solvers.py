@@ -73,13 +73,18 @@ def _walk_qps(steps: int, limit: int, record: str | None) -> tuple[list[dict], d
                  "walk_simulated_s": float(r.duration_s)}
 
 
+# The LIP-MPC alone (no whole-body QP): capture weight and bridge sample of the LIP tests.
+LIP_ONLY_MPC = {"w_capture": 1e4, "bridge_lead": None}
+
+
 def _mpc_qps(limit: int) -> list[dict]:
-    from amber_hil.robot.description import load_robot
+    from amber_hil.config import load_robot
     from amber_hil.controller.gait import GaitParams, GaitSchedule
     from amber_hil.controller.lip_mpc import LipMpc, MpcParams, lip_discrete, squat_com_height
 
-    mpc = LipMpc(MpcParams(z0=squat_com_height(load_robot())))
-    g = GaitSchedule(GaitParams(n_steps=4), zmp_x0=0.03)
+    robot = load_robot()
+    mpc = LipMpc(MpcParams(z0=squat_com_height(robot), **LIP_ONLY_MPC))
+    g = GaitSchedule(GaitParams(n_steps=4), heel=robot.sole.heel_m, toe=robot.sole.toe_m, zmp_x0=0.03)
     h = g.new_horizon(mpc.n, mpc.params.dt)
     tick = 0.001
     Ad, Bd = lip_discrete(mpc.omega, tick, "zoh")
@@ -106,13 +111,13 @@ def _synthetic_qps(limit: int, seed: int = 0) -> list[dict]:
     """43 × 55 QPs shaped like eq. 22, values drifting over ticks; feasible by construction."""
     import scipy.sparse as sp
 
-    from amber_hil.robot.description import load_robot
+    from amber_hil.config import load_robot
     from amber_hil.controller.lip_mpc import LipMpc, MpcParams, squat_com_height
 
     rng = np.random.default_rng(seed)
     n_u, N = 12, 30
     n = n_u + N + 1
-    mpc = LipMpc(MpcParams(z0=squat_com_height(load_robot())))
+    mpc = LipMpc(MpcParams(z0=squat_com_height(load_robot()), **LIP_ONLY_MPC))
     J0 = rng.normal(size=(6, n_u))
     J1 = rng.normal(size=(6, n_u)) * 0.1
     Hc0 = rng.normal(size=(n_u, n_u))

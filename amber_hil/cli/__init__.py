@@ -12,7 +12,7 @@ import importlib
 import sys
 
 # Sub-command modules, in the order `--help` lists them.
-COMMANDS = ("sim", "plant", "run", "ctl", "can", "bench")
+COMMANDS = ("sim", "plant", "run", "ctl", "can", "config", "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -31,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except ValueError as exc:
+    except ValueError as exc:  # a config error lists every problem of the file, one per line
         print(f"amber-hil {args.command}: {exc}", file=sys.stderr)
         return 2
 

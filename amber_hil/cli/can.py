@@ -17,10 +17,10 @@ import os
 import sys
 from pathlib import Path
 
-from amber_hil.robot import load_robot, read_robot_file
+from amber_hil.config import can_config, read_robot_document, robot_description, validate_robot_file
 from amber_hil.drivers import budget
 from amber_hil.drivers.cia402 import NODE_ID_MAX, NODE_ID_MIN
-from amber_hil.drivers.config import BITRATES, DATA_BITRATES, CanConfig, parse_can_config
+from amber_hil.drivers.config import BITRATES, DATA_BITRATES, CanConfig, build_can_config
 from amber_hil.drivers.dbc import dbc_text
 from amber_hil.drivers.logs import decode_log
 
@@ -57,15 +57,11 @@ def register(subparsers) -> None:
 
 def _robot_can_config(path: str | None, check_budget: bool) -> CanConfig:
     """The [can] layout of the robot file, after the whole file is validated the way sim/run load it
-    (load_robot: [robot], [limits], [initial_pose], the URDF), so a broken file never reads as "fits"."""
-    raw = read_robot_file(path)
-    try:
-        robot = load_robot(raw=raw)
-        return parse_can_config(raw, robot.joint_names, check_budget=check_budget)
-    except ValueError as exc:
-        if path is None:
-            raise
-        raise ValueError(f"--config {path}: {exc}") from None
+    (every table, the URDF), so a broken file never reads as "fits"."""
+    document = read_robot_document(path)
+    file = validate_robot_file(document.doc, document.source)
+    robot_description(file, document.name)
+    return can_config(file, document.name, check_budget=check_budget)
 
 
 def _allowed(values) -> str:
@@ -78,7 +74,7 @@ def _check_max_load(value: float | None) -> None:
 
 
 def _check_flags(args) -> None:
-    """Each layout flag against what parse_can_config would accept, named as the user typed it."""
+    """Each layout flag against what the [can] schema would accept, named as the user typed it."""
     if not (math.isfinite(args.rate) and args.rate > 0):
         raise ValueError(f"--rate must be > 0 Hz, got {args.rate:g}")
     with_imu = not args.no_imu
@@ -109,22 +105,16 @@ def _flags_config(args) -> CanConfig:
     if missing:
         raise ValueError(f"layout flags need {', '.join(missing)} (or use --config)")
     _check_flags(args)
-    channel = {"name": "bus", "interface": "virtual", "fd": bool(args.fd), "bitrate": args.bitrate}
-    if args.dbitrate is not None:
-        channel["dbitrate"] = args.dbitrate
+    from amber_hil.schema.can import CanBus, Channel, Drive, Imu
+
+    channel = Channel(name="bus", interface="virtual", fd=bool(args.fd), bitrate=args.bitrate, dbitrate=args.dbitrate)
+    can = CanBus(rate_hz=args.rate, max_load_pct=70.0 if args.max_load is None else args.max_load, channels=(channel,))
     joints = tuple(f"joint{i + 1}" for i in range(args.drives))
-    raw = {
-        "can": {"rate_hz": args.rate, "max_load_pct": 70.0 if args.max_load is None else args.max_load,
-                "channels": [channel]},
-        "drives": [
-            {"joint": j, "channel": "bus", "node_id": i + 1, "protocol": "cia402", "counts_per_rad": 1.0,
-             "rated_torque_nm": 1.0, "kp": 0.0, "kd": 0.0}
-            for i, j in enumerate(joints)
-        ],
-    }
-    if not args.no_imu:
-        raw["imu"] = {"channel": "bus", "node_id": IMU_NODE_FOR_FLAGS}
-    return parse_can_config(raw, joints, check_budget=False)
+    # Scale and gains do not change a frame's length: placeholders of the right type.
+    drives = [Drive(joint=j, channel="bus", node_id=i + 1, counts_per_rad=1.0, rated_torque_nm=1.0, kp=1.0, kd=0.0)
+              for i, j in enumerate(joints)]
+    imu = None if args.no_imu else Imu(channel="bus", node_id=IMU_NODE_FOR_FLAGS)
+    return build_can_config(can, imu, drives, joints, check_budget=False)
 
 
 def _write_text(path: str, text: str) -> None:

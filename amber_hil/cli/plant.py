@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import ctypes
-import dataclasses
 import json
 import os
 import signal
@@ -19,7 +18,6 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from amber_hil.robot.description import load_robot, read_robot_file
 
 INTERFACES = ("socketcan", "virtual", "udp_multicast")
 # Nominal sensor noise that --sensor-noise X multiplies: 1 encoder count, 0.1 mrad, 1 mrad/s.
@@ -41,6 +39,20 @@ def _numbers(flag: str, text: str, names: str, count: tuple[int, ...]) -> list[f
     if len(values) not in count:
         raise PlantArgumentError(f"{flag} takes {names}, got {text!r}")
     return values
+
+
+def _flag_value(flag: str, text: str, build):
+    """A typed value made from a flag; a value outside the schema's range names the flag and what is allowed."""
+    from pydantic import ValidationError
+
+    from amber_hil.schema.errors import toml_value
+
+    try:
+        return build()
+    except ValidationError as exc:
+        problems = "; ".join(f"{'.'.join(map(str, e['loc']))} = {toml_value(e['input'])}: {e['msg']}"
+                             for e in exc.errors(include_url=False))
+        raise PlantArgumentError(f"{flag}{' ' + text if text else ''}: {problems}") from None
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -75,23 +87,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def build(args: argparse.Namespace) -> dict[str, Any]:
     """Validate everything and build the configs (nothing is opened): robot, can, plant, drives, bus spec."""
-    from amber_hil.drivers.config import parse_can_config
-    from amber_hil.sim_plant.drives import DriveEmulationConfig
-    from amber_hil.sim_plant.dynamics import PlantConfig, Push
+    from amber_hil.config import apply_overrides, can_config, read_robot_document, robot_description, validate_robot_file
+    from amber_hil.schema.plant import Push
     from amber_hil.sim_plant.process import BusSpec
 
-    raw = read_robot_file(args.config)
-    robot = load_robot(raw=raw)
-    plant_table = dict(raw.get("plant", {}) or {})
-    drive_table = dict(plant_table.pop("drives", {}) or {})
-    plant_cfg = PlantConfig.from_toml(plant_table)
-    drive_cfg = DriveEmulationConfig.from_toml(drive_table)
-    can_raw = dict(raw)
+    document = read_robot_document(args.config)
+    file = validate_robot_file(document.doc, document.source)
     if args.rate is not None:
         if not args.rate > 0:
             raise PlantArgumentError(f"--rate must be > 0 Hz, got {args.rate}")
-        can_raw["can"] = {**raw["can"], "rate_hz": args.rate}
-    can_cfg = parse_can_config(can_raw, robot.joint_names)
+        file = apply_overrides(file, rate_hz=args.rate)
+    robot = robot_description(file, document.name)
+    can_cfg = can_config(file, document.name)
+    plant_cfg = file.plant
     period = 1.0 / can_cfg.rate_hz
     substeps = period / plant_cfg.substep_s
     if abs(substeps - round(substeps)) > 1e-6 or round(substeps) < 1:
@@ -102,11 +110,12 @@ def build(args: argparse.Namespace) -> dict[str, Any]:
         )
 
     plant_over: dict[str, Any] = {}
-    pushes = list(plant_cfg.pushes)
+    pushes = list(plant_cfg.push)
     for text in args.push:
         v = _numbers("--push", text, "T,IMPULSE[,DURATION]", (2, 3))
-        pushes.append(Push(v[0], v[1], v[2] if len(v) == 3 else 0.0))
-    plant_over["pushes"] = tuple(pushes)
+        pushes.append(_flag_value("--push", text, lambda: Push(time_s=v[0], impulse_ns=v[1],
+                                                               duration_s=v[2] if len(v) == 3 else 0.0)))
+    plant_over["push"] = tuple(pushes)
     if args.mass_scale is not None:
         plant_over["mass_scale"] = args.mass_scale
         plant_over["inertia_scale"] = args.mass_scale
@@ -115,7 +124,6 @@ def build(args: argparse.Namespace) -> dict[str, Any]:
     if args.ground_step is not None:
         x, h = _numbers("--ground-step", args.ground_step, "X,H", (2,))
         plant_over["ground_step_x_m"], plant_over["ground_step_height_m"] = x, h
-    plant_cfg = dataclasses.replace(plant_cfg, **plant_over)
 
     drive_over: dict[str, Any] = {}
     if args.sensor_noise is not None:
@@ -128,7 +136,9 @@ def build(args: argparse.Namespace) -> dict[str, Any]:
         drive_over["tx_loss"] = drive_over["rx_loss"] = args.frame_loss
     if args.frame_delay is not None:
         drive_over["tx_delay_cycles"] = args.frame_delay
-    drive_cfg = dataclasses.replace(drive_cfg, **drive_over)
+    drives = _flag_value("disturbance flags", "", lambda: plant_cfg.drives.updated(**drive_over))
+    plant_cfg = _flag_value("disturbance flags", "", lambda: plant_cfg.updated(**plant_over, drives=drives))
+    drive_cfg = plant_cfg.drives
 
     names = [c.name for c in can_cfg.channels]
     channels: dict[str, str] = {}

@@ -15,7 +15,7 @@ def make_controller(name: str, robot, config=None):
         raise ValueError(f"unknown controller {name!r}: choose one of {CONTROLLERS}")
     from amber_hil.controller.config import ControllerConfig
 
-    config = ControllerConfig.from_toml({}, robot) if config is None else config
+    config = ControllerConfig.build(robot) if config is None else config
     if name == "unified":
         from amber_hil.controller.unified import UnifiedController
 

@@ -32,61 +32,18 @@ final DS from the rear sole's centre to the midpoint of the two soles' centres, 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any, Mapping
 
 import numpy as np
 
-from amber_hil.robot.description import SIDES, SOLE_HEEL_M, SOLE_TOE_M
+from amber_hil.robot.description import SIDES
+from amber_hil.schema.controller import GaitParams
 
 DS = 0
 SS = 1
 DOMAIN_NAMES = ("DS", "SS")
 _BOUNDARY_EPS = 1e-9  # a sample within 1 ns of a phase boundary belongs to the later phase
-
-
-class GaitConfigError(ValueError):
-    """A [gait] table (or GaitParams) value is wrong; the message names the field and what is allowed."""
-
-
-@dataclass(frozen=True)
-class GaitParams:
-    t_ss: float = 2.0  # single-support duration, s (TABLE I)
-    t_ds: float = 1.0  # double-support duration, s (TABLE I)
-    step_length: float = 0.10  # advance of each new stance sole over the previous one, m (TABLE I)
-    stride_height: float = 0.05  # swing-foot apex height, m (TABLE I)
-    n_steps: int = 10  # number of single-support phases; the walk then stands in DS
-    t_start_ds: float = 1.0  # DS0 in the squat before the first step, s
-    first_swing: str = "left"
-    zmp_margin: float = 0.01  # ZMP bounds kept this far inside the soles' heel/toe edges, m
-
-    def __post_init__(self) -> None:
-        for name in ("t_ss", "t_ds", "t_start_ds"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not value > 0 \
-                    or not np.isfinite(value):
-                raise GaitConfigError(f"gait.{name} must be a finite number > 0 s, got {value!r}")
-        for name in ("step_length", "stride_height", "zmp_margin"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not value >= 0 \
-                    or not np.isfinite(value):
-                raise GaitConfigError(f"gait.{name} must be a finite number >= 0 m, got {value!r}")
-        if not isinstance(self.n_steps, int) or isinstance(self.n_steps, bool) or self.n_steps < 0:
-            raise GaitConfigError(f"gait.n_steps must be an integer >= 0, got {self.n_steps!r}")
-        if self.first_swing not in SIDES:
-            raise GaitConfigError(f"gait.first_swing must be one of {SIDES}, got {self.first_swing!r}")
-        if 2 * self.zmp_margin >= SOLE_TOE_M + SOLE_HEEL_M:
-            raise GaitConfigError(f"gait.zmp_margin {self.zmp_margin} m leaves no single-support region: "
-                                  f"it must be < {(SOLE_TOE_M + SOLE_HEEL_M) / 2} m")
-
-    @classmethod
-    def from_toml(cls, table: Mapping[str, Any]) -> "GaitParams":
-        """From a [gait] TOML table; unknown keys are an error naming the allowed ones."""
-        allowed = [f.name for f in fields(cls)]
-        unknown = sorted(set(table) - set(allowed))
-        if unknown:
-            raise GaitConfigError(f"unknown [gait] key(s) {unknown}: allowed {allowed}")
-        return cls(**dict(table))
 
 
 @dataclass(frozen=True)
@@ -148,8 +105,12 @@ class Horizon:
 class GaitSchedule:
     """The phase table of one walk, built once; phase(t) and horizon(t) look it up."""
 
-    def __init__(self, params: GaitParams, left_x0: float = 0.0, right_x0: float = 0.0,
-                 zmp_x0: float | None = None, heel: float = SOLE_HEEL_M, toe: float = SOLE_TOE_M) -> None:
+    def __init__(self, params: GaitParams, *, heel: float, toe: float, left_x0: float = 0.0, right_x0: float = 0.0,
+                 zmp_x0: float | None = None) -> None:
+        """`heel`, `toe`: the sole's edges behind and ahead of its sole point, m (`robot.sole`)."""
+        if not 2 * params.zmp_margin < heel + toe:
+            raise ValueError(f"[gait] zmp_margin {params.zmp_margin} m leaves no single-support region on a "
+                             f"{heel + toe} m sole")
         self.params = params
         self.heel, self.toe = heel, toe
         p = params

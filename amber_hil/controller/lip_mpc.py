@@ -21,7 +21,8 @@ NOW (see __init__), without which the row has entries ~1e5 and OSQP fails. It is
 the Hessian, adds no rows (so it cannot make the QP infeasible), and it is on by default with or
 without the terminal equalities. Measured on a receding-horizon LIP walk (tests): w_capture = 10
 diverges (a soft capture term only corrects a fraction of the DCM gap per replanning, and the gap
-grows at ω), 1e3 and above walk and stop at rest; the default is 1e4, and w_capture = 0 diverges. The ZMP
+grows at ω), 1e3 and above walk and stop at rest, and w_capture = 0 diverges (the LIP tests use 1e4; the
+robot file's default, 100, is the whole-body controller's choice, docs/config.md). The ZMP
 goals (controller.gait) are the centres of the support regions with ramps across DS, so the capture
 target is always well inside a support region.
 
@@ -40,8 +41,7 @@ measured from contact forces, which is noisy and jumps at impacts.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
-from typing import Any, Mapping
+from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
@@ -49,13 +49,9 @@ import scipy.sparse as sp
 
 from amber_hil.controller.gait import Horizon
 from amber_hil.controller.qp_solver import QpSolution, make_solver
+from amber_hil.schema.controller import MpcParams
 
 DISCRETISATIONS = ("zoh", "euler")
-TERMINAL_GOALS = ("rest",)
-
-
-class MpcConfigError(ValueError):
-    """An [mpc] table (or MpcParams) value is wrong; the message names the field and what is allowed."""
 
 
 def squat_com_height(robot) -> float:
@@ -63,68 +59,6 @@ def squat_com_height(robot) -> float:
     data = robot.new_data()
     pin.centerOfMass(robot.model, data, robot.squat_configuration())
     return float(data.com[0][2])
-
-
-@dataclass(frozen=True)
-class MpcParams:
-    z0: float  # LIP COM height, m: use squat_com_height(robot), ≈ 0.657 m for AMBER 3
-    dt: float = 0.1  # ΔT, s (TABLE I)
-    n: int = 30  # N = (T_SS + T_DS)/ΔT (paper §III-D.1)
-    g: float = 9.81
-    w_input: float = 1e-3  # ω1 on UᵀU, (m/s)⁻²
-    w_zmp: float = 1.0  # ω2 on |X_z − X_z^goal|², m⁻²
-    w_capture: float = 1e4  # weight on the scaled capture residual λ^(−N)(ξ_N − x_z,N^goal), m⁻²
-    discretisation: str = "zoh"
-    terminal_constraints: bool = False
-    terminal_goal: str = "rest"
-    bridge_lead: float | None = None  # τ of the bridge ZMP, s; None = dt (first predicted sample)
-
-    def __post_init__(self) -> None:
-        for name in ("z0", "dt", "g"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (np.isfinite(v) and v > 0):
-                raise MpcConfigError(f"mpc.{name} must be a finite number > 0, got {v!r}")
-        for name in ("w_input", "w_zmp", "w_capture"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (np.isfinite(v) and v >= 0):
-                raise MpcConfigError(f"mpc.{name} must be a finite number >= 0, got {v!r}")
-        if not self.w_input > 0:
-            raise MpcConfigError("mpc.w_input must be > 0 (it keeps the MPC Hessian positive definite)")
-        if isinstance(self.n, bool) or not isinstance(self.n, int) or self.n < 2:
-            raise MpcConfigError(f"mpc.n must be an integer >= 2 samples, got {self.n!r}")
-        if self.discretisation not in DISCRETISATIONS:
-            raise MpcConfigError(f"mpc.discretisation must be one of {DISCRETISATIONS}, "
-                                 f"got {self.discretisation!r}")
-        if not isinstance(self.terminal_constraints, bool):
-            raise MpcConfigError(f"mpc.terminal_constraints must be true or false, got {self.terminal_constraints!r}")
-        if self.terminal_goal not in TERMINAL_GOALS:
-            raise MpcConfigError(f"mpc.terminal_goal must be one of {TERMINAL_GOALS}, got {self.terminal_goal!r}")
-        if self.bridge_lead is not None:
-            v = self.bridge_lead
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 < v <= self.dt):
-                raise MpcConfigError(f"mpc.bridge_lead must be in (0, dt={self.dt}] s, got {v!r}")
-
-    @property
-    def omega(self) -> float:
-        return float(np.sqrt(self.g / self.z0))
-
-    @property
-    def lead(self) -> float:
-        return self.dt if self.bridge_lead is None else float(self.bridge_lead)
-
-    @classmethod
-    def from_toml(cls, table: Mapping[str, Any], z0: float | None = None) -> "MpcParams":
-        """From an [mpc] table; z0 from the table or (usually) squat_com_height(robot)."""
-        allowed = [f.name for f in fields(cls)]
-        unknown = sorted(set(table) - set(allowed))
-        if unknown:
-            raise MpcConfigError(f"unknown [mpc] key(s) {unknown}: allowed {allowed}")
-        kw = dict(table)
-        if "z0" not in kw:
-            if z0 is None:
-                raise MpcConfigError("mpc.z0 missing: give it in [mpc] or pass squat_com_height(robot)")
-            kw["z0"] = z0
-        return cls(**kw)
 
 
 def lip_discrete(omega: float, dt: float, method: str = "zoh") -> tuple[np.ndarray, np.ndarray]:
@@ -138,7 +72,7 @@ def lip_discrete(omega: float, dt: float, method: str = "zoh") -> tuple[np.ndarr
         Ad = np.array([[1.0, dt, 0.0], [w2 * dt, 1.0, -w2 * dt], [0.0, 0.0, 1.0]])
         Bd = np.array([0.0, 0.0, dt])
     else:
-        raise MpcConfigError(f"discretisation must be one of {DISCRETISATIONS}, got {method!r}")
+        raise ValueError(f"discretisation must be one of {DISCRETISATIONS}, got {method!r}")
     return Ad, Bd
 
 

@@ -18,78 +18,26 @@ torque the drive will produce, so every clamp is counted per joint and the loop 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Sequence
 
 import numpy as np
 
-from amber_hil.robot.description import N_BASE, RobotDescription
-from amber_hil.controller.toml_table import checked_table
 from amber_hil.controller.types import ControlResult, RobotState, Setpoints
+from amber_hil.robot.description import N_BASE, RobotDescription
+from amber_hil.schema.can import Drive
+from amber_hil.schema.controller import SetpointConfig
 
 MODES = ("setpoints", "feedforward")
-_CONFIG_KEYS = ("mode", "period")
 
 
-class SetpointConfigError(ValueError):
-    """A [setpoints] field or a drive gain is wrong; the message names it and what is allowed."""
-
-
-@dataclass(frozen=True)
-class SetpointConfig:
-    """How u* is handed to the drives. `period` is the setpoint period Δt in seconds."""
-
-    mode: str = "setpoints"
-    period: float = 0.001
-
-    def __post_init__(self) -> None:
-        if self.mode not in MODES:
-            raise SetpointConfigError(
-                f"[setpoints] mode must be one of {', '.join(repr(m) for m in MODES)}, got {self.mode!r}"
-            )
-        if (
-            not isinstance(self.period, (int, float))
-            or isinstance(self.period, bool)
-            or not math.isfinite(self.period)
-            or not 0.0 < self.period <= 0.1
-        ):
-            raise SetpointConfigError(
-                f"[setpoints] period must be a number of seconds in (0, 0.1], got {self.period!r}"
-            )
-
-    @classmethod
-    def from_toml(cls, table: Mapping[str, Any] | None) -> "SetpointConfig":
-        """Build from the `[setpoints]` table (None or {} gives the defaults)."""
-        return cls(**checked_table("setpoints", table, _CONFIG_KEYS, SetpointConfigError))
-
-
-def drive_gains(robot: RobotDescription) -> tuple[np.ndarray, np.ndarray]:
-    """(K_p, K_d) per actuated joint, model order, from the robot file's [[drives]] kp, kd."""
-    drives = robot.raw.get("drives")
-    if not isinstance(drives, list):
-        raise SetpointConfigError("robot file: [[drives]] is missing; each joint needs a drive with kp, kd")
-    kp = np.full(robot.n_joints, np.nan)
-    kd = np.full(robot.n_joints, np.nan)
-    for entry in drives:
-        name = entry.get("joint") if isinstance(entry, Mapping) else None
-        if name not in robot.joint_names:
-            raise SetpointConfigError(
-                f"robot file: [[drives]] joint {name!r} is not one of {', '.join(robot.joint_names)}"
-            )
-        i = robot.joint_index(name)
-        if not math.isnan(kp[i]):
-            raise SetpointConfigError(f"robot file: [[drives]] lists joint {name!r} twice")
-        p, d = entry.get("kp"), entry.get("kd")
-        if not isinstance(p, (int, float)) or isinstance(p, bool) or not (math.isfinite(p) and p > 0):
-            raise SetpointConfigError(f"robot file: [[drives]] {name} kp must be a number > 0 N*m/rad, got {p!r}")
-        if not isinstance(d, (int, float)) or isinstance(d, bool) or not (math.isfinite(d) and d >= 0):
-            raise SetpointConfigError(
-                f"robot file: [[drives]] {name} kd must be a number >= 0 N*m*s/rad, got {d!r}"
-            )
-        kp[i], kd[i] = p, d
-    missing = [n for n, p in zip(robot.joint_names, kp) if math.isnan(p)]
+def drive_gains(robot: RobotDescription, drives: Sequence[Drive]) -> tuple[np.ndarray, np.ndarray]:
+    """(K_p, K_d) per actuated joint, model order, from the robot file's [[drives]] (one per joint: RobotFile checks)."""
+    by_joint = {d.joint: d for d in drives}
+    missing = [n for n in robot.joint_names if n not in by_joint]
     if missing:
-        raise SetpointConfigError(f"robot file: [[drives]] has no drive for joint(s) {', '.join(missing)}")
+        raise ValueError(f"[[drives]] has no drive for joint(s) {', '.join(missing)}")
+    kp = np.array([by_joint[n].kp for n in robot.joint_names], dtype=float)
+    kd = np.array([by_joint[n].kd for n in robot.joint_names], dtype=float)
     return kp, kd
 
 
@@ -111,11 +59,17 @@ def drive_torque(
 class SetpointConverter:
     """Turns one tick's (state, u*, q̈*) into drive setpoints, in place, with per-joint clamp counts."""
 
-    def __init__(self, robot: RobotDescription, config: SetpointConfig | None = None) -> None:
+    def __init__(self, robot: RobotDescription, gains: tuple[np.ndarray, np.ndarray], period_s: float,
+                 config: SetpointConfig | None = None) -> None:
+        """`gains`: the drives' (K_p, K_d) per joint (`drive_gains`); `period_s`: the setpoint period Δt."""
+        if not (math.isfinite(period_s) and period_s > 0):
+            raise ValueError(f"setpoint period must be a number of seconds > 0, got {period_s!r}")
         self.config = SetpointConfig() if config is None else config
-        self.kp, self.kd = drive_gains(robot)
+        self.kp, self.kd = (np.array(g, dtype=float) for g in gains)
+        if self.kp.shape != (robot.n_joints,) or self.kd.shape != (robot.n_joints,) or not (self.kp > 0).all():
+            raise ValueError(f"gains must be ({robot.n_joints},) arrays with K_p > 0, got {gains!r}")
         self._feedforward = self.config.mode == "feedforward"
-        self._dt = float(self.config.period)
+        self._dt = float(period_s)
         self._q_lower = robot.limits.position_rad[:, 0].copy()
         self._q_upper = robot.limits.position_rad[:, 1].copy()
         self._v_upper = robot.limits.velocity_rad_s.copy()

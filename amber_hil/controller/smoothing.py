@@ -38,60 +38,15 @@ results are copied into the caller's arrays, which is as allocation-free as the 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Any, Mapping
 
 import numpy as np
 import ruckig
 
-from amber_hil.controller.toml_table import checked_table
 from amber_hil.controller.types import Setpoints
-
-_CONFIG_KEYS = ("enabled", "max_velocity", "max_acceleration", "max_jerk")
-_LIMIT_UNITS = {"max_velocity": "rad/s", "max_acceleration": "rad/s^2", "max_jerk": "rad/s^3"}
-
-
-class SmoothingConfigError(ValueError):
-    """A [smoothing] field is wrong; the message names it and what is allowed."""
-
+from amber_hil.schema.controller import SmoothingConfig
 
 class SmoothingError(RuntimeError):
     """The filter was used wrongly (filter before reset)."""
-
-
-def _limit(name: str, value: Any, n: int) -> tuple[float, ...]:
-    """A limit is one positive number (all joints) or a list of `n` positive numbers (model order)."""
-    values = value if isinstance(value, (list, tuple)) else [value]
-    ok = (len(values) in (1, n)) and all(
-        isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0 for x in values
-    )
-    if not ok:
-        raise SmoothingConfigError(
-            f"[smoothing] {name} must be a finite number > 0 {_LIMIT_UNITS[name]} or a list of {n} of them "
-            f"(one per joint, model order), got {value!r}"
-        )
-    return tuple(float(x) for x in values) * (n if len(values) == 1 else 1)
-
-
-@dataclass(frozen=True)
-class SmoothingConfig:
-    """Limits of the filter per joint (model order). Defaults suit a 30:1 joint at 1 kHz (see README)."""
-
-    enabled: bool = True
-    max_velocity: tuple[float, ...] = (6.0,) * 6
-    max_acceleration: tuple[float, ...] = (500.0,) * 6
-    max_jerk: tuple[float, ...] = (1.0e5,) * 6
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.enabled, bool):
-            raise SmoothingConfigError(f"[smoothing] enabled must be true or false, got {self.enabled!r}")
-        for name in ("max_velocity", "max_acceleration", "max_jerk"):
-            object.__setattr__(self, name, _limit(name, getattr(self, name), 6))
-
-    @classmethod
-    def from_toml(cls, table: Mapping[str, Any] | None) -> "SmoothingConfig":
-        """Build from the `[smoothing]` table (None or {} gives the defaults)."""
-        return cls(**checked_table("smoothing", table, _CONFIG_KEYS, SmoothingConfigError))
 
 
 class SetpointSmoother:
@@ -99,7 +54,7 @@ class SetpointSmoother:
 
     def __init__(self, config: SmoothingConfig, period: float) -> None:
         if not (isinstance(period, (int, float)) and math.isfinite(period) and period > 0):
-            raise SmoothingConfigError(f"smoothing period must be a number of seconds > 0, got {period!r}")
+            raise ValueError(f"smoothing period must be a number of seconds > 0, got {period!r}")
         self.config = config
         self.enabled = config.enabled
         self.period = float(period)
@@ -141,7 +96,7 @@ class SetpointSmoother:
         try:
             self._ruckig.validate_input(self._input, False, True)
         except ruckig.RuckigError as exc:
-            raise SmoothingConfigError(f"[smoothing] limits rejected by Ruckig: {str(exc).strip()}") from None
+            raise ValueError(f"[smoothing] limits rejected by Ruckig: {str(exc).strip()}") from None
         self._primed = False
 
     def reset(self, q: np.ndarray, v: np.ndarray) -> None:

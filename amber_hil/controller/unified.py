@@ -49,7 +49,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from amber_hil.robot.description import SIDES, SOLE_HEEL_M, SOLE_TOE_M, RobotDescription
+from amber_hil.robot.description import SIDES, RobotDescription
 from amber_hil.robot.model_terms import ModelTerms, compute_terms
 from amber_hil.controller.clf import RapidClf
 from amber_hil.controller.config import ControllerConfig
@@ -152,8 +152,8 @@ class ClfQp:
             maskA[self.r_bridge, :N_UBAR] = True
             maskA[self.r_bridge, self.iU] = True
         Ad = np.zeros((m, n))
-        heel = SOLE_HEEL_M - qp.zmp_margin
-        toe = SOLE_TOE_M - qp.zmp_margin
+        heel = robot.sole.heel_m - qp.zmp_margin
+        toe = robot.sole.toe_m - qp.zmp_margin
         mu = qp.friction_mu
         for k, side in enumerate(SIDES):
             fs = FORCE_SLICE[side]
@@ -244,8 +244,9 @@ class ClfQpController:
     def __init__(self, robot: RobotDescription, config: ControllerConfig) -> None:
         self.robot = robot
         self.config = config
+        self._heel_m, self._toe_m = robot.sole.heel_m, robot.sole.toe_m
         qp = config.qp
-        self.dt = qp.control_period_s
+        self.dt = config.control_period_s
         self.z0 = config.mpc.z0
         self.g = config.mpc.g
         self.data = robot.new_data()
@@ -270,8 +271,8 @@ class ClfQpController:
         # hold with u_max under the whole weight (30 N·m / 276 N ≈ 0.109 m < the 0.152 m toe), so
         # the LIP never plans a ZMP the torque rows will refuse.
         reach = qp.plan_torque_fraction * float(robot.limits.torque_nm.min()) / (robot.total_mass * self.g)
-        self.plan_heel = min(SOLE_HEEL_M, reach)
-        self.plan_toe = min(SOLE_TOE_M, reach)
+        self.plan_heel = min(robot.sole.heel_m, reach)
+        self.plan_toe = min(robot.sole.toe_m, reach)
         self.Jh = np.zeros((6, robot.nv))
         self.drift_h = np.zeros(6)
         self.JhM = np.zeros((6, N_UBAR + 1))
@@ -654,7 +655,7 @@ class ClfQpController:
             x = self.terms.sole_pose[side][0]
             fz += f[1]
             mom += x * f[1] - f[2]
-            lo, hi = min(lo, x - SOLE_HEEL_M), max(hi, x + SOLE_TOE_M)
+            lo, hi = min(lo, x - self._heel_m), max(hi, x + self._toe_m)
         out.zmp = mom / fz if fz > 1e-9 else math.nan
         out.zmp_bounds[0], out.zmp_bounds[1] = lo, hi
         out.clf_value = self.clf.V

@@ -17,7 +17,6 @@ stand `settle_s` in the final double support.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import threading
 import time
@@ -454,10 +453,10 @@ class HilLoop:
             params.update(e["params"])
         t0 = time.perf_counter()
         try:
-            gait = dataclasses.replace(self.controller.config.gait, **params)
-            controller = make_controller(self.controller_name, self.robot,
-                                         dataclasses.replace(self.controller.config, gait=gait))
-        except ValueError as exc:  # the controller's own check (controller.gait.GaitConfigError)
+            config = self.controller.config.with_gait(**params)
+            gait = config.gait
+            controller = make_controller(self.controller_name, self.robot, config)
+        except ValueError as exc:  # the schema's [gait] ranges or the controller's own checks
             for e in held:
                 self._gait_outcome(e, "refused", t, f"the controller refused {params}: {exc}")
             return

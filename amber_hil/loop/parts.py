@@ -17,6 +17,7 @@ from amber_hil.config import AppConfig
 from amber_hil.loop.clock import ClockSettings, LoopClock
 from amber_hil.loop.hil_loop import HilLoop
 from amber_hil.loop.options import RunOptions
+from amber_hil.loop.settings import rt_settings
 from amber_hil.loop.summary import RunSummary
 
 
@@ -66,7 +67,7 @@ def build_parts(
     stop_request: threading.Event,
 ) -> Parts:
     from amber_hil.estimator import StateEstimator
-    from amber_hil.controller.setpoints import SetpointConverter
+    from amber_hil.controller.setpoints import SetpointConverter, drive_gains
     from amber_hil.controller.smoothing import SetpointSmoother
     from amber_hil.drivers.actuator_bus import ActuatorBus
     from amber_hil.drivers.bus import open_buses
@@ -78,7 +79,7 @@ def build_parts(
         from amber_hil.controller import make_controller
 
         controller = make_controller(options.controller, robot, app.controller_config())
-        converter = SetpointConverter(robot, app.setpoints)
+        converter = SetpointConverter(robot, drive_gains(robot, app.file.drives), app.period_s, app.setpoints)
     smoother = SetpointSmoother(app.smoothing, app.period_s)
     clock = LoopClock(ClockSettings(
         mode=options.mode, rate_hz=app.rate_hz, feedback_fraction=app.loop.feedback_fraction,
@@ -114,7 +115,7 @@ def build_parts(
             controller=controller, estimator=StateEstimator(robot), converter=converter, smoother=smoother,
             summary=summary, steps=options.steps_requested,
             duration_s=options.duration_s if options.walking else options.static_duration_s,
-            stop_request=stop_request, rt=app.loop.rt_settings(), telemetry=telemetry, ops=ops,
+            stop_request=stop_request, rt=rt_settings(app.loop), telemetry=telemetry, ops=ops,
             wait_for_start=ops is not None and not options.plant, bus_load_pct=_bus_load(app),
         )
     except BaseException:
@@ -140,10 +141,10 @@ def _telemetry(options: RunOptions, app: AppConfig):
     ground = None
     if step is not None:
         ground = np.array([[-1.0, 0.0], [step.x_m, 0.0], [step.x_m, step.height_m], [50.0, step.height_m]])
-    horizon = int(app.raw.get("mpc", {}).get("n", 30)) if isinstance(app.raw.get("mpc"), dict) else 30
     recorder = TelemetryRecorder(
         app.robot, TelemetrySinks(rrd=options.rrd, spawn=options.spawn, connect=options.connect),
-        TelemetryConfig(horizon=horizon), mode_names=MODE_NAMES, ground=ground,
+        TelemetryConfig(horizon=app.file.mpc.n), channel_names=[c.name for c in app.can.channels],
+        mode_names=MODE_NAMES, ground=ground,
         recording_name=f"amber-hil {'sim' if options.plant else 'run'} {options.controller}",
     )
     recorder.start()

@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 import os
 from pathlib import Path
-from typing import Any, Mapping
 
 
 class PreflightError(ValueError):
@@ -50,15 +49,6 @@ def check_output_path(flag: str, path: Path) -> None:
         raise PreflightError(f"{flag} {path}: the folder {parent} {what}; create it first or choose another path")
     if not os.access(parent, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
         raise PreflightError(f"{flag} {path}: not writable by this user; choose another path")
-
-
-def plant_substep_s(raw: Mapping[str, Any]) -> float:
-    """The plant's integration step from the robot file's [plant] table (validated by PlantConfig)."""
-    from amber_hil.sim_plant.dynamics import PlantConfig
-
-    table = dict(raw.get("plant", {}) or {})
-    table.pop("drives", None)
-    return float(PlantConfig.from_toml(table).substep_s)
 
 
 # Realtime over a simulated transport (udp_multicast, virtual) on a shared host: the plant and the

@@ -166,9 +166,8 @@ class Session:
         output paths, the ops endpoint, the whole robot file (the controller tables too, whatever
         the controller), and for sim the plant's own configuration and a rate it can step."""
         from amber_hil.loop.preflight import (
-            check_output_path, check_rate_fits_substep, plant_substep_s, sim_realtime_rate, sim_realtime_stale_budget,
+            check_output_path, check_rate_fits_substep, sim_realtime_rate, sim_realtime_stale_budget,
         )
-        from amber_hil.robot.description import read_robot_file
 
         o = self.options
         for flag, path in (("--summary", o.summary), ("--rrd", o.rrd), ("--candump", o.candump)):
@@ -181,10 +180,9 @@ class Session:
                 check_endpoint(o.ops_endpoint)
             except OpsConfigError as exc:
                 raise OpsConfigError(f"--ops: {exc}") from None
-        raw = read_robot_file(o.config)
-        names = [c.get("name") for c in raw.get("can", {}).get("channels", []) if isinstance(c, dict)]
-        if o.plant:  # the robot file's own [[can.channels]] are checked too, although sim replaces the interface
-            as_written = load_app_config(o.config, rate_hz=o.rate_hz, check_budget=False)
+        # the robot file's own [[can.channels]] are checked too, although sim replaces the interface
+        as_written = load_app_config(o.config, rate_hz=o.rate_hz, check_budget=False)
+        names = [c.name for c in as_written.can.channels]
         choice, bus_text = self._bus(names)
         interface = choice.interface if choice else None
         notes: list[str] = []
@@ -204,13 +202,13 @@ class Session:
             from amber_hil.cli.plant import build
             from amber_hil.loop.plant_runner import plant_argv
 
-            check_rate_fits_substep(app.rate_hz, plant_substep_s(raw), "--rate" if o.rate_hz is not None else "[can] rate_hz")
+            check_rate_fits_substep(app.rate_hz, app.file.plant.substep_s, "--rate" if o.rate_hz is not None else "[can] rate_hz")
             build(build_parser().parse_args(["plant", *plant_argv(o, interface, "check", app.rate_hz, Path("unused.json"))]))
             if o.mode == "realtime":
-                explicit = "stale_budget_cycles" in (raw.get("loop") or {})
+                explicit = "stale_budget_cycles" in app.loop.model_fields_set
                 cycles, note = sim_realtime_stale_budget(app.loop.stale_budget_cycles, app.rate_hz, interface, explicit)
                 if note is not None:
-                    app = dataclasses.replace(app, loop=dataclasses.replace(app.loop, stale_budget_cycles=cycles))
+                    app = app.with_tables(loop=app.loop.updated(stale_budget_cycles=cycles))
                     notes.append(note)
         if o.rrd is None:
             RUNS_DIR.mkdir(exist_ok=True)  # the default folder, relative to the current directory

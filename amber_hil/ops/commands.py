@@ -13,6 +13,8 @@ import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
+from amber_hil.schema.controller import GAIT_SET_FIELDS, GaitParams
+
 COMMANDS = ("start", "stop", "estop", "set")
 COMMAND_FIELDS = ("cmd", "params")
 MAX_PAYLOAD_BYTES = 4096
@@ -31,15 +33,18 @@ class ParameterRange:
         return f"{kind} from {self.low:g} to {self.high:g}{' ' + self.unit if self.unit else ''}"
 
 
+def _gait_range(name: str) -> ParameterRange:
+    """The robot file's [gait] range of one field: ops and the file accept the same values."""
+    info = GaitParams.model_fields[name]
+    bounds = {k: getattr(m, k) for m in info.metadata for k in ("ge", "le") if getattr(m, k, None) is not None}
+    extra = info.json_schema_extra if isinstance(info.json_schema_extra, dict) else {}
+    return ParameterRange(bounds["ge"], bounds["le"], str(extra.get("unit", "")), integer=info.annotation is int,
+                          doc=(info.description or "").rstrip("."))
+
+
 # Gait parameters the operator may change; the loop applies them while the robot stands before a walk
 # (a set received while walking is held, never applied mid-walk; see docs/ops.md).
-GAIT_PARAMETERS: Mapping[str, ParameterRange] = {
-    "step_length": ParameterRange(0.0, 0.2, "m", doc="forward length of one step"),
-    "t_ss": ParameterRange(0.5, 4.0, "s", doc="single-support duration"),
-    "t_ds": ParameterRange(0.2, 3.0, "s", doc="double-support duration"),
-    "stride_height": ParameterRange(0.0, 0.1, "m", doc="swing-foot clearance"),
-    "n_steps": ParameterRange(0, 1000, "steps", integer=True, doc="steps to walk (0: stop after this step)"),
-}
+GAIT_PARAMETERS: Mapping[str, ParameterRange] = {name: _gait_range(name) for name in GAIT_SET_FIELDS}
 
 
 class CommandError(ValueError):

@@ -1,15 +1,16 @@
-"""AMBER 3 description shared by controller and plant (a leaf: imports nothing of the project)."""
+"""AMBER 3 description shared by controller and plant (a leaf: imports nothing of the project).
+
+`build_robot` takes plain values; the robot file is read and validated by `amber_hil.config`
+(`load_robot()` there gives the packaged robot).
+"""
 
 from amber_hil.robot.description import (
-    ANKLE_HEIGHT_M,
     SIDES,
-    SOLE_HEEL_M,
-    SOLE_TOE_M,
     ConfigError,
     JointLimits,
     RobotDescription,
-    load_robot,
-    read_robot_file,
+    SoleGeometry,
+    build_robot,
 )
 from amber_hil.robot.model_terms import (
     ModelTerms,
@@ -20,7 +21,6 @@ from amber_hil.robot.model_terms import (
 )
 
 __all__ = [
-    "ANKLE_HEIGHT_M", "SIDES", "SOLE_HEEL_M", "SOLE_TOE_M", "ConfigError", "JointLimits",
-    "RobotDescription", "load_robot", "read_robot_file", "ModelTerms", "compute_terms",
-    "constrained_dynamics", "contact_jacobian", "impact_map",
+    "SIDES", "ConfigError", "JointLimits", "RobotDescription", "SoleGeometry", "build_robot",
+    "ModelTerms", "compute_terms", "constrained_dynamics", "contact_jacobian", "impact_map",
 ]

@@ -17,7 +17,10 @@
   swings the thigh backwards; positive knee folds the shank backwards, as a human knee).
   Planar base: three separate joints PX -> PZ -> RY (a composite joint gives a wrong
   getFrameJacobianTimeVariation in Pinocchio 4.1, docs/design.md §2).
-  Limits below are this project's defaults and are overridden by the robot TOML ([limits]).
+  Joint limits are not here: they are the robot file's [limits] (amber3.toml). The <limit> tags of the
+  six joints are placeholders the URDF format requires of a revolute joint (+-pi, no effort, no speed);
+  the loader replaces them in the model. The sole geometry IS here (the *_sole, *_toe, *_heel frames)
+  and nowhere else.
 -->
 <robot name="amber3">
   <link name="world"/>
@@ -75,17 +78,17 @@
   <joint name="left_hip" type="revolute">
     <parent link="torso"/><child link="left_thigh"/>
     <origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="0 1 0"/>
-    <limit lower="-1.6" upper="1.0" effort="30" velocity="6"/>
+    <limit lower="-3.1416" upper="3.1416" effort="0" velocity="0"/>
   </joint>
   <joint name="left_knee" type="revolute">
     <parent link="left_thigh"/><child link="left_shank"/>
     <origin xyz="0 0 -0.4064" rpy="0 0 0"/><axis xyz="0 1 0"/>
-    <limit lower="0.0" upper="2.2" effort="30" velocity="6"/>
+    <limit lower="-3.1416" upper="3.1416" effort="0" velocity="0"/>
   </joint>
   <joint name="left_ankle" type="revolute">
     <parent link="left_shank"/><child link="left_foot"/>
     <origin xyz="0 0 -0.4064" rpy="0 0 0"/><axis xyz="0 1 0"/>
-    <limit lower="-1.0" upper="1.0" effort="30" velocity="6"/>
+    <limit lower="-3.1416" upper="3.1416" effort="0" velocity="0"/>
   </joint>
   <!-- sole frames: the sole point under the ankle (contact frame), toe and heel edges -->
   <link name="left_sole"/>
@@ -127,17 +130,17 @@
   <joint name="right_hip" type="revolute">
     <parent link="torso"/><child link="right_thigh"/>
     <origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="0 1 0"/>
-    <limit lower="-1.6" upper="1.0" effort="30" velocity="6"/>
+    <limit lower="-3.1416" upper="3.1416" effort="0" velocity="0"/>
   </joint>
   <joint name="right_knee" type="revolute">
     <parent link="right_thigh"/><child link="right_shank"/>
     <origin xyz="0 0 -0.4064" rpy="0 0 0"/><axis xyz="0 1 0"/>
-    <limit lower="0.0" upper="2.2" effort="30" velocity="6"/>
+    <limit lower="-3.1416" upper="3.1416" effort="0" velocity="0"/>
   </joint>
   <joint name="right_ankle" type="revolute">
     <parent link="right_shank"/><child link="right_foot"/>
     <origin xyz="0 0 -0.4064" rpy="0 0 0"/><axis xyz="0 1 0"/>
-    <limit lower="-1.0" upper="1.0" effort="30" velocity="6"/>
+    <limit lower="-3.1416" upper="3.1416" effort="0" velocity="0"/>
   </joint>
   <!-- sole frames: the sole point under the ankle (contact frame), toe and heel edges -->
   <link name="right_sole"/>

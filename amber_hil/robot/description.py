@@ -6,11 +6,9 @@ hold one), every algorithm writes into a `pinocchio.Data` the caller owns (see `
 
 from __future__ import annotations
 
-import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import pinocchio as pin
@@ -21,25 +19,16 @@ SIDES = ("left", "right")
 JOINT_KINDS = ("hip", "knee", "ankle")
 # Reflected motor inertia of each joint ("largeMotors", Amber3_FlatFeet body_struct.yaml).
 ARMATURE_KGM2 = 0.4195543
-# Sole geometry relative to the sole point under the ankle (docs/design.md §2).
-SOLE_TOE_M = 0.1524
-SOLE_HEEL_M = 0.0508
-ANKLE_HEIGHT_M = 0.0508
 N_BASE = 3  # x, z, pitch
-
-
-# Every top-level table of a robot file and who reads it; anything else is a typo and is refused.
-ROBOT_FILE_TABLES = {
-    "robot": "amber_hil.robot", "limits": "amber_hil.robot", "initial_pose": "amber_hil.robot",
-    "can": "drivers", "imu": "drivers", "drives": "drivers",
-    "gait": "controller", "mpc": "controller", "clf": "controller", "controller": "controller",
-    "setpoints": "controller", "smoothing": "controller",
-    "plant": "sim_plant", "loop": "amber_hil.loop",
-}
+_FLAT_TOL_M = 1e-9  # toe, heel and sole point of a flat sole are at one height
 
 
 class ConfigError(ValueError):
-    """A robot file field is missing or out of range; the message names the field and what is allowed."""
+    """A robot value does not fit the model (URDF, joints); `loc` is the robot-file field it came from."""
+
+    def __init__(self, loc: tuple[str, ...], value: Any, problem: str) -> None:
+        super().__init__(f"[{'.'.join(loc[:-1])}] {loc[-1]} = {value!r}: {problem}")
+        self.loc, self.value, self.problem = loc, value, problem
 
 
 @dataclass(frozen=True)
@@ -49,6 +38,15 @@ class JointLimits:
     position_rad: np.ndarray  # (6, 2) lower, upper
     velocity_rad_s: np.ndarray  # (6,)
     torque_nm: np.ndarray  # (6,)
+
+
+@dataclass(frozen=True)
+class SoleGeometry:
+    """The flat sole, from the URDF's `*_sole`, `*_toe` and `*_heel` frames (docs/design.md §2)."""
+
+    toe_m: float  # toe edge ahead of the sole point under the ankle
+    heel_m: float  # heel edge behind it
+    ankle_height_m: float  # the ankle axis above the sole
 
 
 @dataclass(frozen=True)
@@ -66,8 +64,8 @@ class RobotDescription:
     torso_frame: int
     imu_frame: int
     total_mass: float
+    sole: SoleGeometry
     actuation: np.ndarray = field(repr=False)  # B (nv, 6)
-    raw: Mapping[str, Any] = field(repr=False, default_factory=dict)  # the whole robot file
 
     @property
     def nq(self) -> int:
@@ -86,9 +84,7 @@ class RobotDescription:
         try:
             return self.joint_names.index(name)
         except ValueError:
-            raise ConfigError(
-                f"unknown joint {name!r}; the joints are {', '.join(self.joint_names)}"
-            ) from None
+            raise ValueError(f"unknown joint {name!r}; the joints are {', '.join(self.joint_names)}") from None
 
     def new_data(self) -> pin.Data:
         return self.model.createData()
@@ -105,143 +101,91 @@ class RobotDescription:
         return q
 
 
-def _table(raw: Mapping[str, Any], key: str) -> Mapping[str, Any]:
-    value = raw.get(key)
-    if not isinstance(value, Mapping):
-        raise ConfigError(f"robot file: section [{key}] is missing or not a table")
-    return value
+def build_robot(
+    *,
+    name: str,
+    urdf: Path | str,
+    joints: Sequence[str],
+    torque_nm: float,
+    velocity_rad_s: float,
+    position_rad: Mapping[str, tuple[float, float]],
+    initial_pose_rad: Mapping[str, float],
+) -> RobotDescription:
+    """The description from plain values of the robot file (validated by the loader, `amber_hil.config`).
 
-
-def _positive(section: str, table: Mapping[str, Any], key: str) -> float:
-    value = table.get(key)
-    if not isinstance(value, (int, float)) or isinstance(value, bool) or not value > 0:
-        raise ConfigError(f"robot file: [{section}] {key} must be a positive number, got {value!r}")
-    return float(value)
-
-
-def _interval(section: str, table: Mapping[str, Any], key: str) -> tuple[float, float]:
-    value = table.get(key)
-    if (
-        not isinstance(value, list)
-        or len(value) != 2
-        or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
-        or not value[0] < value[1]
-    ):
-        raise ConfigError(
-            f"robot file: [{section}] {key} must be [lower, upper] in rad with lower < upper, got {value!r}"
-        )
-    return float(value[0]), float(value[1])
-
-
-def merge_robot_files(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
-    """Sections of `override` replace whole top-level keys of `base`, tables merge one level deep."""
-    merged = dict(base)
-    for key, value in override.items():
-        if isinstance(value, Mapping) and isinstance(merged.get(key), Mapping):
-            merged[key] = {**merged[key], **value}
-        else:
-            merged[key] = value
-    return merged
-
-
-def read_robot_file(path: Path | str | None = None) -> dict[str, Any]:
-    """The default robot file, with `path` (if given) merged over it."""
-    with open(DEFAULT_ROBOT_FILE, "rb") as f:
-        raw = tomllib.load(f)
-    if path is not None:
-        path = Path(path)
-        try:
-            with open(path, "rb") as f:
-                override = tomllib.load(f)
-        except FileNotFoundError:
-            raise ConfigError(f"robot file {path} does not exist") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"robot file {path} is not valid TOML: {exc}") from None
-        unknown = sorted(set(override) - set(ROBOT_FILE_TABLES))
-        if unknown:
-            raise ConfigError(
-                f"robot file {path}: unknown table(s) {', '.join(f'[{k}]' for k in unknown)}; "
-                f"allowed: {', '.join(f'[{k}]' for k in ROBOT_FILE_TABLES)}"
-            )
-        raw = merge_robot_files(raw, override)
-    return raw
-
-
-def load_robot(path: Path | str | None = None, raw: Mapping[str, Any] | None = None) -> RobotDescription:
-    """Build the description from the robot file (default: the packaged amber3.toml)."""
-    if raw is None:
-        raw = read_robot_file(path)
-    robot = _table(raw, "robot")
-    urdf_name = robot.get("urdf", "amber3.urdf")
-    urdf_path = Path(urdf_name)
+    `position_rad` and `initial_pose_rad` are per joint kind (hip, knee, ankle), the same for both legs.
+    A relative `urdf` is relative to the packaged robot file. The model's limits are set from these
+    values: the URDF's <limit> tags are placeholders (docs/config.md, "One source of truth").
+    """
+    urdf_path = Path(urdf)
     if not urdf_path.is_absolute():
         urdf_path = DEFAULT_ROBOT_FILE.parent / urdf_path
     if not urdf_path.exists():
-        raise ConfigError(f"robot file: [robot] urdf = {urdf_name!r}: no such file at {urdf_path}")
+        raise ConfigError(("robot", "urdf"), str(urdf), f"no such file at {urdf_path}")
     model = pin.buildModelFromUrdf(str(urdf_path))
-
-    expected = tuple(f"{s}_{k}" for s in SIDES for k in JOINT_KINDS)
-    joints = tuple(robot.get("joints", expected))
-    if sorted(joints) != sorted(expected):
-        raise ConfigError(
-            f"robot file: [robot] joints must name each of {', '.join(expected)} once, got {list(joints)}"
-        )
+    joints = tuple(joints)
     model_joints = tuple(model.names[i] for i in range(1 + N_BASE, model.njoints))
     if joints != model_joints:
-        raise ConfigError(
-            f"robot file: [robot] joints must be listed in the URDF's model order {list(model_joints)}, "
-            f"got {list(joints)}"
-        )
+        raise ConfigError(("robot", "joints"), list(joints), f"must be listed in the URDF's model order {list(model_joints)}")
     if model.nq != N_BASE + len(joints) or model.nv != model.nq:
-        raise ConfigError(f"URDF {urdf_path}: expected nq = nv = 9 (planar base + 6 joints), got {model.nq}")
+        raise ConfigError(("robot", "urdf"), str(urdf), f"expected nq = nv = 9 (planar base + 6 joints), got {model.nq}")
 
-    lim = _table(raw, "limits")
-    torque = _positive("limits", lim, "torque_nm")
-    velocity = _positive("limits", lim, "velocity_rad_s")
-    intervals = {k: _interval("limits", lim, f"{k}_rad") for k in JOINT_KINDS}
-    position = np.array([intervals[name.split("_", 1)[1]] for name in joints])
+    kinds = [name.split("_", 1)[1] for name in joints]
+    position = np.array([position_rad[k] for k in kinds], dtype=float)
     limits = JointLimits(
         position_rad=position,
-        velocity_rad_s=np.full(len(joints), velocity),
-        torque_nm=np.full(len(joints), torque),
+        velocity_rad_s=np.full(len(joints), float(velocity_rad_s)),
+        torque_nm=np.full(len(joints), float(torque_nm)),
     )
     model.armature[N_BASE:] = ARMATURE_KGM2
-    model.effortLimit[N_BASE:] = torque
-    model.velocityLimit[N_BASE:] = velocity
+    model.effortLimit[N_BASE:] = limits.torque_nm
+    model.velocityLimit[N_BASE:] = limits.velocity_rad_s
     model.lowerPositionLimit[N_BASE:] = position[:, 0]
     model.upperPositionLimit[N_BASE:] = position[:, 1]
-
-    pose = _table(raw, "initial_pose")
-    pose_deg = {}
-    for k in JOINT_KINDS:
-        value = pose.get(f"{k}_deg")
-        if not isinstance(value, (int, float)) or isinstance(value, bool):
-            raise ConfigError(f"robot file: [initial_pose] {k}_deg must be a number of degrees, got {value!r}")
-        pose_deg[k] = float(value)
-    initial = np.array([math.radians(pose_deg[name.split("_", 1)[1]]) for name in joints])
-    outside = [(n, float(v)) for n, v, (lo, hi) in zip(joints, initial, position) if not lo <= v <= hi]
-    if outside:
-        raise ConfigError(f"robot file: [initial_pose] puts joints outside [limits]: {outside}")
+    initial = np.array([initial_pose_rad[k] for k in kinds], dtype=float)
 
     def frame(name: str) -> int:
         if not model.existFrame(name):
-            raise ConfigError(f"URDF {urdf_path} has no frame {name!r}")
+            raise ConfigError(("robot", "urdf"), str(urdf), f"the URDF has no frame {name!r}")
         return model.getFrameId(name)
 
+    sole_frame = {s: frame(f"{s}_sole") for s in SIDES}
+    toe_frame = {s: frame(f"{s}_toe") for s in SIDES}
+    heel_frame = {s: frame(f"{s}_heel") for s in SIDES}
     actuation = np.zeros((model.nv, len(joints)))
     actuation[N_BASE:, :] = np.eye(len(joints))
     return RobotDescription(
-        name=str(robot.get("name", "amber3")),
+        name=name,
         model=model,
         joint_names=joints,
         limits=limits,
         initial_pose_rad=initial,
-        sole_frame={s: frame(f"{s}_sole") for s in SIDES},
-        toe_frame={s: frame(f"{s}_toe") for s in SIDES},
-        heel_frame={s: frame(f"{s}_heel") for s in SIDES},
+        sole_frame=sole_frame,
+        toe_frame=toe_frame,
+        heel_frame=heel_frame,
         torso_frame=frame("torso"),
         imu_frame=frame("torso_imu"),
         total_mass=float(sum(inertia.mass for inertia in model.inertias)),
+        sole=_sole_geometry(model, sole_frame, toe_frame, heel_frame, str(urdf)),
         actuation=actuation,
-        raw=raw,
     )
+
+
+def _sole_geometry(model: pin.Model, sole: Mapping[str, int], toe: Mapping[str, int], heel: Mapping[str, int],
+                   urdf: str) -> SoleGeometry:
+    """Toe, heel and ankle height from the frames' placements on the ankle joint; both feet must agree."""
+    found = []
+    for side in SIDES:
+        frames = [model.frames[f] for f in (sole[side], toe[side], heel[side])]
+        if len({f.parentJoint for f in frames}) != 1:
+            raise ConfigError(("robot", "urdf"), urdf, f"the {side} sole, toe and heel frames must hang on one joint")
+        s, t, h = (f.placement.translation for f in frames)
+        if abs(t[2] - s[2]) > _FLAT_TOL_M or abs(h[2] - s[2]) > _FLAT_TOL_M:
+            raise ConfigError(("robot", "urdf"), urdf, f"the {side} sole is not flat (toe, heel, sole at one height)")
+        geometry = SoleGeometry(toe_m=float(t[0] - s[0]), heel_m=float(s[0] - h[0]), ankle_height_m=float(-s[2]))
+        if not (geometry.toe_m > 0 and geometry.heel_m >= 0 and geometry.ankle_height_m >= 0):
+            raise ConfigError(("robot", "urdf"), urdf, f"the {side} toe must be ahead of the sole point, the heel behind")
+        found.append(geometry)
+    if found[0] != found[1]:
+        raise ConfigError(("robot", "urdf"), urdf, f"the two soles differ: {found[0]} vs {found[1]}")
+    return found[0]

@@ -40,7 +40,7 @@ Behaviour (CiA 301 / CiA 402; docs/design.md §5)
   reply with the current (quantised) state; the firmware watchdog zeroes the command after
   ``watchdog_s``.
 
-Public API: `DriveEmulationConfig.from_toml(table)` ([plant.drives] keys = its fields),
+Public API: `DriveEmulationConfig` (`amber_hil.schema.plant`: the robot file's [plant.drives] table),
 `DriveBank(robot, can_config, drive_config=None, seed=0)` with
 `.handle(channel, msg, t) -> str` (the frame's kind: sync, nmt, rpdo, mit, unknown, bad_length, lost),
 `.commit(t, channel=None)` (SYNC: RPDOs take effect, watchdog), `.feedback(t, out, channel=None)`
@@ -51,10 +51,8 @@ pitch, rate)`, `.counters`, `.drive_states()`, `.emcy_log`, `.applied_torque()`.
 
 from __future__ import annotations
 
-import dataclasses
 import math
-from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import can
 import numpy as np
@@ -64,6 +62,7 @@ from amber_hil.drivers import cia402, mit
 from amber_hil.drivers.cia402 import Command, Event, NmtCommand, NmtState, State
 from amber_hil.drivers.config import CanConfig, DriveConfig
 from amber_hil.drivers.imu import ImuFrames
+from amber_hil.schema.plant import DriveEmulationConfig
 
 # CiA 402 error codes used here beyond those `drivers.cia402` names (CiA 402-2 annex, error codes).
 EMCY_REFERENCE_LIMIT = 0x8612
@@ -76,60 +75,6 @@ EMCY_REGISTER_COMMUNICATION = 0x10
 _STATUSWORD = {state: cia402.encode_statusword(state) for state in State if state is not State.UNKNOWN}
 # Which `PdoValues` quantity a mapped object carries (the order the codec's `pack` reads them in).
 _QUANTITY = {cia402.STATUSWORD: 0, cia402.POSITION_ACTUAL: 1, cia402.VELOCITY_ACTUAL: 2, cia402.TORQUE_ACTUAL: 3}
-
-
-class DriveConfigError(ValueError):
-    """A [plant.drives] setting is wrong; the message names the key and the allowed values."""
-
-
-@dataclass(frozen=True)
-class DriveEmulationConfig:
-    """Settings of the emulated drives and IMU ([plant.drives] table; these are its keys)."""
-
-    watchdog_s: float = 0.02
-    heartbeat_period_s: float = 0.1  # 0: no periodic heartbeat (boot-up is still sent)
-    quick_stop_option: int = 6  # object 0x605A
-    quick_stop_time_s: float = 0.1
-    position_margin_rad: float = 0.05
-    velocity_fault_factor: float = 1.5
-    torque_fault_time_s: float = 0.5
-    encoder_noise_counts: float = 0.0
-    imu_pitch_noise_rad: float = 0.0
-    imu_rate_noise_rad_s: float = 0.0
-    tx_loss: float = 0.0  # probability a plant → master frame is lost
-    rx_loss: float = 0.0  # probability a command (RPDO, MIT) is lost; SYNC/NMT are not (SYNC is the lockstep clock)
-    tx_delay_cycles: int = 0  # feedback frames go out this many SYNCs late
-
-    def __post_init__(self) -> None:
-        for name in ("watchdog_s", "quick_stop_time_s", "torque_fault_time_s", "velocity_fault_factor"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not v > 0 or not math.isfinite(v):
-                raise DriveConfigError(f"[plant.drives] {name} must be a positive number, got {v!r}")
-        for name in ("heartbeat_period_s", "position_margin_rad", "encoder_noise_counts", "imu_pitch_noise_rad",
-                     "imu_rate_noise_rad_s"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not v >= 0 or not math.isfinite(v):
-                raise DriveConfigError(f"[plant.drives] {name} must be a number >= 0, got {v!r}")
-        for name in ("tx_loss", "rx_loss"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not 0.0 <= v < 1.0:
-                raise DriveConfigError(f"[plant.drives] {name} must be a probability in [0, 1), got {v!r}")
-        if not isinstance(self.tx_delay_cycles, int) or isinstance(self.tx_delay_cycles, bool) or not 0 <= self.tx_delay_cycles <= 100:
-            raise DriveConfigError(f"[plant.drives] tx_delay_cycles must be an integer 0..100, got {self.tx_delay_cycles!r}")
-        if self.quick_stop_option not in (1, 2, 3, 4, 5, 6, 7, 8):
-            raise DriveConfigError(
-                f"[plant.drives] quick_stop_option (0x605A) must be 1..8 (1-4 disable after the stop, 5-8 hold), "
-                f"got {self.quick_stop_option!r}"
-            )
-
-    @classmethod
-    def from_toml(cls, table: Mapping[str, Any] | None) -> "DriveEmulationConfig":
-        table = dict(table or {})
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(table) - known)
-        if unknown:
-            raise DriveConfigError(f"[plant.drives] unknown key(s) {unknown}; known keys: {sorted(known)}")
-        return cls(**table)
 
 
 class Cia402Drive:
@@ -366,7 +311,7 @@ class DriveBank:
         self.drives: list[Cia402Drive | MitDrive] = []
         for i, d in enumerate(can_config.drives):
             if d.joint != robot.joint_names[i]:
-                raise DriveConfigError(f"drive {i} is for joint {d.joint!r}, expected {robot.joint_names[i]!r} (model order)")
+                raise ValueError(f"drive {i} is for joint {d.joint!r}, expected {robot.joint_names[i]!r} (model order)")
             if d.protocol == "mit":
                 self.drives.append(MitDrive(i, d, fd[d.channel], self.emu))
             else:

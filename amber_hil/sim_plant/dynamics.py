@@ -6,8 +6,8 @@ constraints (11, 13) of every foot in contact, plus a Baumgarte drift term.
 
 Public API
 ----------
-``PlantConfig.from_toml(table)`` / ``PlantConfig(...)``
-    Frozen, validated configuration (the ``[plant]`` table of a TOML file; keys in `PlantConfig`).
+``PlantConfig(...)`` (`amber_hil.schema.plant`)
+    Frozen, validated configuration: the robot file's ``[plant]`` table.
 ``HybridPlant(robot, config=PlantConfig())``
     ``.reset(q, v=None, contact=None)``     state and contact set (default: soles within 1 mm of the
                                           ground and flat are in contact); clears events and fall.
@@ -94,140 +94,22 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any, Mapping, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import pinocchio as pin
 
-from amber_hil.robot.description import SIDES, SOLE_HEEL_M, SOLE_TOE_M, RobotDescription
+from amber_hil.robot.description import SIDES, RobotDescription
 from amber_hil.robot.model_terms import ModelTerms, impact_map
+from amber_hil.schema.plant import PlantConfig, Push  # noqa: F401 (Push: the plant's disturbance type)
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-_ACTIONS = ("fall", "continue")
 EVENT_KINDS = ("touchdown", "liftoff", "slip", "tip", "fall", "push")
 # Numerical slack on the unilateral checks: forces come from a linear solve (~1e-10 relative).
 _FORCE_TOL_N = 1e-6
 # A stance sole's toe/heel may sit this far below its anchor height (Baumgarte transients).
 _EDGE_TOL_M = 1e-3
 _NO_FORCE = [0.0, 0.0, 0.0]
-
-
-class PlantConfigError(ValueError):
-    """A [plant] setting is missing or out of range; the message names the key and what is allowed."""
-
-
-@dataclass(frozen=True)
-class Push:
-    """A horizontal push on the torso COM: `impulse_ns` N·s at `time_s` (over `duration_s`, 0 = instant)."""
-
-    time_s: float
-    impulse_ns: float
-    duration_s: float = 0.0
-
-
-@dataclass(frozen=True)
-class PlantConfig:
-    """Settings of the hybrid dynamics ([plant] table of a TOML file; these are its keys)."""
-
-    substep_s: float = 0.5e-3
-    friction_mu: float = 0.8
-    baumgarte_kp: float = 1.0e4  # 1/s²: (100 rad/s)², critically damped with kd = 2·100
-    baumgarte_kd: float = 200.0  # 1/s
-    liftoff_force_n: float = 0.0
-    impact_duration_s: float = 5.0e-3
-    unloaded_weight_fraction: float = 0.01
-    touchdown_pitch_tol_rad: float = 0.05
-    torso_height_range_m: tuple[float, float] = (0.45, 1.6)
-    torso_pitch_range_rad: tuple[float, float] = (-0.8, 0.8)
-    slip_action: str = "fall"
-    tip_action: str = "fall"
-    mass_scale: float = 1.0
-    inertia_scale: float = 1.0
-    ground_step_x_m: float = math.inf
-    ground_step_height_m: float = 0.0
-    pushes: tuple[Push, ...] = ()
-
-    def __post_init__(self) -> None:
-        def positive(name: str, upper: float | None = None) -> None:
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not value > 0 or not math.isfinite(value):
-                raise PlantConfigError(f"[plant] {name} must be a positive number, got {value!r}")
-            if upper is not None and value > upper:
-                raise PlantConfigError(f"[plant] {name} must be <= {upper}, got {value!r}")
-
-        def non_negative(name: str) -> None:
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not value >= 0 or not math.isfinite(value):
-                raise PlantConfigError(f"[plant] {name} must be a number >= 0, got {value!r}")
-
-        def interval(name: str) -> None:
-            value = getattr(self, name)
-            if (
-                not isinstance(value, tuple)
-                or len(value) != 2
-                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in value)
-                or not value[0] < value[1]
-            ):
-                raise PlantConfigError(f"[plant] {name} must be [lower, upper] with lower < upper, got {value!r}")
-
-        positive("substep_s", 0.5e-3)
-        positive("friction_mu")
-        non_negative("baumgarte_kp")
-        non_negative("baumgarte_kd")
-        non_negative("liftoff_force_n")
-        positive("impact_duration_s", 0.05)
-        non_negative("unloaded_weight_fraction")
-        if self.unloaded_weight_fraction > 0.1:
-            raise PlantConfigError(f"[plant] unloaded_weight_fraction must be <= 0.1, got {self.unloaded_weight_fraction!r}")
-        positive("touchdown_pitch_tol_rad", 0.5)
-        positive("mass_scale")
-        positive("inertia_scale")
-        interval("torso_height_range_m")
-        interval("torso_pitch_range_rad")
-        for name in ("slip_action", "tip_action"):
-            if getattr(self, name) not in _ACTIONS:
-                raise PlantConfigError(f"[plant] {name} must be one of {_ACTIONS}, got {getattr(self, name)!r}")
-        x = self.ground_step_x_m
-        if not isinstance(x, (int, float)) or isinstance(x, bool) or math.isnan(x):
-            raise PlantConfigError(f"[plant] ground_step_x_m must be a number (m), got {x!r}")
-        h = self.ground_step_height_m
-        if not isinstance(h, (int, float)) or isinstance(h, bool) or not math.isfinite(h) or abs(h) > 0.5:
-            raise PlantConfigError(f"[plant] ground_step_height_m must be a number in [-0.5, 0.5] m, got {h!r}")
-        for i, p in enumerate(self.pushes):
-            if not isinstance(p, Push):
-                raise PlantConfigError(f"[plant] pushes[{i}] must be a Push, got {p!r}")
-            if not (p.time_s >= 0 and math.isfinite(p.time_s) and math.isfinite(p.impulse_ns) and p.duration_s >= 0):
-                raise PlantConfigError(
-                    f"[plant] push {i}: time_s >= 0, finite impulse_ns and duration_s >= 0 required, got {p!r}"
-                )
-
-    @classmethod
-    def from_toml(cls, table: Mapping[str, Any] | None) -> "PlantConfig":
-        """Build from a `[plant]` table; unknown keys are an error naming the known ones."""
-        table = dict(table or {})
-        fields = {f.name for f in dataclasses.fields(cls)}
-        pushes_raw = table.pop("push", None)
-        if "pushes" in table:
-            raise PlantConfigError("[plant] pushes are given as [[plant.push]] tables (time_s, impulse_ns, duration_s)")
-        unknown = sorted(set(table) - fields)
-        if unknown:
-            raise PlantConfigError(f"[plant] unknown key(s) {unknown}; known keys: {sorted(fields - {'pushes'}) + ['push']}")
-        kwargs: dict[str, Any] = {}
-        for key, value in table.items():
-            kwargs[key] = tuple(value) if isinstance(value, list) else value
-        if pushes_raw is not None:
-            if not isinstance(pushes_raw, list) or not all(isinstance(p, Mapping) for p in pushes_raw):
-                raise PlantConfigError("[plant] push must be an array of tables [[plant.push]] with time_s, impulse_ns")
-            pushes = []
-            for i, p in enumerate(pushes_raw):
-                extra = sorted(set(p) - {"time_s", "impulse_ns", "duration_s"})
-                if extra or "time_s" not in p or "impulse_ns" not in p:
-                    raise PlantConfigError(
-                        f"[[plant.push]] {i}: needs time_s and impulse_ns (and optional duration_s), got keys {sorted(p)}"
-                    )
-                pushes.append(Push(float(p["time_s"]), float(p["impulse_ns"]), float(p.get("duration_s", 0.0))))
-            kwargs["pushes"] = tuple(pushes)
-        return cls(**kwargs)
 
 
 @dataclass(frozen=True)
@@ -328,6 +210,7 @@ class HybridPlant:
     def __init__(self, robot: RobotDescription, config: PlantConfig | None = None) -> None:
         self.config = config or PlantConfig()
         self.robot = scaled_robot(robot, self.config.mass_scale, self.config.inertia_scale)
+        self._toe_m, self._heel_m = self.robot.sole.toe_m, self.robot.sole.heel_m  # the URDF's sole
         self._model = self.robot.model
         self._data = self._model.createData()
         self._terms = ModelTerms.empty(self.robot)  # only sole Jacobians are filled: for impact_map
@@ -479,7 +362,7 @@ class HybridPlant:
             "ground_step": None
             if not math.isfinite(c.ground_step_x_m)
             else {"x_m": c.ground_step_x_m, "height_m": c.ground_step_height_m},
-            "pushes": [dataclasses.asdict(p) for p in c.pushes],
+            "pushes": [p.model_dump() for p in c.pushes],
             "pushes_applied": [{"t": t, "impulse_ns": p} for t, p in self.push_log],
         }
 
@@ -777,9 +660,9 @@ class HybridPlant:
             return "pull"
         if abs(fx) > self.config.friction_mu * fz + tol:
             return "friction"
-        if -ty > SOLE_TOE_M * fz + tol:
+        if -ty > self._toe_m * fz + tol:
             return "CoP past the toe"
-        if ty > SOLE_HEEL_M * fz + tol:
+        if ty > self._heel_m * fz + tol:
             return "CoP past the heel"
         return None
 
@@ -898,8 +781,8 @@ class HybridPlant:
                 continue
             # Friction cone and CoP in the sole, with the solve's slack; a nearly unloaded foot that
             # fails them unloads (lift-off) and the support is re-solved.
-            ok0 = not left or (abs(f[0]) <= mu * f[1] + tol and -f[2] <= SOLE_TOE_M * f[1] + tol and f[2] <= SOLE_HEEL_M * f[1] + tol)
-            ok1 = not right or (abs(f[3]) <= mu * f[4] + tol and -f[5] <= SOLE_TOE_M * f[4] + tol and f[5] <= SOLE_HEEL_M * f[4] + tol)
+            ok0 = not left or (abs(f[0]) <= mu * f[1] + tol and -f[2] <= self._toe_m * f[1] + tol and f[2] <= self._heel_m * f[1] + tol)
+            ok1 = not right or (abs(f[3]) <= mu * f[4] + tol and -f[5] <= self._toe_m * f[4] + tol and f[5] <= self._heel_m * f[4] + tol)
             if ok0 and ok1:
                 break
             side = 0 if not ok0 and f[1] < self._unloaded_n else (1 if not ok1 and f[4] < self._unloaded_n else -1)
@@ -948,8 +831,8 @@ class HybridPlant:
         fx, fz, ty = float(f[0]), float(f[1]), float(f[2])
         checks = (
             ("slip", abs(fx) > self.config.friction_mu * fz + tol, f"{what}: |Fx| {abs(fx):.4g} > mu*Fz {self.config.friction_mu * fz:.4g}"),
-            ("tip", -ty > SOLE_TOE_M * fz + tol, f"{what}: CoP past the toe ({-ty / fz if fz > 0 else math.inf:+.4f} m > {SOLE_TOE_M})"),
-            ("tip", ty > SOLE_HEEL_M * fz + tol, f"{what}: CoP past the heel ({-ty / fz if fz > 0 else -math.inf:+.4f} m < {-SOLE_HEEL_M})"),
+            ("tip", -ty > self._toe_m * fz + tol, f"{what}: CoP past the toe ({-ty / fz if fz > 0 else math.inf:+.4f} m > {self._toe_m})"),
+            ("tip", ty > self._heel_m * fz + tol, f"{what}: CoP past the heel ({-ty / fz if fz > 0 else -math.inf:+.4f} m < {-self._heel_m})"),
         )
         tipping = False
         slipping = False

@@ -23,7 +23,7 @@ import numpy as np
 
 os.environ.setdefault("RERUN_ANALYTICS", "0")
 
-from amber_hil.robot.description import load_robot  # noqa: E402
+from amber_hil.config import load_robot  # noqa: E402
 from amber_hil.telemetry.recorder import TelemetryRecorder, TelemetrySinks  # noqa: E402
 
 

@@ -121,9 +121,8 @@ class TelemetryStats:
         return float(np.percentile(self.block_log_s, q) * 1e3) if self.block_log_s else float("nan")
 
 
-def _channel_names(robot: RobotDescription) -> tuple[str, ...]:
-    channels = robot.raw.get("can", {}).get("channels", [])
-    return tuple(str(c["name"]) for c in channels) or ("can0", "can1")
+# The packaged robot's buses, for a recorder not told the run's [[can.channels]] (benches, tests).
+DEFAULT_CHANNEL_NAMES = ("can0", "can1")
 
 
 class TelemetryRecorder:
@@ -145,7 +144,7 @@ class TelemetryRecorder:
         self.robot = robot
         self.sinks = sinks
         self.config = config
-        self.channel_names = tuple(channel_names) if channel_names is not None else _channel_names(robot)
+        self.channel_names = tuple(channel_names) if channel_names is not None else DEFAULT_CHANNEL_NAMES
         self.fields: tuple[Field, ...] = snapshot_fields(robot.joint_names, self.channel_names, config.horizon)
         self.dtype = snapshot_dtype(self.fields)
         self.buffer = TelemetryBuffer(self.dtype, config.capacity)

@@ -6,7 +6,7 @@ import pytest
 from scipy.optimize import least_squares
 
 from amber_hil.estimator import EstimatorError, StateEstimator, stance_flags
-from amber_hil.robot import load_robot
+from amber_hil.config import load_robot
 from amber_hil.robot.model_terms import frame_pitch
 from amber_hil.controller.types import RobotState
 

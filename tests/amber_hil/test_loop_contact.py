@@ -10,7 +10,7 @@ import numpy as np
 import pinocchio as pin
 
 from amber_hil.loop.contact import ContactEstimator
-from amber_hil.robot import load_robot
+from amber_hil.config import load_robot
 from amber_hil.robot.model_terms import frame_pitch
 
 ROBOT = load_robot()

@@ -15,7 +15,7 @@ import pytest
 
 os.environ["RERUN_ANALYTICS"] = "0"
 
-from amber_hil.robot.description import load_robot  # noqa: E402
+from amber_hil.config import load_robot  # noqa: E402
 from amber_hil.telemetry.recorder import (  # noqa: E402
     TelemetryConfig,
     TelemetryError,

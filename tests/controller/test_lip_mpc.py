@@ -8,7 +8,7 @@ import pytest
 import scipy.linalg
 import scipy.sparse as sp
 
-from amber_hil.robot.description import load_robot
+from amber_hil.config import load_robot
 from amber_hil.controller.gait import GaitParams, GaitSchedule
 from amber_hil.controller.lip_mpc import LipMpc, MpcConfigError, MpcParams, lip_discrete, squat_com_height
 

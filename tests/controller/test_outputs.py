@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from amber_hil.robot import ModelTerms, compute_terms, constrained_dynamics, load_robot
+from amber_hil.robot import ModelTerms, compute_terms, constrained_dynamics
+from amber_hil.config import load_robot
 from amber_hil.controller.outputs import (
     N_UBAR,
     AffineDynamics,

@@ -5,7 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from amber_hil.robot import load_robot
+from amber_hil.config import load_robot
 from amber_hil.controller import CONTROLLERS, make_controller
 from amber_hil.controller.config import ControllerConfig
 from amber_hil.controller.outputs import N_UBAR

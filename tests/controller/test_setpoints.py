@@ -5,7 +5,7 @@ import copy
 import numpy as np
 import pytest
 
-from amber_hil.robot import load_robot
+from amber_hil.config import load_robot
 from amber_hil.controller.setpoints import (
     SetpointConfig,
     SetpointConfigError,

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from amber_hil.robot import SOLE_HEEL_M, SOLE_TOE_M, ModelTerms, compute_terms, constrained_dynamics, load_robot
+from amber_hil.robot import SOLE_HEEL_M, SOLE_TOE_M, ModelTerms, compute_terms, constrained_dynamics
+from amber_hil.config import load_robot
 from amber_hil.controller import make_controller
 from amber_hil.controller.config import ControllerConfig, ControllerConfigError, QpParams
 from amber_hil.controller.outputs import N_UBAR

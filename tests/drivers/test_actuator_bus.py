@@ -9,15 +9,19 @@ import can
 import numpy as np
 import pytest
 
-from amber_hil.robot import read_robot_file
 from amber_hil.drivers import cia402
 from amber_hil.drivers.actuator_bus import ActuatorBus
 from amber_hil.drivers.bus import open_buses, udp_multicast_address
 from amber_hil.drivers.cia402 import State
-from amber_hil.drivers.config import parse_can_config
+from amber_hil.config import can_config, read_robot_document, validate_robot_file
 
-RAW = read_robot_file()
+RAW = read_robot_document().doc
 JOINTS = tuple(RAW["robot"]["joints"])
+
+
+def parse_can_config(doc, check_budget=True):
+    """The CAN layout of a robot-file document (the packaged one, changed by a test)."""
+    return can_config(validate_robot_file(doc, lambda loc: "robot.toml"), check_budget=check_budget)
 _ns = itertools.count()
 COUNTS = 39113.8961
 
@@ -33,7 +37,7 @@ def make(fd=True, mit_right_ankle=False):
         raw["drives"][5].update(protocol="mit", reply_id=0x7F0, kp=50.0, kd=1.0)
     if not fd:
         raw["can"]["rate_hz"] = 100  # classic CAN carries the 6 drives only at a lower rate
-    cfg = parse_can_config(raw, JOINTS)
+    cfg = parse_can_config(raw)
     ns = f"t{next(_ns)}-{time.monotonic_ns()}-"
     from device_responder import Responder
     dev = Responder(cfg, ns)

@@ -6,13 +6,11 @@ import re
 import can
 import pytest
 
-from amber_hil.robot import read_robot_file
 from amber_hil.drivers import cia402, imu
-from amber_hil.drivers.config import parse_can_config
+from amber_hil.config import can_config, load_robot_file
 from amber_hil.drivers.logs import ACCEPTED_FORMATS, LogFormatError, decode_log, spell_controlword, spell_statusword
 
-RAW = read_robot_file()
-CFG = parse_can_config(RAW, tuple(RAW["robot"]["joints"]))
+CFG = can_config(load_robot_file())
 COUNTS = 39113.8961
 
 

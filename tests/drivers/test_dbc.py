@@ -6,13 +6,18 @@ import cantools
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from amber_hil.robot import read_robot_file
 from amber_hil.drivers import cia402, imu, mit
-from amber_hil.drivers.config import parse_can_config
 from amber_hil.drivers.dbc import DbcError, dbc_text
 
-RAW = read_robot_file()
+from amber_hil.config import can_config, read_robot_document, validate_robot_file
+
+RAW = read_robot_document().doc
 JOINTS = tuple(RAW["robot"]["joints"])
+
+
+def parse_can_config(doc, check_budget=True):
+    """The CAN layout of a robot-file document (the packaged one, changed by a test)."""
+    return can_config(validate_robot_file(doc, lambda loc: "robot.toml"), check_budget=check_budget)
 
 
 def config(fd=True, mit_ankle=True):
@@ -25,7 +30,7 @@ def config(fd=True, mit_ankle=True):
     if mit_ankle:
         raw["drives"][5].update(protocol="mit", reply_id=0x7F0, kp=50.0, kd=1.0, p_min=-4.0, p_max=4.0, direction=-1,
                                 offset_rad=0.1)
-    return parse_can_config(raw, JOINTS)
+    return parse_can_config(raw)
 
 
 DBS = {fd: cantools.database.load_string(dbc_text(config(fd)), database_format="dbc") for fd in (True, False)}
@@ -102,7 +107,7 @@ def test_imu_emcy_heartbeat_nmt():
 def test_colliding_ids_across_channels_need_one_channel_at_a_time():
     raw = copy.deepcopy(RAW)
     raw["drives"][3]["node_id"] = 1  # right_hip on can1 reuses node 1 of can0
-    cfg = parse_can_config(raw, JOINTS)
+    cfg = parse_can_config(raw)
     with pytest.raises(DbcError, match="export one channel at a time"):
         dbc_text(cfg)
     db = cantools.database.load_string(dbc_text(cfg, ["can1"]), database_format="dbc")

@@ -4,18 +4,16 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from amber_hil.config import load_robot
 from amber_hil.robot import (
-    SOLE_HEEL_M,
-    SOLE_TOE_M,
     ConfigError,
     ModelTerms,
+    build_robot,
     compute_terms,
     constrained_dynamics,
     impact_map,
-    load_robot,
-    read_robot_file,
 )
-from amber_hil.robot.description import merge_robot_files
+from amber_hil.robot.description import DEFAULT_ROBOT_FILE
 
 ROBOT = load_robot()
 RNG = np.random.default_rng(7)
@@ -66,7 +64,7 @@ def test_squat_puts_both_soles_flat_on_the_ground():
         np.testing.assert_allclose(t.sole_pose[side], 0.0, atol=1e-12)
     assert 0.62 < t.com[1] < 0.67
     # COM above the support polygon [-heel, toe].
-    assert -SOLE_HEEL_M < t.com[0] < SOLE_TOE_M
+    assert -ROBOT.sole.heel_m < t.com[0] < ROBOT.sole.toe_m
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -131,37 +129,45 @@ def test_impact_map_zeroes_contact_velocity_and_matches_impulse(contacts):
     np.testing.assert_allclose(t.D @ (v_plus - v), J.T @ impulse, atol=1e-9)
 
 
-def test_limits_are_overridable_and_validated(tmp_path):
+def test_limits_come_from_the_robot_file_not_the_urdf(tmp_path):
     override = tmp_path / "robot.toml"
-    override.write_text("[limits]\ntorque_nm = 20.0\n")
+    override.write_text("[limits]\ntorque_nm = 20.0\nknee_rad = [0.1, 2.0]\n")
     robot = load_robot(override)
     assert np.all(robot.limits.torque_nm == 20.0)
     assert np.all(robot.model.effortLimit[3:] == 20.0)
-    bad = merge_robot_files(read_robot_file(), {"limits": {"knee_rad": [1.0, 0.5]}})
-    with pytest.raises(ConfigError, match=r"\[limits\] knee_rad must be \[lower, upper\]"):
-        load_robot(raw=bad)
-    bad = merge_robot_files(read_robot_file(), {"limits": {"torque_nm": -1}})
-    with pytest.raises(ConfigError, match=r"torque_nm must be a positive number"):
-        load_robot(raw=bad)
+    np.testing.assert_allclose(robot.model.lowerPositionLimit[[4, 7]], 0.1)
+    np.testing.assert_allclose(robot.model.upperPositionLimit[[4, 7]], 2.0)
+    # The URDF's own <limit> tags are placeholders the format requires; the model never keeps them.
+    urdf = pin.buildModelFromUrdf(str(DEFAULT_ROBOT_FILE.parent / "amber3.urdf"))
+    assert not np.allclose(urdf.effortLimit[3:], ROBOT.model.effortLimit[3:])
 
 
-def test_bad_robot_files_name_the_problem(tmp_path):
-    with pytest.raises(ConfigError, match="does not exist"):
-        load_robot(tmp_path / "nope.toml")
-    broken = tmp_path / "broken.toml"
-    broken.write_text("[limits\n")
-    with pytest.raises(ConfigError, match="not valid TOML"):
-        load_robot(broken)
-    wrong = merge_robot_files(read_robot_file(), {"robot": {"joints": ["left_hip"]}})
-    with pytest.raises(ConfigError, match=r"\[robot\] joints must name each of"):
-        load_robot(raw=wrong)
-    pose = merge_robot_files(read_robot_file(), {"initial_pose": {"knee_deg": -40.0}})
-    with pytest.raises(ConfigError, match=r"outside \[limits\]"):
-        load_robot(raw=pose)
+def test_sole_geometry_is_read_from_the_urdf_frames():
+    sole = ROBOT.sole
+    assert (sole.toe_m, sole.heel_m, sole.ankle_height_m) == pytest.approx((0.1524, 0.0508, 0.0508))
+    data = ROBOT.new_data()
+    q = ROBOT.squat_configuration()
+    pin.framesForwardKinematics(ROBOT.model, data, q)
+    for side in ("left", "right"):
+        toe = data.oMf[ROBOT.toe_frame[side]].translation
+        heel = data.oMf[ROBOT.heel_frame[side]].translation
+        mid = data.oMf[ROBOT.sole_frame[side]].translation
+        assert toe[0] - mid[0] == pytest.approx(sole.toe_m) and mid[0] - heel[0] == pytest.approx(sole.heel_m)
 
 
-def test_unknown_tables_in_a_robot_file_are_refused(tmp_path):
-    typo = tmp_path / "typo.toml"
-    typo.write_text("[limts]\ntorque_nm = 20.0\n")
-    with pytest.raises(ConfigError, match=r"unknown table\(s\) \[limts\]; allowed: \[robot\]"):
-        read_robot_file(typo)
+def test_a_urdf_that_does_not_fit_the_file_names_the_field(tmp_path):
+    values = dict(name="amber3", urdf="amber3.urdf", torque_nm=30.0, velocity_rad_s=6.0,
+                  position_rad={k: (-1.0, 1.0) for k in ("hip", "knee", "ankle")},
+                  initial_pose_rad={k: 0.0 for k in ("hip", "knee", "ankle")})
+    joints = ["left_hip", "left_knee", "left_ankle", "right_hip", "right_knee", "right_ankle"]
+    with pytest.raises(ConfigError, match=r"\[robot\] joints = .*must be listed in the URDF's model order") as exc:
+        build_robot(joints=list(reversed(joints)), **values)
+    assert exc.value.loc == ("robot", "joints")
+    with pytest.raises(ConfigError, match="no such file") as exc:
+        build_robot(joints=joints, **{**values, "urdf": str(tmp_path / "none.urdf")})
+    assert exc.value.loc == ("robot", "urdf")
+    text = (DEFAULT_ROBOT_FILE.parent / "amber3.urdf").read_text()
+    skewed = tmp_path / "skewed.urdf"
+    skewed.write_text(text.replace('<origin xyz="0.1524 0 -0.0508" rpy="0 0 0"/>', '<origin xyz="0.1524 0 -0.04" rpy="0 0 0"/>', 1))
+    with pytest.raises(ConfigError, match="left sole is not flat"):
+        build_robot(joints=joints, **{**values, "urdf": str(skewed)})

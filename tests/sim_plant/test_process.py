@@ -16,7 +16,7 @@ import can
 import numpy as np
 import pytest
 
-from amber_hil.robot.description import load_robot
+from amber_hil.config import load_robot
 from amber_hil.drivers import cia402
 from amber_hil.drivers.cia402 import State
 from amber_hil.drivers.config import parse_can_config

@@ -15,7 +15,8 @@ import time
 import numpy as np
 import pytest
 
-from amber_hil.robot import load_robot, read_robot_file
+from amber_hil.robot import read_robot_file
+from amber_hil.config import load_robot
 from amber_hil.drivers import cia402
 from amber_hil.drivers.actuator_bus import ActuatorBus
 from amber_hil.drivers.bus import close_buses, open_bus
