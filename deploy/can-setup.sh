@@ -18,7 +18,7 @@ Options:
   --vcan            virtual links for bench tests: created with `ip link add type vcan`,
                     MTU 72 (CAN FD) or 16 (--classic); no bit timing
   --config FILE     take the socketcan channels (name, fd, bitrate, dbitrate) from this robot file,
-                    merged over the packaged defaults by amber_hil.robot.read_robot_file
+                    merged over the packaged defaults and validated by amber_hil.config.load_robot_file
   --python PY       the python that has amber-hil installed, for --config (default: python3)
   --down            take the links down (vcan links are deleted)
   --force           reconfigure even when a link already matches
@@ -85,14 +85,16 @@ if [[ -n $config ]]; then
 import sys
 
 try:
-    from amber_hil.robot.description import read_robot_file
+    from amber_hil.config import AppConfigError, load_robot_file
 except ImportError as exc:
     sys.exit(f"--config needs the amber-hil package ({exc}); pass --python /opt/amber-hil/venv/bin/python")
-raw = read_robot_file(sys.argv[1])
-for ch in raw.get("can", {}).get("channels", []):
-    if ch.get("interface") == "socketcan":
-        fd = bool(ch.get("fd", False))
-        print(ch["name"], int(fd), int(ch.get("bitrate", 1000000)), int(ch.get("dbitrate") or 0))
+try:
+    robot_file = load_robot_file(sys.argv[1])
+except AppConfigError as exc:
+    sys.exit(str(exc))
+for ch in robot_file.can.channels:
+    if ch.interface == "socketcan":
+        print(ch.name, int(ch.fd), ch.bitrate, ch.dbitrate or 0)
 EOF
     ); then
         echo "can-setup.sh: could not read the channels of $config" >&2

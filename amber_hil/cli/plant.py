@@ -136,8 +136,9 @@ def build(args: argparse.Namespace) -> dict[str, Any]:
         drive_over["tx_loss"] = drive_over["rx_loss"] = args.frame_loss
     if args.frame_delay is not None:
         drive_over["tx_delay_cycles"] = args.frame_delay
-    drives = _flag_value("disturbance flags", "", lambda: plant_cfg.drives.updated(**drive_over))
-    plant_cfg = _flag_value("disturbance flags", "", lambda: plant_cfg.updated(**plant_over, drives=drives))
+    drives = _flag_value("--sensor-noise/--frame-loss/--frame-delay", "", lambda: plant_cfg.drives.updated(**drive_over))
+    plant_cfg = _flag_value("--mass-scale/--inertia-scale/--ground-step", "",
+                            lambda: plant_cfg.updated(**plant_over, drives=drives))
     drive_cfg = plant_cfg.drives
 
     names = [c.name for c in can_cfg.channels]

@@ -15,7 +15,7 @@ import pytest
 
 os.environ["RERUN_ANALYTICS"] = "0"
 
-from amber_hil.config import load_robot  # noqa: E402
+from amber_hil.config import load_robot, load_robot_file  # noqa: E402
 from amber_hil.telemetry.recorder import (  # noqa: E402
     TelemetryConfig,
     TelemetryError,
@@ -39,7 +39,7 @@ def robot():
 
 def documented_paths(robot) -> set[str]:
     """Entity paths in the docs table, with {joint} and {channel} expanded."""
-    channels = [c["name"] for c in robot.raw["can"]["channels"]]
+    channels = [c.name for c in load_robot_file().can.channels]
     section = DOC.read_text().split("\n## Entity paths\n", 1)[1].split("\n## ", 1)[0]
     paths = set()
     for line in section.splitlines():

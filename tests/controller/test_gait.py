@@ -7,8 +7,16 @@ import math
 import numpy as np
 import pytest
 
-from amber_hil.robot.description import SOLE_HEEL_M, SOLE_TOE_M
-from amber_hil.controller.gait import DS, SS, GaitConfigError, GaitParams, GaitSchedule
+from amber_hil.config import load_robot
+from amber_hil.controller.gait import DS, SS, GaitParams
+from amber_hil.controller.gait import GaitSchedule as _GaitSchedule
+
+SOLE = load_robot().sole  # the URDF's sole
+SOLE_HEEL_M, SOLE_TOE_M = SOLE.heel_m, SOLE.toe_m
+
+
+def GaitSchedule(params, **kw):  # noqa: N802 (the schedule on the robot's sole)
+    return _GaitSchedule(params, heel=SOLE_HEEL_M, toe=SOLE_TOE_M, **kw)
 
 N, DT = 30, 0.1
 
@@ -129,19 +137,21 @@ def test_zmp_goal_is_continuous_inside_bounds_and_moves_forward():
 
 
 def test_bad_config_is_rejected_with_the_field_named():
-    with pytest.raises(GaitConfigError, match=r"unknown \[gait\] key\(s\) \['t_swing'\]"):
-        GaitParams.from_toml({"t_swing": 1.0})
-    with pytest.raises(GaitConfigError, match="gait.t_ss"):
+    with pytest.raises(ValueError, match="t_swing"):
+        GaitParams.model_validate({"t_swing": 1.0})
+    with pytest.raises(ValueError, match="t_ss"):
         GaitParams(t_ss=-1.0)
-    with pytest.raises(GaitConfigError, match="gait.n_steps"):
+    with pytest.raises(ValueError, match="n_steps"):
         GaitParams(n_steps=True)
-    with pytest.raises(GaitConfigError, match="gait.n_steps"):
+    with pytest.raises(ValueError, match="n_steps"):
         GaitParams(n_steps=2.5)
-    with pytest.raises(GaitConfigError, match="gait.first_swing"):
+    with pytest.raises(ValueError, match="first_swing"):
         GaitParams(first_swing="middle")
-    with pytest.raises(GaitConfigError, match="gait.zmp_margin"):
+    with pytest.raises(ValueError, match="zmp_margin"):
         GaitParams(zmp_margin=0.2)
-    assert GaitParams.from_toml({"n_steps": 30, "t_ss": 2.0}) == GaitParams(n_steps=30)
+    with pytest.raises(ValueError, match="no single-support region"):
+        _GaitSchedule(GaitParams(zmp_margin=0.05), heel=0.04, toe=0.05)
+    assert GaitParams.model_validate({"n_steps": 30, "t_ss": 2.0}) == GaitParams(n_steps=30)
     g = GaitSchedule(GaitParams())
     with pytest.raises(ValueError, match="gait time must be >= 0"):
         g.phase(-0.1)

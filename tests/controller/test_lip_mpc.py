@@ -10,10 +10,16 @@ import scipy.sparse as sp
 
 from amber_hil.config import load_robot
 from amber_hil.controller.gait import GaitParams, GaitSchedule
-from amber_hil.controller.lip_mpc import LipMpc, MpcConfigError, MpcParams, lip_discrete, squat_com_height
+from amber_hil.controller.lip_mpc import LipMpc, lip_discrete, squat_com_height
+from amber_hil.controller.lip_mpc import MpcParams as _MpcParams
 
 ROBOT = load_robot()
 Z0 = squat_com_height(ROBOT)
+SOLE = ROBOT.sole
+
+
+def MpcParams(**kw):  # noqa: N802 (the LIP alone: capture weight 1e4, bridge at the first sample)
+    return _MpcParams(**{"w_capture": 1e4, "bridge_lead": None, **kw})
 SQUAT_COM_X = None
 
 
@@ -97,7 +103,7 @@ def blocks_cost(mpc, x0, goal, U):
 def test_qp_blocks_encode_eq19_cost_bounds_terminal_rows_and_bridge():
     p = MpcParams(z0=Z0)
     mpc = LipMpc(p)
-    g = GaitSchedule(GaitParams(n_steps=3))
+    g = GaitSchedule(GaitParams(n_steps=3), heel=SOLE.heel_m, toe=SOLE.toe_m)
     h = g.new_horizon(p.n, p.dt)
     g.horizon(1.37, h)
     x0 = np.array([0.04, 0.02, 0.045])
@@ -128,19 +134,19 @@ def test_qp_blocks_encode_eq19_cost_bounds_terminal_rows_and_bridge():
 
 
 def test_bad_inputs_are_rejected():
-    with pytest.raises(MpcConfigError, match="mpc.discretisation"):
+    with pytest.raises(ValueError, match="discretisation"):
         MpcParams(z0=Z0, discretisation="rk4")
-    with pytest.raises(MpcConfigError, match="mpc.z0 missing"):
-        MpcParams.from_toml({"dt": 0.1})
-    with pytest.raises(MpcConfigError, match=r"unknown \[mpc\] key"):
-        MpcParams.from_toml({"horizon": 3}, z0=Z0)
-    with pytest.raises(MpcConfigError, match="mpc.bridge_lead"):
+    with pytest.raises(ValueError, match="z0 is unset"):
+        LipMpc(MpcParams(dt=0.1))
+    with pytest.raises(ValueError, match="horizon"):
+        _MpcParams.model_validate({"horizon": 3, "z0": Z0})
+    with pytest.raises(ValueError, match="bridge_lead"):
         MpcParams(z0=Z0, bridge_lead=0.5)
-    with pytest.raises(MpcConfigError, match="mpc.w_input"):
+    with pytest.raises(ValueError, match="w_input"):
         MpcParams(z0=Z0, w_input=0.0)
-    assert MpcParams.from_toml({"terminal_constraints": True}, z0=Z0).terminal_constraints
+    assert _MpcParams.model_validate({"terminal_constraints": True, "z0": Z0}).terminal_constraints
     mpc = LipMpc(MpcParams(z0=Z0))
-    g = GaitSchedule(GaitParams())
+    g = GaitSchedule(GaitParams(), heel=SOLE.heel_m, toe=SOLE.toe_m)
     with pytest.raises(ValueError, match="new_horizon"):
         mpc.qp_blocks(np.zeros(3), g.new_horizon(20, 0.1))
     with pytest.raises(ValueError, match="finite"):
@@ -150,7 +156,7 @@ def test_bad_inputs_are_rejected():
 def lip_walk(n_steps=6, tick=0.01, push=None, solver="osqp", **mpc_kw):
     """Receding-horizon MPC on the exact LIP: apply U_0 over each tick, replan. Returns a record."""
     x_com0 = squat_com_x()
-    g = GaitSchedule(GaitParams(n_steps=n_steps), zmp_x0=x_com0)
+    g = GaitSchedule(GaitParams(n_steps=n_steps), heel=SOLE.heel_m, toe=SOLE.toe_m, zmp_x0=x_com0)
     mpc = LipMpc(MpcParams(z0=Z0, **mpc_kw), solver=solver)
     h = g.new_horizon(mpc.n, mpc.params.dt)
     Ad, Bd = lip_discrete(mpc.omega, tick, "zoh")
@@ -233,7 +239,7 @@ def test_warm_started_repeated_solves_match_clarabel(solver, terminal, reference
     p = MpcParams(z0=Z0, terminal_constraints=terminal)
     settings = dict(eps_abs=1e-7, eps_rel=1e-7, max_iter=10000) if solver == "osqp" else {}
     mpc = LipMpc(p, solver=solver, **settings)
-    g = GaitSchedule(GaitParams(n_steps=3), zmp_x0=0.03)
+    g = GaitSchedule(GaitParams(n_steps=3), heel=SOLE.heel_m, toe=SOLE.toe_m, zmp_x0=0.03)
     h = g.new_horizon(p.n, p.dt)
     x = np.array([0.03, 0.0, 0.03])
     Ad, Bd = lip_discrete(mpc.omega, 0.001, "zoh")

@@ -1,6 +1,5 @@
 """The sequential baseline: MPC-QP first, its COM acceleration a target of a CLF-QP with x_c an output."""
 
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -22,8 +21,7 @@ def run_until(ctrl, t_end, plant=None):
 
 
 def config():
-    base = ControllerConfig.from_toml({}, ROBOT)
-    return replace(base, gait=replace(base.gait, n_steps=2))
+    return ControllerConfig.build(ROBOT).with_gait(n_steps=2)
 
 
 def test_controllers_are_selected_by_name():

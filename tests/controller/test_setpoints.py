@@ -1,14 +1,11 @@
 """Torque → setpoints: the drive's PD law fed the setpoints gives back u* (docs/design.md §3)."""
 
-import copy
-
 import numpy as np
 import pytest
 
-from amber_hil.config import load_robot
+from amber_hil.config import load_robot, load_robot_file
 from amber_hil.controller.setpoints import (
     SetpointConfig,
-    SetpointConfigError,
     SetpointConverter,
     drive_gains,
     drive_torque,
@@ -16,6 +13,8 @@ from amber_hil.controller.setpoints import (
 from amber_hil.controller.types import ControlResult, RobotState, Setpoints
 
 ROBOT = load_robot()
+DRIVES = load_robot_file().drives
+GAINS = drive_gains(ROBOT, DRIVES)
 DT = 0.001
 
 
@@ -29,19 +28,9 @@ def tick(rng, q_spread=0.2, v_scale=1.0, a_scale=20.0, u_scale=25.0):
     return state, result
 
 
-def robot_with_gains(kp, kd):
-    raw = copy.deepcopy(dict(ROBOT.raw))
-    for i, drive in enumerate(raw["drives"]):
-        drive["kp"], drive["kd"] = kp[i], kd[i]
-    return load_robot(raw=raw)
-
-
 def test_gains_come_from_the_robot_file_by_joint_name():
-    raw = copy.deepcopy(dict(ROBOT.raw))
-    raw["drives"] = list(reversed(raw["drives"]))
-    for drive in raw["drives"]:
-        drive["kp"] = 100.0 + 10.0 * ROBOT.joint_names.index(drive["joint"])
-    kp, kd = drive_gains(load_robot(raw=raw))
+    drives = [d.updated(kp=100.0 + 10.0 * ROBOT.joint_index(d.joint)) for d in reversed(DRIVES)]
+    kp, kd = drive_gains(ROBOT, drives)
     assert kp.tolist() == [100.0, 110.0, 120.0, 130.0, 140.0, 150.0]
     assert kd.tolist() == [5.0] * 6
 
@@ -50,8 +39,7 @@ def test_setpoints_mode_reproduces_u_at_the_current_state():
     rng = np.random.default_rng(1)
     kp = np.array([200.0, 150.0, 300.0, 120.0, 250.0, 180.0])
     kd = np.array([5.0, 2.0, 8.0, 0.5, 4.0, 3.0])
-    robot = robot_with_gains(kp, kd)
-    conv = SetpointConverter(robot, SetpointConfig(mode="setpoints", period=DT))
+    conv = SetpointConverter(ROBOT, (kp, kd), DT, SetpointConfig(mode="setpoints"))
     out = Setpoints()
     for _ in range(200):
         state, result = tick(rng)
@@ -65,7 +53,7 @@ def test_setpoints_mode_reproduces_u_at_the_current_state():
 
 def test_feedforward_mode_reproduces_u_on_the_predicted_state():
     rng = np.random.default_rng(2)
-    conv = SetpointConverter(ROBOT, SetpointConfig(mode="feedforward", period=DT))
+    conv = SetpointConverter(ROBOT, GAINS, DT, SetpointConfig(mode="feedforward"))
     out = Setpoints()
     for _ in range(200):
         state, result = tick(rng)
@@ -84,7 +72,7 @@ def test_feedforward_mode_reproduces_u_on_the_predicted_state():
 
 
 def test_position_clamps_are_counted_per_joint():
-    conv = SetpointConverter(ROBOT, SetpointConfig(period=DT))
+    conv = SetpointConverter(ROBOT, GAINS, DT)
     state = RobotState(q=ROBOT.squat_configuration(), v=np.zeros(9))
     lower, upper = ROBOT.limits.position_rad.T
     state.q[4] = lower[1] + 0.01  # left knee 10 mrad above its stop
@@ -106,7 +94,7 @@ def test_position_clamps_are_counted_per_joint():
 
 
 def test_velocity_clamp_is_counted_and_the_position_term_keeps_the_torque():
-    conv = SetpointConverter(ROBOT, SetpointConfig(period=DT))
+    conv = SetpointConverter(ROBOT, GAINS, DT)
     state = RobotState(q=ROBOT.squat_configuration(), v=np.zeros(9))
     vmax = ROBOT.limits.velocity_rad_s[3]
     state.v[6] = vmax - 0.01  # right hip near its velocity limit, accelerating beyond it
@@ -122,7 +110,7 @@ def test_velocity_clamp_is_counted_and_the_position_term_keeps_the_torque():
 
 
 def test_feedforward_clamps_too():
-    conv = SetpointConverter(ROBOT, SetpointConfig(mode="feedforward", period=DT))
+    conv = SetpointConverter(ROBOT, GAINS, DT, SetpointConfig(mode="feedforward"))
     state = RobotState(q=ROBOT.squat_configuration(), v=np.zeros(9))
     state.q[8] = ROBOT.limits.position_rad[5, 1]
     state.v[8] = 1.0
@@ -132,7 +120,7 @@ def test_feedforward_clamps_too():
 
 
 def test_convert_fills_in_place():
-    conv = SetpointConverter(ROBOT)
+    conv = SetpointConverter(ROBOT, GAINS, DT)
     out = Setpoints()
     arrays = (out.position, out.velocity, out.torque_offset)
     state, result = tick(np.random.default_rng(3))
@@ -140,29 +128,13 @@ def test_convert_fills_in_place():
     assert all(a is b for a, b in zip(arrays, (out.position, out.velocity, out.torque_offset)))
 
 
-def test_config_from_toml_and_its_errors():
-    assert SetpointConfig.from_toml(None) == SetpointConfig("setpoints", 0.001)
-    assert SetpointConfig.from_toml({"mode": "feedforward", "period": 0.002}).mode == "feedforward"
-    with pytest.raises(SetpointConfigError, match=r"mode must be one of 'setpoints', 'feedforward'"):
-        SetpointConfig.from_toml({"mode": "both"})
-    with pytest.raises(SetpointConfigError, match=r"period must be a number of seconds in \(0, 0.1\]"):
-        SetpointConfig.from_toml({"period": 0})
-    with pytest.raises(SetpointConfigError, match="period"):
-        SetpointConfig.from_toml({"period": "1ms"})
-    with pytest.raises(SetpointConfigError, match="unknown field.*gain.*allowed: mode, period"):
-        SetpointConfig.from_toml({"gain": 3})
-
-
-def test_bad_drive_gains_name_the_joint():
-    raw = copy.deepcopy(dict(ROBOT.raw))
-    raw["drives"][2]["kp"] = 0.0
-    with pytest.raises(SetpointConfigError, match="left_ankle kp must be a number > 0"):
-        drive_gains(load_robot(raw=raw))
-    raw = copy.deepcopy(dict(ROBOT.raw))
-    del raw["drives"][4]
-    with pytest.raises(SetpointConfigError, match="no drive for joint.*right_knee"):
-        drive_gains(load_robot(raw=raw))
-    raw = copy.deepcopy(dict(ROBOT.raw))
-    raw["drives"][0]["kd"] = -1.0
-    with pytest.raises(SetpointConfigError, match="left_hip kd must be a number >= 0"):
-        drive_gains(load_robot(raw=raw))
+def test_config_and_gain_errors():
+    assert SetpointConfig().mode == "setpoints"
+    with pytest.raises(ValueError, match="setpoints"):
+        SetpointConfig(mode="both")
+    with pytest.raises(ValueError, match="no drive for joint.*right_knee"):
+        drive_gains(ROBOT, [d for d in DRIVES if d.joint != "right_knee"])
+    with pytest.raises(ValueError, match="K_p > 0"):
+        SetpointConverter(ROBOT, (np.zeros(6), np.ones(6)), DT)
+    with pytest.raises(ValueError, match="period"):
+        SetpointConverter(ROBOT, GAINS, 0.0)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import ruckig
 
-from amber_hil.controller.smoothing import SetpointSmoother, SmoothingConfig, SmoothingConfigError, SmoothingError
+from amber_hil.controller.smoothing import SetpointSmoother, SmoothingConfig, SmoothingError
 from amber_hil.controller.types import Setpoints
 
 DT = 0.001
@@ -103,29 +103,29 @@ def test_filter_before_reset_is_an_error():
 
 
 @pytest.mark.parametrize(
-    "table, message",
+    "table, field",
     [
-        ({"max_jerk": 0}, r"max_jerk must be a finite number > 0 rad/s\^3"),
-        ({"max_acceleration": -5.0}, "max_acceleration must be"),
-        ({"max_velocity": [1, 2, 3]}, "list of 6"),
-        ({"max_velocity": float("inf")}, "max_velocity must be a finite number"),
+        ({"max_jerk": 0}, "max_jerk"),
+        ({"max_acceleration": -5.0}, "max_acceleration"),
+        ({"max_velocity": [1, 2, 3]}, "max_velocity"),
+        ({"max_velocity": float("inf")}, "max_velocity"),
         ({"max_velocity": True}, "max_velocity"),
-        ({"enabled": "yes"}, "enabled must be true or false"),
-        ({"jerk": 1.0}, "unknown field.*jerk.*allowed: enabled, max_velocity"),
+        ({"enabled": "yes"}, "enabled"),
+        ({"jerk": 1.0}, "jerk"),
     ],
 )
-def test_invalid_config_is_rejected_with_the_field_named(table, message):
-    with pytest.raises(SmoothingConfigError, match=message):
-        SmoothingConfig.from_toml(table)
+def test_invalid_config_is_rejected_with_the_field_named(table, field):
+    with pytest.raises(ValueError, match=field):
+        SmoothingConfig.model_validate(table)
 
 
-def test_config_from_toml():
-    cfg = SmoothingConfig.from_toml({"enabled": False, "max_velocity": [1, 2, 3, 4, 5, 6], "max_jerk": 1000})
+def test_config_from_a_table():
+    cfg = SmoothingConfig.model_validate({"enabled": False, "max_velocity": [1, 2, 3, 4, 5, 6], "max_jerk": 1000})
     assert not cfg.enabled
     assert cfg.max_velocity == (1.0, 2.0, 3.0, 4.0, 5.0, 6.0)
     assert cfg.max_jerk == (1000.0,) * 6
-    assert SmoothingConfig.from_toml(None) == SmoothingConfig()
-    with pytest.raises(SmoothingConfigError, match="period"):
+    assert SmoothingConfig.model_validate({}) == SmoothingConfig()
+    with pytest.raises(ValueError, match="period"):
         SetpointSmoother(cfg, 0.0)
 
 
@@ -183,11 +183,11 @@ def test_a_jump_beyond_the_limits_is_replanned_then_the_stream_passes_again():
 def test_the_robot_file_limits_admit_the_touchdown_torque_step():
     """Mode "setpoints": a 24 N·m step of u* at K_p = 200 is a 0.12 rad step of q_d in one period;
     the robot file's [smoothing] passes it (the package defaults ramp it, which fails the walk)."""
-    from amber_hil.robot.description import read_robot_file
+    from amber_hil.config import load_robot_file
 
     step = np.zeros((3, 6))
     step[1:, 1] = 24.0 / 200.0
-    robot_file = SmoothingConfig.from_toml(read_robot_file(None)["smoothing"])
+    robot_file = load_robot_file().smoothing
     for cfg, unchanged in ((robot_file, True), (SmoothingConfig(), False)):
         f = SetpointSmoother(cfg, DT)
         f.reset(np.zeros(6), np.zeros(6))

@@ -8,22 +8,23 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from amber_hil.robot import SOLE_HEEL_M, SOLE_TOE_M, ModelTerms, compute_terms, constrained_dynamics
+from amber_hil.robot import ModelTerms, compute_terms, constrained_dynamics
 from amber_hil.config import load_robot
 from amber_hil.controller import make_controller
-from amber_hil.controller.config import ControllerConfig, ControllerConfigError, QpParams
+from amber_hil.controller.config import ControllerConfig, QpParams
 from amber_hil.controller.outputs import N_UBAR
 from amber_hil.controller.types import RobotState
 
 import plant_harness  # noqa: E402  (beside this file)
 
 ROBOT = load_robot()
+SOLE_HEEL_M, SOLE_TOE_M = ROBOT.sole.heel_m, ROBOT.sole.toe_m  # the URDF's sole
 DATA = Path(__file__).with_name("data")
 
 
 def config(**qp):
-    base = ControllerConfig.from_toml({}, ROBOT)
-    return replace(base, qp=replace(base.qp, **qp), gait=replace(base.gait, n_steps=2))
+    base = ControllerConfig.build(ROBOT, qp=QpParams(**qp))
+    return base.with_gait(n_steps=2)
 
 
 def run_until(ctrl, t_end, plant=None):
@@ -131,7 +132,7 @@ def test_an_infeasible_qp_relaxes_then_falls_back_then_faults():
     box = P.r_box.start
     for prob in (P, F):
         prob.l[box + 7] = prob.l[box + 10] = 1e4  # F_z ≥ 10 kN on both feet: infeasible with friction/torques
-    ctrl.config = replace(ctrl.config, qp=replace(ctrl.config.qp, min_normal_force=1e4))
+    ctrl.config = replace(ctrl.config, qp=ctrl.config.qp.updated(min_normal_force=1e3))  # > the weight (276 N) on each foot
     statuses = []
     for _ in range(5):
         ctrl.step(state, out)
@@ -164,12 +165,12 @@ def test_zmp_slack_problem_recovers_a_tight_zmp_bound():
 
 
 def test_config_errors_name_the_field():
-    with pytest.raises(ControllerConfigError, match="solver"):
+    with pytest.raises(ValueError, match="solver"):
         QpParams(solver="cplex")
-    with pytest.raises(ControllerConfigError, match="fallback_budget"):
+    with pytest.raises(ValueError, match="fallback_budget"):
         QpParams(fallback_budget=-1)
-    with pytest.raises(ControllerConfigError, match="unknown key"):
-        ControllerConfig.from_toml({"controller": {"epsilon": 0.1}}, ROBOT)
+    with pytest.raises(ValueError, match="epsilon"):
+        QpParams.model_validate({"epsilon": 0.1})
     with pytest.raises(ValueError, match="unknown controller"):
         make_controller("mpc", ROBOT)
 
@@ -206,7 +207,7 @@ def test_osqp_matches_clarabel_on_recorded_walk_qps(reference_qp):
 
 def test_terminal_constraints_switch_adds_two_rows_and_still_solves():
     base = config()
-    cfg = replace(base, mpc=replace(base.mpc, terminal_constraints=True))
+    cfg = replace(base, mpc=base.mpc.updated(terminal_constraints=True))
     ctrl = make_controller("unified", ROBOT, cfg)
     plain = make_controller("unified", ROBOT, base)
     assert ctrl.problem.m == plain.problem.m + 2

@@ -34,7 +34,8 @@ def make(fd=True, mit_right_ankle=False):
             c["fd"] = False
             c.pop("dbitrate")
     if mit_right_ankle:
-        raw["drives"][5].update(protocol="mit", reply_id=0x7F0, kp=50.0, kd=1.0)
+        raw["drives"][5].update(protocol="mit", reply_id=0x7F0, kp=50.0, kd=1.0, t_min=-30.0, t_max=30.0)
+        del raw["drives"][5]["counts_per_rad"], raw["drives"][5]["rated_torque_nm"]
     if not fd:
         raw["can"]["rate_hz"] = 100  # classic CAN carries the 6 drives only at a lower rate
     cfg = parse_can_config(raw)

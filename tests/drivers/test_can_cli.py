@@ -102,9 +102,9 @@ def test_the_largest_flag_layouts_are_accepted(capsys):
 @pytest.mark.parametrize(
     "toml, message",
     [
-        ("[limits]\ntorque_nm = -3\n", "robot file: [limits] torque_nm must be a positive number, got -3"),
-        ("[initial_pose]\nknee_deg = 'bent'\n", "robot file: [initial_pose] knee_deg must be a number of degrees"),
-        ("[nonsense]\nx = 1\n", "unknown table(s) [nonsense]"),
+        ("[limits]\ntorque_nm = -3\n", "robot.toml: [limits] torque_nm = -3: must be a finite number > 0"),
+        ("[initial_pose]\nknee_deg = 'bent'\n", 'robot.toml: [initial_pose] knee_deg = "bent": must be a finite number'),
+        ("[nonsense]\nx = 1\n", "robot.toml: [nonsense]: unknown table"),
     ],
 )
 @pytest.mark.parametrize("tool", [["budget"], ["dbc"], ["decode", "unused.log"]])

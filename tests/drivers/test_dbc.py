@@ -29,7 +29,9 @@ def config(fd=True, mit_ankle=True):
             c.pop("dbitrate")
     if mit_ankle:
         raw["drives"][5].update(protocol="mit", reply_id=0x7F0, kp=50.0, kd=1.0, p_min=-4.0, p_max=4.0, direction=-1,
+                                t_min=-30.0, t_max=30.0,
                                 offset_rad=0.1)
+        del raw["drives"][5]["counts_per_rad"], raw["drives"][5]["rated_torque_nm"]
     return parse_can_config(raw)
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from amber_hil.robot.description import read_robot_file
+from amber_hil.config import read_robot_document
 
 CLI = [sys.executable, "-c", "import sys; from amber_hil.cli import main; sys.exit(main(sys.argv[1:]))"]
 # This host is shared and slow: give realtime feedback most of the period and a long stale budget.
@@ -124,7 +124,7 @@ def test_sigint_stops_a_realtime_sim_the_safe_way(tmp_path, loop_config):
 
 def test_run_drives_a_robot_on_its_own_channels(tmp_path):
     # A robot file whose channels are udp_multicast groups named for this test; a plant serves them.
-    raw = read_robot_file()
+    raw = read_robot_document().doc
     tag = f"t{os.getpid()}"
     names = {c["name"]: f"{tag}{c['name']}" for c in raw["can"]["channels"]}
     lines = ["[can]", "rate_hz = 200", "max_load_pct = 70.0"]

@@ -1,7 +1,7 @@
 """[can], [[can.channels]], [imu], [[drives]]: bit rates, the FD data phase, node ids, each protocol's own fields."""
 
 import pytest
-from conftest import problems
+from robot_files import problems
 
 
 @pytest.mark.parametrize("change, line", [

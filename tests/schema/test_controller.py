@@ -1,7 +1,7 @@
 """[gait], [mpc], [smoothing], [controller]: the walk's ranges are ops' `set` ranges; the tables' own rules."""
 
 import pytest
-from conftest import problems
+from robot_files import problems
 
 from amber_hil.ops.commands import GAIT_PARAMETERS, CommandError, check_parameters
 from amber_hil.schema.controller import GAIT_SET_FIELDS, GaitParams, MpcParams, SmoothingConfig

@@ -5,7 +5,7 @@ import copy
 import math
 
 import pytest
-from conftest import problems, write
+from robot_files import problems, write
 
 from amber_hil.cli import main
 from amber_hil.config import AppConfigError, load_app_config, load_robot_file

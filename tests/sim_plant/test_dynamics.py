@@ -8,9 +8,9 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from amber_hil.robot.description import SOLE_HEEL_M, SOLE_TOE_M, load_robot
+from amber_hil.config import load_robot
 from amber_hil.robot.model_terms import ModelTerms, compute_terms, constrained_dynamics
-from amber_hil.sim_plant.dynamics import HybridPlant, PlantConfig, PlantConfigError, Push
+from amber_hil.sim_plant.dynamics import HybridPlant, PlantConfig, Push
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +50,7 @@ def test_without_torque_the_robot_falls_with_a_reason_and_a_time(robot):
 
 @pytest.mark.parametrize("impulse", [60.0, -40.0])
 def test_after_a_tip_the_robot_keeps_falling_about_the_sole_edge_until_it_lies_on_the_ground(robot, impulse):
-    plant = HybridPlant(robot, PlantConfig(pushes=(Push(time_s=0.0, impulse_ns=impulse, duration_s=0.1),)))
+    plant = HybridPlant(robot, PlantConfig(push=(Push(time_s=0.0, impulse_ns=impulse, duration_s=0.1),)))
     hold = HoldPD(robot.initial_pose_rad)
     while not plant.fallen:
         plant.advance(0.01, hold)
@@ -83,7 +83,7 @@ def test_holding_the_squat_it_stands_10_s_flat_with_the_cop_inside_the_soles(rob
             x, z, pitch = plant.sole_pose(side)
             assert abs(z) < 1e-6 and abs(pitch) < 1e-6
             cop = plant.cop(side)
-            assert x - SOLE_HEEL_M <= cop <= x + SOLE_TOE_M
+            assert x - robot.sole.heel_m <= cop <= x + robot.sole.toe_m
             assert plant.contact_force[3 * i + 1] > 0
     assert plant.t == pytest.approx(10.0)
     assert plant.counters["slip"] == plant.counters["tip"] == plant.counters["liftoff"] == 0
@@ -179,7 +179,7 @@ def test_a_force_outside_the_friction_cone_is_a_slip(robot):
 
 
 def test_a_push_changes_the_momentum_by_its_impulse_plus_the_ground_impulse(robot):
-    plant = HybridPlant(robot, PlantConfig(pushes=(Push(time_s=0.05, impulse_ns=5.0),)))
+    plant = HybridPlant(robot, PlantConfig(push=(Push(time_s=0.05, impulse_ns=5.0),)))
     plant.advance(0.1, HoldPD(robot.initial_pose_rad))
     pushes = [e for e in plant.events if e.kind == "push"]
     assert len(pushes) == 1 and pushes[0].t == pytest.approx(0.05)
@@ -200,7 +200,7 @@ def test_a_push_changes_the_momentum_by_its_impulse_plus_the_ground_impulse(robo
 
 
 def test_a_hard_push_makes_it_fall_forward(robot):
-    plant = HybridPlant(robot, PlantConfig(pushes=(Push(time_s=0.0, impulse_ns=60.0, duration_s=0.1),)))
+    plant = HybridPlant(robot, PlantConfig(push=(Push(time_s=0.0, impulse_ns=60.0, duration_s=0.1),)))
     plant.advance(2.0, HoldPD(robot.initial_pose_rad))
     assert plant.fallen
 
@@ -239,28 +239,28 @@ def test_durations_must_be_whole_substeps(robot):
     assert plant.t == 0.0
 
 
-def test_config_from_toml_and_its_errors():
-    cfg = PlantConfig.from_toml(
+def test_config_from_a_table_and_its_errors():
+    cfg = PlantConfig.model_validate(
         {"substep_s": 0.25e-3, "friction_mu": 0.6, "torso_pitch_range_rad": [-1.0, 1.0],
          "push": [{"time_s": 1.0, "impulse_ns": 10.0}]}
     )
     assert cfg.substep_s == 0.25e-3 and cfg.torso_pitch_range_rad == (-1.0, 1.0)
-    assert cfg.pushes == (Push(1.0, 10.0, 0.0),)
-    with pytest.raises(PlantConfigError, match="substep_s must be <= 0.0005"):
-        PlantConfig.from_toml({"substep_s": 1e-3})
-    with pytest.raises(PlantConfigError, match="unknown key.*'mu'"):
-        PlantConfig.from_toml({"mu": 0.5})
-    with pytest.raises(PlantConfigError, match="slip_action must be one of"):
+    assert cfg.pushes == (Push(time_s=1.0, impulse_ns=10.0, duration_s=0.0),)
+    with pytest.raises(ValueError, match="substep_s"):
+        PlantConfig.model_validate({"substep_s": 1e-3})
+    with pytest.raises(ValueError, match="mu"):
+        PlantConfig.model_validate({"mu": 0.5})
+    with pytest.raises(ValueError, match="slip_action"):
         PlantConfig(slip_action="ignore")
-    with pytest.raises(PlantConfigError, match="torso_height_range_m"):
+    with pytest.raises(ValueError, match="torso_height_range_m"):
         PlantConfig(torso_height_range_m=(1.0, 0.5))
-    with pytest.raises(PlantConfigError, match="push 0"):
-        PlantConfig(pushes=(Push(-1.0, 1.0),))
+    with pytest.raises(ValueError, match="time_s"):
+        PlantConfig(push=({"time_s": -1.0, "impulse_ns": 1.0},))
     assert math.isinf(PlantConfig().ground_step_x_m)
-    with pytest.raises(PlantConfigError, match="impact_duration_s must be a positive number"):
+    with pytest.raises(ValueError, match="impact_duration_s"):
         PlantConfig(impact_duration_s=0.0)
-    with pytest.raises(PlantConfigError, match="unloaded_weight_fraction must be <= 0.1"):
-        PlantConfig.from_toml({"unloaded_weight_fraction": 0.5})
+    with pytest.raises(ValueError, match="unloaded_weight_fraction"):
+        PlantConfig.model_validate({"unloaded_weight_fraction": 0.5})
 
 
 def test_a_knee_on_the_ground_ends_the_run(robot):

@@ -16,10 +16,10 @@ import can
 import numpy as np
 import pytest
 
-from amber_hil.config import load_robot
+from amber_hil.config import can_config as can_config_of
+from amber_hil.config import load_robot, load_robot_file, read_robot_document, validate_robot_file
 from amber_hil.drivers import cia402
 from amber_hil.drivers.cia402 import State
-from amber_hil.drivers.config import parse_can_config
 from amber_hil.sim_plant.drives import EMCY_REFERENCE_LIMIT, DriveBank, DriveEmulationConfig
 from amber_hil.sim_plant.process import PlantProcess
 
@@ -36,7 +36,7 @@ def robot():
 
 @pytest.fixture(scope="module")
 def can_config(robot):
-    return parse_can_config(robot.raw, robot.joint_names)
+    return can_config_of(load_robot_file())
 
 
 class Rig:
@@ -368,27 +368,26 @@ def test_cli_plant_rejects_bad_flags_clearly(capsys):
     assert main(["plant", "--push", "1"]) == 2
     assert "--push takes T,IMPULSE" in capsys.readouterr().err
     assert main(["plant", "--mass-scale", "-1"]) == 2
-    assert "mass_scale must be a positive number" in capsys.readouterr().err
+    assert "--mass-scale/--inertia-scale/--ground-step: mass_scale = -1.0: Input should be greater than 0" in \
+        capsys.readouterr().err
 
 
 def test_drive_config_errors_name_the_key():
-    from amber_hil.sim_plant.drives import DriveConfigError
-
-    with pytest.raises(DriveConfigError, match="quick_stop_option"):
+    with pytest.raises(ValueError, match="quick_stop_option"):
         DriveEmulationConfig(quick_stop_option=9)
-    with pytest.raises(DriveConfigError, match="unknown key"):
-        DriveEmulationConfig.from_toml({"watchdog": 1})
-    with pytest.raises(DriveConfigError, match="tx_loss"):
-        dataclasses.replace(DriveEmulationConfig(), tx_loss=1.5)
+    with pytest.raises(ValueError, match="watchdog"):
+        DriveEmulationConfig.model_validate({"watchdog": 1})
+    with pytest.raises(ValueError, match="tx_loss"):
+        DriveEmulationConfig().updated(tx_loss=1.5)
 
 
 def test_an_mit_motor_answers_every_frame_and_runs_its_pd(robot):
     from amber_hil.drivers import mit
 
-    raw = dict(robot.raw)
-    raw["drives"] = [dict(d) for d in robot.raw["drives"]]
-    raw["drives"][0].update(protocol="mit", reply_id=0x7F0)
-    cfg = parse_can_config(raw, robot.joint_names)
+    raw = read_robot_document().doc
+    raw["drives"][0].update(protocol="mit", reply_id=0x7F0, t_min=-30.0, t_max=30.0)
+    del raw["drives"][0]["counts_per_rad"], raw["drives"][0]["rated_torque_nm"]
+    cfg = can_config_of(validate_robot_file(raw, lambda loc: "robot.toml"))
     bank = DriveBank(robot, cfg, DriveEmulationConfig(watchdog_s=0.01))
     q, v, out = robot.squat_configuration(), np.zeros(9), np.zeros(6)
     bank.set_plant_state(q, v, 0.0, 0.0)

@@ -8,20 +8,17 @@ The robot's channels can0/can1 are mapped onto vcan0/vcan1; the robot file is ot
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import time
 
 import numpy as np
 import pytest
 
-from amber_hil.robot import read_robot_file
-from amber_hil.config import load_robot
+from amber_hil.config import can_config, read_robot_document, robot_description, validate_robot_file
 from amber_hil.drivers import cia402
 from amber_hil.drivers.actuator_bus import ActuatorBus
 from amber_hil.drivers.bus import close_buses, open_bus
 from amber_hil.drivers.cia402 import State
-from amber_hil.drivers.config import parse_can_config
 from amber_hil.sim_plant.process import BusSpec, PlantProcess
 from amber_hil.sim_plant.process import open_buses as open_plant_buses
 
@@ -39,7 +36,7 @@ LAYOUTS = {
 
 
 def robot_file(fd: bool, rate_hz: int) -> dict:
-    raw = copy.deepcopy(read_robot_file())
+    raw = read_robot_document().doc
     raw["can"]["rate_hz"] = rate_hz
     for channel in raw["can"]["channels"]:
         channel["interface"] = "socketcan"
@@ -53,8 +50,9 @@ class Rig:
     """Plant thread + master on two sets of sockets on the same vcan links."""
 
     def __init__(self, raw: dict, interface: str = "socketcan", **plant_kwargs) -> None:
-        self.robot = load_robot(raw=raw)
-        self.cfg = parse_can_config(raw, self.robot.joint_names)
+        file = validate_robot_file(raw, lambda loc: "robot.toml")
+        self.robot = robot_description(file)
+        self.cfg = can_config(file)
         links = LINKS if interface == "socketcan" else {n: f"rig-{time.monotonic_ns()}-{n}" for n in LINKS}
         self.plant_buses = open_plant_buses(BusSpec(interface, links), self.cfg)
         self.master_buses = {c.name: open_bus(dataclasses.replace(c, name=links[c.name]), interface)
