@@ -16,7 +16,6 @@ import sys
 from typing import Any
 
 
-
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("config", help="robot file: JSON Schema, check a file")
     sub = p.add_subparsers(dest="config_command", metavar="TOOL", required=True)

@@ -18,7 +18,6 @@ import threading
 from pathlib import Path
 from typing import Any
 
-
 INTERFACES = ("socketcan", "virtual", "udp_multicast")
 # Nominal sensor noise that --sensor-noise X multiplies: 1 encoder count, 0.1 mrad, 1 mrad/s.
 NOMINAL_ENCODER_NOISE_COUNTS = 1.0
@@ -87,7 +86,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def build(args: argparse.Namespace) -> dict[str, Any]:
     """Validate everything and build the configs (nothing is opened): robot, can, plant, drives, bus spec."""
-    from amber_hil.config import apply_overrides, can_config, read_robot_document, robot_description, validate_robot_file
+    from amber_hil.config import (
+        apply_overrides,
+        can_config,
+        read_robot_document,
+        robot_description,
+        validate_robot_file,
+    )
     from amber_hil.schema.plant import Push
     from amber_hil.sim_plant.process import BusSpec
 
@@ -113,8 +118,8 @@ def build(args: argparse.Namespace) -> dict[str, Any]:
     pushes = list(plant_cfg.push)
     for text in args.push:
         v = _numbers("--push", text, "T,IMPULSE[,DURATION]", (2, 3))
-        pushes.append(_flag_value("--push", text, lambda: Push(time_s=v[0], impulse_ns=v[1],
-                                                               duration_s=v[2] if len(v) == 3 else 0.0)))
+        push = dict(time_s=v[0], impulse_ns=v[1], duration_s=v[2] if len(v) == 3 else 0.0)
+        pushes.append(_flag_value("--push", text, lambda push=push: Push(**push)))
     plant_over["push"] = tuple(pushes)
     if args.mass_scale is not None:
         plant_over["mass_scale"] = args.mass_scale
@@ -136,7 +141,8 @@ def build(args: argparse.Namespace) -> dict[str, Any]:
         drive_over["tx_loss"] = drive_over["rx_loss"] = args.frame_loss
     if args.frame_delay is not None:
         drive_over["tx_delay_cycles"] = args.frame_delay
-    drives = _flag_value("--sensor-noise/--frame-loss/--frame-delay", "", lambda: plant_cfg.drives.updated(**drive_over))
+    drives = _flag_value("--sensor-noise/--frame-loss/--frame-delay", "",
+                         lambda: plant_cfg.drives.updated(**drive_over))
     plant_cfg = _flag_value("--mass-scale/--inertia-scale/--ground-step", "",
                             lambda: plant_cfg.updated(**plant_over, drives=drives))
     drive_cfg = plant_cfg.drives

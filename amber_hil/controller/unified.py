@@ -25,7 +25,7 @@ w·(½UᵀH_pU + f_pᵀU) (21); ½zᵀPz + qᵀz for the solver.
 The bridge's ZMP sample ([mpc] bridge_lead τ, x_z(t + τ) = x_z0 + τ·U₀): this controller's default
 is τ = the control period, the plan's ZMP at the next tick, so the robot's LIP ZMP x_c − (z₀/g)ẍ_c
 IS the plan's continuous ZMP. The measured alternative, the plan's first sample x_z[1] (τ = ΔT =
-0.1 s, LipMpc's default), makes the robot's ZMP lead the plan by 0.1 s·U₀: with it the robot
+0.1 s, bridge_lead unset), makes the robot's ZMP lead the plan by 0.1 s·U₀: with it the robot
 falls in the first single support (tip at 2.6 s, 105 QP failures, TABLE I, 30-step walk), with
 τ = 1 ms it walks 30 steps with no failure. x_z0, the plan's ZMP "now", is the previous tick's
 plan propagated by one period (x_z0 ← x_z0 + Δt·U₀); the COM (x_c, ẋ_c) of x₀ is measured.

@@ -83,7 +83,10 @@ class Imu(Section):
 
 
 class Drive(Section):
-    """[[drives]]: one joint's drive. CiA 402 drives need counts_per_rad and rated_torque_nm; MIT motors take reply_id and the firmware ranges."""
+    """[[drives]]: one joint's drive.
+
+    CiA 402 drives need counts_per_rad and rated_torque_nm; MIT motors take reply_id and the firmware ranges.
+    """
 
     joint: str = Field(min_length=1, description="The [robot] joint it moves.")
     channel: str = Field(min_length=1, description="The [[can.channels]] name it is on.")
@@ -93,7 +96,8 @@ class Drive(Section):
     offset_rad: float = Field(0.0, ge=-math.pi, le=math.pi, description="Joint angle at encoder zero, rad.")
     counts_per_rad: float | None = Field(None, gt=0, le=1e9, description="Encoder counts per joint radian (CiA 402).")
     rated_torque_nm: float | None = Field(None, gt=0, le=1000,
-                                          description="Joint-side rated torque, N*m; 0x6071/0x6077/0x60B2 are per mille of it (CiA 402).")
+                                          description="Joint-side rated torque, N*m; 0x6071/0x6077/0x60B2 are per "
+                                                      "mille of it (CiA 402).")
     kp: float = Field(gt=0, le=1e5, description="The drive's position-loop gain K_p, N*m/rad.")
     kd: float = Field(ge=0, le=1e3, description="The drive's velocity gain K_d, N*m*s/rad.")
     reply_id: int = Field(0, ge=0, le=0x7FF, description="MIT only: the 11-bit id the motor answers on.")

@@ -26,7 +26,7 @@ def _unit(unit: str) -> dict:
 
 
 class QpParams(Section):
-    """[controller]: the instantaneous rows (10, 11), the bridge (22) and the QP solver of the unified/sequential controllers."""
+    """[controller]: the instantaneous rows (10, 11), the bridge (22) and the QP solver of the walking controllers."""
 
     solver: Literal["osqp", "daqp"] = Field("daqp", description="QP backend.")
     regularisation_torque: float = Field(1.0e-4, gt=0, le=1.0,
@@ -42,11 +42,13 @@ class QpParams(Section):
     zmp_slack_weight: float = Field(1.0e6, gt=0, le=1e12,
                                     description="Weight of the ZMP slack of the fallback problem.")
     plan_torque_fraction: float = Field(0.9, gt=0, le=1.0,
-                                        description="The plan's ZMP region: sole within this share of u_max/(M g) of the ankle.")
+                                        description="The plan's ZMP region: the sole within this share of "
+                                                    "u_max/(M g) of the ankle.")
     fallback_budget: int = Field(20, ge=0, le=10_000,
                                  description="Ticks the last good solution may be reused before a fault.")
     post_impact_com_velocity_zeroing: bool = Field(True,
-                                                   description="The planner ignores the impact's COM velocity jump (paper §IV).")
+                                                   description="The planner ignores the impact's COM velocity jump "
+                                                               "(paper §IV).")
     impact_window_s: float = Field(0.1, ge=0, le=1.0,
                                    description="How long after a touchdown the planner ignores the jump, s.")
     touchdown_depth: float = Field(0.001, ge=0, le=0.05,
@@ -56,7 +58,8 @@ class QpParams(Section):
     hover_height: float = Field(0.002, ge=0, le=0.05,
                                 description="A support foot the touchdown impulse lifted is held this high, m.")
     trailing_foot_unloaded: bool = Field(False,
-                                         description="Plan DS on the front sole only (false: rear heel to front toe, eq. 18).")
+                                         description="Plan DS on the front sole only (false: rear heel to "
+                                                     "front toe, eq. 18).")
     transfer_window_s: float = Field(0.5, ge=0, le=5.0,
                                      description="End of SS in which the plan's ZMP must already be on both soles, s.")
 
@@ -90,7 +93,13 @@ class GaitParams(Section):
 
 
 class MpcParams(Section):
-    """[mpc]: the LIP-MPC of paper §III-D (eqs. 16-21) and the bridge's ZMP sample (22)."""
+    """[mpc]: the LIP-MPC of paper §III-D (eqs. 16-21) and the bridge's ZMP sample (22).
+
+    Two defaults are the whole-body controller's, not the LIP's alone: `bridge_lead` = one control
+    period (the bridge (22) ties the robot's ZMP to the plan's at the next tick; with the first plan
+    sample, 0.1 s ahead, the COM overshot the stance foot in the first step) and `w_capture` = 100 (at
+    10 the plan's COM diverges inside the horizon). The LIP-only tests use 1e4 and the first sample.
+    """
 
     z0: float | None = Field(None, gt=0, le=2.0, description="LIP COM height, m; unset: the start squat's COM height.")
     dt: float = Field(0.1, gt=0, le=1.0, description="Sample time Delta T, s (TABLE I).")
@@ -100,9 +109,11 @@ class MpcParams(Section):
     w_zmp: float = Field(1.0, ge=0, le=1e6, description="omega_2 on |X_z - X_z^goal|^2, m^-2.")
     w_capture: float = Field(100.0, ge=0, le=1e9, description="Weight on the scaled terminal capture residual, m^-2.")
     discretisation: Literal["zoh", "euler"] = Field("zoh",
-                                                    description="Exact zero-order hold or the paper's forward Euler (5).")
+                                                    description="Exact zero-order hold or the paper's forward "
+                                                                "Euler (5).")
     terminal_constraints: bool = Field(False,
-                                       description="Terminal equalities (17-18): the pendulum at rest over the last goal.")
+                                       description="Terminal equalities (17-18): the pendulum at rest "
+                                                   "over the last goal.")
     terminal_goal: Literal["rest"] = Field("rest", description="The terminal rule.")
     bridge_lead: float | None = Field(1.0e-3, gt=0, le=1.0,
                                       description="tau of the bridge ZMP x_z(t + tau), s, at most dt; unset: dt.")

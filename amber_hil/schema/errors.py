@@ -37,8 +37,9 @@ def at(prefix: tuple[str | int, ...], build: Callable[[], T]) -> T:
         return build()
     except ValidationError as exc:
         raise ValidationError.from_exception_data(exc.title, [
-            InitErrorDetails(type=PydanticCustomError(e["type"], "{problem}", {**e.get("ctx", {}), "problem": e["msg"]}),
-                             loc=(*prefix, *e["loc"]), input=e["input"])
+            InitErrorDetails(
+                type=PydanticCustomError(e["type"], "{problem}", {**e.get("ctx", {}), "problem": e["msg"]}),
+                loc=(*prefix, *e["loc"]), input=e["input"])
             for e in exc.errors(include_url=False)
         ]) from None
 

@@ -42,7 +42,7 @@ class RobotTable(Section):
 
 
 class Limits(Section):
-    """[limits]: the software limits of every joint, used by the QP, the setpoint clamp, the loop check and the plant's drives."""
+    """[limits]: every joint's software limits: the QP, the setpoint clamp, the loop's check and the plant's drives."""
 
     torque_nm: float = Field(gt=0, le=1000,
                              description="Joint torque bound, N*m (no larger than any drive's rated_torque_nm).")
@@ -53,8 +53,9 @@ class Limits(Section):
 
     @model_validator(mode="after")
     def _ordered(self) -> Limits:
-        raise_problems("Limits", [((f"{k}_rad",), getattr(self, f"{k}_rad"), "lower must be < upper")
-                                  for k in JOINT_KINDS if not getattr(self, f"{k}_rad")[0] < getattr(self, f"{k}_rad")[1]])
+        ranges = {k: self.position_rad(k) for k in JOINT_KINDS}
+        raise_problems("Limits", [((f"{k}_rad",), r, "lower must be < upper")
+                                  for k, r in ranges.items() if not r[0] < r[1]])
         return self
 
     def position_rad(self, kind: str) -> tuple[float, float]:

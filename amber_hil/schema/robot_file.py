@@ -20,7 +20,7 @@ from amber_hil.schema.section import Section
 
 
 class RobotFile(Section):
-    """A robot file (amber3.toml, or a file merged over it with --config): the robot, its CAN layout, controller, loop and plant."""
+    """A robot file (amber3.toml, or a file merged over it): the robot, its CAN layout, controller, loop and plant."""
 
     robot: RobotTable = Field(default_factory=RobotTable, description="[robot]: name, URDF, joints in model order.")
     limits: Limits = Field(description="[limits]: joint torque, speed and angle limits.")
@@ -57,7 +57,8 @@ class RobotFile(Section):
         seen: set[str] = set()
         for i, d in enumerate(self.drives):
             if d.joint not in self.robot.joints:
-                problems.append((("drives", i, "joint"), d.joint, f"not a [robot] joint; one of {', '.join(self.robot.joints)}"))
+                problems.append((("drives", i, "joint"), d.joint,
+                                 f"not a [robot] joint; one of {', '.join(self.robot.joints)}"))
             elif d.joint in seen:
                 problems.append((("drives", i, "joint"), d.joint, "listed twice; one drive per joint"))
             seen.add(d.joint)
@@ -83,8 +84,8 @@ class RobotFile(Section):
         for i, d in enumerate(self.drives):
             key = (d.channel, d.node_id)
             if key in users:
-                problems.append((("drives", i, "node_id"), d.node_id,
-                                 f"already used by {users[key]} on channel {d.channel}; node ids are unique per channel"))
+                problem = f"already used by {users[key]} on channel {d.channel}; node ids are unique per channel"
+                problems.append((("drives", i, "node_id"), d.node_id, problem))
             else:
                 users[key] = f"drive {d.joint}"
         return problems

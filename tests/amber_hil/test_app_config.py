@@ -72,53 +72,6 @@ def test_a_zmp_margin_the_urdf_sole_cannot_hold_is_refused():
     assert app.controller_config().gait.zmp_margin == 0.01
 
 
-def test_the_packaged_file_is_not_modified_by_overrides():
-    load_app_config(rate_hz=200, bus=BusOverride("virtual"))
-    c = load_app_config()
-    assert c.rate_hz == 1000.0 and {ch.interface for ch in c.can.channels} == {"socketcan"}
-
-
-@pytest.mark.parametrize(
-    "text, words",
-    [
-        ("[loop]\nstale_budget_cycles = 0\n", ("robot.toml", "stale_budget_cycles")),
-        ("[limits]\ntorque_nm = -1\n", ("robot.toml", "torque_nm")),
-        ("[smoothing]\nmax_jerk = 0\n", ("robot.toml", "max_jerk")),
-        ("[setpoints]\nmode = 'both'\n", ("robot.toml", "mode")),
-        ("[can]\nrate_hz = 'fast'\n", ("robot.toml", "rate_hz")),
-        ("[[can.channels]]\nname = 'can0'\ninterface = 'pcan'\nbitrate = 1000000\n", ("robot.toml", "interface")),
-        ("[can]\nrate_hz = '1000'\n", ("robot.toml", "rate_hz")),  # a string is not a number (strict)
-        ("[controller]\npost_impact_com_velocity_zeroing = 'yes'\n", ("robot.toml", "zeroing")),
-    ],
-)
-def test_one_bad_field_gives_one_error_naming_the_file_and_field(tmp_path, text, words):
-    path = tmp_path / "robot.toml"
-    path.write_text(text)
-    with pytest.raises(AppConfigError) as exc:
-        load_app_config(path)
-    assert len(exc.value.lines) == 1, exc.value.lines
-    for w in words:
-        assert w in str(exc.value)
-
-
-def test_overrides_are_typed_updates_validated_like_the_file():
-    with pytest.raises(AppConfigError) as exc:
-        load_app_config(steps=5000)
-    assert exc.value.lines == ["command line: [gait] n_steps = 5000: must be an integer from 0 to 1000; steps to walk; "
-                               "the walk then stands in DS"]
-    with pytest.raises(AppConfigError, match=r"command line: \[can\] rate_hz = 0.0: must be a finite number > 0"):
-        load_app_config(rate_hz=0)
-    c = load_app_config(rate_hz=500)
-    assert c.file.can.rate_hz == 500.0 and c.loop == load_app_config().loop
-
-
-def test_a_zmp_margin_the_urdf_sole_cannot_hold_is_refused(tmp_path):
-    # 2 * 0.05 m fits the 0.2032 m sole; the rule is against the URDF's sole, not a number in the code
-    path = tmp_path / "robot.toml"
-    path.write_text("[gait]\nzmp_margin = 0.05\n")
-    assert load_app_config(path).controller_config().gait.zmp_margin == 0.05
-
-
 def test_a_layout_over_the_bus_budget_is_refused_at_load(tmp_path):
     # Classic CAN cannot carry three CiA 402 drives per channel at 1 kHz (docs/design.md §4).
     channels = "".join(

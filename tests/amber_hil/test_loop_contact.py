@@ -9,8 +9,8 @@ still look loaded), and no spurious touchdown of a foot rising just above the gr
 import numpy as np
 import pinocchio as pin
 
-from amber_hil.loop.contact import ContactEstimator
 from amber_hil.config import load_robot
+from amber_hil.loop.contact import ContactEstimator
 from amber_hil.robot.model_terms import frame_pitch
 
 ROBOT = load_robot()

@@ -5,17 +5,16 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import plant_harness  # noqa: E402  (beside this file)
 import pytest
 import scipy.sparse as sp
 
-from amber_hil.robot import ModelTerms, compute_terms, constrained_dynamics
 from amber_hil.config import load_robot
 from amber_hil.controller import make_controller
 from amber_hil.controller.config import ControllerConfig, QpParams
 from amber_hil.controller.outputs import N_UBAR
 from amber_hil.controller.types import RobotState
-
-import plant_harness  # noqa: E402  (beside this file)
+from amber_hil.robot import ModelTerms, compute_terms, constrained_dynamics
 
 ROBOT = load_robot()
 SOLE_HEEL_M, SOLE_TOE_M = ROBOT.sole.heel_m, ROBOT.sole.toe_m  # the URDF's sole
@@ -132,7 +131,8 @@ def test_an_infeasible_qp_relaxes_then_falls_back_then_faults():
     box = P.r_box.start
     for prob in (P, F):
         prob.l[box + 7] = prob.l[box + 10] = 1e4  # F_z ≥ 10 kN on both feet: infeasible with friction/torques
-    ctrl.config = replace(ctrl.config, qp=ctrl.config.qp.updated(min_normal_force=1e3))  # > the weight (276 N) on each foot
+    # 1000 N on each foot: more than the robot weighs (276 N)
+    ctrl.config = replace(ctrl.config, qp=ctrl.config.qp.updated(min_normal_force=1e3))
     statuses = []
     for _ in range(5):
         ctrl.step(state, out)

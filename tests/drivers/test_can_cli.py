@@ -103,7 +103,8 @@ def test_the_largest_flag_layouts_are_accepted(capsys):
     "toml, message",
     [
         ("[limits]\ntorque_nm = -3\n", "robot.toml: [limits] torque_nm = -3: must be a finite number > 0"),
-        ("[initial_pose]\nknee_deg = 'bent'\n", 'robot.toml: [initial_pose] knee_deg = "bent": must be a finite number'),
+        ("[initial_pose]\nknee_deg = 'bent'\n",
+         'robot.toml: [initial_pose] knee_deg = "bent": must be a finite number'),
         ("[nonsense]\nx = 1\n", "robot.toml: [nonsense]: unknown table"),
     ],
 )

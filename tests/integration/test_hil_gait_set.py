@@ -11,10 +11,10 @@ import time
 import numpy as np
 import pytest
 
+from amber_hil.config import load_robot
 from amber_hil.loop.options import RunOptions, validate
 from amber_hil.loop.session import Session
 from amber_hil.ops.client import OpsClient
-from amber_hil.config import load_robot
 from amber_hil.robot.model_terms import ModelTerms, compute_terms
 
 

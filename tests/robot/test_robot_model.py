@@ -168,6 +168,7 @@ def test_a_urdf_that_does_not_fit_the_file_names_the_field(tmp_path):
     assert exc.value.loc == ("robot", "urdf")
     text = (DEFAULT_ROBOT_FILE.parent / "amber3.urdf").read_text()
     skewed = tmp_path / "skewed.urdf"
-    skewed.write_text(text.replace('<origin xyz="0.1524 0 -0.0508" rpy="0 0 0"/>', '<origin xyz="0.1524 0 -0.04" rpy="0 0 0"/>', 1))
+    toe = '<origin xyz="0.1524 0 -0.0508" rpy="0 0 0"/>'
+    skewed.write_text(text.replace(toe, toe.replace("-0.0508", "-0.04"), 1))
     with pytest.raises(ConfigError, match="left sole is not flat"):
         build_robot(joints=joints, **{**values, "urdf": str(skewed)})

@@ -1,6 +1,5 @@
 """Robot-file documents for the schema tests: the packaged file, changed by a test, validated as sim/run do."""
 
-import copy
 from pathlib import Path
 
 from amber_hil.config import AppConfigError, read_robot_document, validate_robot_file

@@ -37,7 +37,7 @@ def test_mpc_bridge_sample_within_the_sample_time(doc):
     assert problems(doc) == ["robot.toml: [mpc] bridge_lead = 0.5: must be <= dt = 0.1 s"]
     assert MpcParams(z0=0.65).omega == pytest.approx((9.81 / 0.65) ** 0.5)
     with pytest.raises(ValueError, match="z0 is unset"):
-        MpcParams().omega
+        _ = MpcParams().omega
 
 
 def test_smoothing_limit_is_one_number_or_six(doc):
@@ -55,4 +55,5 @@ def test_controller_solver_and_period_not_a_key(doc):
     doc["controller"] = {"solver": "gurobi", "control_period_s": 0.002}
     lines = problems(doc)
     assert 'robot.toml: [controller] solver = "gurobi": must be one of "osqp", "daqp"' in lines[0]
-    assert lines[1].startswith("robot.toml: [controller] control_period_s: unknown field")  # the period is [can] rate_hz
+    # the period is 1 / [can] rate_hz, not a key
+    assert lines[1].startswith("robot.toml: [controller] control_period_s: unknown field")

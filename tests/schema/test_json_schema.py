@@ -14,7 +14,7 @@ DEPLOY = Path(__file__).resolve().parents[2] / "deploy" / "robot.toml"
 
 
 @pytest.fixture(scope="module")
-def schema(capsysbinary=None):
+def schema():
     from amber_hil.config import robot_file_json_schema
 
     return robot_file_json_schema()
@@ -38,7 +38,8 @@ def test_the_shipped_robot_files_validate(schema, path):
 @pytest.mark.parametrize("text, where", [
     ("[limits]\ntorque_nm = 1e9\n", ["limits", "torque_nm"]),
     ("[gait]\nstep_length = 5.0\n", ["gait", "step_length"]),
-    ("[[drives]]\njoint = 'left_hip'\nchannel = 'can0'\nnode_id = 1\nkp = 1.0\nkd = 0.0\ndirecton = -1\n", ["drives", 0]),
+    ("[[drives]]\njoint = 'left_hip'\nchannel = 'can0'\nnode_id = 1\nkp = 1.0\nkd = 0.0\ndirecton = -1\n",
+     ["drives", 0]),
     ("[limts]\ntorque_nm = 20.0\n", []),
 ])
 def test_a_bad_file_does_not(schema, text, where):

@@ -26,7 +26,7 @@ def test_the_packaged_file_is_valid_and_frozen(doc):
 ])
 def test_an_unknown_key_is_refused_in_every_table(doc, path):
     table = doc
-    for i, part in enumerate(path):
+    for part in path:
         if isinstance(table, dict) and part not in table:
             table[part] = [{"time_s": 1.0, "impulse_ns": 1.0}] if part == "push" else {}
         table = table[part]
@@ -180,7 +180,7 @@ def test_merging_names_the_file_a_problem_came_from(tmp_path):
                            "bitrate = 1000000\nfd = true\ndbitrate = 5000000\n")
     with pytest.raises(AppConfigError) as exc:
         load_app_config(path)
-    assert any("channel = \"can0\": not declared in [[can.channels]]; declared: bus" in line for line in exc.value.lines)
+    assert any('channel = "can0": not declared in [[can.channels]]; declared: bus' in line for line in exc.value.lines)
     assert len(exc.value.lines) == 7  # six drives and the IMU, written in the packaged file, on the user's buses
     assert all(line.startswith(f"amber3.toml + {path}: [[drives]] #") or line.startswith(f"amber3.toml + {path}: [imu]")
                for line in exc.value.lines)
