@@ -33,7 +33,7 @@ final DS from the rear sole's centre to the midpoint of the two soles' centres, 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 

@@ -1,6 +1,5 @@
 """Logs written by python-can (candump .log, .asc, .blf) decode into named signals, state words spelled out."""
 
-import copy
 import re
 
 import can
