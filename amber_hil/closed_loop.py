@@ -1,9 +1,10 @@
-"""In-process closed loop: a controller walking the plant's hybrid dynamics, no CAN.
+"""In-process closed loop: a controller walking the plant's MuJoCo physics, no CAN, ideal drives.
 
-Every control period (1 ms default) the controller sees the plant's exact state (q, v, contact) and
-its torques are applied to `sim_plant.dynamics.HybridPlant` with a zero-order hold over the period.
-This proves the controller before the HIL loop exists; the `controller` package itself never imports
-`sim_plant`, this module wires the two (docs/design.md §1).
+Every control period (1 ms default) the controller sees the plant's exact state (q, v, and which feet
+are loaded) and its torques are applied to `sim_plant.physics.MujocoPlant` directly, held over the
+period (an ideal drive: no position loop, lag or quantisation). The plant is a plant file's robot as
+built (default the packaged `ideal` profile: the controller's own model). The `controller` package
+itself never imports `sim_plant`; this module wires the two (docs/design.md §1).
 
 `walk(controller_name, steps, ...) -> WalkResult` runs the gait of `steps` steps from the squat and
 then `settle_s` of standing in the final double support.
@@ -23,7 +24,9 @@ from amber_hil.robot.description import SIDES, RobotDescription
 from amber_hil.controller import make_controller
 from amber_hil.controller.config import ControllerConfig
 from amber_hil.controller.types import ControlResult, RobotState
-from amber_hil.sim_plant.dynamics import HybridPlant, PlantConfig
+from amber_hil.schema.plant import PlantFile
+from amber_hil.sim_plant.physics import MujocoPlant
+from amber_hil.sim_plant.profile import load_plant_file
 
 
 @dataclass
@@ -57,8 +60,8 @@ class WalkResult:
                 f"tick p50 {self.tick_time_p50_s * 1e6:.0f} µs p99 {self.tick_time_p99_s * 1e6:.0f} µs")
 
 
-# A swing lasts most of T_SS; the trailing foot's re-landing right after a touchdown (the impact's
-# net impulse lifted it for a sub-step or two) is not a step.
+# A swing lasts most of T_SS; a foot re-landing right after a touchdown (it bounced, or the impact
+# unloaded it for a few physics steps) is not a step.
 STEP_AIR_TIME_S = 0.1
 
 
@@ -75,7 +78,7 @@ def _steps_landed(events) -> int:
     return steps
 
 
-def _sole_margin(plant: HybridPlant) -> float:
+def _sole_margin(plant: MujocoPlant) -> float:
     """Smallest distance of any loaded sole's CoP to its heel or toe edge (m); +inf if none loaded."""
     margin = math.inf
     f = plant.contact_force
@@ -89,18 +92,22 @@ def _sole_margin(plant: HybridPlant) -> float:
 
 
 def walk(controller_name: str = "unified", steps: int = 30, config: ControllerConfig | None = None,
-         plant_config: PlantConfig | None = None, seed: int = 0, robot: RobotDescription | None = None,
+         plant: PlantFile | str | None = None, seed: int = 0, robot: RobotDescription | None = None,
          settle_s: float = 1.0, initial_velocity_noise: float = 0.0, trace: bool = False,
          record_qp_ticks: tuple[int, ...] = (), record_qp_path: Path | str | None = None) -> WalkResult:
     """Walk `steps` steps in-process; `seed` drives the optional initial joint-velocity noise (rad/s std).
+
+    `plant`: a plant file, or the name/path of one (default the packaged `ideal` profile).
 
     `record_qp_ticks`: ticks whose primary QP (P, q, A, l, u and the solution) is saved to
     `record_qp_path` (npz) for solver benchmarks and cross-checks.
     """
     robot = robot or load_robot()
     config = (config or ControllerConfig.build(robot)).with_gait(n_steps=steps)
-    plant = HybridPlant(robot, plant_config or PlantConfig())
-    q0 = robot.squat_configuration()
+    spec = plant if isinstance(plant, PlantFile) else load_plant_file(plant or "ideal")
+    plant = MujocoPlant(robot, spec)
+    q0 = robot.squat_configuration()  # the controller starts standing in its squat, whatever the file's start
+    q0[1] += spec.ground.level_m
     v0 = np.zeros(robot.nv)
     if initial_velocity_noise > 0:
         v0[3:] = np.random.default_rng(seed).normal(0.0, initial_velocity_noise, 6)

@@ -236,7 +236,7 @@ class AppConfig:
 
     def with_tables(self, **tables: Any) -> AppConfig:
         """The same run with tables that build nothing else replaced (e.g. loop=...), validated again."""
-        unknown = sorted(set(tables) - {"loop", "setpoints", "smoothing", "controller", "clf", "gait", "mpc", "plant"})
+        unknown = sorted(set(tables) - {"loop", "setpoints", "smoothing", "controller", "clf", "gait", "mpc"})
         if unknown:
             raise ValueError(f"with_tables cannot replace {unknown}: they shape the robot or the buses")
         return dataclasses.replace(self, file=self.file.updated(**tables))

@@ -1,7 +1,7 @@
 """Controller tick cost: RobotState -> ControlResult, unified (eq. 22) vs sequential, OSQP vs DAQP.
 
-The states come from an in-process walk (amber_hil.closed_loop: the controller on the plant's hybrid
-dynamics, 1 kHz) of `--controller-steps` steps; they are then replayed through a fresh controller of
+The states come from an in-process walk (amber_hil.closed_loop: the controller on the plant's MuJoCo
+physics, ideal profile, 1 kHz) of `--controller-steps` steps; they are then replayed through a fresh controller of
 each kind with `time.perf_counter` around `step` only (no plant, no telemetry), so every controller
 sees the same states. The tick includes the model terms, the gait horizon, the MPC blocks, the QP
 update + warm solve and the result; the QP's own share is reported separately (`solve` = the
@@ -42,11 +42,12 @@ def record_states(steps: int):
     from amber_hil.controller import make_controller
     from amber_hil.controller.config import ControllerConfig
     from amber_hil.controller.types import ControlResult, RobotState
-    from amber_hil.sim_plant.dynamics import HybridPlant
+    from amber_hil.sim_plant.physics import MujocoPlant
+    from amber_hil.sim_plant.profile import load_plant_file
 
     robot = load_robot()
     config = ControllerConfig.build(robot).with_gait(n_steps=steps)
-    plant = HybridPlant(robot)
+    plant = MujocoPlant(robot, load_plant_file("ideal"))
     plant.reset(robot.squat_configuration())
     ctrl = make_controller("unified", robot, config)
     state, out = RobotState(), ControlResult()

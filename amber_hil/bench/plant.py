@@ -1,16 +1,19 @@
 """Speed of the simulated plant in lockstep: simulated seconds per wall second, and step times.
 
-Three measurements, AMBER 3 holding its squat with every drive enabled (1 kHz control, the plant's
-configured sub-step, 0.5 ms by default):
+Three measurements, AMBER 3 (the default `realistic` plant file) holding its squat with every drive
+enabled (1 kHz control, the plant file's physics step, 0.5 ms by default):
 
 - ``plant``: the plant alone, one lockstep cycle as `sim_plant.process` runs it but without a bus:
   route the master's six RPDOs and its SYNC (`DriveBank.handle`), commit them, advance one period
-  (dynamics + the six drives' position loops at every sub-step), encode the TPDOs and the IMU frame,
-  heartbeats. This is the number the issue's ≥ 5× target is about. Besides the wall-clock factor it
-  reports the CPU-time factor (sim s per CPU s of this process) and how many cycles took > 1 ms of
-  wall time, and the garbage collections during the run: on a shared machine the gap between the
-  wall factor and 1 / p50 is time the process was not on a CPU, not work it did.
-- ``dynamics``: `HybridPlant.step` alone (torques held over the period, no drive emulation).
+  (MuJoCo + the six drives' position loops at every physics step), encode the TPDOs and the IMU
+  frame, heartbeats. Besides the wall-clock factor it reports the CPU-time factor (sim s per CPU s
+  of this process) and how many cycles took > 1 ms of wall time, and the garbage collections during
+  the run: on a shared machine the gap between the wall factor and 1 / p50 is time the process was
+  not on a CPU, not work it did.
+- ``physics``: `MujocoPlant.advance` alone with a PD hold as its torque source (no drive emulation,
+  no frames): MuJoCo plus the plant's own per-step work (support, pushes, events), per physics step,
+  and the memory blocks the step leaves allocated (sys.getallocatedblocks over the whole run:
+  0 means nothing per step outlives it).
 - ``lockstep_can``: the whole `PlantProcess` thread on python-can's virtual bus (two FD channels)
   against a minimal master thread in this process (SYNC, wait for the 7 replies, 6 RPDOs): the
   round trip a lockstep test sees, on 2 shared cores including the master's own Python.
@@ -79,9 +82,10 @@ def _owned(msg):
 def _plant_alone(robot, can_config, seconds: float, period: float) -> dict:
     import gc
 
-    from amber_hil.sim_plant.dynamics import HybridPlant
+    from amber_hil.sim_plant.physics import MujocoPlant
+    from amber_hil.sim_plant.profile import load_plant_file
 
-    plant = HybridPlant(robot)
+    plant = MujocoPlant(robot, load_plant_file())
     bank = _enabled_bank(robot, can_config)
     rx = _master_frames(robot, can_config)
     out: list = []
@@ -121,26 +125,56 @@ def _plant_alone(robot, can_config, seconds: float, period: float) -> dict:
             "plant_gc_collections_count": len(collections)}
 
 
-def _dynamics_alone(robot, seconds: float, period: float) -> dict:
-    import numpy as np
+class _PdHold:
+    """A torque source holding the squat (the drives' gains, saturated), with numpy into `out`."""
 
-    from amber_hil.sim_plant.dynamics import HybridPlant
+    def __init__(self, target, kp: float, kd: float, limit: float) -> None:
+        import numpy as np
 
-    plant = HybridPlant(robot)
-    target = robot.initial_pose_rad
-    tau = np.zeros(6)
-    times = []
+        self.target, self.kp, self.kd, self.limit = target, kp, kd, limit
+        self._e = np.zeros(6)
+
+    def joint_torque(self, t, q, v, out) -> None:
+        import numpy as np
+
+        np.subtract(self.target, q[3:], out=self._e)
+        self._e *= self.kp
+        np.multiply(v[3:], -self.kd, out=out)
+        out += self._e
+        np.clip(out, -self.limit, self.limit, out=out)
+
+
+def _physics_alone(robot, seconds: float, period: float) -> dict:
+    import gc
+
+    from amber_hil.sim_plant.physics import MujocoPlant
+    from amber_hil.sim_plant.profile import load_plant_file
+
+    plant = MujocoPlant(robot, load_plant_file())
+    source = _PdHold(robot.initial_pose_rad, 200.0, 5.0, 30.0)
     n = round(seconds / period)
-    wall0 = time.perf_counter()
-    for _ in range(n):
-        t0 = time.perf_counter()
-        np.clip(200.0 * (target - plant.q[3:]) - 5.0 * plant.v[3:], -30.0, 30.0, out=tau)
-        plant.step(tau, period)
-        times.append(time.perf_counter() - t0)
-    wall = time.perf_counter() - wall0
+    for _ in range(10):  # warm-up: first calls create caches
+        plant.advance(period, source)
+    steps = plant.substeps(period)
+    gc.disable()
+    try:  # memory left behind by the steps: nothing is timed or stored in this loop
+        blocks0 = sys.getallocatedblocks()
+        for _ in range(n):
+            plant.advance(period, source)
+        blocks = sys.getallocatedblocks() - blocks0
+        times = []
+        cpu0 = time.thread_time()
+        for _ in range(n):
+            t0 = time.thread_time()
+            plant.advance(period, source)
+            times.append((time.thread_time() - t0) / steps)
+        cpu = time.thread_time() - cpu0
+    finally:
+        gc.enable()
     if plant.fallen:
         raise RuntimeError(f"benchmark invalid: the holding plant fell ({plant.fall})")
-    return {"dynamics_sim_s_per_wall_s": plant.t / wall, **percentiles_us(times, "dynamics_cycle")}
+    return {"physics_sim_s_per_cpu_s": n * period / cpu, **percentiles_us(times, "physics_step_cpu"),
+            "physics_allocated_blocks_left_count": blocks, "physics_steps_count": n * steps}
 
 
 def _lockstep_can(robot, can_config, seconds: float) -> dict:
@@ -201,11 +235,11 @@ def run(args) -> dict:
     robot, can_config = _setup()
     seconds = 0.5 if getattr(args, "quick", False) else float(getattr(args, "plant_seconds", 5.0))
     period = 1.0 / can_config.rate_hz
-    from amber_hil.sim_plant.dynamics import PlantConfig
+    from amber_hil.sim_plant.profile import load_plant_file
 
-    result = {"control_rate_hz": can_config.rate_hz, "substep_us": PlantConfig().substep_s * 1e6}
+    result = {"control_rate_hz": can_config.rate_hz, "physics_step_us": load_plant_file().physics.timestep_s * 1e6}
     result.update(_plant_alone(robot, can_config, seconds, period))
-    result.update(_dynamics_alone(robot, seconds, period))
+    result.update(_physics_alone(robot, seconds, period))
     result.update(_lockstep_can(robot, can_config, min(seconds, 2.0)))
     return result
 

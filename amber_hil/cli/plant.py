@@ -2,8 +2,9 @@
 
 It serves the buses until SIGINT/SIGTERM (or `--duration` of simulated time), then prints a summary
 (fall, events, CAN counters, disturbances) and, with `--summary PATH`, writes it as JSON.
-Plant settings come from the robot file's `[plant]` and `[plant.drives]` tables (see
-sim_plant.dynamics.PlantConfig and sim_plant.drives.DriveEmulationConfig); the flags override them.
+The robot as built comes from its plant file (`--plant NAME|FILE`: a packaged profile of
+sim_plant/profiles, default `realistic`, or a file; typed by schema.plant, docs/plant.md), the CAN
+layout from the robot file; the disturbance flags change the plant file's values for this run.
 """
 
 from __future__ import annotations
@@ -67,16 +68,24 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--namespace", default="", help="run namespace for virtual/udp_multicast naming (drivers.bus)")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--config", type=Path, default=None, help="robot file merged over the packaged amber3.toml")
+    p.add_argument("--plant", default=None, metavar="NAME|FILE",
+                   help="the robot as built: a packaged profile (realistic, ideal; default realistic) or a plant file")
+    p.add_argument("--start", choices=("ground", "support"), default=None,
+                   help="start on the floor in the squat, or hanging in the lab's support (default: the plant file's)")
     p.add_argument("--rate", type=float, default=None, help="control rate in Hz (default: [can] rate_hz)")
     p.add_argument("--seed", type=int, default=0, help="seed of noise and frame loss")
     p.add_argument("--duration", type=float, default=None, help="stop after this many simulated seconds")
     p.add_argument("--summary", type=Path, default=None, help="write the summary as JSON here")
     d = p.add_argument_group("disturbances")
     d.add_argument("--push", action="append", default=[], metavar="T,IMPULSE[,DURATION]",
-                   help="horizontal push on the torso: time s, impulse N*s (repeatable)")
-    d.add_argument("--mass-scale", type=float, default=None, help="scale the plant's masses (and inertias)")
-    d.add_argument("--inertia-scale", type=float, default=None, help="scale the plant's inertias (default: --mass-scale)")
+                   help="horizontal push on the torso COM: time s, impulse N*s (+ forward), duration s (default one "
+                        "physics step); repeatable")
+    d.add_argument("--mass-scale", type=float, default=None, help="scale every link's mass (and inertia) of the plant")
+    d.add_argument("--inertia-scale", type=float, default=None, help="scale every link's inertia about its COM")
     d.add_argument("--ground-step", default=None, metavar="X,H", help="ground at height H m for x >= X m")
+    d.add_argument("--friction", type=float, default=None, metavar="MU", help="sole-floor friction coefficient")
+    d.add_argument("--joint-friction", default=None, metavar="VISCOUS,COULOMB",
+                   help="every joint's friction: N*m*s/rad, N*m (replaces the plant file's)")
     d.add_argument("--sensor-noise", type=float, default=None, metavar="X",
                    help="factor on the nominal encoder (1 count) and IMU (0.1 mrad, 1 mrad/s) noise")
     d.add_argument("--frame-loss", type=float, default=None, metavar="P", help="probability a frame is lost (each way)")
@@ -93,8 +102,8 @@ def build(args: argparse.Namespace) -> dict[str, Any]:
         robot_description,
         validate_robot_file,
     )
-    from amber_hil.schema.plant import Push
     from amber_hil.sim_plant.process import BusSpec
+    from amber_hil.sim_plant.profile import load_plant_file
 
     document = read_robot_document(args.config)
     file = validate_robot_file(document.doc, document.source)
@@ -104,31 +113,16 @@ def build(args: argparse.Namespace) -> dict[str, Any]:
         file = apply_overrides(file, rate_hz=args.rate)
     robot = robot_description(file, document.name)
     can_cfg = can_config(file, document.name)
-    plant_cfg = file.plant
+    plant = with_disturbances(load_plant_file(args.plant), args, robot.joint_names)
     period = 1.0 / can_cfg.rate_hz
-    substeps = period / plant_cfg.substep_s
+    step = plant.physics.timestep_s
+    substeps = period / step
     if abs(substeps - round(substeps)) > 1e-6 or round(substeps) < 1:
-        fitting = ", ".join(f"{1.0 / (k * plant_cfg.substep_s):g}" for k in (1, 2, 4, 5, 8, 10))
+        fitting = ", ".join(f"{1.0 / (k * step):g}" for k in (1, 2, 4, 5, 8, 10))
         raise PlantArgumentError(
             f"a control rate of {can_cfg.rate_hz:g} Hz gives a {period * 1e3:g} ms period, not a whole number of "
-            f"the plant's {plant_cfg.substep_s * 1e3:g} ms sub-steps ([plant] substep_s); use e.g. {fitting} Hz"
+            f"the plant's {step * 1e3:g} ms physics steps ([physics] timestep_s); use e.g. {fitting} Hz"
         )
-
-    plant_over: dict[str, Any] = {}
-    pushes = list(plant_cfg.push)
-    for text in args.push:
-        v = _numbers("--push", text, "T,IMPULSE[,DURATION]", (2, 3))
-        push = dict(time_s=v[0], impulse_ns=v[1], duration_s=v[2] if len(v) == 3 else 0.0)
-        pushes.append(_flag_value("--push", text, lambda push=push: Push(**push)))
-    plant_over["push"] = tuple(pushes)
-    if args.mass_scale is not None:
-        plant_over["mass_scale"] = args.mass_scale
-        plant_over["inertia_scale"] = args.mass_scale
-    if args.inertia_scale is not None:
-        plant_over["inertia_scale"] = args.inertia_scale
-    if args.ground_step is not None:
-        x, h = _numbers("--ground-step", args.ground_step, "X,H", (2,))
-        plant_over["ground_step_x_m"], plant_over["ground_step_height_m"] = x, h
 
     drive_over: dict[str, Any] = {}
     if args.sensor_noise is not None:
@@ -141,11 +135,7 @@ def build(args: argparse.Namespace) -> dict[str, Any]:
         drive_over["tx_loss"] = drive_over["rx_loss"] = args.frame_loss
     if args.frame_delay is not None:
         drive_over["tx_delay_cycles"] = args.frame_delay
-    drives = _flag_value("--sensor-noise/--frame-loss/--frame-delay", "",
-                         lambda: plant_cfg.drives.updated(**drive_over))
-    plant_cfg = _flag_value("--mass-scale/--inertia-scale/--ground-step", "",
-                            lambda: plant_cfg.updated(**plant_over, drives=drives))
-    drive_cfg = plant_cfg.drives
+    drive_cfg = _flag_value("--sensor-noise/--frame-loss/--frame-delay", "", lambda: plant.drives.updated(**drive_over))
 
     names = [c.name for c in can_cfg.channels]
     channels: dict[str, str] = {}
@@ -156,11 +146,52 @@ def build(args: argparse.Namespace) -> dict[str, Any]:
                 f"--channels lists {len(given)} channel(s) {given}; the robot file has {len(names)}: {names} "
                 f"(give one per channel, in that order)"
             )
-        channels = dict(zip(names, given))
+        channels = dict(zip(names, given, strict=True))
     if args.duration is not None and not args.duration > 0:
         raise PlantArgumentError(f"--duration must be > 0 s, got {args.duration}")
     spec = BusSpec(args.bus, channels, args.port, args.namespace)
-    return {"robot": robot, "can": can_cfg, "plant": plant_cfg, "drives": drive_cfg, "spec": spec}
+    return {"robot": robot, "can": can_cfg, "plant": plant, "drives": drive_cfg, "spec": spec}
+
+
+def with_disturbances(plant, args: argparse.Namespace, joints: tuple[str, ...]):
+    """The plant file with this run's physical disturbance flags applied (validated again as a whole)."""
+    from amber_hil.sim_plant.profile import validate_plant_table
+
+    table = plant.model_dump()
+    pushes = list(table["push"])
+    for text in args.push:
+        v = _numbers("--push", text, "T,IMPULSE[,DURATION]", (2, 3))
+        pushes.append({"time_s": v[0], "impulse_ns": v[1], "duration_s": v[2] if len(v) == 3 else 0.0})
+    table["push"] = pushes
+    for flag, value in (("--mass-scale", args.mass_scale), ("--inertia-scale", args.inertia_scale)):
+        if value is not None and not 0.0 < value <= 5.0:
+            raise PlantArgumentError(f"{flag} is a factor on the plant's links, within (0, 5], got {value}")
+    if args.mass_scale is not None:
+        table["mass_scale"] = table["inertia_scale"] = args.mass_scale
+    if args.inertia_scale is not None:
+        table["inertia_scale"] = args.inertia_scale
+    if args.ground_step is not None:
+        x, h = _numbers("--ground-step", args.ground_step, "X,H", (2,))
+        table["ground"]["step"] = {"x_m": x, "height_m": h}
+    if args.friction is not None:
+        if not 0.0 < args.friction <= 5.0:
+            raise PlantArgumentError(f"--friction is the sole-floor friction coefficient, within (0, 5], "
+                                     f"got {args.friction}")
+        table["ground"]["friction"] = args.friction
+    if args.joint_friction is not None:
+        viscous, coulomb = _numbers("--joint-friction", args.joint_friction, "VISCOUS,COULOMB", (2,))
+        if not (viscous >= 0.0 and coulomb >= 0.0):
+            raise PlantArgumentError(f"--joint-friction takes VISCOUS,COULOMB >= 0 (N*m*s/rad, N*m), "
+                                     f"got {args.joint_friction!r}")
+        for name in joints:
+            table["joints"][name] = {**table["joints"].get(name, {}), "viscous_nms_per_rad": viscous,
+                                     "coulomb_nm": coulomb}
+    if args.start is not None:
+        table["start"]["mode"] = args.start
+    try:
+        return validate_plant_table(table, f"{plant.name} with the disturbance flags")
+    except ValueError as exc:
+        raise PlantArgumentError(str(exc)) from None
 
 
 def _exit_with_parent() -> None:
@@ -194,11 +225,12 @@ def handle(args: argparse.Namespace) -> int:
     _exit_with_parent()
     try:
         process = PlantProcess(
-            built["robot"], built["can"], buses, mode=args.mode, plant_config=built["plant"],
+            built["robot"], built["can"], buses, mode=args.mode, plant=built["plant"],
             drive_config=built["drives"], seed=args.seed, rate_hz=args.rate, duration_s=args.duration,
         )
-        print(f"amber-hil plant: {args.mode} on {args.bus} {', '.join(f'{k}={b.channel_info}' for k, b in buses.items())}; "
-              f"stop with Ctrl-C", file=sys.stderr, flush=True)
+        on = ", ".join(f"{k}={b.channel_info}" for k, b in buses.items())
+        print(f"amber-hil plant: {built['plant'].name}, {args.mode} on {args.bus} {on}; stop with Ctrl-C",
+              file=sys.stderr, flush=True)
         summary = process.run(stop)
         if stop.is_set() and summary["stopped_by"] == "stop":
             summary["stopped_by"] = "signal"
@@ -221,6 +253,8 @@ def _table(s: dict[str, Any]) -> str:
     lines = [
         f"simulated {s['sim_time_s']:.3f} s in {s['cycles']} cycles ({s['mode']}, {s['rate_hz']:g} Hz), "
         f"wall {s['wall_time_s']:.2f} s, stopped by {s['stopped_by']}",
+        f"plant: {s['plant']}, {s['disturbances']['start']} start"
+        + (f" (support {s['support']['phase']})" if s["disturbances"]["start"] == "support" else ""),
         f"fell: {fall}",
         f"events: {ev or 'none'}",
         f"CAN: rx {can['rx']}, tx {can['tx']}, unknown id {can['unknown_id']}, bad length {can['bad_length']}, "

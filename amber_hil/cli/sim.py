@@ -24,10 +24,13 @@ from amber_hil.loop.bus_select import BUSES
 from amber_hil.loop.options import (
     CONTROLLERS,
     MODES,
+    STARTS,
     Disturbances,
     RunOptions,
     parse_frame_loss,
+    parse_friction,
     parse_ground_step,
+    parse_joint_friction,
     parse_mass_scale,
     parse_push,
     parse_sensor_noise,
@@ -70,12 +73,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="auto: vcan if the host has it, else udp_multicast, else in-process virtual")
     add_common_arguments(p)
     p.add_argument("--seed", type=int, default=0, help="seed of the plant's noise and frame loss")
+    p.add_argument("--plant", default=None, metavar="NAME|FILE",
+                   help="the simulated robot as built: a packaged profile (realistic, ideal) or a plant file "
+                        "(default realistic; docs/plant.md)")
+    p.add_argument("--start", choices=STARTS, default=None,
+                   help="start on the floor in the squat, or hanging in the lab's support (default: the plant file's)")
     d = p.add_argument_group("plant disturbances")
     d.add_argument("--push", default=None, metavar="T,IMPULSE", help="push the torso at T s with IMPULSE N*s (+ forward, - backward; within ±200)")
     d.add_argument("--mass-scale", default=None, metavar="X", help="scale the plant's masses/inertias")
     d.add_argument("--frame-loss", default=None, metavar="P", help="drop each CAN frame with probability P")
     d.add_argument("--sensor-noise", default=None, metavar="X", help="encoder/IMU noise factor")
     d.add_argument("--ground-step", default=None, metavar="X,H", help="ground height H m from x = X m on")
+    d.add_argument("--friction", default=None, metavar="MU", help="sole-floor friction coefficient")
+    d.add_argument("--joint-friction", default=None, metavar="VISCOUS,COULOMB",
+                   help="every joint's friction, N*m*s/rad and N*m")
     p.set_defaults(func=handle)
 
 
@@ -92,6 +103,8 @@ def options_from_args(args: argparse.Namespace, *, plant: bool = True) -> RunOpt
         frame_loss=flag("frame_loss", parse_frame_loss, 0.0),
         sensor_noise=flag("sensor_noise", parse_sensor_noise, 0.0),
         ground_step=flag("ground_step", parse_ground_step, None),
+        friction=flag("friction", parse_friction, None),
+        joint_friction=flag("joint_friction", parse_joint_friction, None),
     )
     return validate(RunOptions(
         bus=getattr(args, "bus", "config"),
@@ -112,6 +125,8 @@ def options_from_args(args: argparse.Namespace, *, plant: bool = True) -> RunOpt
         progress=sys.stderr.isatty(),
         ops_endpoint=args.ops,
         plant=plant,
+        plant_file=getattr(args, "plant", None),
+        start=getattr(args, "start", None),
     ))
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 CONTROLLERS = ("unified", "sequential", "hold", "limp")
 WALKING_CONTROLLERS = ("unified", "sequential")
 MODES = ("lockstep", "realtime")
+STARTS = ("ground", "support")
 # How long a `hold` / `limp` run lasts when --duration is not given (they have no steps to finish).
 DEFAULT_STATIC_DURATION_S = 5.0
 
@@ -34,12 +35,20 @@ class GroundStep:
 
 
 @dataclass(frozen=True)
+class JointFriction:
+    viscous_nms_per_rad: float
+    coulomb_nm: float
+
+
+@dataclass(frozen=True)
 class Disturbances:
     push: Push | None = None
     mass_scale: float = 1.0
     frame_loss: float = 0.0
     sensor_noise: float = 0.0
     ground_step: GroundStep | None = None
+    friction: float | None = None  # sole-floor friction coefficient; None: the plant file's
+    joint_friction: JointFriction | None = None  # every joint's; None: the plant file's
 
     def as_dict(self) -> dict:
         return {
@@ -48,6 +57,10 @@ class Disturbances:
             "frame_loss": self.frame_loss,
             "sensor_noise": self.sensor_noise,
             "ground_step": None if self.ground_step is None else {"x_m": self.ground_step.x_m, "height_m": self.ground_step.height_m},
+            "friction": self.friction,
+            "joint_friction": None if self.joint_friction is None else {
+                "viscous_nms_per_rad": self.joint_friction.viscous_nms_per_rad,
+                "coulomb_nm": self.joint_friction.coulomb_nm},
         }
 
     @property
@@ -75,6 +88,8 @@ class RunOptions:
     progress: bool = False
     ops_endpoint: str | None = None  # Zenoh listen endpoint for ops; None: ops off
     plant: bool = True  # sim: a plant is started; run: real drives, no plant
+    plant_file: str | None = None  # --plant NAME|FILE: the robot as built (None: the default profile)
+    start: str | None = None  # --start ground|support (None: the plant file's)
 
     @property
     def walking(self) -> bool:
@@ -129,6 +144,21 @@ def parse_mass_scale(text: str) -> float:
     return value
 
 
+def parse_friction(text: str) -> float:
+    value = _float("--friction", text)
+    if not 0.0 < value <= 5.0:
+        raise OptionError(f"--friction is the sole-floor friction coefficient, within (0, 5], got {value}")
+    return value
+
+
+def parse_joint_friction(text: str) -> JointFriction:
+    viscous, coulomb = _pair("--joint-friction", text, "VISCOUS,COULOMB (N*m*s/rad, N*m)")
+    if not (0.0 <= viscous <= 50.0 and 0.0 <= coulomb <= 30.0):
+        raise OptionError(f"--joint-friction: viscous within 0..50 N*m*s/rad and Coulomb within 0..30 N*m, "
+                          f"got {text!r}")
+    return JointFriction(viscous, coulomb)
+
+
 def parse_frame_loss(text: str) -> float:
     value = _float("--frame-loss", text)
     if not 0.0 <= value < 1.0:
@@ -156,6 +186,8 @@ def validate(options: RunOptions) -> RunOptions:
         raise OptionError(f"--rate must be within 10..10000 Hz, got {options.rate_hz}")
     if options.config is not None and not Path(options.config).is_file():
         raise OptionError(f"--config {options.config}: no such file")
+    if options.start is not None and options.start not in STARTS:
+        raise OptionError(f"--start must be one of {', '.join(STARTS)}, got {options.start!r}")
     if options.seed < 0:
         raise OptionError(f"--seed must be >= 0, got {options.seed}")
     if options.spawn and options.connect:

@@ -36,6 +36,10 @@ def plant_argv(options: RunOptions, interface: str, namespace: str, rate_hz: flo
             "--seed", str(options.seed), "--summary", str(summary_path)]
     if options.config is not None:
         argv += ["--config", str(options.config)]
+    if options.plant_file is not None:
+        argv += ["--plant", str(options.plant_file)]
+    if options.start is not None:
+        argv += ["--start", options.start]
     if d.push is not None:
         argv += ["--push", f"{d.push.time_s!r},{d.push.impulse_ns!r}"]
     if d.mass_scale != 1.0:
@@ -46,6 +50,10 @@ def plant_argv(options: RunOptions, interface: str, namespace: str, rate_hz: flo
         argv += ["--sensor-noise", repr(d.sensor_noise)]
     if d.ground_step is not None:
         argv += ["--ground-step", f"{d.ground_step.x_m!r},{d.ground_step.height_m!r}"]
+    if d.friction is not None:
+        argv += ["--friction", repr(d.friction)]
+    if d.joint_friction is not None:
+        argv += ["--joint-friction", f"{d.joint_friction.viscous_nms_per_rad!r},{d.joint_friction.coulomb_nm!r}"]
     return argv
 
 
@@ -61,7 +69,7 @@ class PlantThread:
         built = build(args)
         self._buses = open_buses(built["spec"], built["can"])
         self.process = PlantProcess(
-            built["robot"], built["can"], self._buses, mode=args.mode, plant_config=built["plant"],
+            built["robot"], built["can"], self._buses, mode=args.mode, plant=built["plant"],
             drive_config=built["drives"], seed=args.seed, rate_hz=args.rate,
         )
         self.description = "plant thread (in-process virtual bus)"

@@ -22,7 +22,7 @@ _FITTING_MULTIPLES = (1, 2, 4, 5, 8, 10, 20)
 
 
 def check_rate_fits_substep(rate_hz: float, substep_s: float, flag: str) -> None:
-    """The plant integrates a whole number of `substep_s` steps per loop period (sim_plant.dynamics)."""
+    """The plant integrates a whole number of `substep_s` physics steps per loop period (sim_plant.physics)."""
     period = 1.0 / rate_hz
     substeps = period / substep_s
     if abs(substeps - round(substeps)) <= 1e-6 and round(substeps) >= 1:
@@ -30,7 +30,7 @@ def check_rate_fits_substep(rate_hz: float, substep_s: float, flag: str) -> None
     fitting = ", ".join(f"{1.0 / (k * substep_s):g}" for k in _FITTING_MULTIPLES if 10 <= 1.0 / (k * substep_s) <= 10000)
     raise PreflightError(
         f"{flag} {rate_hz:g} Hz gives a {period * 1e3:g} ms period, not a whole number of the plant's "
-        f"{substep_s * 1e3:g} ms sub-steps ([plant] substep_s); rates that fit: {fitting} Hz"
+        f"{substep_s * 1e3:g} ms physics steps (plant file [physics] timestep_s); rates that fit: {fitting} Hz"
     )
 
 
@@ -49,6 +49,13 @@ def check_output_path(flag: str, path: Path) -> None:
         raise PreflightError(f"{flag} {path}: the folder {parent} {what}; create it first or choose another path")
     if not os.access(parent, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
         raise PreflightError(f"{flag} {path}: not writable by this user; choose another path")
+
+
+def plant_substep_s(plant: str | Path | None) -> float:
+    """The plant's physics step from its plant file (`--plant`; validated by schema.plant)."""
+    from amber_hil.sim_plant.profile import load_plant_file
+
+    return float(load_plant_file(plant).physics.timestep_s)
 
 
 # Realtime over a simulated transport (udp_multicast, virtual) on a shared host: the plant and the

@@ -166,7 +166,7 @@ class Session:
         output paths, the ops endpoint, the whole robot file (the controller tables too, whatever
         the controller), and for sim the plant's own configuration and a rate it can step."""
         from amber_hil.loop.preflight import (
-            check_output_path, check_rate_fits_substep, sim_realtime_rate, sim_realtime_stale_budget,
+            check_output_path, check_rate_fits_substep, plant_substep_s, sim_realtime_rate, sim_realtime_stale_budget,
         )
 
         o = self.options
@@ -202,7 +202,8 @@ class Session:
             from amber_hil.cli.plant import build
             from amber_hil.loop.plant_runner import plant_argv
 
-            check_rate_fits_substep(app.rate_hz, app.file.plant.substep_s, "--rate" if o.rate_hz is not None else "[can] rate_hz")
+            check_rate_fits_substep(app.rate_hz, plant_substep_s(o.plant_file),
+                                    "--rate" if o.rate_hz is not None else "[can] rate_hz")
             build(build_parser().parse_args(["plant", *plant_argv(o, interface, "check", app.rate_hz, Path("unused.json"))]))
             if o.mode == "realtime":
                 explicit = "stale_budget_cycles" in app.loop.model_fields_set

@@ -14,13 +14,14 @@ from amber_hil.schema.can import CanBus, Drive, Imu
 from amber_hil.schema.controller import ClfParams, GaitParams, MpcParams, QpParams, SetpointConfig, SmoothingConfig
 from amber_hil.schema.errors import Problem, raise_problems
 from amber_hil.schema.loop import LoopSettings
-from amber_hil.schema.plant import PlantConfig
 from amber_hil.schema.robot import InitialPose, Limits, RobotTable
 from amber_hil.schema.section import Section
 
 
 class RobotFile(Section):
-    """A robot file (amber3.toml, or a file merged over it): the robot, its CAN layout, controller, loop and plant."""
+    """A robot file (amber3.toml, or a file merged over it): the robot, its CAN layout, controller and loop.
+
+    The simulated robot is not in it: it is its plant file (schema.plant, sim_plant/profiles)."""
 
     robot: RobotTable = Field(default_factory=RobotTable, description="[robot]: name, URDF, joints in model order.")
     limits: Limits = Field(description="[limits]: joint torque, speed and angle limits.")
@@ -36,7 +37,6 @@ class RobotFile(Section):
                                       description="[setpoints]: torque to drive setpoints.")
     smoothing: SmoothingConfig = Field(default_factory=SmoothingConfig, description="[smoothing]: the Ruckig filter.")
     loop: LoopSettings = Field(default_factory=LoopSettings, description="[loop]: budgets and real-time set-up.")
-    plant: PlantConfig = Field(default_factory=PlantConfig, description="[plant]: the simulated robot.")
 
     @model_validator(mode="after")
     def _across_tables(self) -> RobotFile:

@@ -1,4 +1,4 @@
-"""The simulated AMBER 3 on CAN: `HybridPlant` + `DriveBank` behind python-can buses, as a thread or a process.
+"""The simulated AMBER 3 on CAN: `MujocoPlant` + `DriveBank` behind python-can buses, as a thread or a process.
 
 Clock modes (docs/design.md §5)
 - ``lockstep``: the master's SYNC is the clock. A cycle is complete when a SYNC has arrived on every
@@ -19,13 +19,15 @@ Clock modes (docs/design.md §5)
   is answered at once); ``held_wall_s`` in the summary is how long it waited. Lockstep is unaffected
   (its clock is the SYNC anyway).
 
-After a fall the plant's state is frozen (the run has ended) but the drives keep answering, so the
-master sees the fallen robot and stops on its own; the summary says when and why it fell.
+A fall does not end the simulation: the robot lies where it fell, the drives keep answering and the
+encoders and IMU show the fallen robot, so the master sees it as it would on the lab floor; the
+summary says when and why it fell, with the plant's events (touchdowns, rotations, slips, support).
 Frames with unknown IDs or wrong lengths are counted, never fatal; a failed send is counted.
 
 Public API: `BusSpec(interface, channels={}, port=None, namespace="")`, `open_buses(spec, can_config) -> dict[str, Bus]`,
-`PlantProcess(robot, can_config, buses, mode="lockstep", plant_config=None, drive_config=None, seed=0,
-rate_hz=None, q0=None, duration_s=None)` with `.run(stop_event=None) -> dict` (blocking),
+`PlantProcess(robot, can_config, buses, mode="lockstep", plant=None, drive_config=None, seed=0,
+rate_hz=None, q0=None, duration_s=None)` (`plant`: a `schema.plant.PlantFile`, default the
+default profile; `drive_config`: default its [drives] table; `q0`: default the plant file's start) with `.run(stop_event=None) -> dict` (blocking),
 `.start()` / `.stop(timeout=5.0) -> dict` (as a thread), `.summary() -> dict`, `.plant`, `.bank`,
 `.t`, `.cycles`, `.cycles_served`, `.done` (threading.Event set when the loop has ended), `.error`.
 """
@@ -44,8 +46,10 @@ import numpy as np
 from amber_hil.robot.description import RobotDescription
 from amber_hil.drivers import bus as bus_io
 from amber_hil.drivers.config import CanConfig
+from amber_hil.schema.plant import PlantFile
 from amber_hil.sim_plant.drives import DriveBank, DriveEmulationConfig
-from amber_hil.sim_plant.dynamics import HybridPlant, PlantConfig
+from amber_hil.sim_plant.physics import MujocoPlant
+from amber_hil.sim_plant.profile import load_plant_file
 
 MODES = ("lockstep", "realtime")
 INTERFACES = ("socketcan", "virtual", "udp_multicast")
@@ -110,7 +114,7 @@ class PlantProcess:
         can_config: CanConfig,
         buses: Mapping[str, can.BusABC],
         mode: str = "lockstep",
-        plant_config: PlantConfig | None = None,
+        plant: PlantFile | None = None,
         drive_config: DriveEmulationConfig | None = None,
         seed: int = 0,
         rate_hz: float | None = None,
@@ -126,14 +130,20 @@ class PlantProcess:
         self.seed = seed
         self.can_config = can_config
         self.buses = dict(buses)
-        self.plant = HybridPlant(robot, plant_config)
-        self.plant.reset(robot.squat_configuration() if q0 is None else q0)
-        self.bank = DriveBank(self.plant.robot, can_config, drive_config, seed)
+        plant = load_plant_file() if plant is None else plant
+        self.plant = MujocoPlant(robot, plant)
+        self.plant.reset(q0)
+        if drive_config is None:
+            drive_config = plant.drives
+        self.bank = DriveBank(robot, can_config, drive_config, seed)
         self.rate_hz = float(rate_hz or can_config.rate_hz)
         self.period = 1.0 / self.rate_hz
-        n = self.plant.substeps(self.period)  # raises if the period is not whole sub-steps
+        try:
+            n = self.plant.substeps(self.period)
+        except ValueError as exc:
+            raise PlantProcessError(f"--rate {self.rate_hz:g} Hz: {exc}") from None
         if n < 1:
-            raise PlantProcessError(f"control period {self.period} s is shorter than the plant sub-step")
+            raise PlantProcessError(f"control period {self.period} s is shorter than the plant's physics step")
         self.duration_s = duration_s
         self.cycles = 0
         self.cycles_served = 0  # lockstep: cycles whose answers have been sent (tests wait on it)
@@ -207,7 +217,7 @@ class PlantProcess:
         self.plant.advance(self.period, self.bank)
         self._step_times[self.cycles % _STEP_TIMES_KEPT] = time.perf_counter() - t0
         self.cycles += 1
-        self.t = self.cycles * self.period  # the CAN side's clock goes on after a fall
+        self.t = self.cycles * self.period
         p = self.plant
         self.bank.set_plant_state(p.q, p.v, p.torso_pitch, p.torso_pitch_rate)
 
@@ -327,7 +337,8 @@ class PlantProcess:
             "mode": self.mode,
             "seed": self.seed,
             "rate_hz": self.rate_hz,
-            "substep_s": p.config.substep_s,
+            "plant": p.plant.name,
+            "timestep_s": p.timestep_s,
             "stopped_by": self.stopped_by,
             "error": None if self.error is None else repr(self.error),
             "sim_time_s": self.t,
@@ -341,10 +352,13 @@ class PlantProcess:
             "held_wall_s": self.held_wall_s,
             "fell": p.fallen,
             "fall": None if p.fall is None else {"reason": p.fall.reason, "t": p.fall.t},
-            "events": {k: v for k, v in p.counters.items()},
+            "state": {"t": p.t, "x_m": float(p.q[0]), "z_m": float(p.q[1]), "pitch_rad": p.torso_pitch,
+                      "joints_rad": [float(x) for x in p.q[3:]], "feet_loaded": [bool(c) for c in p.contact]},
+            "events": dict(p.counters),
             "event_log": [
                 {"t": e.t, "kind": e.kind, "side": e.side, "detail": e.detail} for e in p.events[:200]
             ],
+            "support": {"phase": p.support.phase, "phases": p.describe()["support_phases"]},
             "can": {**b.counters, "tx_errors": self.tx_errors},
             "drive_states": b.drive_states(),
             "emcy": list(b.emcy_log),

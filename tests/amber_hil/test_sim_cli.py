@@ -133,7 +133,7 @@ def test_loop_table_is_validated_field_by_field():
 @pytest.mark.parametrize(
     "argv, words",
     [
-        (["--rate", "300"], ["--rate 300 Hz", "0.5 ms sub-steps", "1000, 500, 400, 250, 200"]),
+        (["--rate", "300"], ["--rate 300 Hz", "0.5 ms physics steps", "1000, 500, 400, 250, 200"]),
         (["--summary", "/etc/hostname/s.json"], ["--summary", "/etc/hostname is not a directory"]),
         (["--rrd", "/nonexistent-amber/x.rrd"], ["--rrd", "/nonexistent-amber does not exist"]),
         (["--candump", "/etc/hostname/c.log"], ["--candump", "not a directory"]),

@@ -1,6 +1,6 @@
-"""In-process walks: 30 steps with TABLE I parameters on the plant's hybrid
-dynamics, unified and sequential, no fall, ZMP inside the soles, torques within limits, the QP solved
-every tick (no relaxation, no fallback)."""
+"""In-process walks: 30 steps with TABLE I parameters on the plant's MuJoCo physics (the ideal
+profile: the controller's own model, torques applied directly), unified and sequential, no fall,
+ZMP inside the soles, torques within limits, the QP solved every tick (no relaxation, no fallback)."""
 
 import pytest
 
@@ -22,7 +22,10 @@ def test_walks_30_steps_table_i(name):
     assert c["failures"] == 0 and c["relaxations"] == 0 and c["fallbacks"] == 0 and c["faults"] == 0
     assert c["mpc_failures"] == 0
     assert c["solves"] == r.ticks
-    assert r.plant_counters["slip"] == 0 and r.plant_counters["tip"] == 0
+    # No slip, and no loaded sole standing on one edge only (the plant's heel/toe rotation events: the
+    # CoP at the sole's edge, what the flat-foot model calls a tip).
+    assert r.plant_counters["slip"] == 0
+    assert r.plant_counters["heel_rotation"] == 0 and r.plant_counters["toe_rotation"] == 0, r.plant_counters
     assert r.min_zmp_margin_m > 0.0  # every loaded sole's CoP strictly inside heel..toe
     assert r.max_abs_torque_nm <= r.torque_limit_nm + 1e-6
     # TABLE I: 30 steps of 0.10 m; the walk stops with the feet 0.10 m apart, the last stance at 3.0 m

@@ -38,7 +38,8 @@ def test_hold_stands_and_ends_with_every_drive_in_quick_stop():
     assert s["sim_time_s"] == pytest.approx(1.5, abs=0.01)
     assert [m["to"] for m in s["modes"]] == ["ENABLING", "STANDING", "STOPPING", "DISABLED"]
     plant = s["plant"]
-    assert plant["fell"] is False and plant["events"]["tip"] == 0 and plant["events"]["slip"] == 0
+    ev = plant["events"]
+    assert plant["fell"] is False and ev["slip"] == 0 and ev["heel_rotation"] == 0 and ev["toe_rotation"] == 0
     assert set(plant["drive_states"].values()) == {"QUICK_STOP_ACTIVE"}
     assert s["quick_stop_confirmed"] is True
     assert 0 < s["torque_max_nm"] < s["torque_limit_nm"]
@@ -210,14 +211,16 @@ def test_an_unconfirmed_quick_stop_ends_in_nmt_stop_and_says_so():
 
 
 def test_a_pushed_over_robot_is_stopped_as_a_fall_soon_after_the_plant_fell():
-    """The plant keeps simulating after a fall (the robot topples; IMU and encoders show it), so the
-    loop's own check on the estimate trips: a fall, not a later QP or limit fault."""
+    """The plant keeps simulating the toppling robot (IMU and encoders show it), so the loop's own check
+    on the estimate trips: a fall, not a later QP or limit fault. The loop's tilt limit comes before the
+    plant's fall (the robot on the ground), so the truth checked is the tilt the plant reports."""
     from amber_hil.loop.options import Disturbances, Push
 
     code, s = run("limp", duration=3.0, disturbances=Disturbances(push=Push(0.05, 30.0)))
     assert code != 0 and s["stopped_by"] == "fall" and s["faults"][0]["source"] == "estimator"
-    plant_fall = s["plant"]["fall"]["t"]
-    assert plant_fall <= s["fall_time_s"] <= plant_fall + 0.5  # simulated seconds, loop after truth
+    assert s["plant"]["events"]["push"] == 1
+    assert s["plant"]["state"]["pitch_rad"] > 0.5  # really toppling forward when the loop stopped
+    assert s["fall_time_s"] < 1.0  # simulated seconds after the push at 0.05 s
     assert s["sim_time_s"] - s["fall_time_s"] < 0.05  # acted on at once: the run ends at the fall
     assert s["fall_detected_by"] == "estimate"
 

@@ -62,7 +62,8 @@ def test_the_main_job_walks_ten_steps_between_two_processes(tmp_path):
     assert s["bus"] in ("socketcan", "udp_multicast") and "plant process" in r.stderr
     assert s["controller"] == "unified" and s["mode"] == "lockstep"
     assert s["steps_completed"] == 10 and s["fell"] is False and s["faults"] == []
-    assert s["plant"]["fell"] is False and s["plant"]["events"]["slip"] == 0 and s["plant"]["events"]["tip"] == 0
+    ev = s["plant"]["events"]  # no slip, no loaded sole on one edge only (heel/toe rotation: a tip)
+    assert s["plant"]["fell"] is False and ev["slip"] == 0 and ev["heel_rotation"] == 0 and ev["toe_rotation"] == 0
     assert s["stopped_by"] == "completed"
     check = verify(rrd)
     assert check.returncode == 0, check.stdout + check.stderr

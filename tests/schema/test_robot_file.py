@@ -21,14 +21,13 @@ def test_the_packaged_file_is_valid_and_frozen(doc):
 
 @pytest.mark.parametrize("path", [
     ("robot",), ("limits",), ("initial_pose",), ("can",), ("can", "channels", 0), ("imu",), ("drives", 3),
-    ("controller",), ("clf",), ("gait",), ("mpc",), ("setpoints",), ("smoothing",), ("loop",), ("plant",),
-    ("plant", "drives"), ("plant", "push", 0),
+    ("controller",), ("clf",), ("gait",), ("mpc",), ("setpoints",), ("smoothing",), ("loop",),
 ])
 def test_an_unknown_key_is_refused_in_every_table(doc, path):
     table = doc
     for part in path:
         if isinstance(table, dict) and part not in table:
-            table[part] = [{"time_s": 1.0, "impulse_ns": 1.0}] if part == "push" else {}
+            table[part] = {}
         table = table[part]
     table["directon"] = -1
     lines = problems(doc)
@@ -38,7 +37,13 @@ def test_an_unknown_key_is_refused_in_every_table(doc, path):
 def test_unknown_table_is_refused_naming_the_tables():
     lines = problems({**load_robot_file().model_dump(), "limts": {"torque_nm": 20.0}})
     assert lines == ["robot.toml: [limts]: unknown table; allowed: [robot], [limits], [initial_pose], [can], [imu], "
-                     "[drives], [controller], [clf], [gait], [mpc], [setpoints], [smoothing], [loop], [plant]"]
+                     "[drives], [controller], [clf], [gait], [mpc], [setpoints], [smoothing], [loop]"]
+
+
+def test_the_simulated_robot_is_not_a_robot_file_table():
+    """The plant is its own plant file (schema.plant): a [plant] table in a robot file is a mistake."""
+    lines = problems({**load_robot_file().model_dump(), "plant": {"substep_s": 0.0005}})
+    assert len(lines) == 1 and lines[0].startswith("robot.toml: [plant]: unknown table; allowed: [robot]"), lines
 
 
 def _numbers(node, path=()):
@@ -61,9 +66,8 @@ def _lists(node):
     return node
 
 
-def test_non_finite_numbers_are_refused_everywhere_but_the_ground_step():
+def test_non_finite_numbers_are_refused_everywhere():
     full = _lists(load_robot_file().model_dump(exclude_none=True))  # every field, defaults filled in
-    full["plant"]["push"] = [{"time_s": 1.0, "impulse_ns": 1.0, "duration_s": 0.0}]
     accepted = []
     checked = 0
     for path, _ in _numbers(full):
@@ -76,8 +80,8 @@ def test_non_finite_numbers_are_refused_everywhere_but_the_ground_step():
             checked += 1
             if not problems(doc):
                 accepted.append((path, bad))
-    assert checked > 250
-    assert accepted == [(("plant", "ground_step_x_m"), math.inf)]
+    assert checked > 200
+    assert accepted == []
 
 
 @pytest.mark.parametrize("table, key, value, words", [

@@ -368,8 +368,7 @@ def test_cli_plant_rejects_bad_flags_clearly(capsys):
     assert main(["plant", "--push", "1"]) == 2
     assert "--push takes T,IMPULSE" in capsys.readouterr().err
     assert main(["plant", "--mass-scale", "-1"]) == 2
-    assert "--mass-scale/--inertia-scale/--ground-step: mass_scale = -1.0: Input should be greater than 0" in \
-        capsys.readouterr().err
+    assert "--mass-scale is a factor on the plant's links, within (0, 5], got -1.0" in capsys.readouterr().err
 
 
 def test_drive_config_errors_name_the_key():
