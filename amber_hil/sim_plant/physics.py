@@ -126,7 +126,7 @@ class MujocoPlant:
         self._steps = 0
         self._t = 0.0
         self._next_push = 0
-        self._push_until = -1
+        self._active_pushes: list[tuple[int, float]] = []  # (step at which it ends, force N), soonest first
         self.push_log: list[tuple[float, float]] = []
         self.log.clear()
         if not given and self.plant.start.mode == "support":
@@ -264,7 +264,7 @@ class MujocoPlant:
                 support.apply(t, qpos[0], qpos[1], qpos[2], qvel[0], qvel[1], qvel[2], self._qfrc)
                 if not support.holding:
                     self._qfrc[:3] = 0.0
-            if self._next_push < len(self._pushes) or self._push_until >= 0:
+            if self._active_pushes or self._next_push < len(self._pushes):
                 self._pushing(t)
             mujoco.mj_step(m, d)
             monitor.update(t, sensors.tolist())  # the sensors describe the state at t, before the step
@@ -273,16 +273,17 @@ class MujocoPlant:
         return log.events[first:]
 
     def _pushing(self, t: float) -> None:
-        """Start a push that is due (a horizontal force on the torso's COM), end one that is over."""
+        """Start the pushes that are due, end those that are over: the torso COM's horizontal force is their sum."""
         h = self.timestep_s
-        if self._push_until >= 0 and self._steps >= self._push_until:
-            self._xfrc_torso[0] = 0.0
-            self._push_until = -1
+        active = self._active_pushes
+        if active and active[0][0] <= self._steps:
+            active[:] = [p for p in active if p[0] > self._steps]
         while self._next_push < len(self._pushes) and self._pushes[self._next_push].time_s <= t + 0.5 * h:
             p = self._pushes[self._next_push]
             self._next_push += 1
             steps = max(1, round(p.duration_s / h))
-            self._xfrc_torso[0] = p.impulse_ns / (steps * h)
-            self._push_until = self._steps + steps
+            active.append((self._steps + steps, p.impulse_ns / (steps * h)))
+            active.sort()
             self.push_log.append((t, p.impulse_ns))
             self.log.add(t, "push", "", f"{p.impulse_ns:+.3f} N*s on the torso COM over {steps * h * 1e3:g} ms")
+        self._xfrc_torso[0] = sum(force for _, force in active)

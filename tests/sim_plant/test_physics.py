@@ -238,16 +238,20 @@ def test_a_ground_step_is_a_ledge_the_sole_stands_on(robot):
     assert -1e-3 < plant.ground_clearance() < 0.0 and not plant.fallen
 
 
-def test_a_push_changes_the_momentum_by_its_impulse(robot):
-    """In the air (no contact), a 10 N*s push for 20 ms adds 10 N*s to the robot's horizontal momentum."""
-    plant = plant_of(robot, "ideal", push=[{"time_s": 0.01, "impulse_ns": 10.0, "duration_s": 0.02}])
+def test_pushes_change_the_momentum_by_their_impulses(robot):
+    """In the air (no contact), a 10 N*s push for 20 ms and, overlapping it, -4 N*s for 10 ms add 6 N*s
+    to the robot's horizontal momentum."""
+    pushes = [{"time_s": 0.01, "impulse_ns": 10.0, "duration_s": 0.02},
+              {"time_s": 0.015, "impulse_ns": -4.0, "duration_s": 0.01}]
+    plant = plant_of(robot, "ideal", push=pushes)
     q = robot.squat_configuration()
     q[1] += 1.0
     plant.reset(q)
     plant.advance(0.05, Hold(robot.initial_pose_rad))
     mujoco.mj_forward(plant.model, plant.data)
-    assert plant.total_mass * _com_velocity(plant)[0] == pytest.approx(10.0, rel=1e-3)
-    assert plant.counters["push"] == 1 and plant.push_log == [(pytest.approx(0.01), 10.0)]
+    assert plant.total_mass * _com_velocity(plant)[0] == pytest.approx(6.0, rel=1e-3)
+    assert plant.counters["push"] == 2 and plant.push_log == [(pytest.approx(0.01), 10.0), (pytest.approx(0.015), -4.0)]
+    assert plant.data.xfrc_applied[plant.model.body("torso").id][0] == 0.0  # over
 
 
 def _com_velocity(plant: MujocoPlant) -> np.ndarray:
