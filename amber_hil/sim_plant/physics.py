@@ -53,6 +53,7 @@ class MujocoPlant:
         self.mjcf = build_mjcf(robot, self.plant)
         self.model = mujoco.MjModel.from_xml_string(self.mjcf)
         self.data = mujoco.MjData(self.model)
+        self._scratch = mujoco.MjData(self.model)  # kinematics of other states (start pose, clearance)
         m, d = self.model, self.data
         names = tuple(m.joint(i).name for i in range(m.njnt))
         expected = tuple(robot.model.names[1:])
@@ -96,7 +97,7 @@ class MujocoPlant:
         q = np.zeros(self.robot.nq)
         pose = {"hip": s.hip_deg, "knee": s.knee_deg, "ankle": s.ankle_deg}
         q[N_BASE:] = [math.radians(pose[name.split("_", 1)[1]]) for name in self.robot.joint_names]
-        d = self.data
+        d = self._scratch
         d.qpos[:] = q
         mujoco.mj_kinematics(self.model, d)
         r = self.plant.contact.sphere_radius_m
@@ -208,9 +209,11 @@ class MujocoPlant:
 
     def ground_clearance(self) -> float:
         """Lowest point of either sole above the floor under it (negative: penetration), at the current state."""
-        mujoco.mj_kinematics(self.model, self.data)
+        d = self._scratch
+        d.qpos[:] = self._qpos
+        mujoco.mj_kinematics(self.model, d)
         r = self.plant.contact.sphere_radius_m
-        return min(float(self.data.geom_xpos[g][2]) - r - self.ground_height(float(self.data.geom_xpos[g][0]))
+        return min(float(d.geom_xpos[g][2]) - r - self.ground_height(float(d.geom_xpos[g][0]))
                    for g in self._foot_geoms)
 
     def describe(self) -> dict[str, Any]:
