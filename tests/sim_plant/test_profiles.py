@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from amber_hil.cli import main
@@ -99,3 +101,25 @@ def test_the_sim_cli_refuses_bad_physics_flags_before_anything_starts(capsys, tm
         err = capsys.readouterr().err
         assert words in err and err.count("\n") == 1, err
     assert not (tmp_path / "runs").exists()
+
+
+def test_the_physical_flags_reach_the_plant_file_of_the_run():
+    from amber_hil.cli import build_parser
+    from amber_hil.cli.plant import build
+    from amber_hil.cli.sim import options_from_args
+    from amber_hil.loop.plant_runner import plant_argv
+
+    sim_args = build_parser().parse_args([
+        "sim", "--plant", "ideal", "--start", "support", "--push", "1.5,-3", "--mass-scale", "1.1",
+        "--ground-step", "0.3,0.01", "--friction", "0.4", "--joint-friction", "0.5,1"])
+    options = options_from_args(sim_args)
+    argv = plant_argv(options, "virtual", "ns", 1000.0, Path("unused.json"))
+    plant = build(build_parser().parse_args(["plant", *argv]))["plant"]
+    assert plant.name == "ideal" and plant.start.mode == "support"
+    assert [(p.time_s, p.impulse_ns, p.duration_s) for p in plant.push] == [(1.5, -3.0, 0.0)]
+    assert plant.mass_scale == plant.inertia_scale == 1.1
+    assert plant.ground.step.x_m == 0.3 and plant.ground.step.height_m == 0.01 and plant.ground.friction == 0.4
+    assert set(plant.joints) == {"left_hip", "left_knee", "left_ankle", "right_hip", "right_knee", "right_ankle"}
+    assert all(j.viscous_nms_per_rad == 0.5 and j.coulomb_nm == 1.0 for j in plant.joints.values())
+    real = build(build_parser().parse_args(["plant", "--joint-friction", "0,2"]))["plant"]
+    assert real.name == "realistic" and real.joints["left_knee"].armature_scale == 1.10  # the rest is kept
