@@ -130,6 +130,8 @@ def _child(node: dict, part: str | int, schema: dict) -> dict | None:
     for option in _options(node, schema):
         if isinstance(part, str) and part in option.get("properties", {}):
             return option["properties"][part]
+        if isinstance(part, str) and isinstance(option.get("additionalProperties"), dict):
+            return option["additionalProperties"]  # a table of named tables ([links.torso] of a plant file)
         if isinstance(part, int) and option.get("type") == "array":
             prefix = option.get("prefixItems")
             if prefix is not None:
@@ -139,7 +141,8 @@ def _child(node: dict, part: str | int, schema: dict) -> dict | None:
 
 
 def _is_table(node: dict | None, schema: dict) -> bool:
-    return node is not None and any("properties" in o for o in _options(node, schema))
+    return node is not None and any("properties" in o or isinstance(o.get("additionalProperties"), dict)
+                                    for o in _options(node, schema))
 
 
 def _where(loc: Location, doc: Any, schema: dict) -> tuple[str, str, dict | None]:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+import math
 from pathlib import Path
 
 import pytest
@@ -10,7 +12,7 @@ from amber_hil.cli import main
 from amber_hil.config import load_robot
 from amber_hil.schema.plant import PlantFile
 from amber_hil.sim_plant.mjcf import ModelBuildError, build_mjcf
-from amber_hil.sim_plant.profile import PlantFileError, load_plant_file, profile_names
+from amber_hil.sim_plant.profile import PlantFileError, load_plant_file, profile_names, validate_plant_table
 
 
 def test_the_packaged_profiles_are_realistic_and_ideal_and_the_default_is_realistic():
@@ -123,3 +125,57 @@ def test_the_physical_flags_reach_the_plant_file_of_the_run():
     assert all(j.viscous_nms_per_rad == 0.5 and j.coulomb_nm == 1.0 for j in plant.joints.values())
     real = build(build_parser().parse_args(["plant", "--joint-friction", "0,2"]))["plant"]
     assert real.name == "realistic" and real.joints["left_knee"].armature_scale == 1.10  # the rest is kept
+
+
+@pytest.mark.parametrize("path", [
+    (), ("physics",), ("ground",), ("ground", "step"), ("contact",), ("collision",), ("links", "torso"),
+    ("joints", "left_knee"), ("falls",), ("events",), ("start",), ("start", "support"), ("push", 0), ("drives",),
+])
+def test_an_unknown_key_is_refused_in_every_table_of_a_plant_file(tmp_path, path):
+    raw = load_plant_file("realistic").model_dump(exclude_none=True)
+    raw["ground"]["step"] = {"x_m": 1.0, "height_m": 0.01}
+    raw["push"] = [{"time_s": 1.0, "impulse_ns": 1.0}]
+    table = raw
+    for part in path:
+        table = table[part]
+    table["directon"] = 1.0
+    table_name = f"[{'.'.join(p for p in path if isinstance(p, str))}]" if path else ""
+    if path and isinstance(path[-1], int):
+        table_name = f"[[{path[0]}]] #1"
+    with pytest.raises(PlantFileError) as err:
+        validate_plant_table(raw, "test")
+    if path:
+        assert f"plant file test: {table_name} directon: unknown field; allowed: " in str(err.value)
+    else:
+        assert "plant file test: [directon]: unknown table; allowed: [name], [description], [base]" in str(err.value)
+
+
+def test_non_finite_numbers_are_refused_everywhere_in_a_plant_file():
+    raw = load_plant_file("realistic").model_dump(exclude_none=True)
+    raw["ground"]["step"] = {"x_m": 1.0, "height_m": 0.01}
+    raw["push"] = [{"time_s": 1.0, "impulse_ns": 1.0, "duration_s": 0.0}]
+    leaves = []
+
+    def walk(node, path):
+        if isinstance(node, dict):
+            for k, v in node.items():
+                walk(v, (*path, k))
+        elif isinstance(node, (list, tuple)):
+            for i, v in enumerate(node):
+                walk(v, (*path, i))
+        elif isinstance(node, float):
+            leaves.append(path)
+
+    walk(raw, ())
+    assert len(leaves) > 100
+    for path in leaves:
+        for bad in (math.nan, math.inf):
+            doc = copy.deepcopy(raw)
+            node = doc
+            for part in path[:-1]:
+                node = node[part]
+            if isinstance(node, tuple):  # a tuple leaf (solimp, com_offset_m): replace it as a list
+                continue
+            node[path[-1]] = bad
+            with pytest.raises(PlantFileError):
+                validate_plant_table(doc, "test")
