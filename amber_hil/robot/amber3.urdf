@@ -21,8 +21,18 @@
   six joints are placeholders the URDF format requires of a revolute joint (+-pi, no effort, no speed);
   the loader replaces them in the model. The sole geometry IS here (the *_sole, *_toe, *_heel frames)
   and nowhere else.
+  Visual geometry (drawing only; MuJoCo's URDF import discards <visual>, Pinocchio's model ignores it):
+    thigh and shank cylinders 0.4064 m long (radius 0.025 m) from joint to joint; the foot a box from
+    the heel 0.0508 m behind to the toe 0.1524 m ahead of the ankle and from the sole up to the ankle
+    axis 0.0508 m above it (the dimensions above); the torso a box from the hip axis up to twice its
+    COM height (2 x 0.2511 m), which the model files do not give: a drawing choice. The robot is
+    planar, so the legs' visuals are drawn 0.09 m to the left (+y) and right (-y) of the sagittal
+    plane to be told apart in 3-D; no joint or inertial element depends on that offset.
 -->
 <robot name="amber3">
+  <material name="torso_grey"><color rgba="0.45 0.45 0.48 1"/></material>
+  <material name="left_blue"><color rgba="0.16 0.43 0.86 1"/></material>
+  <material name="right_orange"><color rgba="0.92 0.51 0.12 1"/></material>
   <link name="world"/>
   <link name="base_x_link"/>
   <link name="base_z_link"/>
@@ -48,6 +58,11 @@
       <mass value="10.41876"/>
       <inertia ixx="0.1475426" ixy="0" ixz="0" iyy="0.1475426" iyz="0" izz="0.1475426"/>
     </inertial>
+    <visual>
+      <origin xyz="0 0 0.2511" rpy="0 0 0"/>
+      <geometry><box size="0.12 0.26 0.5022"/></geometry>
+      <material name="torso_grey"/>
+    </visual>
   </link>
   <link name="torso_imu"/>
   <joint name="torso_imu_mount" type="fixed">
@@ -60,6 +75,11 @@
       <mass value="3.86506"/>
       <inertia ixx="0.0284252" ixy="0" ixz="0" iyy="0.0284252" iyz="0" izz="0.0284252"/>
     </inertial>
+    <visual>
+      <origin xyz="0 0.09 -0.2032" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.025" length="0.4064"/></geometry>
+      <material name="left_blue"/>
+    </visual>
   </link>
   <link name="left_shank">
     <inertial>
@@ -67,6 +87,11 @@
       <mass value="3.86506"/>
       <inertia ixx="0.0284252" ixy="0" ixz="0" iyy="0.0284252" iyz="0" izz="0.0284252"/>
     </inertial>
+    <visual>
+      <origin xyz="0 0.09 -0.2032" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.025" length="0.4064"/></geometry>
+      <material name="left_blue"/>
+    </visual>
   </link>
   <link name="left_foot">
     <inertial>
@@ -74,6 +99,11 @@
       <mass value="1.151"/>
       <inertia ixx="0.0089827" ixy="0" ixz="0" iyy="0.0089827" iyz="0" izz="0.0089827"/>
     </inertial>
+    <visual>
+      <origin xyz="0.0508 0.09 -0.0254" rpy="0 0 0"/>
+      <geometry><box size="0.2032 0.07 0.0508"/></geometry>
+      <material name="left_blue"/>
+    </visual>
   </link>
   <joint name="left_hip" type="revolute">
     <parent link="torso"/><child link="left_thigh"/>
@@ -112,6 +142,11 @@
       <mass value="3.86506"/>
       <inertia ixx="0.0284252" ixy="0" ixz="0" iyy="0.0284252" iyz="0" izz="0.0284252"/>
     </inertial>
+    <visual>
+      <origin xyz="0 -0.09 -0.2032" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.025" length="0.4064"/></geometry>
+      <material name="right_orange"/>
+    </visual>
   </link>
   <link name="right_shank">
     <inertial>
@@ -119,6 +154,11 @@
       <mass value="3.86506"/>
       <inertia ixx="0.0284252" ixy="0" ixz="0" iyy="0.0284252" iyz="0" izz="0.0284252"/>
     </inertial>
+    <visual>
+      <origin xyz="0 -0.09 -0.2032" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.025" length="0.4064"/></geometry>
+      <material name="right_orange"/>
+    </visual>
   </link>
   <link name="right_foot">
     <inertial>
@@ -126,6 +166,11 @@
       <mass value="1.151"/>
       <inertia ixx="0.0089827" ixy="0" ixz="0" iyy="0.0089827" iyz="0" izz="0.0089827"/>
     </inertial>
+    <visual>
+      <origin xyz="0.0508 -0.09 -0.0254" rpy="0 0 0"/>
+      <geometry><box size="0.2032 0.07 0.0508"/></geometry>
+      <material name="right_orange"/>
+    </visual>
   </link>
   <joint name="right_hip" type="revolute">
     <parent link="torso"/><child link="right_thigh"/>

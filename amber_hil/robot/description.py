@@ -67,6 +67,7 @@ class RobotDescription:
     total_mass: float
     sole: SoleGeometry
     actuation: np.ndarray = field(repr=False)  # B (nv, 6)
+    urdf_path: Path | None = None  # the URDF the model was built from (drawn by telemetry)
 
     @property
     def nq(self) -> int:
@@ -171,6 +172,7 @@ def build_robot(
         total_mass=float(sum(inertia.mass for inertia in model.inertias)),
         sole=_sole_geometry(model, sole_frame, toe_frame, heel_frame, str(urdf)),
         actuation=actuation,
+        urdf_path=urdf_path,
     )
 
 

@@ -4,8 +4,8 @@ The loop fills one preallocated `Snapshot` in place each tick and hands it to
 `TelemetryBuffer.record`, which copies the whole row into the ring with a single structured-array
 assignment (no per-field Python work, no allocation). Adding a field is one line in
 `snapshot_fields`: its name, dtype, shape and where it is plotted; the recorder logs every field that
-names plots without further code (the stick figure and the MPC plan are drawn from `q`, `com_plan`
-and `zmp_plan` by the recorder itself).
+names plots without further code (the 3-D robot, the MPC plans and the state lanes are drawn from
+`q`, `com_plan`, `zmp_plan`, `mode` and `drive_state` by the recorder itself).
 """
 
 from __future__ import annotations
@@ -61,7 +61,7 @@ def snapshot_fields(joint_names: Sequence[str], channel_names: Sequence[str], ho
     return (
         Field("t", "f8", (), "s", "simulated time of the tick (timeline sim_time)"),
         Field("tick", "i8", (), "1", "tick counter (timeline tick)"),
-        Field("mode", "i2", (), "1", "loop mode code", (Series("loop/mode", 0, 1, ("mode",)),)),
+        Field("mode", "i2", (), "1", "loop mode code (drawn by name as the state lane loop/mode)"),
         Field("q", "f8", (N_BASE + nj,), "m, rad", "estimated generalized position (x, z, pitch, joints)",
               (Series("base/q", 0, N_BASE, BASE_NAMES),) + _per_item("joints/{item}/q/actual", N_BASE, j, "actual")),
         Field("v", "f8", (N_BASE + nj,), "m/s, rad/s", "estimated generalized velocity",
@@ -83,8 +83,8 @@ def snapshot_fields(joint_names: Sequence[str], channel_names: Sequence[str], ho
         Field("qp_status", "i2", (), "1", "QP status code", (Series("qp/status", 0, 1, ("status",)),)),
         Field("cycle_s", "f8", (), "s", "loop cycle time", (Series("loop/cycle_time_us", 0, 1, ("cycle",), 1e6),)),
         Field("overrun", "u1", (), "1", "1 when this tick missed its deadline (cumulative count in loop/overruns)"),
-        Field("drive_state", "i2", (nj,), "1", "CiA 402 state code per drive, joint order",
-              _per_item("drives/{item}/state", 0, j, "state")),
+        Field("drive_state", "i2", (nj,), "1", "CiA 402 state code per drive, joint order (drawn by name as the "
+              "state lanes drives/{joint}/state)"),
         Field("bus_load", "f8", (nc,), "%", "bus load per CAN channel", _per_item("can/{item}/load_pct", 0, tuple(channel_names), "load")),
     )
 

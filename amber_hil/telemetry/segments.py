@@ -1,0 +1,100 @@
+"""The .rrd side of a recording: a folder of closed segments, so a killed run keeps all but its last moments.
+
+An .rrd file is readable (`rerun rrd verify`) only once its footer is written, which a SIGKILL never
+allows. So the recording is written as a sequence of files `DIR/0000.rrd`, `DIR/0001.rrd`, ...: each
+segment is its own `RecordingStream` on the run's one recording id, holds the static data (the URDF,
+series styles, state colours, the blueprint) so it opens alone, is written as `NNNN.rrd.part` and
+renamed to `NNNN.rrd` once its footer is on disk. The telemetry thread closes a segment every
+`segment_s` of wall time; a hard kill loses the open `.part` file only (docs/telemetry.md,
+"Crash safety"). `rerun DIR/*.rrd` opens the whole run as one recording.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Callable
+
+import rerun as rr
+
+PART_SUFFIX = ".part"
+
+
+class RecordingFolderError(ValueError):
+    """The recording folder cannot take a new recording (a file, or it already holds one)."""
+
+
+def segment_files(folder: Path | str) -> list[Path]:
+    """The closed segments of a recording folder, in order."""
+    return sorted(Path(folder).glob("[0-9]*.rrd"))
+
+
+def check_folder(folder: Path | str) -> None:
+    """A folder that a new recording may be written to: absent, or a folder without segments."""
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise RecordingFolderError(f"--rrd {folder}: is a file; the recording is a folder of segments, give a folder name")
+    if folder.is_dir():
+        old = segment_files(folder) + sorted(folder.glob(f"[0-9]*.rrd{PART_SUFFIX}"))
+        if old:
+            raise RecordingFolderError(
+                f"--rrd {folder}: already holds a recording ({len(old)} segment file(s)); give a new folder"
+            )
+
+
+class SegmentedRecording:
+    """Closed .rrd segments in one folder; `stream` is the open segment's RecordingStream."""
+
+    def __init__(self, folder: Path | str, application_id: str, recording_id: str, segment_s: float,
+                 on_open: Callable[[rr.RecordingStream], None]) -> None:
+        self.folder = Path(folder)
+        self.application_id = application_id
+        self.recording_id = recording_id
+        self.segment_s = segment_s
+        self._on_open = on_open
+        self.closed: list[Path] = []
+        self.stream: rr.RecordingStream | None = None
+        self._part: Path | None = None
+        self._opened_at = 0.0
+        self._index = 0
+        self.written = False  # something was sent to the open segment since it opened (set by the writer)
+
+    def open(self) -> None:
+        check_folder(self.folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self._open_next()
+
+    def _open_next(self) -> None:
+        part = self.folder / f"{self._index:04d}.rrd{PART_SUFFIX}"
+        rec = rr.RecordingStream(self.application_id, recording_id=self.recording_id)
+        rec.set_sinks(rr.FileSink(str(part)))
+        self._on_open(rec)
+        self.stream, self._part = rec, part
+        self._opened_at = time.monotonic()
+        self._index += 1
+        self.written = False
+
+    def due(self) -> bool:
+        """The open segment has data and is `segment_s` old: time to close it."""
+        return self.written and time.monotonic() - self._opened_at >= self.segment_s
+
+    def rotate(self) -> None:
+        self._close_current()
+        self._open_next()
+
+    def _close_current(self) -> None:
+        rec, part = self.stream, self._part
+        if rec is None or part is None:
+            return
+        self.stream = self._part = None
+        rec.flush()
+        rec.disconnect()  # writes the footer and closes the file
+        final = part.with_name(part.name[: -len(PART_SUFFIX)])
+        os.replace(part, final)
+        self.closed.append(final)
+
+    def close(self) -> list[Path]:
+        """Close the open segment; returns every closed segment."""
+        self._close_current()
+        return self.closed
