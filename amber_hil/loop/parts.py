@@ -107,7 +107,8 @@ def build_parts(
         if options.candump is not None:
             from amber_hil.loop.candump import CandumpWriter
 
-            candump = CandumpWriter(options.candump)
+            max_mb = options.candump_max_mb
+            candump = CandumpWriter(options.candump, max_bytes=0 if max_mb is None else int(max_mb * 1e6))
             io_buses = candump.wrap(buses)
         bus = ActuatorBus(app.can, io_buses)
         loop = HilLoop(
@@ -144,7 +145,7 @@ def _telemetry(options: RunOptions, app: AppConfig):
     recorder = TelemetryRecorder(
         app.robot, TelemetrySinks(rrd=options.rrd, spawn=options.spawn, connect=options.connect),
         TelemetryConfig(horizon=app.file.mpc.n), channel_names=[c.name for c in app.can.channels],
-        mode_names=MODE_NAMES, ground=ground,
+        mode_names=MODE_NAMES, ground=ground, period_s=app.period_s,
         recording_name=f"amber-hil {'sim' if options.plant else 'run'} {options.controller}",
     )
     recorder.start()

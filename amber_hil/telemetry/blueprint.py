@@ -10,7 +10,7 @@ the loop's cycle time against its period. Entity paths are those of docs/telemet
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import rerun.blueprint as rrb
 
@@ -39,7 +39,7 @@ def default_blueprint(joint_names: Sequence[str], torso_path: str) -> rrb.Bluepr
         _series("ZMP and support bounds (m)", "/zmp"),
         rrb.StateTimelineView(name="loop mode and drive states", origin="/", contents=["/loop/mode", "/drives/**"]),
         rrb.TextLogView(name="events", origin="/events"),
-        row_shares=[4.0, 1.6, 1.8, 1.2],
+        row_shares=[3.4, 1.5, 2.9, 1.1],
     )
     angles = rrb.Grid(*[_series(f"{j} q vs q_d (rad)", f"/joints/{j}/q") for j in joint_names], grid_columns=3)
     torques = rrb.Grid(*[_series(f"{j} torque (N·m)", f"/joints/{j}/torque") for j in joint_names], grid_columns=3)

@@ -17,9 +17,9 @@ import collections
 import threading
 import time
 import uuid
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Mapping, Sequence
 
 import numpy as np
 import rerun as rr
@@ -167,7 +167,8 @@ class TelemetryRecorder:
         self.drive_state_names = dict(drive_state_names)
         self.ground = np.array([[-1.0, 0.0], [50.0, 0.0]]) if ground is None else np.asarray(ground, float)
         if self.ground.ndim != 2 or self.ground.shape[1] != 2 or len(self.ground) < 2:
-            raise TelemetryError(f"ground profile must be an (n >= 2, 2) array of (x, z) points, got {self.ground.shape}")
+            raise TelemetryError(
+                f"ground profile must be an (n >= 2, 2) array of (x, z) points, got {self.ground.shape}")
         if period_s is not None and not period_s > 0:
             raise TelemetryError(f"telemetry period_s must be > 0, got {period_s}")
         self.period_s = period_s
@@ -178,6 +179,7 @@ class TelemetryRecorder:
         self.pose = RobotPose(robot)
         self.blueprint = default_blueprint(robot.joint_names, self.pose.torso_path)
         self._events: collections.deque[tuple[float, str, str]] = collections.deque()
+        self._static: list[tuple[str, tuple]] | None = None
         self._file: SegmentedRecording | None = None
         self._live: rr.RecordingStream | None = None
         self._thread: threading.Thread | None = None
@@ -257,7 +259,7 @@ class TelemetryRecorder:
         self.stats.rows_dropped = self.buffer.dropped
         return self.stats
 
-    def __enter__(self) -> "TelemetryRecorder":
+    def __enter__(self) -> TelemetryRecorder:
         self.start()
         return self
 
@@ -349,7 +351,8 @@ class TelemetryRecorder:
         dropped = self.buffer.dropped
         self._send_scalars(DROPPED_PATH, self._index(t[-1:], tick[-1:]), np.array([dropped]))
         if dropped > self._last_dropped:
-            self.event(t[-1], f"telemetry ring full: {dropped - self._last_dropped} rows dropped (total {dropped})", "WARN")
+            self.event(t[-1], f"telemetry ring full: {dropped - self._last_dropped} rows dropped (total {dropped})",
+                       "WARN")
             self._last_dropped = dropped
         self._log_transitions(block)
         self._log_world(block)
@@ -373,7 +376,7 @@ class TelemetryRecorder:
         if len(rows):
             names = [states.name_of(self.mode_names, int(modes[i])) for i in rows]
             self._send(MODE_PATH, self._index(t[rows], block["tick"][rows]), rr.StateChange.columns(state=names))
-            for i, name in zip(rows, names):
+            for i, name in zip(rows, names, strict=True):
                 if i == 0 and self._last_mode is None:
                     self.event(t[0], f"mode {name}", "INFO")
                 else:
@@ -391,7 +394,7 @@ class TelemetryRecorder:
             names = [states.name_of(self.drive_state_names, int(column[i])) for i in rows]
             path = DRIVE_STATE_PATH.format(joint=joint)
             self._send(path, self._index(t[rows], block["tick"][rows]), rr.StateChange.columns(state=names))
-            for i, new in zip(rows, names):
+            for i, new in zip(rows, names, strict=True):
                 if last is None and i == 0:
                     continue  # the first state is a lane's start, not a change
                 old = states.name_of(self.drive_state_names, int(column[i - 1]) if i else int(last[d]))
@@ -442,29 +445,37 @@ class TelemetryRecorder:
         """What every stream and every segment carries: names, styles, geometry, layout."""
         if self.recording_name:
             rec.send_recording_name(self.recording_name)
+        if self._static is None:  # built once: a segment is opened every segment_s
+            self._static = self._static_entities()
+        for path, archetypes in self._static:
+            rec.log(path, *archetypes, static=True)
+        self.pose.log_static(rec)
+        rec.send_blueprint(self.blueprint, make_active=True, make_default=True)
+
+    def _static_entities(self) -> list[tuple[str, tuple]]:
+        out: list[tuple[str, tuple]] = []
         for f in self.fields:
             for s in f.plots:
                 known = all(n in _SERIES_COLOURS for n in s.names)  # else Rerun's own distinct colours
                 colours = [_SERIES_COLOURS[n] for n in s.names] if known else None
-                rec.log(s.path, rr.SeriesLines(names=list(s.names), colors=colours), static=True)
+                out.append((s.path, (rr.SeriesLines(names=list(s.names), colors=colours),)))
+        drive_states = states.drive_configuration(self.drive_state_names)
         for joint in self.robot.joint_names:
-            rec.log(TORQUE_LIMIT_PATH.format(joint=joint),
-                    rr.SeriesLines(names=["lower limit", "upper limit"], colors=[_RED, _RED]), static=True)
-            rec.log(DRIVE_STATE_PATH.format(joint=joint), states.drive_configuration(self.drive_state_names),
-                    static=True)
-        rec.log(MODE_PATH, states.mode_configuration(self.mode_names), static=True)
-        rec.log(PERIOD_PATH, rr.SeriesLines(names=["period"], colors=[_RED]), static=True)
-        rec.log(OVERRUNS_PATH, rr.SeriesLines(names=["overruns"]), static=True)
-        rec.log(DROPPED_PATH, rr.SeriesLines(names=["dropped"]), static=True)
-        rec.log(WORLD_PATH, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        self.pose.log_static(rec)
+            out.append((TORQUE_LIMIT_PATH.format(joint=joint),
+                        (rr.SeriesLines(names=["lower limit", "upper limit"], colors=[_RED, _RED]),)))
+            out.append((DRIVE_STATE_PATH.format(joint=joint), (drive_states,)))
         in_world = rr.CoordinateFrame(WORLD_FRAME)
-        rec.log(GROUND_PATH, rr.LineStrips3D([_xyz(self.ground[:, 0], self.ground[:, 1])], colors=[[60, 160, 60]],
-                                             radii=0.004), in_world, static=True)
-        rec.log(WORLD_ZMP_PATH, rr.Points3D.from_fields(colors=[[220, 30, 30]], radii=0.02), in_world, static=True)
-        rec.log(WORLD_BOUNDS_PATH, rr.LineStrips3D.from_fields(colors=[[220, 30, 30, 160]], radii=0.008), in_world,
-                static=True)
-        rec.log(COM_PLAN_PATH, rr.LineStrips3D.from_fields(colors=[[150, 50, 200]], radii=0.005), in_world, static=True)
-        rec.log(ZMP_PLAN_PATH, rr.LineStrips3D.from_fields(colors=[[200, 120, 120]], radii=0.004), in_world,
-                static=True)
-        rec.send_blueprint(self.blueprint, make_active=True, make_default=True)
+        ground = rr.LineStrips3D([_xyz(self.ground[:, 0], self.ground[:, 1])], colors=[[60, 160, 60]], radii=0.004)
+        out += [
+            (MODE_PATH, (states.mode_configuration(self.mode_names),)),
+            (PERIOD_PATH, (rr.SeriesLines(names=["period"], colors=[_RED]),)),
+            (OVERRUNS_PATH, (rr.SeriesLines(names=["overruns"]),)),
+            (DROPPED_PATH, (rr.SeriesLines(names=["dropped"]),)),
+            (WORLD_PATH, (rr.ViewCoordinates.RIGHT_HAND_Z_UP,)),
+            (GROUND_PATH, (ground, in_world)),
+            (WORLD_ZMP_PATH, (rr.Points3D.from_fields(colors=[[220, 30, 30]], radii=0.02), in_world)),
+            (WORLD_BOUNDS_PATH, (rr.LineStrips3D.from_fields(colors=[[220, 30, 30, 160]], radii=0.008), in_world)),
+            (COM_PLAN_PATH, (rr.LineStrips3D.from_fields(colors=[[150, 50, 200]], radii=0.005), in_world)),
+            (ZMP_PLAN_PATH, (rr.LineStrips3D.from_fields(colors=[[200, 120, 120]], radii=0.004), in_world)),
+        ]
+        return out

@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import rerun as rr
 
@@ -34,7 +34,8 @@ def check_folder(folder: Path | str) -> None:
     """A folder that a new recording may be written to: absent, or a folder without segments."""
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
-        raise RecordingFolderError(f"--rrd {folder}: is a file; the recording is a folder of segments, give a folder name")
+        raise RecordingFolderError(
+            f"--rrd {folder}: is a file; the recording is a folder of segments, give a folder name")
     if folder.is_dir():
         old = segment_files(folder) + sorted(folder.glob(f"[0-9]*.rrd{PART_SUFFIX}"))
         if old:

@@ -10,8 +10,8 @@ names plots without further code (the 3-D robot, the MPC plans and the state lan
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -66,15 +66,20 @@ def snapshot_fields(joint_names: Sequence[str], channel_names: Sequence[str], ho
               (Series("base/q", 0, N_BASE, BASE_NAMES),) + _per_item("joints/{item}/q/actual", N_BASE, j, "actual")),
         Field("v", "f8", (N_BASE + nj,), "m/s, rad/s", "estimated generalized velocity",
               (Series("base/v", 0, N_BASE, BASE_NAMES),) + _per_item("joints/{item}/v/actual", N_BASE, j, "actual")),
-        Field("q_desired", "f8", (nj,), "rad", "joint position setpoints", _per_item("joints/{item}/q/desired", 0, j, "desired")),
-        Field("v_desired", "f8", (nj,), "rad/s", "joint velocity setpoints", _per_item("joints/{item}/v/desired", 0, j, "desired")),
-        Field("torque_desired", "f8", (nj,), "N*m", "QP torques u*", _per_item("joints/{item}/torque/desired", 0, j, "desired")),
-        Field("torque_actual", "f8", (nj,), "N*m", "torques reported by the drives", _per_item("joints/{item}/torque/actual", 0, j, "actual")),
+        Field("q_desired", "f8", (nj,), "rad", "joint position setpoints",
+              _per_item("joints/{item}/q/desired", 0, j, "desired")),
+        Field("v_desired", "f8", (nj,), "rad/s", "joint velocity setpoints",
+              _per_item("joints/{item}/v/desired", 0, j, "desired")),
+        Field("torque_desired", "f8", (nj,), "N*m", "QP torques u*",
+              _per_item("joints/{item}/torque/desired", 0, j, "desired")),
+        Field("torque_actual", "f8", (nj,), "N*m", "torques reported by the drives",
+              _per_item("joints/{item}/torque/actual", 0, j, "actual")),
         Field("grf", "f8", (2 * len(GRF_NAMES),), "N, N*m", "ground reaction per foot (Fx, Fz, tau_y), left then right",
               tuple(Series(f"grf/{foot}", 3 * i, 3 * i + 3, GRF_NAMES) for i, foot in enumerate(FEET))),
         Field("zmp_measured", "f8", (), "m", "ZMP from measured GRFs", (Series("zmp/measured", 0, 1, ("measured",)),)),
         Field("zmp_planned", "f8", (), "m", "ZMP the MPC plans for now", (Series("zmp/planned", 0, 1, ("planned",)),)),
-        Field("zmp_bounds", "f8", (2,), "m", "support-polygon bounds (lower, upper)", (Series("zmp/bounds", 0, 2, ("lower", "upper")),)),
+        Field("zmp_bounds", "f8", (2,), "m", "support-polygon bounds (lower, upper)",
+              (Series("zmp/bounds", 0, 2, ("lower", "upper")),)),
         Field("com_plan", "f8", (horizon,), "m", "MPC COM x plan over the horizon (drawn as world/mpc/com_plan)"),
         Field("zmp_plan", "f8", (horizon,), "m", "MPC ZMP plan over the horizon (drawn as world/mpc/zmp_plan)"),
         Field("clf_v", "f8", (), "1", "CLF value V", (Series("clf/V", 0, 1, ("V",)),)),
@@ -85,7 +90,8 @@ def snapshot_fields(joint_names: Sequence[str], channel_names: Sequence[str], ho
         Field("overrun", "u1", (), "1", "1 when this tick missed its deadline (cumulative count in loop/overruns)"),
         Field("drive_state", "i2", (nj,), "1", "CiA 402 state code per drive, joint order (drawn by name as the "
               "state lanes drives/{joint}/state)"),
-        Field("bus_load", "f8", (nc,), "%", "bus load per CAN channel", _per_item("can/{item}/load_pct", 0, tuple(channel_names), "load")),
+        Field("bus_load", "f8", (nc,), "%", "bus load per CAN channel",
+              _per_item("can/{item}/load_pct", 0, tuple(channel_names), "load")),
     )
 
 

@@ -8,7 +8,7 @@ draws as coloured lanes. A static `rr.StateConfiguration` per lane gives every n
 
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
 import rerun as rr
@@ -41,7 +41,8 @@ _MODE_COLOURS = {
 
 def state_configuration(names: Mapping[int, str], colours: Mapping[str, int]) -> rr.StateConfiguration:
     values = list(dict.fromkeys(names.values()))
-    return rr.StateConfiguration(values=values, labels=values, colors=[colours.get(v, DARK) for v in values])
+    colors = np.array([colours.get(v, DARK) for v in values], dtype=np.uint32)  # 0xRRGGBBAA each
+    return rr.StateConfiguration(values=values, labels=values, colors=colors)
 
 
 def drive_configuration(names: Mapping[int, str]) -> rr.StateConfiguration:

@@ -23,9 +23,18 @@ from amber_hil.telemetry.recorder import (  # noqa: E402
     TelemetrySinks,
 )
 from amber_hil.telemetry.ring import TelemetryBuffer  # noqa: E402
-from amber_hil.telemetry.rrd import entity_columns, entity_rows, rerun_cli, verify  # noqa: E402
+from amber_hil.telemetry.rrd import (  # noqa: E402
+    blueprint_entities,
+    component_columns,
+    entity_columns,
+    entity_rows,
+    recording_files,
+    rerun_cli,
+    temporal_rows,
+    verify,
+)
+from amber_hil.telemetry.segments import RecordingFolderError, check_folder  # noqa: E402
 from amber_hil.telemetry.snapshot import Snapshot, snapshot_dtype, snapshot_fields  # noqa: E402
-from amber_hil.telemetry.stick_figure import StickFigure  # noqa: E402
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "telemetry.md"
 MODES = {0: "INIT", 1: "STANDING", 2: "WALKING", 6: "FAULT"}
@@ -37,19 +46,26 @@ def robot():
     return load_robot()
 
 
+BASE_JOINTS = ("base_x", "base_z", "base_pitch")
+DRAWN_LINKS = ("torso", "left_thigh", "left_shank", "left_foot", "right_thigh", "right_shank", "right_foot")
+
+
 def documented_paths(robot) -> set[str]:
-    """Entity paths in the docs table, with {joint} and {channel} expanded."""
+    """Entity paths in the docs table, with {joint}, {q_joint}, {link} and {channel} expanded."""
     channels = [c.name for c in load_robot_file().can.channels]
+    expand = {"joint": robot.joint_names, "q_joint": BASE_JOINTS + robot.joint_names, "link": DRAWN_LINKS,
+              "channel": channels}
     section = DOC.read_text().split("\n## Entity paths\n", 1)[1].split("\n## ", 1)[0]
     paths = set()
     for line in section.splitlines():
-        m = re.match(r"^\| `([A-Za-z_{}/]+)` \|", line)
+        m = re.match(r"^\| `([A-Za-z0-9_{}/]+)` \|", line)
         if m is None:
             continue
-        template = m.group(1)
-        for joint in robot.joint_names if "{joint}" in template else [None]:
-            for channel in channels if "{channel}" in template else [None]:
-                paths.add(template.format(joint=joint, channel=channel))
+        names = [m.group(1)]
+        for key, values in expand.items():
+            if "{" + key + "}" in names[0]:
+                names = [n.replace("{" + key + "}", v) for n in names for v in values]
+        paths.update(names)
     return paths
 
 
@@ -79,8 +95,11 @@ def fill(snap: Snapshot, k: int, q0: np.ndarray) -> None:
 
 @pytest.fixture(scope="module")
 def recording(robot, tmp_path_factory):
-    path = tmp_path_factory.mktemp("telemetry") / "run.rrd"
-    rec = TelemetryRecorder(robot, TelemetrySinks(rrd=path), TelemetryConfig(block_rows=700), mode_names=MODES)
+    """2.5 s of ticks in five bursts, so the telemetry thread closes several .rrd segments."""
+    path = tmp_path_factory.mktemp("telemetry") / "run"
+    rec = TelemetryRecorder(robot, TelemetrySinks(rrd=path), TelemetryConfig(block_rows=700, segment_s=0.05,
+                                                                             max_latency_s=0.02),
+                            mode_names=MODES, period_s=1e-3)
     snap = rec.new_snapshot()
     q0 = robot.squat_configuration()
     rec.start()
@@ -89,6 +108,8 @@ def recording(robot, tmp_path_factory):
         assert rec.record(snap)
         if k == 2000:
             rec.event(2.0, "FAULT: drive left_knee reported a fault", "ERROR")
+        if k % 500 == 499:
+            time.sleep(0.2)
     stats = rec.close()
     return path, stats, rec
 
@@ -117,7 +138,7 @@ def test_ring_copies_rows_and_drops_when_full_without_blocking():
 def test_snapshot_names_unknown_fields():
     snap = Snapshot(snapshot_dtype(snapshot_fields(["a"], ["can0"], 2)))
     with pytest.raises(AttributeError, match="no field 'qq'.*q_desired"):
-        snap.qq
+        snap.qq  # noqa: B018 (the attribute access is what is tested)
 
 
 def test_recording_holds_exactly_the_documented_entity_paths(robot, recording):
@@ -126,7 +147,7 @@ def test_recording_holds_exactly_the_documented_entity_paths(robot, recording):
     assert stats.rows_logged == N_ROWS and stats.rows_dropped == 0
     recorded = set(entity_rows(path)) - {"__properties"}
     documented = documented_paths(robot)
-    assert len(documented) > 60
+    assert len(documented) > 80
     assert recorded - documented == set(), "recorded but not in docs/telemetry.md"
     assert documented - recorded == set(), "documented in docs/telemetry.md but not recorded"
 
@@ -135,7 +156,7 @@ def test_recorded_values_and_timelines_match_what_the_loop_recorded(robot, recor
     path, _, _ = recording
     q0 = robot.squat_configuration()
     knee = entity_columns(path, "joints/left_knee/q/actual")
-    assert knee["tick"] == list(range(N_ROWS))
+    assert knee["tick"] == list(range(N_ROWS))  # every tick, across every segment
     assert knee["sim_time"][1500] == pytest.approx(1.5e9, abs=1)
     assert knee["Scalars:scalars"][1500][0] == pytest.approx(q0[4] + 0.01 * np.sin(1.5))
     grf = entity_columns(path, "grf/right")
@@ -144,9 +165,53 @@ def test_recorded_values_and_timelines_match_what_the_loop_recorded(robot, recor
     assert cycle["Scalars:scalars"][0][0] == pytest.approx(400.0)
     overruns = entity_columns(path, "loop/overruns")
     assert overruns["Scalars:scalars"][-1][0] == 5  # ticks 0, 500, ..., 2000
-    stick = entity_columns(path, "world/robot")
-    assert len(stick["sim_time"]) == 75  # 30 Hz of simulated time over 2.5 s
-    assert len(stick["LineStrips2D:strips"][0]) == 3  # torso, left, right
+    limit = entity_columns(path, "joints/left_hip/torque/limit")["Scalars:scalars"]
+    assert limit[0] == pytest.approx([-robot.limits.torque_nm[0], robot.limits.torque_nm[0]])
+    assert entity_columns(path, "loop/period_us")["Scalars:scalars"][0][0] == pytest.approx(1000.0)
+    zmp = entity_columns(path, "world/zmp/measured")
+    assert len(zmp["sim_time"]) == 75  # 30 Hz of simulated time over 2.5 s
+    assert zmp["Points3D:positions"][0][0] == pytest.approx([0.02, 0.0, 0.0])
+
+
+def test_the_robot_is_posed_in_3d_by_the_recorded_joint_angles(robot, recording):
+    """Each moving URDF joint gets one transform per tick: a rotation about +y by the recorded angle
+    (revolute) or a translation along its axis (the planar base); its frames are logged once."""
+    path, _, _ = recording
+    q0 = robot.squat_configuration()
+    knee = entity_columns(path, "world/amber3/joints/left_knee")
+    assert knee["tick"] == list(range(N_ROWS))
+    angle = q0[4] + 0.01 * np.sin(1.5)
+    assert knee["Transform3D:quaternion"][1500][0] == pytest.approx([0.0, np.sin(angle / 2), 0.0, np.cos(angle / 2)],
+                                                                    abs=1e-6)
+    base_x = entity_columns(path, "world/amber3/joints/base_x")
+    assert base_x["Transform3D:translation"][1500][0] == pytest.approx([0.15, 0.0, 0.0], abs=1e-6)
+    static = component_columns(path)
+    # The frames and the constant part are static: per tick only the rotation (or translation) moves.
+    assert {"Transform3D:parent_frame", "Transform3D:child_frame", "Transform3D:translation",
+            "Transform3D:quaternion"} <= static["world/amber3/joints/left_knee"]
+    assert "Transform3D:child_frame" not in knee
+    for link in DRAWN_LINKS:
+        kinds = static[f"world/amber3/visual_geometries/{link}/visual_0"]
+        assert {"Boxes3D:half_sizes", "Cylinders3D:lengths"} & kinds, link
+
+
+def test_every_segment_is_closed_verified_and_carries_the_blueprint(recording):
+    path, stats, _ = recording
+    files = recording_files(path)
+    assert len(files) >= 3 and files == stats.segments
+    assert not list(path.glob("*.part"))
+    result = verify(path)
+    assert result.returncode == 0, result.stdout + result.stderr
+    for entities in blueprint_entities(path):
+        assert "/viewport" in entities
+        assert sum(e.startswith("/view/") and e.count("/") == 2 for e in entities) >= 20  # the views of the layout
+
+
+def test_loop_mode_and_drive_states_are_named_state_lanes(recording):
+    path, _, _ = recording
+    assert entity_columns(path, "loop/mode")["StateChange:state"] == [["STANDING"], ["WALKING"], ["FAULT"]]
+    assert entity_columns(path, "drives/left_knee/state")["StateChange:state"] == [["operation_enabled"], ["fault"]]
+    assert entity_columns(path, "drives/left_hip/state")["StateChange:state"] == [["operation_enabled"]]
 
 
 def test_events_hold_mode_transitions_drive_faults_and_loop_events(recording):
@@ -160,15 +225,20 @@ def test_events_hold_mode_transitions_drive_faults_and_loop_events(recording):
     assert stats.events == len(text)
 
 
-def test_rerun_rrd_verify_accepts_the_recording(recording):
+def test_a_folder_that_holds_a_recording_is_refused(recording, tmp_path):
     path, _, _ = recording
-    result = verify(path)
-    assert result.returncode == 0, result.stdout + result.stderr
+    with pytest.raises(RecordingFolderError, match="already holds a recording"):
+        check_folder(path)
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(RecordingFolderError, match="is a file"):
+        check_folder(tmp_path / "f")
+    check_folder(tmp_path / "new")  # absent: fine
 
 
 def test_scalar_decimation_keeps_every_nth_tick_and_all_transitions(robot, tmp_path):
-    path = tmp_path / "decimated.rrd"
-    rec = TelemetryRecorder(robot, TelemetrySinks(rrd=path), TelemetryConfig(block_rows=333, scalar_every=10), mode_names=MODES)
+    path = tmp_path / "decimated"
+    rec = TelemetryRecorder(robot, TelemetrySinks(rrd=path), TelemetryConfig(block_rows=333, scalar_every=10),
+                            mode_names=MODES)
     snap = rec.new_snapshot()
     q0 = robot.squat_configuration()
     rec.start()
@@ -181,11 +251,12 @@ def test_scalar_decimation_keeps_every_nth_tick_and_all_transitions(robot, tmp_p
     assert entity_columns(path, "loop/overruns")["Scalars:scalars"][-1][0] == 5
     text = [row[0] for row in entity_columns(path, "events")["TextLog:text"]]
     assert "mode WALKING -> FAULT" in text
-    assert len(entity_columns(path, "world/robot")["tick"]) == 75
+    assert len(entity_columns(path, "world/zmp/measured")["tick"]) == 75
+    assert entity_columns(path, "world/amber3/joints/right_knee")["tick"] == list(range(0, N_ROWS, 10))
 
 
 def test_full_ring_drops_rows_counts_them_and_reports(robot, tmp_path):
-    path = tmp_path / "drops.rrd"
+    path = tmp_path / "drops"
     rec = TelemetryRecorder(robot, TelemetrySinks(rrd=path), TelemetryConfig(capacity=64, block_rows=32))
     snap = rec.new_snapshot()
     q0 = robot.squat_configuration()
@@ -204,18 +275,6 @@ def test_full_ring_drops_rows_counts_them_and_reports(robot, tmp_path):
     assert any("36 rows dropped" in line for line in text)
 
 
-def test_stick_figure_of_the_squat_stands_on_the_ground(robot):
-    stick = StickFigure(robot)
-    torso, left, right = stick.strips(robot.squat_configuration())
-    for leg in (left, right):
-        hip, knee, ankle, heel, toe = leg[:5]
-        assert heel[1] == pytest.approx(0.0, abs=1e-6) and toe[1] == pytest.approx(0.0, abs=1e-6)
-        assert toe[0] - heel[0] == pytest.approx(0.1524 + 0.0508, abs=1e-6)
-        assert hip[1] > knee[1] > ankle[1] > 0.0
-        assert knee[0] > hip[0]  # a squat bends the knees forward
-    assert torso[1][1] > torso[0][1]  # the torso points up from the hip
-
-
 def test_bad_sinks_and_settings_are_refused_with_a_reason():
     with pytest.raises(TelemetryError, match="needs a sink"):
         TelemetrySinks()
@@ -223,8 +282,10 @@ def test_bad_sinks_and_settings_are_refused_with_a_reason():
         TelemetrySinks(connect="http://laptop:9876")
     with pytest.raises(TelemetryError, match="block_rows"):
         TelemetryConfig(capacity=100, block_rows=200)
-    with pytest.raises(TelemetryError, match="stick_rate_hz"):
-        TelemetryConfig(stick_rate_hz=0)
+    with pytest.raises(TelemetryError, match="world_rate_hz"):
+        TelemetryConfig(world_rate_hz=0)
+    with pytest.raises(TelemetryError, match="segment_s"):
+        TelemetryConfig(segment_s=0)
 
 
 def _free_port() -> int:
@@ -266,11 +327,11 @@ def test_connect_sink_streams_to_a_remote_viewer_server(robot, tmp_path):
         server.wait(20)
     rows = entity_rows(saved)
     assert rows.get("joints/right_ankle/torque/desired", 0) >= 300
-    assert "world/robot" in rows
+    assert rows.get("world/amber3/joints/left_knee", 0) >= 300
 
 
 def test_an_absent_viewer_does_not_break_the_run_or_the_file(robot, tmp_path):
-    path = tmp_path / "both.rrd"
+    path = tmp_path / "both"
     url = f"rerun+http://127.0.0.1:{_free_port()}/proxy"  # nothing listens there
     rec = TelemetryRecorder(robot, TelemetrySinks(rrd=path, connect=url))
     snap = rec.new_snapshot()
@@ -283,4 +344,20 @@ def test_an_absent_viewer_does_not_break_the_run_or_the_file(robot, tmp_path):
     assert stats.rows_logged == 200
     assert "flush to the viewer failed" in stats.error
     assert verify(path).returncode == 0
-    assert entity_rows(path)["qp/status"] == 201  # 200 rows + the static series names
+    assert temporal_rows(path)["qp/status"] == 200
+
+
+def test_joint_transforms_are_rerun_s_own_for_every_joint_and_angle(robot):
+    """The per-tick columns (numpy, only what moves) against rerun.urdf's compute_transform of the joint."""
+    from amber_hil.telemetry.robot3d import RobotPose
+
+    pose = RobotPose(robot)
+    assert [j.joint.name for j in pose.joints] == list(BASE_JOINTS + robot.joint_names)
+    values = np.array([-1.3, -0.2, 0.0, 0.45, 1.9])
+    for j in pose.joints:
+        (column,) = [c for c in j.columns(values)]
+        got = column.as_arrow_array().to_pylist()
+        for v, row in zip(values, got, strict=True):
+            ref = j.joint.compute_transform(float(v), clamp=False)
+            want = (ref.quaternion if j.revolute else ref.translation).as_arrow_array().to_pylist()[0]
+            assert row[0] == pytest.approx(want, abs=1e-6), (j.joint.name, v)
