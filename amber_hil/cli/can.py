@@ -1,9 +1,9 @@
-"""`amber-hil can`: bus budget, DBC export, log decoding.
+"""`amber-hil can`: bus budget, CAN database export (DBC, KCD, SYM), log decoding.
 
     amber-hil can budget [--config F]                       the configured robot, per channel
     amber-hil can budget --drives N --rate HZ --bitrate B [--fd --dbitrate B] [--no-imu] [--max-load PCT]
-    amber-hil can dbc [--config F] [--channel NAME] [-o FILE]
-    amber-hil can decode LOG [--config F]
+    amber-hil can dbc [--config F] [--channel NAME] [--format dbc|kcd|sym] [-o FILE]
+    amber-hil can decode LOG [LOG ...] [--config F]
 
 `budget` exits 0 when every channel fits under the threshold, 1 when one does not; every tool exits
 2 for a bad flag, robot file, log or output path (one line naming it and what would be right).
@@ -21,7 +21,7 @@ from amber_hil.config import can_config, read_robot_document, robot_description,
 from amber_hil.drivers import budget
 from amber_hil.drivers.cia402 import NODE_ID_MAX, NODE_ID_MIN
 from amber_hil.drivers.config import BITRATES, DATA_BITRATES, CanConfig, build_can_config
-from amber_hil.drivers.dbc import dbc_text
+from amber_hil.drivers.dbc import FD_MARKED, FORMATS, export
 from amber_hil.drivers.logs import decode_log
 
 # Flags mode puts the IMU on the last node id, the drives on 1, 2, ... below it.
@@ -43,14 +43,17 @@ def register(subparsers) -> None:
     b.add_argument("--max-load", type=float, help="threshold, percent (default: the robot file's max_load_pct)")
     b.set_defaults(func=run_budget)
 
-    d = sub.add_parser("dbc", help="write a DBC of every frame the stack uses")
+    d = sub.add_parser("dbc", help="write a CAN database (DBC, KCD or SYM) of every frame the stack uses")
     d.add_argument("--config", help="robot file merged over the packaged amber3.toml")
     d.add_argument("--channel", action="append", help="only this channel (repeatable; needed if ids collide)")
+    d.add_argument("--format", choices=FORMATS, default="dbc",
+                   help="dbc (Vector; marks CAN FD frames), kcd (Kayak) or sym (PEAK); written by cantools")
     d.add_argument("-o", "--output", help="file to write (default: stdout)")
     d.set_defaults(func=run_dbc)
 
-    x = sub.add_parser("decode", help="print a candump/.asc/.blf log as named signals")
-    x.add_argument("log", help="log file (.log candump -l, .asc, .blf, ...)")
+    x = sub.add_parser("decode", help="print a candump/.asc/.blf/.mf4 log as named signals")
+    x.add_argument("log", nargs="+", help="log file(s), read in the order given (.log candump -l, .asc, .blf, .mf4, "
+                   "...; a rotated log: its parts oldest first, e.g. run_*.blf run.blf)")
     x.add_argument("--config", help="robot file merged over the packaged amber3.toml")
     x.set_defaults(func=run_decode)
 
@@ -178,7 +181,11 @@ def run_budget(args) -> int:
 @_stdout_may_close
 def run_dbc(args) -> int:
     cfg = _robot_can_config(args.config, check_budget=False)
-    text = dbc_text(cfg, args.channel)
+    text = export(cfg, args.channel, args.format)
+    names = args.channel or [c.name for c in cfg.channels]
+    if not FD_MARKED[args.format] and any(cfg.channel(n).fd for n in names):
+        print(f"note: {args.format.upper()} as cantools writes it does not mark CAN FD frames; "
+              "tell the tool the bus is CAN FD (or use --format dbc)", file=sys.stderr)
     if args.output is not None:
         _write_text(args.output, text)
         print(f"wrote {args.output}", file=sys.stderr)
@@ -190,6 +197,7 @@ def run_dbc(args) -> int:
 @_stdout_may_close
 def run_decode(args) -> int:
     cfg = _robot_can_config(args.config, check_budget=False)
-    for frame in decode_log(args.log, cfg):
-        print(frame.line())
+    for log in args.log:
+        for frame in decode_log(log, cfg):
+            print(frame.line())
     return 0

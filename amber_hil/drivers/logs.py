@@ -1,16 +1,22 @@
-"""Decode a CAN log (candump -l .log, Vector .asc, .blf: anything `can.LogReader` reads) into named
-signals, with the CiA 402 state words spelled out, using the stack's own codecs."""
+"""Decode a CAN log (candump -l .log, Vector .asc, .blf, ASAM .mf4: anything `can.LogReader` reads)
+into named signals, with the CiA 402 state words spelled out, using the stack's own codecs.
+
+Formats that number their channels (.asc, .blf, .mf4 store python-can's `channel2int` of the
+name, e.g. can1 -> 1) are mapped back to the configured channel of that number, so every format
+decodes to the same lines as the candump text (timestamps aside: .asc and .blf readers give them
+relative to the first frame)."""
 
 from __future__ import annotations
 
 import struct
 import zlib
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import can
 from can.io.blf import BLFParseError
+from can.util import channel2int
 
 from amber_hil.drivers import cia402, imu, mit
 from amber_hil.drivers.config import CanConfig
@@ -74,6 +80,18 @@ class LogDecoder:
             if cfg.imu is not None and cfg.imu.channel == ch.name:
                 t[imu.imu_cob_id(cfg.imu.node_id)] = ("IMU", None, None)
             self._tables[ch.name] = t
+        self._by_number = {n: ch.name for ch in cfg.channels if (n := channel2int(ch.name)) is not None}
+
+    def channel_name(self, channel: object) -> str | None:
+        """The configured channel a log's channel field names: the name itself, or its number."""
+        if channel is None:
+            return None
+        text = str(channel)
+        if text in self._tables:
+            return text
+        if isinstance(channel, int) or text.isdigit():
+            return self._by_number.get(int(text), text)
+        return text
 
     def _lookup(self, channel: str | None, aid: int) -> tuple | None:
         if channel in self._tables:
@@ -84,7 +102,7 @@ class LogDecoder:
         return None
 
     def decode(self, msg: can.Message) -> DecodedFrame:
-        channel = None if msg.channel is None else str(msg.channel)
+        channel = self.channel_name(msg.channel)
         aid, data = msg.arbitration_id, bytes(msg.data)
         entry = None if msg.is_extended_id or msg.is_error_frame else self._lookup(channel, aid)
         if entry is None:
@@ -110,7 +128,7 @@ class LogDecoder:
             frame, s = extra
             values = frame.struct.unpack(data)
             out: dict[str, object] = {}
-            for fld, v in zip(frame.fields, values):
+            for fld, v in zip(frame.fields, values, strict=True):
                 if fld is cia402.STATUSWORD:
                     out["statusword"] = spell_statusword(v)
                 elif fld is cia402.CONTROLWORD:
@@ -160,8 +178,8 @@ class LogDecoder:
 
 
 ACCEPTED_FORMATS = (
-    "candump -l text, one frame a line `(ts) iface id#data` (.log), Vector ASCII (.asc), Vector binary (.blf); "
-    "python-can also reads .csv and .trc, and any of them gzipped (.gz)"
+    "candump -l text, one frame a line `(ts) iface id#data` (.log), Vector ASCII (.asc), Vector binary (.blf), "
+    "ASAM MDF 4 (.mf4, with asammdf installed); python-can also reads .csv and .trc, and any of them gzipped (.gz)"
 )
 # What python-can's readers raise on a file that is not what its suffix says (text readers: bad
 # UTF-8 or a line that does not split/parse; BLF: a bad header, a short or corrupt object).
@@ -204,6 +222,8 @@ def _what_was_found(path: Path, frames_read: int, exc: BaseException) -> str:
             number, line = found
             return f"line {number} {line} is not a candump line{after}"
     return f"data python-can's {suffix or 'log'} reader cannot parse{after} ({exc})"
+
+
 def decode_log(path: str | Path, cfg: CanConfig) -> Iterator[DecodedFrame]:
     """Every frame of a log file, decoded. Raises ValueError for a missing file and LogFormatError
     (a ValueError) for one that is not a CAN log, naming what was found and the accepted formats."""
@@ -220,7 +240,8 @@ def decode_log(path: str | Path, cfg: CanConfig) -> Iterator[DecodedFrame]:
     except ValueError as exc:
         if "No read support" not in str(exc):
             raise _not_a_log(path, _what_was_found(path, 0, exc)) from None
-        raise _not_a_log(path, f"a file name ending {''.join(path.suffixes) or '(no suffix)'!r}, which names no log format") from None
+        ending = "".join(path.suffixes) or "(no suffix)"
+        raise _not_a_log(path, f"a file name ending {ending!r}, which names no log format") from None
     except _READER_ERRORS as exc:
         raise _not_a_log(path, _what_was_found(path, 0, exc)) from None
     frames_read = 0

@@ -1,39 +1,83 @@
-"""`--candump PATH`: every frame the loop sends or receives, in candump -L format, written off the tick.
+"""`--candump PATH`: every frame the loop sends or receives, in the log format PATH's suffix names.
 
-Each open python-can bus is wrapped: `send` and `recv` append (time, channel, frame bytes) to a deque
-(the only per-frame cost on the hot path: one tuple and a copy of the payload, since the driver
-layer refills its preallocated messages in place); a writer thread drains the deque into the file
-through python-can's own candump writer (`can.io.CanutilsLogWriter`), so `amber-hil can decode` and
-`candump`-reading tools read it back.
+`.log` candump -L text, `.asc` Vector ASCII, `.blf` Vector binary logging format, `.mf4` ASAM MDF 4
+(python-can's MF4 writer needs asammdf: `pip install 'amber-hil[mf4]'`): written by python-can's own
+writers (`can.Logger`), so candump, CANalyzer/CANoe, asammdf and `amber-hil can decode` read them.
+With `--candump-max-mb N` the log rotates by size (`can.SizedRotatingLogger`: the full file is renamed
+`STEM_<time>_#NNN.SUFFIX` and a new PATH is begun; python-can rotates .log, .asc and .blf).
+
+Each open python-can bus is wrapped: `send` and `recv` append (time, channel, frame fields) to a deque,
+the only per-frame cost on the hot path (one tuple and a copy of the payload, since the driver layer
+refills its preallocated messages in place); a writer thread drains the deque into the writer.
+docs/telemetry.md ("CAN logs") has the measured costs.
 """
 
 from __future__ import annotations
 
 import collections
+import importlib.util
+import re
 import threading
 import time
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import can
+
+FORMATS = {".log": "candump -L text", ".asc": "Vector ASCII", ".blf": "Vector BLF",
+           ".mf4": "ASAM MDF 4 (needs asammdf)"}
+ROTATING = (".log", ".asc", ".blf")  # what can.SizedRotatingLogger rotates
+MAX_MB_LIMIT = 100_000
+
+
+class CandumpError(ValueError):
+    """A --candump path or size python-can cannot write; the message says what would work."""
+
+
+def check_candump(path: Path, max_mb: float | None) -> None:
+    """The suffix names a format we write (and can rotate, when a size is given); one-line errors."""
+    suffix = path.suffix.lower()
+    accepted = ", ".join(f"{s} ({what})" for s, what in FORMATS.items())
+    if suffix not in FORMATS:
+        raise CandumpError(f"--candump {path}: the suffix {suffix or '(none)'!r} names no CAN log format we write; "
+                           f"use one of {accepted}")
+    if suffix == ".mf4" and importlib.util.find_spec("asammdf") is None:
+        raise CandumpError(f"--candump {path}: python-can writes MF4 through asammdf, which is not installed "
+                           "(pip install 'amber-hil[mf4]'), or use .blf")
+    if max_mb is not None:
+        if not 0 < max_mb <= MAX_MB_LIMIT:
+            raise CandumpError(f"--candump-max-mb must be > 0 and <= {MAX_MB_LIMIT} (MB per file), got {max_mb:g}")
+        if suffix not in ROTATING:
+            raise CandumpError(f"--candump-max-mb: python-can rotates only {', '.join(ROTATING)} logs, "
+                               f"not {suffix}; log to .blf to rotate")
+
+
+def rotated_files(path: Path | str) -> list[Path]:
+    """Every file of a (possibly rotated) log, oldest first: STEM_<time>_#NNN.SUFFIX..., then PATH itself."""
+    path = Path(path)
+    stem, suffix = path.stem.split(".")[0], "".join(path.suffixes[-2:])  # as python-can's _default_name
+    pattern = re.compile(re.escape(stem) + r"_.*_#(\d+)" + re.escape(suffix) + "$")
+    parts = [(int(m.group(1)), p) for p in path.parent.glob(f"{stem}_*") if (m := pattern.match(p.name))]
+    return [p for _, p in sorted(parts)] + ([path] if path.exists() else [])
 
 
 class RecordingBus:
     """A python-can bus that records what passes through it; everything else is the wrapped bus."""
 
-    def __init__(self, bus: can.BusABC, channel: str, sink: "CandumpWriter") -> None:
+    def __init__(self, bus: can.BusABC, channel: str, sink: CandumpWriter) -> None:
         self._bus = bus
         self._channel = channel
-        self._sink = sink
+        self._push = sink.push
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._bus.send(msg, timeout=timeout)
-        self._sink.push(time.time(), self._channel, msg, False)
+        self._push(time.time(), self._channel, msg, False)
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         msg = self._bus.recv(timeout)
         if msg is not None:
-            self._sink.push(msg.timestamp or time.time(), self._channel, msg, True)
+            self._push(msg.timestamp or time.time(), self._channel, msg, True)
         return msg
 
     def __getattr__(self, name: str) -> Any:
@@ -41,29 +85,33 @@ class RecordingBus:
 
 
 class CandumpWriter:
-    def __init__(self, path: Path | str) -> None:
+    def __init__(self, path: Path | str, max_bytes: int = 0) -> None:
         self.path = Path(path)
         self._queue: collections.deque = collections.deque()
-        self._writer = can.io.CanutilsLogWriter(str(self.path))
+        self._append = self._queue.append
+        if max_bytes > 0:
+            self._writer: can.Listener = can.SizedRotatingLogger(str(self.path), max_bytes=max_bytes)
+        else:
+            self._writer = can.Logger(str(self.path))
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._drain_loop, name="candump-writer", daemon=True)
         self.frames = 0
         self._thread.start()
 
     def push(self, t: float, channel: str, msg: can.Message, rx: bool) -> None:
-        self._queue.append((t, channel, msg.arbitration_id, bytes(msg.data), msg.is_fd, msg.bitrate_switch,
-                            msg.is_extended_id, msg.is_error_frame, msg.is_remote_frame, rx))
+        self._append((t, channel, msg.arbitration_id, bytes(msg.data), msg.is_fd, msg.bitrate_switch,
+                      msg.is_extended_id, msg.is_error_frame, msg.is_remote_frame, rx))
 
     def wrap(self, buses: Mapping[str, can.BusABC]) -> dict[str, RecordingBus]:
         return {name: RecordingBus(bus, name, self) for name, bus in buses.items()}
 
     def _drain(self) -> None:
         q = self._queue
+        write = self._writer.on_message_received
         while q:
             t, ch, cob, data, fd, brs, ext, err, rtr, rx = q.popleft()
-            self._writer.on_message_received(can.Message(
-                timestamp=t, channel=ch, arbitration_id=cob, data=data, is_fd=fd, bitrate_switch=brs,
-                is_extended_id=ext, is_error_frame=err, is_remote_frame=rtr, is_rx=rx))
+            write(can.Message(timestamp=t, channel=ch, arbitration_id=cob, data=data, is_fd=fd, bitrate_switch=brs,
+                              is_extended_id=ext, is_error_frame=err, is_remote_frame=rtr, is_rx=rx))
             self.frames += 1
 
     def _drain_loop(self) -> None:

@@ -8,6 +8,7 @@ import pytest
 from amber_hil.drivers import cia402, imu
 from amber_hil.config import can_config, load_robot_file
 from amber_hil.drivers.logs import ACCEPTED_FORMATS, LogFormatError, decode_log, spell_controlword, spell_statusword
+from amber_hil.robot import read_robot_file
 
 CFG = can_config(load_robot_file())
 COUNTS = 39113.8961
@@ -103,3 +104,79 @@ def test_a_directory_is_not_a_can_log(tmp_path):
     (tmp_path / "run.log").mkdir()
     with pytest.raises(LogFormatError, match="run.log is not a readable CAN log: a directory"):
         list(decode_log(tmp_path / "run.log", CFG))
+
+
+# --- what `--candump PATH` writes (amber_hil.loop.candump), read back by every tool -------------------------
+
+def _write_with_candump(path, max_bytes=0, repeat=1):
+    from amber_hil.loop.candump import CandumpWriter
+
+    writer = CandumpWriter(path, max_bytes=max_bytes)
+    for _ in range(repeat):
+        for m in frames():
+            writer.push(m.timestamp, m.channel, m, rx=m.arbitration_id in (0x181, 0x190, 0x704))
+    writer.close()
+    return writer
+
+
+def _signals(lines):
+    """Decoded lines without their timestamps (.asc and .blf readers give them relative to the first frame)."""
+    return [line.split(" ", 1)[1] for line in lines]
+
+
+@pytest.mark.parametrize("suffix", [".asc", ".blf"])
+def test_candump_asc_and_blf_decode_to_the_same_signals_as_the_log_form(tmp_path, suffix):
+    text, other = tmp_path / "run.log", tmp_path / f"run{suffix}"
+    _write_with_candump(text)
+    _write_with_candump(other)
+    read_back = list(can.LogReader(str(other)))
+    assert len(read_back) == 8 and read_back[1].is_fd and read_back[1].bitrate_switch
+    assert [m.is_rx for m in read_back] == [m.arbitration_id in (0x181, 0x190, 0x704) for m in frames()]
+    reference = [f.line() for f in decode_log(text, CFG)]
+    lines = [f.line() for f in decode_log(other, CFG)]
+    assert _signals(lines) == _signals(reference)
+    assert " can1 0x704 HEARTBEAT right_hip" in lines[5]  # channel numbers mapped back to the channel names
+    stamps = [float(line.split(" ", 1)[0]) for line in lines]
+    assert stamps[-1] - stamps[0] == pytest.approx(7e-3, abs=1e-5)
+
+
+def test_candump_rotates_by_size_and_every_part_decodes_in_order(tmp_path):
+    from amber_hil.loop.candump import rotated_files
+
+    path = tmp_path / "long.blf"
+    writer = _write_with_candump(path, max_bytes=2000, repeat=200)
+    parts = rotated_files(path)
+    assert len(parts) >= 3 and parts[-1] == path
+    assert all(p.name.startswith("long_") and p.name.endswith(".blf") for p in parts[:-1])
+    decoded = [f for p in parts for f in decode_log(p, CFG)]
+    assert len(decoded) == writer.frames == 8 * 200
+    assert [f.name for f in decoded[:8]] == [f.name for f in decoded[8:16]]  # frame order kept across parts
+    assert [f.name for f in decoded[:2]] == ["SYNC", "TPDO1 left_hip"]
+
+
+def test_mf4_is_written_with_asammdf_or_refused_with_what_to_install(tmp_path):
+    import importlib.util
+
+    from amber_hil.loop.candump import CandumpError, check_candump
+
+    path = tmp_path / "run.mf4"
+    if importlib.util.find_spec("asammdf") is None:
+        with pytest.raises(CandumpError, match=r"asammdf, which is not installed \(pip install 'amber-hil\[mf4\]'\)"):
+            check_candump(path, None)
+    else:
+        check_candump(path, None)
+        _write_with_candump(path)
+        assert len(list(decode_log(path, CFG))) == 8
+
+
+@pytest.mark.parametrize("name, max_mb, message", [
+    ("run.csv", None, r"suffix '.csv' names no CAN log format we write; use one of .log \(candump -L text\)"),
+    ("run", None, r"suffix '\(none\)'"),
+    ("run.log", 0.0, r"--candump-max-mb must be > 0"),
+    ("run.mf4", 5.0, r"python-can rotates only .log, .asc, .blf logs|asammdf"),
+])
+def test_candump_paths_python_can_cannot_write_are_refused(tmp_path, name, max_mb, message):
+    from amber_hil.loop.candump import CandumpError, check_candump
+
+    with pytest.raises(CandumpError, match=message):
+        check_candump(tmp_path / name, max_mb)

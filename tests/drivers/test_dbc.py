@@ -4,10 +4,12 @@ import copy
 
 import cantools
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from amber_hil.drivers import cia402, imu, mit
 from amber_hil.drivers.dbc import DbcError, dbc_text
+from amber_hil.robot import read_robot_file
 
 from amber_hil.config import can_config, read_robot_document, validate_robot_file
 
@@ -114,3 +116,43 @@ def test_colliding_ids_across_channels_need_one_channel_at_a_time():
         dbc_text(cfg)
     db = cantools.database.load_string(dbc_text(cfg, ["can1"]), database_format="dbc")
     assert db.get_message_by_frame_id(0x181).name == "TPDO1_right_hip"
+
+
+@pytest.mark.parametrize("fmt", ["kcd", "sym"])
+def test_kcd_and_sym_written_by_cantools_decode_like_the_dbc(fmt):
+    from amber_hil.drivers.dbc import export
+
+    cfg = config(True)
+    db = cantools.database.load_string(export(cfg, None, fmt), database_format=fmt)
+    assert {m.frame_id for m in db.messages} == {m.frame_id for m in DBS[True].messages}
+    d = cfg.drives[1]
+    frames = cia402.Cia402Frames(d.node_id, True)
+    (m,) = frames.tpdo_messages(cia402.PdoValues(0x0237, 123456, -789, 250))
+    want = DBS[True].decode_message(m.arbitration_id, bytes(m.data), decode_choices=False)
+    got = db.decode_message(m.arbitration_id, bytes(m.data), decode_choices=False)
+    assert got == pytest.approx(want, rel=1e-12)
+    rep = mit.MitFrames(cfg.drives[5].node_id, cfg.drives[5].reply_id).reply(0.5, 1.0, 2.0, cfg.drives[5].mit_ranges)
+    assert db.decode_message(rep.arbitration_id, bytes(rep.data)) == pytest.approx(
+        DBS[True].decode_message(rep.arbitration_id, bytes(rep.data)), rel=1e-12)
+
+
+def test_the_dbc_marks_the_fd_bus_and_its_frames():
+    from amber_hil.drivers.dbc import export
+
+    text = export(config(True), None, "dbc")
+    assert 'BA_ "BusType" "CAN FD";' in text
+    assert all(m.is_fd for m in DBS[True].messages if not m.name.startswith("MIT_"))
+    assert not any(m.is_fd for m in DBS[False].messages)
+
+
+def test_cli_writes_each_format_and_refuses_an_unknown_one(tmp_path, capsys):
+    from amber_hil.cli import main
+
+    for fmt in ("dbc", "kcd", "sym"):
+        out = tmp_path / f"amber3.{fmt}"
+        assert main(["can", "dbc", "--format", fmt, "-o", str(out)]) == 0
+        assert len(cantools.database.load_file(str(out), database_format=fmt).messages) > 20
+    err = capsys.readouterr().err
+    assert "KCD as cantools writes it does not mark CAN FD frames" in err
+    with pytest.raises(SystemExit):
+        main(["can", "dbc", "--format", "arxml"])
