@@ -6,7 +6,7 @@ would the real drives. Lockstep mode (the default) is deterministic and runs as 
 realtime mode follows the wall clock (Ctrl-C stops it safely: every drive is quick-stopped).
 
 Examples:
-  amber-hil sim                                  walk 10 steps, recording in runs/
+  amber-hil sim                                  walk 10 steps, recording in runs/<name>/
   amber-hil sim --controller hold --duration 3   stand in the squat for 3 s
   amber-hil sim --push 2.0,15 --summary s.json   push the torso forward at 2 s
 
@@ -45,7 +45,8 @@ def add_common_arguments(p: argparse.ArgumentParser, modes: tuple[str, ...] = MO
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="cap on simulated seconds; for hold/limp the run length (default 5 s)")
     p.add_argument("--controller", choices=CONTROLLERS, default="unified",
-                   help="unified (paper eq. 22), sequential (MPC then CLF-QP), hold (keep the squat), limp (drives disabled)")
+                   help="unified (paper eq. 22), sequential (MPC then CLF-QP), hold (keep the squat), "
+                   "limp (drives disabled)")
     tc = p.add_mutually_exclusive_group()
     tc.add_argument("--terminal-constraints", dest="terminal_constraints", action="store_true", default=None,
                     help="MPC terminal equalities on x_c, x_c' (paper eq. 17-18)")
@@ -54,13 +55,21 @@ def add_common_arguments(p: argparse.ArgumentParser, modes: tuple[str, ...] = MO
     p.add_argument("--mode", choices=modes, default=None,
                    help="lockstep (deterministic, as fast as the CPU allows) or realtime (wall clock)"
                    if len(modes) > 1 else "realtime only (the robot's own clock)")
-    p.add_argument("--rate", type=float, default=None, metavar="HZ", help="loop rate (default: the robot file's [can] rate_hz)")
-    p.add_argument("--config", type=Path, default=None, metavar="FILE", help="robot file merged over the packaged amber3.toml")
-    p.add_argument("--rrd", type=Path, default=None, metavar="PATH", help="Rerun recording (default runs/<name>.rrd)")
+    p.add_argument("--rate", type=float, default=None, metavar="HZ",
+                   help="loop rate (default: the robot file's [can] rate_hz)")
+    p.add_argument("--config", type=Path, default=None, metavar="FILE",
+                   help="robot file merged over the packaged amber3.toml")
+    p.add_argument("--rrd", type=Path, default=None, metavar="DIR",
+                   help="Rerun recording folder of closed segments, open with `rerun DIR/*.rrd` (default runs/<name>/)")
+    p.add_argument("--keep-runs", type=int, default=20, metavar="N",
+                   help="runs/ keeps the newest N runs and removes older ones (default 20; only without --rrd)")
     viewer = p.add_mutually_exclusive_group()
     viewer.add_argument("--spawn", action="store_true", help="also stream to a local Rerun viewer it starts")
     viewer.add_argument("--connect", default=None, metavar="URL", help="also stream to a Rerun viewer at URL (rerun+http://HOST:9876/proxy)")
-    p.add_argument("--candump", type=Path, default=None, metavar="PATH", help="log every CAN frame (candump format)")
+    p.add_argument("--candump", type=Path, default=None, metavar="PATH",
+                   help="log every CAN frame; the suffix picks the format: .log (candump), .asc, .blf, .mf4 (asammdf)")
+    p.add_argument("--candump-max-mb", type=float, default=None, metavar="MB",
+                   help="rotate the CAN log at this size (.log, .asc, .blf): full files become STEM_<time>_#NNN.SUFFIX")
     p.add_argument("--summary", type=Path, default=None, metavar="PATH", help="write the run's JSON summary here")
     p.add_argument("--ops", default=None, metavar="ENDPOINT",
                    help="Zenoh listen endpoint for operator commands, e.g. tcp/127.0.0.1:7447 (default: off)")
@@ -79,7 +88,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--start", choices=STARTS, default=None,
                    help="start on the floor in the squat, or hanging in the lab's support (default: the plant file's)")
     d = p.add_argument_group("plant disturbances")
-    d.add_argument("--push", default=None, metavar="T,IMPULSE", help="push the torso at T s with IMPULSE N*s (+ forward, - backward; within ±200)")
+    d.add_argument("--push", default=None, metavar="T,IMPULSE",
+                   help="push the torso at T s with IMPULSE N*s (+ forward, - backward; within ±200)")
     d.add_argument("--mass-scale", default=None, metavar="X", help="scale the plant's masses/inertias")
     d.add_argument("--frame-loss", default=None, metavar="P", help="drop each CAN frame with probability P")
     d.add_argument("--sensor-noise", default=None, metavar="X", help="encoder/IMU noise factor")
@@ -121,6 +131,8 @@ def options_from_args(args: argparse.Namespace, *, plant: bool = True) -> RunOpt
         spawn=args.spawn,
         connect=args.connect,
         candump=args.candump,
+        candump_max_mb=args.candump_max_mb,
+        keep_runs=args.keep_runs,
         summary=args.summary,
         progress=sys.stderr.isatty(),
         ops_endpoint=args.ops,

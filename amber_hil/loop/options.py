@@ -84,8 +84,10 @@ class RunOptions:
     spawn: bool = False
     connect: str | None = None
     candump: Path | None = None
+    candump_max_mb: float | None = None  # rotate the CAN log at this size (None: one file)
     summary: Path | None = None
-    progress: bool = False
+    keep_runs: int = 20  # runs/ keeps this many runs (the default recording folder only)
+    progress: bool = False  # stderr is a terminal: a live progress display (else a line every ~10 s)
     ops_endpoint: str | None = None  # Zenoh listen endpoint for ops; None: ops off
     plant: bool = True  # sim: a plant is started; run: real drives, no plant
     plant_file: str | None = None  # --plant NAME|FILE: the robot as built (None: the default profile)
@@ -190,6 +192,17 @@ def validate(options: RunOptions) -> RunOptions:
         raise OptionError(f"--start must be one of {', '.join(STARTS)}, got {options.start!r}")
     if options.seed < 0:
         raise OptionError(f"--seed must be >= 0, got {options.seed}")
+    if not isinstance(options.keep_runs, int) or not 1 <= options.keep_runs <= 10000:
+        raise OptionError(f"--keep-runs must be an integer 1..10000 (runs kept in runs/), got {options.keep_runs!r}")
+    if options.candump is not None:
+        from amber_hil.loop.candump import CandumpError, check_candump
+
+        try:
+            check_candump(Path(options.candump), options.candump_max_mb)
+        except CandumpError as exc:
+            raise OptionError(str(exc)) from None
+    elif options.candump_max_mb is not None:
+        raise OptionError("--candump-max-mb sizes the --candump log: give --candump PATH too")
     if options.spawn and options.connect:
         raise OptionError("--spawn and --connect are two sinks for the same viewer: give one")
     if options.connect is not None and not options.connect.startswith(("rerun+http://", "rerun://", "http://", "rerun+https://")):

@@ -19,14 +19,14 @@ import signal
 import sys
 import threading
 import time
-from datetime import datetime
 from pathlib import Path
 from typing import Any
 
 from amber_hil.config import AppConfig, BusOverride, load_app_config
 from amber_hil.loop.bus_select import BusChoice, select_bus, sim_namespace
 from amber_hil.loop.options import RunOptions
-from amber_hil.loop.progress import Progress, progress_line
+from amber_hil.loop.progress import Progress, RunProgress
+from amber_hil.loop.runs import prune_runs, run_name
 from amber_hil.loop.summary import RunSummary, format_table, write_summary
 
 RUNS_DIR = Path("runs")
@@ -37,8 +37,8 @@ def _say(text: str) -> None:
 
 
 def default_rrd(options: RunOptions) -> Path:
-    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-    return RUNS_DIR / f"{stamp}-{options.controller}-{os.getpid()}.rrd"
+    """The run's own recording folder under runs/."""
+    return RUNS_DIR / run_name(options.controller, os.getpid())
 
 
 def _can_summary(app: AppConfig, bus: Any, summary: RunSummary, plant: dict[str, Any] | None) -> dict[str, Any]:
@@ -214,7 +214,15 @@ class Session:
         if o.rrd is None:
             RUNS_DIR.mkdir(exist_ok=True)  # the default folder, relative to the current directory
             check_output_path("--rrd", RUNS_DIR / "x.rrd")
+            removed = prune_runs(RUNS_DIR, o.keep_runs - 1)  # with this run, keep_runs remain
+            if removed:
+                _say(f"{RUNS_DIR}/: removed the {len(removed)} oldest run(s) to keep the last {o.keep_runs} "
+                     f"(--keep-runs): {', '.join(p.name for p in removed)}")
             self.options = dataclasses.replace(o, rrd=default_rrd(o))
+        else:
+            from amber_hil.telemetry.segments import check_folder
+
+            check_folder(o.rrd)
         # A sim run's buses are its own (several runs share a host); `run` uses the real channel names.
         namespace = sim_namespace(interface or "", names, os.getpid()) if o.plant else ""
         return app, choice, bus_text, namespace, notes
@@ -223,12 +231,12 @@ class Session:
     def _wait_loop(self, thread: threading.Thread, loop) -> None:
         """Main thread while the loop runs: the progress line (signals: see `_signals`)."""
         o = self.options
-        progress = Progress(o.progress)
+        progress = Progress(live=o.progress)
         wall0 = time.perf_counter()
         try:
             while thread.is_alive():
                 thread.join(0.2)
-                progress.draw(progress_line(loop.steps_completed, o.steps_requested, loop.clock.time_s,
+                progress.update(RunProgress(loop.steps_completed, o.steps_requested, loop.clock.time_s,
                                             None if o.walking else o.static_duration_s,
                                             time.perf_counter() - wall0, loop.modes.mode.value))
         finally:

@@ -142,14 +142,47 @@ def write_summary(path: Path | str, summary: dict[str, Any]) -> None:
 
 
 def _fmt(value: Any) -> str:
+    """A plain value in words: no Python reprs (None is '-', containers are spelled out)."""
     if value is None:
         return "-"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
     if isinstance(value, float):
         return f"{value:.4g}"
+    if isinstance(value, int):
+        return f"{value:,}"
+    if isinstance(value, dict):
+        return ", ".join(f"{k} {_fmt(v)}" for k, v in value.items()) or "-"
+    if isinstance(value, (list, tuple)):
+        return ", ".join(_fmt(v) for v in value) or "-"
     return str(value)
 
 
+def _us(value: float | None) -> str:
+    """A duration given in µs, in µs below a millisecond and in ms above."""
+    if value is None:
+        return "-"
+    return f"{value:.0f} µs" if value < 1000 else f"{value / 1000:.2f} ms"
+
+
+def _seconds(value: float | None) -> str:
+    if value is None:
+        return "-"
+    if value < 60:
+        return f"{value:.2f} s"
+    minutes, seconds = divmod(value, 60)
+    return f"{int(minutes)} min {seconds:04.1f} s"
+
+
+def _percent_per_channel(loads: Any) -> str:
+    if isinstance(loads, dict):
+        return ", ".join(f"{name} {pct:.1f} %" for name, pct in loads.items()) or "-"
+    return "-" if loads is None else f"{loads:.1f} %"
+
+
 def _stopped_text(stopped_by: str | None) -> str:
+    if stopped_by is None:
+        return "not finished"
     return "completed" if stopped_by == "completed" else f"stopped by {stopped_by}"
 
 
@@ -167,26 +200,37 @@ def _quick_stop_text(s: dict[str, Any]) -> str:
 
 
 def format_table(s: dict[str, Any]) -> str:
-    """The human-readable end-of-run table (the JSON has everything; this has what one looks at)."""
+    """The human-readable end-of-run table (the JSON has everything; this has what one looks at).
+
+    Two aligned columns, values in words and units (s, µs / ms, N·m, %): nothing of Python's own
+    notation (no dicts, None or True)."""
     qp, lp, can = s["qp"], s["loop"], s["can"]
+    rtf = s.get("realtime_factor")
+    fell = "no" if not s["fell"] else "yes" + (f": {s['fall_reason']}" if s["fall_reason"] else "")
     rows = [
         ("result", f"{'OK' if s['ok'] else 'FAILED'} ({_stopped_text(s['stopped_by'])})"),
-        ("controller / bus / mode", f"{s['controller']} / {s['bus']} / {s['mode']} @ {_fmt(s['rate_hz'])} Hz"),
+        ("controller / bus / mode", f"{s['controller']} / {s['bus']} / {s['mode']} at {_fmt(s['rate_hz'])} Hz"),
         ("steps", f"{s['steps_completed']} of {s['steps_requested']}"),
-        ("sim time / wall time", f"{_fmt(s['sim_time_s'])} s / {_fmt(s['wall_time_s'])} s (RT factor {_fmt(s['realtime_factor'])})"),
-        ("fell", f"{s['fell']}" + (f": {s['fall_reason']}" if s["fall_reason"] else "")),
+        ("sim time / wall time", f"{_seconds(s['sim_time_s'])} / {_seconds(s['wall_time_s'])}"
+                                 + ("" if rtf is None else f" (real-time factor {rtf:.2f})")),
+        ("fell", fell),
         ("quick stop", _quick_stop_text(s)),
-        ("faults", "; ".join(f"{f['time']:.3f}s {f['source']}: {f['reason']}" for f in s["faults"]) or "none"),
-        ("qp solves / failures / fallbacks", f"{qp['solves']} / {qp['failures']} / {qp['fallbacks']}"),
-        ("qp solve p50 / p99", f"{_fmt(qp['solve_us_p50'])} / {_fmt(qp['solve_us_p99'])} us"),
-        ("cycle p50 / p99", f"{_fmt(lp['cycle_us_p50'])} / {_fmt(lp['cycle_us_p99'])} us"),
-        ("overruns / late feedback", f"{lp['overruns']} / {lp['late_feedback']}"),
-        ("zmp margin min", f"{_fmt(s['zmp_margin_min_m'])} m"),
-        ("torque max / limit", f"{_fmt(s['torque_max_nm'])} / {_fmt(s['torque_limit_nm'])} N*m"),
-        ("can tx / rx / lost", f"{_fmt(can['frames_tx'])} / {_fmt(can['frames_rx'])} / {_fmt(can['lost'])}"),
+        ("faults", "; ".join(f"{f['time']:.3f} s {f['source']}: {f['reason']}" for f in s["faults"]) or "none"),
+        ("qp solves / failures / fallbacks",
+         f"{_fmt(qp['solves'])} / {_fmt(qp['failures'])} / {_fmt(qp['fallbacks'])}"),
+        ("qp solve p50 / p99", f"{_us(qp['solve_us_p50'])} / {_us(qp['solve_us_p99'])}"),
+        ("cycle p50 / p99", f"{_us(lp['cycle_us_p50'])} / {_us(lp['cycle_us_p99'])}"),
+        ("overruns / late feedback", f"{_fmt(lp['overruns'])} / {_fmt(lp['late_feedback'])}"),
+        ("zmp margin min", "-" if s["zmp_margin_min_m"] is None else f"{s['zmp_margin_min_m'] * 1000:.1f} mm"),
+        ("torque max / limit", f"{_fmt(s['torque_max_nm'])} / {_fmt(s['torque_limit_nm'])} N·m"),
+        ("can frames tx / rx / lost", f"{_fmt(can['frames_tx'])} / {_fmt(can['frames_rx'])} / {_fmt(can['lost'])}"),
         ("can unknown / bad length", f"{_fmt(can['unknown'])} / {_fmt(can['bad_length'])}"),
-        ("can load %", _fmt(can["load_pct"])),
-        ("recording", _fmt(s["rrd"])),
+        ("can load (layout, worst case)", _percent_per_channel(can["load_pct"])),
+        ("recording", _recording_text(s["rrd"])),
     ]
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"  {k.ljust(width)}  {v}" for k, v in rows)
+
+
+def _recording_text(rrd: str | None) -> str:
+    return "-" if rrd is None else f"{rrd}  (open: rerun {rrd}/*.rrd)"

@@ -1,0 +1,41 @@
+"""The default output folder runs/: one entry per run, named `<YYYYmmdd-HHMMSS>-<controller>-<pid>`,
+the newest N kept.
+
+Before a run that records into runs/ (no --rrd given) the oldest runs are removed so that, with the
+new one, `--keep-runs` (default 20) remain; the run says which it removed. Only entries named like a
+run are ever touched (a run's recording folder, or a single .rrd of an older version), so files of
+one's own in runs/ stay.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+from datetime import datetime
+from pathlib import Path
+
+RUN_NAME = re.compile(r"^\d{8}-\d{6}-[A-Za-z0-9_]+-\d+(\.rrd)?$")
+
+
+def run_name(controller: str, pid: int, now: datetime | None = None) -> str:
+    return f"{(now or datetime.now()).strftime('%Y%m%d-%H%M%S')}-{controller}-{pid}"
+
+
+def runs_in(folder: Path) -> list[Path]:
+    """The runs in a folder, oldest first (the name starts with its start time)."""
+    if not folder.is_dir():
+        return []
+    runs = [p for p in folder.iterdir() if RUN_NAME.match(p.name)]
+    return sorted(runs, key=lambda p: (p.name[:15], p.stat().st_mtime))
+
+
+def prune_runs(folder: Path, keep: int) -> list[Path]:
+    """Remove the oldest runs so that at most `keep` remain; returns what was removed, oldest first."""
+    runs = runs_in(folder)
+    doomed = runs[: max(len(runs) - keep, 0)]
+    for p in doomed:
+        if p.is_dir():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+    return doomed
