@@ -3,18 +3,18 @@
 Both are built from one `amber-hil plant` argument list (sim_plant's own CLI decides what each
 disturbance flag means), so the thread and the process are the same plant. The subprocess is ready
 when it prints its "amber-hil plant:" line (its buses are open, it waits for the first SYNC in
-lockstep); it is stopped with SIGTERM and its JSON summary (fall, events, CAN counters) is read back.
+lockstep); it is stopped with SIGTERM and its JSON summary (fall, events, CAN counters) is read back
+from a pipe (`--summary /dev/fd/N`), not a file: a plant whose sim was killed (SIGKILL; the plant then
+gets SIGTERM from PR_SET_PDEATHSIG) leaves nothing behind.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import threading
 from collections import deque
 from pathlib import Path
@@ -30,10 +30,13 @@ class PlantStartError(RuntimeError):
     """The plant did not come up; the message carries its last lines of output."""
 
 
-def plant_argv(options: RunOptions, interface: str, namespace: str, rate_hz: float, summary_path: Path) -> list[str]:
+def plant_argv(options: RunOptions, interface: str, namespace: str, rate_hz: float,
+               summary_path: Path | None = None) -> list[str]:
     d = options.disturbances
     argv = ["--bus", interface, "--namespace", namespace, "--mode", options.mode, "--rate", repr(float(rate_hz)),
-            "--seed", str(options.seed), "--summary", str(summary_path)]
+            "--seed", str(options.seed)]
+    if summary_path is not None:
+        argv += ["--summary", str(summary_path)]
     if options.config is not None:
         argv += ["--config", str(options.config)]
     if options.plant_file is not None:
@@ -87,22 +90,32 @@ class PlantThread:
 class PlantSubprocess:
     """`amber-hil plant ...` as its own process: the controller and the plant share only CAN."""
 
-    def __init__(self, argv: list[str], summary_path: Path) -> None:
+    def __init__(self, argv: list[str]) -> None:
         self.argv = argv
-        self.summary_path = summary_path
         self.proc: subprocess.Popen | None = None
         self._lines: deque[str] = deque(maxlen=40)
         self._ready = threading.Event()
         self._reader: threading.Thread | None = None
+        self._summary_reader: threading.Thread | None = None
+        self._summary_text: list[str] = []
         self._ready_line: str | None = None
         self.description = "plant process"
 
     def start(self) -> None:
+        read_end, write_end = os.pipe()
         cmd = [sys.executable, "-c", "import sys; from amber_hil.cli import main; sys.exit(main(sys.argv[1:]))",
-               "plant", *self.argv]
+               "plant", *self.argv, "--summary", f"/dev/fd/{write_end}"]
         env = dict(os.environ, RERUN_ANALYTICS="0")
-        self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                     text=True, env=env, start_new_session=True)
+        try:
+            self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                         stderr=subprocess.PIPE, text=True, env=env, start_new_session=True,
+                                         pass_fds=(write_end,))
+        finally:
+            os.close(write_end)  # the plant holds the only write end: EOF when it exits
+        summary_pipe = os.fdopen(read_end, "r")
+        self._summary_reader = threading.Thread(target=self._read_summary, args=(summary_pipe,),
+                                                name="plant-summary", daemon=True)
+        self._summary_reader.start()
         self._reader = threading.Thread(target=self._read, name="plant-stderr", daemon=True)
         self._reader.start()
         if not self._ready.wait(START_TIMEOUT_S) or self.proc.poll() is not None or self._ready_line is None:
@@ -122,6 +135,10 @@ class PlantSubprocess:
                 self._ready.set()
         self._ready.set()  # EOF: the process ended; start() looks at poll()
 
+    def _read_summary(self, pipe) -> None:
+        with pipe:  # read while the plant runs: a summary larger than the pipe buffer never blocks it
+            self._summary_text.append(pipe.read())
+
     def stop(self) -> dict[str, Any]:
         proc = self.proc
         if proc is None:
@@ -133,14 +150,13 @@ class PlantSubprocess:
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait(5.0)
-        if self._reader is not None:
-            self._reader.join(2.0)
+        for reader in (self._reader, self._summary_reader):
+            if reader is not None:
+                reader.join(2.0)
         try:
-            summary = json.loads(self.summary_path.read_text())
-        except (OSError, ValueError):
+            summary = json.loads("".join(self._summary_text))
+        except ValueError:
             summary = {"error": f"no plant summary (exit {proc.returncode})", "output": list(self._lines)}
-        finally:
-            shutil.rmtree(self.summary_path.parent, ignore_errors=True)  # the run's own mkdtemp folder
         summary["exit_status"] = proc.returncode
         return summary
 
@@ -148,6 +164,5 @@ class PlantSubprocess:
 def make_plant(options: RunOptions, interface: str, namespace: str, rate_hz: float):
     """A plant for this run: a thread on the virtual bus, a subprocess otherwise."""
     if interface == "virtual":  # the thread's summary comes back as a value: no file is written
-        return PlantThread(plant_argv(options, interface, namespace, rate_hz, Path("plant-summary.json")))
-    summary_path = Path(tempfile.mkdtemp(prefix="amber-plant-")) / "plant-summary.json"
-    return PlantSubprocess(plant_argv(options, interface, namespace, rate_hz, summary_path), summary_path)
+        return PlantThread(plant_argv(options, interface, namespace, rate_hz))
+    return PlantSubprocess(plant_argv(options, interface, namespace, rate_hz))
