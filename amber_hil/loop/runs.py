@@ -14,11 +14,21 @@ import shutil
 from datetime import datetime
 from pathlib import Path
 
-RUN_NAME = re.compile(r"^\d{8}-\d{6}-[A-Za-z0-9_]+-\d+(\.rrd)?$")
+RUN_NAME = re.compile(r"^\d{8}-\d{6}-[A-Za-z0-9_]+-\d+(-\d+)?(\.rrd)?$")
 
 
 def run_name(controller: str, pid: int, now: datetime | None = None) -> str:
     return f"{(now or datetime.now()).strftime('%Y%m%d-%H%M%S')}-{controller}-{pid}"
+
+
+def new_run_folder(folder: Path, controller: str, pid: int, now: datetime | None = None) -> Path:
+    """A run folder name not yet taken: a second run of one process in the same second gets `-2`, ..."""
+    base = run_name(controller, pid, now)
+    path, n = folder / base, 1
+    while path.exists():
+        n += 1
+        path = folder / f"{base}-{n}"
+    return path
 
 
 def runs_in(folder: Path) -> list[Path]:
@@ -26,7 +36,7 @@ def runs_in(folder: Path) -> list[Path]:
     if not folder.is_dir():
         return []
     runs = [p for p in folder.iterdir() if RUN_NAME.match(p.name)]
-    return sorted(runs, key=lambda p: (p.name[:15], p.stat().st_mtime))
+    return sorted(runs, key=lambda p: (p.name[:15], p.stat().st_mtime, len(p.name), p.name))
 
 
 def prune_runs(folder: Path, keep: int) -> list[Path]:

@@ -26,7 +26,7 @@ from amber_hil.config import AppConfig, BusOverride, load_app_config
 from amber_hil.loop.bus_select import BusChoice, select_bus, sim_namespace
 from amber_hil.loop.options import RunOptions
 from amber_hil.loop.progress import Progress, RunProgress
-from amber_hil.loop.runs import prune_runs, run_name
+from amber_hil.loop.runs import new_run_folder, prune_runs
 from amber_hil.loop.summary import RunSummary, format_table, write_summary
 
 RUNS_DIR = Path("runs")
@@ -38,7 +38,7 @@ def _say(text: str) -> None:
 
 def default_rrd(options: RunOptions) -> Path:
     """The run's own recording folder under runs/."""
-    return RUNS_DIR / run_name(options.controller, os.getpid())
+    return new_run_folder(RUNS_DIR, options.controller, os.getpid())
 
 
 def _can_summary(app: AppConfig, bus: Any, summary: RunSummary, plant: dict[str, Any] | None) -> dict[str, Any]:

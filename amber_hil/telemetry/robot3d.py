@@ -1,12 +1,12 @@
 """AMBER 3 in 3-D: its URDF's `<visual>` geometry, posed by the estimated q of every tick.
 
 The URDF is logged once per recording file (`rerun.urdf.UrdfTree`: a box or cylinder per link and
-the fixed joints' transforms, all in named frames rooted at the URDF's `world` link). Each moving
-joint gets an entity whose `Transform3D` names its parent and child frame and holds the constant
-part (statically); a block of ticks then becomes one `send_columns` call per joint carrying only
-what moves: the rotation of a revolute joint (origin rotation · rotation about its axis by q) or
-the translation of a prismatic one (origin + axis · q), from its column of q (planar base x, z,
-pitch, then the six joints, in the Pinocchio model's order, which is built from the same URDF). The telemetry thread
+the fixed joints' transforms, all in named frames rooted at the URDF's `world` link). A block of
+ticks then becomes one `send_columns` call per moving joint: Rerun computes the joint's full
+parent → child `Transform3D` (translation, rotation and both frame names, every row: the viewer
+draws the robot in its zero pose if the frames are logged statically and only the motion per tick)
+from its column of q (planar base x, z, pitch, then the six joints, in the Pinocchio model's order,
+which is built from the same URDF). The telemetry thread
 runs all of this; the loop only records q. The world-frame drawings around the robot (ground, ZMP,
 MPC plans) use the COM height computed here.
 """
@@ -31,56 +31,16 @@ class RobotModelError(ValueError):
     """The URDF cannot be drawn for this model (missing file, a model joint the URDF lacks)."""
 
 
-def _quat_xyzw_from_rpy(rpy: tuple[float, float, float]) -> np.ndarray:
-    """URDF origin rotation (fixed-axis roll, pitch, yaw: R = Rz Ry Rx) as a unit quaternion."""
-    r, p, y = (0.5 * a for a in rpy)
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    return np.array([sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
-                     cr * cp * sy - sr * sp * cy, cr * cp * cy + sr * sp * sy])
-
-
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of xyzw quaternions, a (4,) times b (n, 4)."""
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b[:, 0], b[:, 1], b[:, 2], b[:, 3]
-    return np.stack([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz], axis=1)
-
-
-def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Vector v (3,) rotated by the unit quaternion q (4,)."""
-    u, w = q[:3], q[3]
-    return v + 2.0 * np.cross(u, np.cross(u, v) + w * v)
-
-
 @dataclass(frozen=True)
 class MovingJoint:
     joint: rru.UrdfJoint
     q_index: int  # column of q that drives it
     path: str  # entity path its transforms are sent to
-    revolute: bool
-    origin: np.ndarray  # (3,) joint origin in the parent link
-    rotation: np.ndarray  # (4,) xyzw origin rotation
-    axis: np.ndarray  # (3,) unit axis in the joint frame
-
-    def static_transform(self) -> rr.Transform3D:
-        """The part that never moves, and the frames: parent link -> child link."""
-        j = self.joint
-        if self.revolute:
-            return rr.Transform3D(translation=self.origin, parent_frame=j.parent_link, child_frame=j.child_link)
-        return rr.Transform3D(quaternion=rr.Quaternion(xyzw=self.rotation), parent_frame=j.parent_link,
-                              child_frame=j.child_link)
 
     def columns(self, values: np.ndarray):
-        """What moves, one row per value of the joint."""
-        if self.revolute:
-            half = 0.5 * values
-            local = np.empty((len(values), 4))
-            local[:, :3] = np.sin(half)[:, None] * self.axis
-            local[:, 3] = np.cos(half)
-            return rr.Transform3D.columns(quaternion=_quat_mul(self.rotation, local).astype(np.float32))
-        step = _rotate(self.rotation, self.axis)
-        return rr.Transform3D.columns(translation=(self.origin + values[:, None] * step).astype(np.float32))
+        """One full transform per value of the joint. No clamping to the URDF's limits: the estimate
+        may leave them (e.g. in a fall) and is drawn as it is."""
+        return self.joint.compute_transform_columns(values, clamp=False)
 
 
 class RobotPose:
@@ -101,11 +61,7 @@ class RobotPose:
             if urdf_joint is None or m.nqs[jid] != 1 or urdf_joint.joint_type not in ("revolute", "continuous",
                                                                                       "prismatic"):
                 raise RobotModelError(f"URDF {self.urdf_path} has no one-dof joint {name!r} of the model")
-            axis = np.asarray(urdf_joint.axis, dtype=float)
-            joints.append(MovingJoint(
-                urdf_joint, int(m.idx_qs[jid]), f"{self.root_path}/joints/{name}",
-                revolute=urdf_joint.joint_type != "prismatic", origin=np.asarray(urdf_joint.origin_xyz, dtype=float),
-                rotation=_quat_xyzw_from_rpy(urdf_joint.origin_rpy), axis=axis / np.linalg.norm(axis)))
+            joints.append(MovingJoint(urdf_joint, int(m.idx_qs[jid]), f"{self.root_path}/joints/{name}"))
         self.joints: tuple[MovingJoint, ...] = tuple(joints)
         self.torso_path = self.tree.get_visual_geometry_paths("torso")[0].lstrip("/")
         self._model = m
@@ -116,15 +72,11 @@ class RobotPose:
         return tuple(j.path for j in self.joints)
 
     def log_static(self, rec: rr.RecordingStream) -> None:
-        """The geometry, the fixed transforms (entity `world/amber3/...` and `/tf_static`) and the frames
-        and constant part of every moving joint."""
+        """The geometry and the fixed transforms (entity `world/amber3/...` and `/tf_static`)."""
         self.tree.log_urdf_to_recording(rec)
-        for j in self.joints:
-            rec.log(j.path, j.static_transform(), static=True)
 
     def send(self, rec: rr.RecordingStream, index: list, q: np.ndarray) -> None:
-        """One column of what moves per moving joint for the rows of q (n, nq). No clamping to the URDF's
-        limits: the estimate may leave them (e.g. in a fall) and is drawn as it is."""
+        """One column of transforms per moving joint for the rows of q (n, nq)."""
         for j in self.joints:
             rec.send_columns(j.path, indexes=index, columns=j.columns(q[:, j.q_index]))
 

@@ -9,7 +9,7 @@ import re
 import pytest
 
 from amber_hil.loop.progress import Progress, RunProgress, progress_line
-from amber_hil.loop.runs import prune_runs, run_name, runs_in
+from amber_hil.loop.runs import new_run_folder, prune_runs, run_name, runs_in
 from amber_hil.loop.summary import RunSummary, format_table
 
 
@@ -108,3 +108,15 @@ def test_run_names_sort_by_start_time():
     a = run_name("unified", 99999, datetime(2026, 1, 2, 3, 4, 5))
     b = run_name("hold", 1, datetime(2026, 1, 2, 3, 4, 6))
     assert a == "20260102-030405-unified-99999" and sorted([b, a]) == [a, b]
+
+
+def test_two_runs_of_one_process_in_one_second_get_two_folders(tmp_path):
+    from datetime import datetime
+
+    now = datetime(2026, 1, 2, 3, 4, 5)
+    first = new_run_folder(tmp_path, "hold", 42, now)
+    first.mkdir()
+    second = new_run_folder(tmp_path, "hold", 42, now)
+    assert first.name == "20260102-030405-hold-42" and second.name == "20260102-030405-hold-42-2"
+    second.mkdir()
+    assert [p.name for p in runs_in(tmp_path)] == [first.name, second.name]

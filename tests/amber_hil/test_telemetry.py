@@ -175,7 +175,7 @@ def test_recorded_values_and_timelines_match_what_the_loop_recorded(robot, recor
 
 def test_the_robot_is_posed_in_3d_by_the_recorded_joint_angles(robot, recording):
     """Each moving URDF joint gets one transform per tick: a rotation about +y by the recorded angle
-    (revolute) or a translation along its axis (the planar base); its frames are logged once."""
+    (revolute) or a translation along its axis (the planar base), from its parent to its child frame."""
     path, _, _ = recording
     q0 = robot.squat_configuration()
     knee = entity_columns(path, "world/amber3/joints/left_knee")
@@ -183,13 +183,13 @@ def test_the_robot_is_posed_in_3d_by_the_recorded_joint_angles(robot, recording)
     angle = q0[4] + 0.01 * np.sin(1.5)
     assert knee["Transform3D:quaternion"][1500][0] == pytest.approx([0.0, np.sin(angle / 2), 0.0, np.cos(angle / 2)],
                                                                     abs=1e-6)
+    # Every row names its frames (the viewer needs them with the motion) and holds the joint's origin.
+    assert knee["Transform3D:parent_frame"][0] == ["left_thigh"]
+    assert knee["Transform3D:child_frame"][-1] == ["left_shank"]
+    assert knee["Transform3D:translation"][7][0] == pytest.approx([0.0, 0.0, -0.4064], abs=1e-6)
     base_x = entity_columns(path, "world/amber3/joints/base_x")
     assert base_x["Transform3D:translation"][1500][0] == pytest.approx([0.15, 0.0, 0.0], abs=1e-6)
     static = component_columns(path)
-    # The frames and the constant part are static: per tick only the rotation (or translation) moves.
-    assert {"Transform3D:parent_frame", "Transform3D:child_frame", "Transform3D:translation",
-            "Transform3D:quaternion"} <= static["world/amber3/joints/left_knee"]
-    assert "Transform3D:child_frame" not in knee
     for link in DRAWN_LINKS:
         kinds = static[f"world/amber3/visual_geometries/{link}/visual_0"]
         assert {"Boxes3D:half_sizes", "Cylinders3D:lengths"} & kinds, link
@@ -345,19 +345,3 @@ def test_an_absent_viewer_does_not_break_the_run_or_the_file(robot, tmp_path):
     assert "flush to the viewer failed" in stats.error
     assert verify(path).returncode == 0
     assert temporal_rows(path)["qp/status"] == 200
-
-
-def test_joint_transforms_are_rerun_s_own_for_every_joint_and_angle(robot):
-    """The per-tick columns (numpy, only what moves) against rerun.urdf's compute_transform of the joint."""
-    from amber_hil.telemetry.robot3d import RobotPose
-
-    pose = RobotPose(robot)
-    assert [j.joint.name for j in pose.joints] == list(BASE_JOINTS + robot.joint_names)
-    values = np.array([-1.3, -0.2, 0.0, 0.45, 1.9])
-    for j in pose.joints:
-        (column,) = [c for c in j.columns(values)]
-        got = column.as_arrow_array().to_pylist()
-        for v, row in zip(values, got, strict=True):
-            ref = j.joint.compute_transform(float(v), clamp=False)
-            want = (ref.quaternion if j.revolute else ref.translation).as_arrow_array().to_pylist()[0]
-            assert row[0] == pytest.approx(want, abs=1e-6), (j.joint.name, v)

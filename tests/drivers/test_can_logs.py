@@ -8,7 +8,6 @@ import pytest
 from amber_hil.drivers import cia402, imu
 from amber_hil.config import can_config, load_robot_file
 from amber_hil.drivers.logs import ACCEPTED_FORMATS, LogFormatError, decode_log, spell_controlword, spell_statusword
-from amber_hil.robot import read_robot_file
 
 CFG = can_config(load_robot_file())
 COUNTS = 39113.8961

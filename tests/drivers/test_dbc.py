@@ -9,7 +9,6 @@ from hypothesis import strategies as st
 
 from amber_hil.drivers import cia402, imu, mit
 from amber_hil.drivers.dbc import DbcError, dbc_text
-from amber_hil.robot import read_robot_file
 
 from amber_hil.config import can_config, read_robot_document, validate_robot_file
 

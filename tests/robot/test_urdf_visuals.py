@@ -6,7 +6,8 @@ import xml.etree.ElementTree as ET
 
 import pytest
 
-from amber_hil.robot.description import DEFAULT_ROBOT_FILE, load_robot
+from amber_hil.config import load_robot
+from amber_hil.robot.description import DEFAULT_ROBOT_FILE
 
 URDF = DEFAULT_ROBOT_FILE.parent / "amber3.urdf"
 LEG = 0.4064  # thigh and shank, hip to knee and knee to ankle (the joint origins)
