@@ -3,6 +3,7 @@ tool reads, and after `kill -9` mid-walk closed segments that verify and no plan
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -37,7 +38,9 @@ def env(tmp_path):
 
 def test_a_two_step_recording_holds_the_blueprint_and_the_3d_robot(tmp_path, env):
     rrd, log = tmp_path / "walk", tmp_path / "walk.blf"
-    r = subprocess.run([*CLI, "sim", "--steps", "2", "--rrd", str(rrd), "--candump", str(log)],
+    summary = tmp_path / "s.json"
+    r = subprocess.run([*CLI, "sim", "--steps", "2", "--rrd", str(rrd), "--candump", str(log),
+                        "--summary", str(summary)],
                        capture_output=True, text=True, env=env, cwd=tmp_path, timeout=900)
     # Exit 1 is a fall or fault of the walk (checked by the walk tests; seen here under heavy machine
     # load): the recording is what this test is about, and it must be whole either way.
@@ -52,7 +55,8 @@ def test_a_two_step_recording_holds_the_blueprint_and_the_3d_robot(tmp_path, env
         assert {"Boxes3D:half_sizes", "Cylinders3D:lengths"} & static[f"world/amber3/visual_geometries/{link}/visual_0"]
     rows = temporal_rows(rrd)
     ticks = rows["joints/left_knee/q/actual"]
-    assert ticks > 5000  # 2 steps of the walk at 1 kHz
+    run = json.loads(summary.read_text())
+    assert ticks == pytest.approx(run["sim_time_s"] * run["rate_hz"], abs=2)  # every tick of the run
     for joint in ("base_x", "base_z", "base_pitch", "left_hip", "right_knee"):
         assert rows[f"world/amber3/joints/{joint}"] == ticks
     modes = [s[0] for s in entity_columns(rrd, "loop/mode")["StateChange:state"]]
