@@ -23,6 +23,7 @@ def test_the_wheel_installs_only_the_amber_hil_namespace(tmp_path: Path) -> None
     for sub in ("controller", "drivers", "sim_plant", "robot"):
         assert f"amber_hil/{sub}/__init__.py" in names
     assert "amber_hil/robot/amber3.urdf" in names
+    assert "amber_hil/drivers/eds/amber_cia402_drive.eds" in names  # the drive the master configures
 
 
 def test_requires_python_floor_is_what_the_code_needs() -> None:

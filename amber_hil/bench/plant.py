@@ -41,16 +41,24 @@ def _setup():
     return robot_description(file), can_config(file)
 
 
-def _enabled_bank(robot, can_config):
+def _enabled_bank(robot, can_config, settings):
+    """Drives configured as the master's SDO set-up leaves them (written without a bus), started, enabled."""
+    import can
+
     from amber_hil.drivers import cia402
+    from amber_hil.drivers.drive_objects import drive_parameters
     from amber_hil.sim_plant.drives import DriveBank
 
-    bank = DriveBank(robot, can_config)
+    bank = DriveBank(robot, can_config, settings)
+    bank.preconfigure(drive_parameters(can_config, robot.limits.torque_nm))
+    for c in can_config.channels:
+        bank.handle(c.name, can.Message(arbitration_id=0, data=cia402.encode_nmt(cia402.NmtCommand.START, 0),
+                                        is_extended_id=False), 0.0)
     for d in bank.cia:
-        d.nmt = cia402.NmtState.OPERATIONAL
         for word in (0x06, 0x07, 0x0F):
             d.sm.controlword(word)
         d.target = float(robot.initial_pose_rad[d.index])
+        d.changed = True
     bank.commit(0.0)
     return bank
 
@@ -79,14 +87,16 @@ def _owned(msg):
                        is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch)
 
 
-def _plant_alone(robot, can_config, seconds: float, period: float) -> dict:
+def _plant_alone(robot, can_config, seconds: float, period: float, profile: str) -> dict:
     import gc
 
     from amber_hil.sim_plant.physics import MujocoPlant
     from amber_hil.sim_plant.profile import load_plant_file
 
+    from amber_hil.schema.plant_drives import PlantDrives
+
     plant = MujocoPlant(robot, load_plant_file())
-    bank = _enabled_bank(robot, can_config)
+    bank = _enabled_bank(robot, can_config, PlantDrives(profile=profile))
     rx = _master_frames(robot, can_config)
     out: list = []
     times = []
@@ -118,11 +128,12 @@ def _plant_alone(robot, can_config, seconds: float, period: float) -> dict:
         raise RuntimeError(f"benchmark invalid: the holding plant fell ({plant.fall})")
     if any(s != "OPERATION_ENABLED" for s in bank.drive_states().values()):
         raise RuntimeError(f"benchmark invalid: a drive left operation enabled ({bank.drive_states()})")
-    return {"plant_sim_s_per_wall_s": plant.t / wall, "plant_sim_s_per_cpu_s": plant.t / cpu,
-            **percentiles_us(times, "plant_cycle"),
-            "plant_substep_us_mean": wall / (n * plant.substeps(period)) * 1e6,
-            "plant_cycles_over_1ms_count": sum(1 for x in times if x > 1e-3),
-            "plant_gc_collections_count": len(collections)}
+    name = "plant" if profile == "ideal" else f"plant_{profile}_drives"
+    return {f"{name}_sim_s_per_wall_s": plant.t / wall, f"{name}_sim_s_per_cpu_s": plant.t / cpu,
+            **percentiles_us(times, f"{name}_cycle"),
+            f"{name}_substep_us_mean": wall / (n * plant.substeps(period)) * 1e6,
+            f"{name}_cycles_over_1ms_count": sum(1 for x in times if x > 1e-3),
+            f"{name}_gc_collections_count": len(collections)}
 
 
 class _PdHold:
@@ -196,6 +207,10 @@ def _lockstep_can(robot, can_config, seconds: float) -> dict:
     sync = can.Message(arbitration_id=cia402.SYNC_ID, data=b"", is_extended_id=False)
     process.start()
     try:
+        from amber_hil.drivers.drive_objects import drive_parameters
+        from amber_hil.drivers.drive_setup import configure_drives
+
+        configure_drives(master, can_config, drive_parameters(can_config, robot.limits.torque_nm))
         for name, bus in master.items():
             bus.send(can.Message(arbitration_id=0, data=cia402.encode_nmt(cia402.NmtCommand.START), is_extended_id=False))
         n = round(seconds * process.rate_hz)
@@ -238,7 +253,8 @@ def run(args) -> dict:
     from amber_hil.sim_plant.profile import load_plant_file
 
     result = {"control_rate_hz": can_config.rate_hz, "physics_step_us": load_plant_file().physics.timestep_s * 1e6}
-    result.update(_plant_alone(robot, can_config, seconds, period))
+    result.update(_plant_alone(robot, can_config, seconds, period, "ideal"))
+    result.update(_plant_alone(robot, can_config, seconds, period, "realistic"))
     result.update(_physics_alone(robot, seconds, period))
     result.update(_lockstep_can(robot, can_config, min(seconds, 2.0)))
     return result

@@ -89,7 +89,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     d.add_argument("--sensor-noise", type=float, default=None, metavar="X",
                    help="factor on the nominal encoder (1 count) and IMU (0.1 mrad, 1 mrad/s) noise")
     d.add_argument("--frame-loss", type=float, default=None, metavar="P", help="probability a frame is lost (each way)")
-    d.add_argument("--frame-delay", type=int, default=None, metavar="N", help="feedback frames go out N SYNCs late")
+    d.add_argument("--delay", type=int, default=None, metavar="CYCLES",
+                   help="feedback latency: the TPDOs and IMU frame answering SYNC k carry the state of SYNC k-CYCLES")
     p.set_defaults(func=handle)
 
 
@@ -133,9 +134,9 @@ def build(args: argparse.Namespace) -> dict[str, Any]:
         drive_over["imu_rate_noise_rad_s"] = NOMINAL_IMU_RATE_NOISE_RAD_S * args.sensor_noise
     if args.frame_loss is not None:
         drive_over["tx_loss"] = drive_over["rx_loss"] = args.frame_loss
-    if args.frame_delay is not None:
-        drive_over["tx_delay_cycles"] = args.frame_delay
-    drive_cfg = _flag_value("--sensor-noise/--frame-loss/--frame-delay", "", lambda: plant.drives.updated(**drive_over))
+    if args.delay is not None:
+        drive_over["feedback_delay_cycles"] = args.delay
+    drive_cfg = _flag_value("--sensor-noise/--frame-loss/--delay", "", lambda: plant.drives.updated(**drive_over))
 
     names = [c.name for c in can_cfg.channels]
     channels: dict[str, str] = {}
@@ -246,6 +247,15 @@ def handle(args: argparse.Namespace) -> int:
     return 0 if summary["error"] is None else 1
 
 
+def _drives_line(s: dict[str, Any]) -> str:
+    """The drive model and, per drive, the gains it ran and who set them (the master over SDO or the factory)."""
+    m = s["drive_model"]
+    loop = f"{m['position_loop_hz']:g} Hz" if m["position_loop_hz"] else "every physics step"
+    gains = ", ".join(f"{j} Kp {d['kp']:g} Kd {d['kd']:g} ({d['gains']})" for j, d in s["drives"].items() if "kp" in d)
+    return (f"drive model: {m['profile']} (loop {loop}, current lag {m['current_time_constant_s'] * 1e3:g} ms, "
+            f"velocity {m['velocity_source']}); {gains}")
+
+
 def _table(s: dict[str, Any]) -> str:
     fall = "no" if not s["fell"] else f"yes, at {s['fall']['t']:.3f} s: {s['fall']['reason']}"
     ev = ", ".join(f"{k} {v}" for k, v in s["events"].items() if v)
@@ -261,6 +271,7 @@ def _table(s: dict[str, Any]) -> str:
         f"lost tx/rx {can['tx_lost']}/{can['rx_lost']}, watchdog quick stops {can['watchdog_quick_stops']}, "
         f"faults {can['faults']}",
         f"drives: {', '.join(f'{j} {st}' for j, st in s['drive_states'].items())}",
+        _drives_line(s),
     ]
     if s["emcy"]:
         lines.append("EMCY: " + "; ".join(f"{e['joint']} 0x{e['code']:04X} at {e['t']:.3f} s ({e['reason']})" for e in s["emcy"][:10]))

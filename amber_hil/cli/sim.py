@@ -27,6 +27,7 @@ from amber_hil.loop.options import (
     STARTS,
     Disturbances,
     RunOptions,
+    parse_delay,
     parse_frame_loss,
     parse_friction,
     parse_ground_step,
@@ -97,6 +98,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     d.add_argument("--friction", default=None, metavar="MU", help="sole-floor friction coefficient")
     d.add_argument("--joint-friction", default=None, metavar="VISCOUS,COULOMB",
                    help="every joint's friction, N*m*s/rad and N*m")
+    d.add_argument("--delay", default=None, metavar="CYCLES",
+                   help="feedback latency: the drives' and IMU's answers to SYNC k carry the state of SYNC k-CYCLES")
     p.set_defaults(func=handle)
 
 
@@ -115,6 +118,7 @@ def options_from_args(args: argparse.Namespace, *, plant: bool = True) -> RunOpt
         ground_step=flag("ground_step", parse_ground_step, None),
         friction=flag("friction", parse_friction, None),
         joint_friction=flag("joint_friction", parse_joint_friction, None),
+        delay_cycles=flag("delay", parse_delay, 0),
     )
     return validate(RunOptions(
         bus=getattr(args, "bus", "config"),

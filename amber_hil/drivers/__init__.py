@@ -1,10 +1,18 @@
-"""CAN driver layer: bus opening, the CiA 402 and MIT codecs, the actuator bus, bus budget, DBC, logs.
+"""CAN driver layer: bus opening, the CiA 402 and MIT codecs, the actuator bus, the drives' SDO set-up,
+bus budget, DBC, logs.
 
 Imports nothing of amber_hil / controller / sim_plant. The simulated plant imports the same codecs,
 so both sides of the wire are one piece of code.
 
-PDO mapping (fixed; no SDO configuration; CANopen little-endian; n = node id 1..127)
-==================================================================================
+PDO mapping (CANopen little-endian; n = node id 1..127)
+=======================================================
+
+The codecs implement this mapping; at start, in pre-operational, the master writes it to every
+CiA 402 drive over SDO and reads it back (communication parameters 0x1400/0x1401, 0x1800/0x1801:
+COB-ID, transmission type 1 = every SYNC; mapping 0x1600/0x1601, 0x1A00/0x1A01), together with the
+mode of operation, the position-loop gains, max torque, heartbeat and RPDO deadline
+(`drive_setup`, `drive_objects`, the drive's EDS in `eds/`; docs/drives.md). A PDO not used on a
+channel is disabled (COB-ID bit 31). A drive that does not hold the mapping refuses the start.
 
 CAN FD channel (fd = true): one 12-byte PDO each way per drive, FD frames with BRS when
 dbitrate > bitrate.

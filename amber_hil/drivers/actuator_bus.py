@@ -169,6 +169,17 @@ class ActuatorBus:
                 buf[0], buf[1] = int(command), node_id
                 self._send(k, msg)
 
+    def configure_drives(self, parameters, timeout_s: float | None = None):
+        """The SDO set-up of every CiA 402 drive before NMT start (`drivers.drive_setup`): returns its
+        `DriveSetupReport` or raises `DriveSetupError`. canopen borrows this bus's own python-can buses
+        meanwhile; every frame that is not the set-up's SDO traffic still reaches this bus's counters."""
+        from amber_hil.drivers.drive_setup import SDO_TIMEOUT_S, configure_drives
+
+        index = {n: k for k, n in enumerate(self.channel_names)}
+        return configure_drives(dict(zip(self.channel_names, self._buses)), self.cfg, parameters,
+                                timeout_s=SDO_TIMEOUT_S if timeout_s is None else timeout_s,
+                                on_frame=lambda channel, msg: self._handle(index[channel], msg))
+
     def enable(self) -> None:
         """NMT start, then drive every joint to operation enabled over the next cycles (0x06, 0x07,
         0x0F with the actual position as target until enabled; MIT: enter motor mode)."""

@@ -4,8 +4,8 @@ scaled to joint units.
 
 Both sides of the wire live here so the master (`drivers.actuator_bus`) and the emulated drive
 (`sim_plant`) cannot disagree: the master encodes RPDOs and decodes TPDOs, the device decodes RPDOs
-and encodes TPDOs, with the same `PdoLayout`. The mapping is fixed (no SDO configuration) and is
-documented in `drivers/__init__.py`.
+and encodes TPDOs, with the same `PdoLayout`. The mapping is documented in `drivers/__init__.py`;
+the master writes it to each drive over SDO at start (`drivers.drive_setup`).
 """
 
 from __future__ import annotations

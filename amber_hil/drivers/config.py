@@ -63,6 +63,8 @@ class CanConfig:
     imu: ImuConfig | None
     rate_hz: float
     max_load_pct: float
+    heartbeat_ms: int = 100  # 0x1017 written to every CiA 402 drive at start (drivers.drive_setup)
+    rpdo_timeout_ms: int = 20  # 0x1400:05 RPDO event timer: the drive's watchdog on the master's commands
 
     def channel(self, name: str) -> ChannelConfig:
         for c in self.channels:
@@ -140,7 +142,8 @@ def build_can_config(
     imu_cfg = None if imu is None else ImuConfig(imu.channel, imu.node_id)
     for c in channels:
         frame_ids(c, [d for d in ordered if d.channel == c.name], imu_cfg if imu_cfg and imu_cfg.channel == c.name else None)
-    cfg = CanConfig(channels, ordered, imu_cfg, float(can.rate_hz), float(can.max_load_pct))
+    cfg = CanConfig(channels, ordered, imu_cfg, float(can.rate_hz), float(can.max_load_pct),
+                    int(can.heartbeat_ms), int(can.rpdo_timeout_ms))
     if check_budget:
         from amber_hil.drivers.budget import check_budget as _check
 

@@ -10,6 +10,9 @@ stale feedback, QP fault, limit breach, fall, e-stop, an exception in the tick).
 `finally` of `run()` quick-stops every drive and keeps cycling the bus until each drive reports it
 (or a bounded number of cycles passed), so the last torque command never stays on the bus.
 
+Before NMT start, the drives' SDO set-up (`drivers.drive_setup`, docs/drives.md): a drive that does not
+hold what the robot file says refuses the start, and nothing is ever enabled.
+
 `hold` keeps the squat (setpoints = the initial pose); `limp` starts the nodes (NMT, so they report)
 but never enables the drives. Walking controllers stand `stand_s` in the squat, walk the gait, then
 stand `settle_s` in the final double support.
@@ -17,6 +20,7 @@ stand `settle_s` in the final double support.
 
 from __future__ import annotations
 
+import gc
 import logging
 import threading
 import time
@@ -79,6 +83,7 @@ class HilLoop:
         wait_for_start: bool = False,  # STANDING waits for the operator's "start" before walking
         bus_load_pct: np.ndarray | None = None,
         rt: RtSettings | None = None,
+        drive_parameters: tuple = (),  # drivers.drive_objects.DriveParameters: the SDO set-up before NMT start
     ) -> None:
         self.robot = robot
         self.settings = settings
@@ -99,6 +104,8 @@ class HilLoop:
         self.telemetry = telemetry
         self.ops = ops
         self.rt = rt
+        self.drive_parameters = drive_parameters
+        self._nmt_started = False
         self.modes = ModeMachine()
         self.safety = SafetyMonitor(robot, settings)
         self.contacts = ContactEstimator(robot)
@@ -157,11 +164,12 @@ class HilLoop:
         if go is not None:
             go.wait()
         wall0 = time.perf_counter()
-        self.clock.start()
         try:
-            if self.stop_request.is_set():  # a signal during start-up: never enable, stop the safe way
+            configured = not self.stop_request.is_set() and self._configure_drives()
+            self.clock.start()
+            if self.stop_request.is_set() and not self.modes.terminal:  # a signal during start-up: never enable
                 self._stop("signal", f"stop requested ({self.stop_reason}) before the loop started", 0.0)
-            else:
+            elif configured:
                 # NMT start goes out before the first SYNC, so the first SYNC is already answered.
                 self._start(0.0)
             while self.modes.mode not in (Mode.STOPPING, Mode.FAULT, Mode.DISABLED):
@@ -229,7 +237,27 @@ class HilLoop:
         self.tick += 1
         self._overrun = clock.wait_next()
 
+    def _configure_drives(self) -> bool:
+        """Drive lifecycle, before NMT start: the SDO set-up of every CiA 402 drive (drivers.drive_setup).
+        A drive that does not hold what the robot file says refuses the start (FAULT, nothing enabled)."""
+        from amber_hil.drivers.drive_setup import DriveSetupError
+
+        try:
+            report = self.bus.configure_drives(self.drive_parameters)
+        except DriveSetupError as exc:
+            self.summary.extra["drive_setup"] = {"refused": str(exc)}
+            self._fault("drive set-up", f"start refused: {exc}", "refused", 0.0)
+            return False
+        self.summary.extra["drive_setup"] = report.as_dict()
+        self._announce(0.0, report.line(), "INFO")
+        log.info("%s", report.line())
+        # The set-up's objects (object dictionaries, canopen's network) are garbage now: collect them
+        # before the clock starts, not in a pause of the hard-period loop.
+        gc.collect()
+        return True
+
     def _start(self, t: float) -> None:
+        self._nmt_started = True
         if self.limp:
             # The nodes must be operational to report (TPDOs), but the drives are never enabled.
             self.bus.nmt(NmtCommand.START)
@@ -602,6 +630,13 @@ class HilLoop:
         The summary names what was confirmed, per drive. Never raises.
         """
         bus, s, names = self.bus, self.summary, self.robot.joint_names
+        if not self._nmt_started:
+            # NMT start was never sent: every node is pre-operational, no PDO, no torque (CiA 301).
+            s.extra["quick_stop_confirmed"] = True
+            s.extra["quick_stop_drives"] = {j: "confirmed never started (pre-operational)" for j in names}
+            if self.modes.mode is Mode.STOPPING:
+                self._to(Mode.DISABLED, "drives never started", self.clock.time_s)
+            return
         # Lockstep: the plant answers as soon as it has stepped; do not wait the long start-up timeout.
         wait_s = min(self.settings.lockstep_timeout_s, 0.1)
         cycles = max(SAFE_STOP_CYCLES, int(round(SAFE_STOP_S / self.clock.period_s)))

@@ -49,6 +49,7 @@ class Disturbances:
     ground_step: GroundStep | None = None
     friction: float | None = None  # sole-floor friction coefficient; None: the plant file's
     joint_friction: JointFriction | None = None  # every joint's; None: the plant file's
+    delay_cycles: int = 0  # feedback latency: TPDOs answering SYNC k carry the state of SYNC k - this
 
     def as_dict(self) -> dict:
         return {
@@ -61,6 +62,7 @@ class Disturbances:
             "joint_friction": None if self.joint_friction is None else {
                 "viscous_nms_per_rad": self.joint_friction.viscous_nms_per_rad,
                 "coulomb_nm": self.joint_friction.coulomb_nm},
+            "delay_cycles": self.delay_cycles,
         }
 
     @property
@@ -172,6 +174,16 @@ def parse_sensor_noise(text: str) -> float:
     value = _float("--sensor-noise", text)
     if not 0.0 <= value <= 100.0:
         raise OptionError(f"--sensor-noise is a factor >= 0 on the plant's encoder/IMU noise (0..100), got {value}")
+    return value
+
+
+def parse_delay(text: str) -> int:
+    try:
+        value = int(text)
+    except (TypeError, ValueError):
+        raise OptionError(f"--delay takes a whole number of control cycles (0..100), got {text!r}") from None
+    if not 0 <= value <= 100:
+        raise OptionError(f"--delay takes a whole number of control cycles (0..100), got {value}")
     return value
 
 

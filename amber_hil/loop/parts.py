@@ -111,6 +111,8 @@ def build_parts(
             candump = CandumpWriter(options.candump, max_bytes=0 if max_mb is None else int(max_mb * 1e6))
             io_buses = candump.wrap(buses)
         bus = ActuatorBus(app.can, io_buses)
+        from amber_hil.drivers.drive_objects import drive_parameters
+
         loop = HilLoop(
             robot=robot, settings=app.loop, clock=clock, bus=bus, controller_name=options.controller,
             controller=controller, estimator=StateEstimator(robot), converter=converter, smoother=smoother,
@@ -118,6 +120,7 @@ def build_parts(
             duration_s=options.duration_s if options.walking else options.static_duration_s,
             stop_request=stop_request, rt=rt_settings(app.loop), telemetry=telemetry, ops=ops,
             wait_for_start=ops is not None and not options.plant, bus_load_pct=_bus_load(app),
+            drive_parameters=drive_parameters(app.can, robot.limits.torque_nm),
         )
     except BaseException:
         Parts(loop=None, bus=None, buses=buses, candump=candump, telemetry=telemetry, ops=ops).close()

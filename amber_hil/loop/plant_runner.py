@@ -57,6 +57,8 @@ def plant_argv(options: RunOptions, interface: str, namespace: str, rate_hz: flo
         argv += ["--friction", repr(d.friction)]
     if d.joint_friction is not None:
         argv += ["--joint-friction", f"{d.joint_friction.viscous_nms_per_rad!r},{d.joint_friction.coulomb_nm!r}"]
+    if d.delay_cycles:
+        argv += ["--delay", str(d.delay_cycles)]
     return argv
 
 

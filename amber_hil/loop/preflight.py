@@ -91,3 +91,17 @@ def sim_realtime_stale_budget(cycles: int, rate_hz: float, interface: str, expli
         return cycles, None
     return floor, (f"stale-feedback budget {floor} cycles ({SIM_REALTIME_STALE_FLOOR_S * 1e3:g} ms) instead of "
                    f"{cycles} on {interface} (set [loop] stale_budget_cycles to choose)")
+
+
+def sim_realtime_rpdo_timeout(timeout_ms: int, stale_budget_s: float, interface: str,
+                              explicit: bool) -> tuple[int, str | None]:
+    """The RPDO deadline written to the drives (0x1400:05) for a sim run: `[can] rpdo_timeout_ms`, for a
+    realtime run over a non-kernel transport at least the stale floor and the loop's own stale budget,
+    unless the robot file sets it itself: the drives must tolerate the scheduling jitter the master
+    tolerates (a master stall shorter than its own budget must not quick-stop the robot).
+    Returns (ms, a note for the start-up line or None)."""
+    floor = min(0xFFFF, math.ceil(max(SIM_REALTIME_STALE_FLOOR_S, stale_budget_s) * 1e3 - 1e-9))
+    if explicit or interface == "socketcan" or timeout_ms == 0 or timeout_ms >= floor:
+        return timeout_ms, None
+    return floor, (f"drive RPDO deadline {floor} ms instead of {timeout_ms} ms on {interface} "
+                   "(set [can] rpdo_timeout_ms to choose)")

@@ -211,6 +211,12 @@ class Session:
                 if note is not None:
                     app = app.with_tables(loop=app.loop.updated(stale_budget_cycles=cycles))
                     notes.append(note)
+                explicit = "rpdo_timeout_ms" in app.file.can.model_fields_set
+                timeout_ms, note = sim_realtime_rpdo_timeout(
+                    app.can.rpdo_timeout_ms, app.loop.stale_budget_cycles / app.rate_hz, interface, explicit)
+                if note is not None:
+                    app = dataclasses.replace(app, can=dataclasses.replace(app.can, rpdo_timeout_ms=timeout_ms))
+                    notes.append(note)
         if o.rrd is None:
             RUNS_DIR.mkdir(exist_ok=True)  # the default folder, relative to the current directory
             check_output_path("--rrd", RUNS_DIR / "x.rrd")

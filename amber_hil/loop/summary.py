@@ -189,6 +189,8 @@ def _stopped_text(stopped_by: str | None) -> str:
 def _quick_stop_text(s: dict[str, Any]) -> str:
     """The safe stop's outcome at the drives: confirmed by all, or which were not and what they last said."""
     drives = s.get("quick_stop_drives") or {}
+    if drives and all("never started" in state for state in drives.values()):
+        return "not needed: NMT start never sent (drives pre-operational, no torque)"
     if s.get("quick_stop_confirmed"):
         return f"confirmed by all {len(drives)} drives" if drives else "confirmed"
     if not drives:
@@ -197,6 +199,17 @@ def _quick_stop_text(s: dict[str, Any]) -> str:
     nmt = s.get("nmt_stop_sent") or {}
     return f"NOT confirmed by {', '.join(bad)}" + ("; NMT stop sent to node(s) " + ", ".join(
         str(v) for v in sorted(set(nmt.values()))) if nmt else "")
+
+
+def _setup_text(s: dict[str, Any]) -> str:
+    """The drives' SDO set-up at start: how many, how long, or why the start was refused."""
+    setup = s.get("drive_setup")
+    if not setup:
+        return "-"
+    if "refused" in setup:
+        return "REFUSED (see faults)"
+    return (f"{len(setup['drives'])} drive(s), {setup['sdo_transfers']} SDO transfers read back, "
+            f"{setup['wall_s'] * 1e3:.0f} ms")
 
 
 def format_table(s: dict[str, Any]) -> str:
@@ -215,6 +228,7 @@ def format_table(s: dict[str, Any]) -> str:
                                  + ("" if rtf is None else f" (real-time factor {rtf:.2f})")),
         ("fell", fell),
         ("quick stop", _quick_stop_text(s)),
+        ("drive set-up", _setup_text(s)),
         ("faults", "; ".join(f"{f['time']:.3f} s {f['source']}: {f['reason']}" for f in s["faults"]) or "none"),
         ("qp solves / failures / fallbacks",
          f"{_fmt(qp['solves'])} / {_fmt(qp['failures'])} / {_fmt(qp['fallbacks'])}"),

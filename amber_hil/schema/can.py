@@ -62,6 +62,12 @@ class CanBus(Section):
     max_load_pct: float = Field(70.0, gt=0, le=100,
                                 description="Refuse a layout whose worst-case load exceeds this, percent per channel.")
     channels: tuple[Channel, ...] = Field(min_length=1, description="The CAN buses ([[can.channels]]).")
+    heartbeat_ms: int = Field(100, ge=0, le=0xFFFF,
+                              description="0x1017 producer heartbeat time written to every CiA 402 drive at start, "
+                                          "ms; 0: none (docs/drives.md).")
+    rpdo_timeout_ms: int = Field(20, ge=0, le=0xFFFF,
+                                 description="0x1400:05 RPDO event timer written to every CiA 402 drive at start: no "
+                                             "command for this long and the drive quick-stops, ms; 0: not monitored.")
 
     @model_validator(mode="after")
     def _unique_names(self) -> CanBus:

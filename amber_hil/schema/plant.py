@@ -17,6 +17,8 @@ from typing import Annotated, Literal
 from pydantic import Field, model_validator
 
 from amber_hil.schema.errors import raise_problems
+from amber_hil.schema.plant_drives import PlantDrives
+from amber_hil.schema.plant_drives import PlantDrives
 from amber_hil.schema.section import Section
 
 Positive = Annotated[float, Field(gt=0.0)]
@@ -185,29 +187,6 @@ class Push(Section):
     """0: one physics step (an impact)."""
 
 
-class DriveEmulationConfig(Section):
-    """[drives]: the emulated drives' and IMU's own behaviour (watchdogs, faults, noise, frame loss)."""
-
-    watchdog_s: float = Field(0.02, gt=0, le=10,
-                              description="No RPDO for this long in operation enabled: quick stop, s.")
-    heartbeat_period_s: float = Field(0.1, ge=0, le=10, description="Heartbeat period, s; 0: only the boot-up.")
-    quick_stop_option: int = Field(6, ge=1, le=8, description="Object 0x605A: 1-4 disable after the stop, 5-8 hold.")
-    quick_stop_time_s: float = Field(0.1, gt=0, le=10,
-                                     description="Quick-stop duration before a 1-4 option disables, s.")
-    position_margin_rad: float = Field(0.05, ge=0, le=1,
-                                       description="Fault beyond the joint limits by more than this, rad.")
-    velocity_fault_factor: float = Field(1.5, gt=0, le=100, description="Fault above this times the velocity limit.")
-    torque_fault_time_s: float = Field(0.5, gt=0, le=60,
-                                       description="Fault after the torque saturated this long, s (I^2 t).")
-    encoder_noise_counts: float = Field(0.0, ge=0, le=1e6, description="Gaussian encoder noise, counts (1 sigma).")
-    imu_pitch_noise_rad: float = Field(0.0, ge=0, le=1, description="Gaussian IMU pitch noise, rad.")
-    imu_rate_noise_rad_s: float = Field(0.0, ge=0, le=10, description="Gaussian IMU pitch-rate noise, rad/s.")
-    tx_loss: float = Field(0.0, ge=0, lt=1, description="Probability a plant -> master frame is lost.")
-    rx_loss: float = Field(0.0, ge=0, lt=1,
-                           description="Probability a command (RPDO, MIT) is lost; SYNC and NMT never are.")
-    tx_delay_cycles: int = Field(0, ge=0, le=100, description="Feedback frames go out this many SYNCs late.")
-
-
 class PlantFile(Section):
     """A whole plant file. `base` names a packaged profile whose tables this file's tables update."""
 
@@ -228,5 +207,5 @@ class PlantFile(Section):
     events: Events = Events()
     start: Start = Start()
     push: tuple[Push, ...] = ()
-    drives: DriveEmulationConfig = DriveEmulationConfig()
-    """The emulated drives and IMU (sim_plant.drives owns this table)."""
+    drives: PlantDrives = PlantDrives()
+    """The emulated drives and IMU (schema.plant_drives; sim_plant.drives owns this table, docs/drives.md)."""

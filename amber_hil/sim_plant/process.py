@@ -19,6 +19,9 @@ Clock modes (docs/design.md §5)
   is answered at once); ``held_wall_s`` in the summary is how long it waited. Lockstep is unaffected
   (its clock is the SYNC anyway).
 
+SDO requests (the master's set-up in pre-operational, before its first SYNC) are answered at once in
+both modes, without advancing time.
+
 A fall does not end the simulation: the robot lies where it fell, the drives keep answering and the
 encoders and IMU show the fallen robot, so the master sees it as it would on the lab floor; the
 summary says when and why it fell, with the plant's events (touchdowns, rotations, slips, support).
@@ -47,7 +50,8 @@ from amber_hil.robot.description import RobotDescription
 from amber_hil.drivers import bus as bus_io
 from amber_hil.drivers.config import CanConfig
 from amber_hil.schema.plant import PlantFile
-from amber_hil.sim_plant.drives import DriveBank, DriveEmulationConfig
+from amber_hil.schema.plant_drives import PlantDrives
+from amber_hil.sim_plant.drives import DriveBank
 from amber_hil.sim_plant.physics import MujocoPlant
 from amber_hil.sim_plant.profile import load_plant_file
 
@@ -115,7 +119,7 @@ class PlantProcess:
         buses: Mapping[str, can.BusABC],
         mode: str = "lockstep",
         plant: PlantFile | None = None,
-        drive_config: DriveEmulationConfig | None = None,
+        drive_config: PlantDrives | None = None,
         seed: int = 0,
         rate_hz: float | None = None,
         q0: np.ndarray | None = None,
@@ -246,6 +250,8 @@ class PlantProcess:
                     if kind == "mit":
                         mit_seen.add(msg.arbitration_id)
                         self._housekeeping()  # the motor answers each command at once
+                    elif kind == "sdo":
+                        self._housekeeping()  # an SDO server answers each request at once
                     msg = self.buses[c].recv(timeout=0.0)
             ready = all(synced.values()) if sync_channels else (bank.mit and len(mit_seen) >= len(bank.mit))
             if ready:
@@ -269,6 +275,8 @@ class PlantProcess:
                 elif kind == "mit":
                     mit_seen.add(msg.arbitration_id)
                     self._housekeeping()
+                elif kind == "sdo":
+                    self._housekeeping()
 
     def _serve_waiting(self, until_first: bool) -> tuple[bool, bool]:
         """Handle every frame waiting on the buses; a SYNC is answered at once, an MIT command gets
@@ -289,6 +297,8 @@ class PlantProcess:
                 elif kind == "mit":
                     self._housekeeping()
                     clocked = True
+                elif kind == "sdo":
+                    self._housekeeping()
                 if clocked and until_first:
                     return got, clocked
                 msg = bus.recv(timeout=0.0)
@@ -361,14 +371,17 @@ class PlantProcess:
             "support": {"phase": p.support.phase, "phases": p.describe()["support_phases"]},
             "can": {**b.counters, "tx_errors": self.tx_errors},
             "drive_states": b.drive_states(),
+            "drives": b.report(),
+            "drive_model": b.model(),
+            "drive_events": list(b.events),
             "emcy": list(b.emcy_log),
             "disturbances": {
                 **p.describe(),
-                "encoder_noise_counts": b.emu.encoder_noise_counts,
-                "imu_pitch_noise_rad": b.emu.imu_pitch_noise_rad,
-                "imu_rate_noise_rad_s": b.emu.imu_rate_noise_rad_s,
-                "tx_loss": b.emu.tx_loss,
-                "rx_loss": b.emu.rx_loss,
-                "tx_delay_cycles": b.emu.tx_delay_cycles,
+                "encoder_noise_counts": b.settings.encoder_noise_counts,
+                "imu_pitch_noise_rad": b.settings.imu_pitch_noise_rad,
+                "imu_rate_noise_rad_s": b.settings.imu_rate_noise_rad_s,
+                "tx_loss": b.settings.tx_loss,
+                "rx_loss": b.settings.rx_loss,
+                "feedback_delay_cycles": b.settings.feedback_delay_cycles,
             },
         }

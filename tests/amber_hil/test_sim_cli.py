@@ -30,14 +30,14 @@ def test_every_flag_is_parsed(tmp_path):
         "--bus", "virtual", "--steps", "4", "--duration", "30", "--controller", "sequential",
         "--terminal-constraints", "--mode", "realtime", "--rate", "250", "--config", str(cfg), "--seed", "3",
         "--push", "2.5,-8", "--mass-scale", "1.2", "--frame-loss", "0.01", "--sensor-noise", "2",
-        "--ground-step", "0.35,0.02", "--rrd", str(tmp_path / "a.rrd"), "--spawn",
+        "--ground-step", "0.35,0.02", "--delay", "2", "--rrd", str(tmp_path / "a.rrd"), "--spawn",
         "--candump", str(tmp_path / "c.log"), "--summary", str(tmp_path / "s.json"),
     )
     assert (o.bus, o.steps, o.duration_s, o.controller, o.terminal_constraints) == ("virtual", 4, 30.0, "sequential", True)
     assert (o.mode, o.rate_hz, o.config, o.seed, o.spawn) == ("realtime", 250.0, cfg, 3, True)
     d = o.disturbances
     assert d.push == Push(2.5, -8.0) and d.ground_step == GroundStep(0.35, 0.02)
-    assert (d.mass_scale, d.frame_loss, d.sensor_noise) == (1.2, 0.01, 2.0) and d.any
+    assert (d.mass_scale, d.frame_loss, d.sensor_noise, d.delay_cycles) == (1.2, 0.01, 2.0, 2) and d.any
     assert o.rrd.name == "a.rrd" and o.candump.name == "c.log" and o.summary.name == "s.json"
     assert parse("--no-terminal-constraints").terminal_constraints is False
     assert parse("--connect", "rerun+http://10.0.0.2:9876/proxy").connect.endswith("/proxy")
@@ -88,6 +88,8 @@ def test_bad_values_caught_after_parsing_exit_2_with_one_line(argv, word, capsys
         (["--ground-step", "0.3"], "--ground-step takes X,H"),
         (["--ground-step", "0.3,1"], "--ground-step: height must be within ±0.2 m"),
         (["--sensor-noise", "-1"], "--sensor-noise is a factor >= 0"),
+        (["--delay", "1.5"], "--delay takes a whole number of control cycles (0..100), got '1.5'"),
+        (["--delay", "101"], "--delay takes a whole number of control cycles (0..100), got 101"),
     ],
 )
 def test_disturbance_flags_print_their_own_message_on_one_line(argv, message, capsys):

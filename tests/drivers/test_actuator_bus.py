@@ -23,7 +23,7 @@ def parse_can_config(doc, check_budget=True):
     """The CAN layout of a robot-file document (the packaged one, changed by a test)."""
     return can_config(validate_robot_file(doc, lambda loc: "robot.toml"), check_budget=check_budget)
 _ns = itertools.count()
-COUNTS = 39113.8961
+COUNTS = 39113.9188
 
 
 def make(fd=True, mit_right_ankle=False):

@@ -30,7 +30,7 @@ def test_default_robot_parses_in_model_order():
     assert [c.name for c in cfg.channels] == ["can0", "can1"]
     assert cfg.channel("can0").brs and cfg.imu.node_id == 16 and cfg.rate_hz == 1000.0
     assert [d.node_id for d in cfg.drives_on("can1")] == [4, 5, 6]
-    assert cfg.drives[3].direction == -1 and cfg.drives[3].counts_per_rad == pytest.approx(39113.8961)
+    assert cfg.drives[3].direction == -1 and cfg.drives[3].counts_per_rad == pytest.approx(39113.9188)
 
 
 def test_drives_listed_in_any_order_come_out_in_model_order():

@@ -10,7 +10,7 @@ from amber_hil.config import can_config, load_robot_file
 from amber_hil.drivers.logs import ACCEPTED_FORMATS, LogFormatError, decode_log, spell_controlword, spell_statusword
 
 CFG = can_config(load_robot_file())
-COUNTS = 39113.8961
+COUNTS = 39113.9188
 
 
 def frames():

@@ -56,19 +56,23 @@ def test_limp_falls_with_a_reason_and_fails():
     assert s["fall_time_s"] < 3.0
     assert s["faults"][0]["source"] == "estimator"
     assert [m["to"] for m in s["modes"]][:1] == ["STANDING"]  # never enabled
-    assert s["torque_max_nm"] == 0.0
+    # No current ever flowed (the plant's truth); torque actual is the current sensor's noise only.
+    assert all(d["peak_current_nm"] == 0.0 for d in s["plant"]["drives"].values())
+    assert s["torque_max_nm"] <= 6 * s["plant"]["drive_model"]["torque_noise_nm"]
 
 
 def _silence_drive(joint_index: int, after_s: float):
     def hook(plant):
         proc = plant.process
         drive = proc.bank.cia[joint_index]
-        original = drive.feedback
+        original = proc.bank.feedback
 
-        def feedback(q, v, torque, noise):
-            return () if proc.t >= after_s else original(q, v, torque, noise)
+        def feedback(t, out, channel=None):
+            if proc.t >= after_s:
+                drive.tpdos = ()  # its TPDOs stop (it still hears the master)
+            return original(t, out, channel)
 
-        drive.feedback = feedback
+        proc.bank.feedback = feedback
 
     return hook
 
@@ -186,12 +190,10 @@ def _deaf_and_silent_drive(joint_index: int, after_s: float):
     """The QA's unconfirmed case: a drive that stops reporting AND ignores the controlword (stays
     OPERATION_ENABLED): only the NMT stop can end it."""
     def hook(plant):
-        proc = plant.process
-        drive = proc.bank.cia[joint_index]
-        feedback, rpdo = drive.feedback, drive.rpdo
-
-        drive.feedback = lambda q, v, torque, noise: () if proc.t >= after_s else feedback(q, v, torque, noise)
-        drive.rpdo = lambda part, data, t: None if t >= after_s else rpdo(part, data, t)
+        _silence_drive(joint_index, after_s)(plant)
+        drive = plant.process.bank.cia[joint_index]
+        rpdo = drive.rpdo
+        drive.rpdo = lambda cob, data, t, q: "rpdo" if t >= after_s else rpdo(cob, data, t, q)
 
     return hook
 

@@ -49,7 +49,7 @@ def test_an_mit_motor_takes_its_firmware_ranges_not_cia402_scaling(doc):
     d = doc["drives"][5]
     d.update(protocol="mit", reply_id=0x7F0, kp=50.0, kd=1.0, p_min=-4.0, p_max=4.0)
     lines = problems(doc)
-    assert lines == ["robot.toml: [[drives]] #6 (right_ankle) counts_per_rad = 39113.8961: CiA 402 only; an MIT motor "
+    assert lines == ["robot.toml: [[drives]] #6 (right_ankle) counts_per_rad = 39113.9188: CiA 402 only; an MIT motor "
                      "does not take it",
                      "robot.toml: [[drives]] #6 (right_ankle) rated_torque_nm = 30.0: CiA 402 only; an MIT motor does "
                      "not take it"]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+import os
 import time
 
 import can
@@ -10,6 +12,9 @@ import numpy as np
 from amber_hil.drivers import cia402
 from amber_hil.drivers.cia402 import State
 from amber_hil.drivers.imu import imu_cob_id, unpack_imu
+from amber_hil.sim_plant.process import PlantProcess
+
+_names = itertools.count()
 
 
 class TestMaster:
@@ -38,7 +43,22 @@ class TestMaster:
                 self._tpdo[(d.channel, cob)] = (i, part)
         self._expected = sum(f.n_tpdo for f in self.frames) + (1 if can_config.imu else 0)
 
-    def nmt_start(self):
+    def configure(self, timeout_s: float = 2.0):
+        """The master's SDO set-up of every drive (drivers.drive_setup), as a run does before NMT start."""
+        from amber_hil.drivers.drive_objects import drive_parameters
+        from amber_hil.drivers.drive_setup import configure_drives
+
+        return configure_drives(self.buses, self.cfg, drive_parameters(self.cfg, self.robot.limits.torque_nm),
+                                timeout_s=timeout_s, on_frame=self._on_frame)
+
+    def _on_frame(self, name, msg):
+        if 0x701 <= msg.arbitration_id <= 0x77F:
+            self.heartbeats.append((msg.arbitration_id - 0x700, msg.data[0]))
+
+    def nmt_start(self, configure: bool = True):
+        """NMT start to every node; first the SDO set-up (`configure`), as the loop does."""
+        if configure:
+            self.configure()
         for name, bus in self.buses.items():
             bus.send(can.Message(arbitration_id=cia402.NMT_ID, data=cia402.encode_nmt(cia402.NmtCommand.START, 0),
                                  is_extended_id=False))
@@ -70,8 +90,8 @@ class TestMaster:
                     continue
                 self.received.append((name, msg.arbitration_id, bytes(msg.data)))
                 key = (name, msg.arbitration_id)
-                if key in self._tpdo:
-                    i, part = self._tpdo[key]
+                i, part = self._tpdo.get(key, (None, 0))
+                if i is not None and len(msg.data) == self.frames[i].tpdo_sizes[part]:
                     self.frames[i].decode_tpdo(part, msg.data, self.fb[i])
                     self.states[i] = cia402.decode_statusword(self.fb[i].word)
                     self.position[i] = self.scaling[i].counts_to_position(self.fb[i].position)
@@ -99,3 +119,23 @@ class TestMaster:
             for m in f.rpdo_messages(c):
                 self.buses[d.channel].send(m)
         return got
+
+
+class Rig:
+    """Plant thread + test master on a fresh pair of virtual buses per channel."""
+
+    def __init__(self, robot, can_config, **kwargs):
+        tag = f"plant-test-{os.getpid()}-{next(_names)}-"
+        self.master_buses = {c.name: can.Bus(interface="virtual", channel=tag + c.name) for c in can_config.channels}
+        self.plant_buses = {c.name: can.Bus(interface="virtual", channel=tag + c.name) for c in can_config.channels}
+        self.process = PlantProcess(robot, can_config, self.plant_buses, **kwargs)
+        self.master = TestMaster(can_config, self.master_buses, robot)
+        self.process.start()
+
+    def close(self):
+        summary = self.process.stop()
+        for b in itertools.chain(self.master_buses.values(), self.plant_buses.values()):
+            b.shutdown()
+        return summary
+
+

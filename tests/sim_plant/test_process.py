@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import json
 import os
 import signal
@@ -17,45 +16,15 @@ import numpy as np
 import pytest
 
 from amber_hil.config import can_config as can_config_of
-from amber_hil.config import load_robot, load_robot_file, read_robot_document, validate_robot_file
+from amber_hil.config import read_robot_document, validate_robot_file
 from amber_hil.drivers import cia402
 from amber_hil.drivers.cia402 import State
-from amber_hil.sim_plant.drives import EMCY_REFERENCE_LIMIT, DriveBank, DriveEmulationConfig
-from amber_hil.sim_plant.process import PlantProcess
+from amber_hil.drivers.drive_objects import drive_parameters
+from amber_hil.schema.plant_drives import PlantDrives
+from amber_hil.sim_plant.drives import EMCY_REFERENCE_LIMIT, DriveBank
 
 sys.path.insert(0, str(Path(__file__).parent))
-from can_master import TestMaster  # noqa: E402
-
-_names = itertools.count()
-
-
-@pytest.fixture(scope="module")
-def robot():
-    return load_robot()
-
-
-@pytest.fixture(scope="module")
-def can_config(robot):
-    return can_config_of(load_robot_file())
-
-
-class Rig:
-    """Plant thread + test master on a fresh pair of virtual buses per channel."""
-
-    def __init__(self, robot, can_config, **kwargs):
-        tag = f"plant-test-{os.getpid()}-{next(_names)}-"
-        self.master_buses = {c.name: can.Bus(interface="virtual", channel=tag + c.name) for c in can_config.channels}
-        self.plant_buses = {c.name: can.Bus(interface="virtual", channel=tag + c.name) for c in can_config.channels}
-        self.process = PlantProcess(robot, can_config, self.plant_buses, **kwargs)
-        self.master = TestMaster(can_config, self.master_buses, robot)
-        self.process.start()
-
-    def close(self):
-        summary = self.process.stop()
-        for b in itertools.chain(self.master_buses.values(), self.plant_buses.values()):
-            b.shutdown()
-        return summary
-
+from can_master import Rig  # noqa: E402
 
 @pytest.fixture
 def rig(robot, can_config):
@@ -117,7 +86,7 @@ def test_with_the_drives_disabled_the_robot_falls_and_the_summary_says_why(rig):
 
 
 def _run_lockstep(robot, can_config, seed, cycles=120):
-    drives = DriveEmulationConfig(encoder_noise_counts=3.0, imu_pitch_noise_rad=1e-3, tx_loss=0.05, rx_loss=0.02)
+    drives = PlantDrives.realistic(encoder_noise_counts=3.0, imu_pitch_noise_rad=1e-3, tx_loss=0.05, rx_loss=0.02)
     r = Rig(robot, can_config, seed=seed, drive_config=drives)
     try:
         r.master.nmt_start()
@@ -144,7 +113,8 @@ def test_the_watchdog_quick_stops_a_drive_whose_master_goes_quiet(rig, robot):
     r = rig()
     enable(r.master, robot)
     r.master.silent.add(2)  # left ankle: no more RPDOs, SYNC goes on
-    watchdog = r.process.bank.emu.watchdog_s
+    watchdog = r.process.bank.drives[2].rpdos[0x203].timeout_s  # as the master wrote it (0x1400:05)
+    assert watchdog == pytest.approx(r.master.cfg.rpdo_timeout_ms / 1000.0)
     for _ in range(int(watchdog * 1000) + 5):
         r.master.cycle(target=robot.initial_pose_rad)
     states = r.master.states
@@ -154,7 +124,7 @@ def test_the_watchdog_quick_stops_a_drive_whose_master_goes_quiet(rig, robot):
     assert ("can0", node, cia402.EMCY_COMMUNICATION_TIMEOUT) in r.master.emcy
     s = r.close()
     assert s["can"]["watchdog_quick_stops"] == 1
-    assert s["emcy"][0]["joint"] == "left_ankle" and "watchdog" in s["emcy"][0]["reason"]
+    assert s["emcy"][0]["joint"] == "left_ankle" and "event timer" in s["emcy"][0]["reason"]
     # Quick stop holds (option 6): the joint still carries torque and the robot still stands.
     assert not s["fell"]
 
@@ -209,14 +179,18 @@ def test_nmt_stop_while_enabled_quick_stops_and_reset_node_reboots(rig, robot):
     assert r.master.heartbeats.count((4, 0x00)) == 2  # boot-up at start and after the reset
 
 
-def _enabled_bank(robot, can_config, **emu):
-    bank = DriveBank(robot, can_config, DriveEmulationConfig(**emu))
+def _enabled_bank(robot, can_config, **settings):
+    """Ideal drives (law at every step, no lag) configured as the master would, started and enabled."""
+    bank = DriveBank(robot, can_config, PlantDrives.ideal(**settings))
+    bank.preconfigure(drive_parameters(can_config, robot.limits.torque_nm))
+    for c in can_config.channels:
+        bank.handle(c.name, can.Message(arbitration_id=0, data=cia402.encode_nmt(cia402.NmtCommand.START, 0),
+                                        is_extended_id=False), 0.0)
     for d in bank.cia:
-        d.nmt = cia402.NmtState.OPERATIONAL
         for word in (0x06, 0x07, 0x0F):
             d.sm.controlword(word)
         d.target = float(robot.initial_pose_rad[d.index])
-    bank._dirty = True
+        d.changed = True
     return bank
 
 
@@ -226,13 +200,13 @@ def test_torque_only_in_operation_enabled_and_saturated(robot, can_config):
     v = np.zeros(9)
     out = np.zeros(6)
     bank.drives[0].target += 1.0  # 1 rad error × kp 200 = 200 N·m demanded
-    bank._dirty = True
+    bank.drives[0].changed = True
     bank.joint_torque(0.0, q, v, out)
-    assert out[0] == pytest.approx(30.0)  # saturated at the joint limit
+    assert out[0] == pytest.approx(30.0)  # clamped at 0x6072 = the robot file's torque limit (under the 60 N·m peak)
     np.testing.assert_allclose(out[1:], 0.0, atol=200 / 39113.9)  # encoder quantisation only
     bank.drives[0].sm.controlword(0x07)  # disable operation: switched on
-    bank._dirty = True
-    bank.joint_torque(0.0, q, v, out)
+    bank.drives[0].changed = True
+    bank.joint_torque(0.0005, q, v, out)
     assert out[0] == 0.0
 
 
@@ -263,7 +237,7 @@ def test_feedback_frames_are_the_codecs_bytes(robot, can_config, fd):
         q = robot.squat_configuration() + rng.normal(0.0, 0.3, 9)
         v = rng.normal(0.0, 3.0, 9) * (1e6 if k == 0 else 1.0)  # k = 0: beyond int32 counts/s, saturated
         bank.set_plant_state(q, v, 0.0, 0.0)
-        bank._tau_list[:] = rng.uniform(-60.0, 60.0, 6).tolist()
+        bank.servo.current[:] = rng.uniform(-60.0, 60.0, 6).tolist()
         frames: list = []
         bank.feedback(0.0, frames)
         got = [(c, m.arbitration_id, bytes(m.data)) for c, m in frames if m.arbitration_id != cia402.TPDO1_BASE + cfg.imu.node_id]
@@ -272,7 +246,7 @@ def test_feedback_frames_are_the_codecs_bytes(robot, can_config, fd):
             codec = cia402.Cia402Frames(d.node_id, fd)
             s = cia402.Cia402Scaling.from_drive(d.cfg)
             values = cia402.PdoValues(cia402.encode_statusword(d.state), s.position_to_counts(q[3 + d.index]),
-                                      s.velocity_to_counts(v[3 + d.index]), s.torque_to_permille(bank._tau_list[d.index]))
+                                      s.velocity_to_counts(v[3 + d.index]), s.torque_to_permille(bank.servo.current[d.index]))
             expected.extend((d.channel, m.arbitration_id, bytes(m.data)) for m in codec.tpdo_messages(values))
         assert len(got) == 6 * (1 if fd else 2)
         assert got == expected
@@ -281,7 +255,7 @@ def test_feedback_frames_are_the_codecs_bytes(robot, can_config, fd):
 def test_long_torque_saturation_faults(robot, can_config):
     bank = _enabled_bank(robot, can_config, torque_fault_time_s=0.01)
     bank.drives[5].target += 1.0
-    bank._dirty = True
+    bank.drives[5].changed = True
     q, v, out = robot.squat_configuration(), np.zeros(9), np.zeros(6)
     for k in range(30):
         bank.joint_torque(k * 0.0005, q, v, out)
@@ -371,13 +345,22 @@ def test_cli_plant_rejects_bad_flags_clearly(capsys):
     assert "--mass-scale is a factor on the plant's links, within (0, 5], got -1.0" in capsys.readouterr().err
 
 
-def test_drive_config_errors_name_the_key():
-    with pytest.raises(ValueError, match="quick_stop_option"):
-        DriveEmulationConfig(quick_stop_option=9)
-    with pytest.raises(ValueError, match="watchdog"):
-        DriveEmulationConfig.model_validate({"watchdog": 1})
-    with pytest.raises(ValueError, match="tx_loss"):
-        DriveEmulationConfig().updated(tx_loss=1.5)
+def test_drive_settings_errors_name_the_key(tmp_path, capsys):
+    from pydantic import ValidationError
+
+    from amber_hil.cli import main
+
+    with pytest.raises(ValidationError, match="quick_stop_option"):
+        PlantDrives(quick_stop_option=9)
+    with pytest.raises(ValidationError, match="watchdog"):
+        PlantDrives.model_validate({"watchdog": 1})
+    with pytest.raises(ValidationError, match="profile"):
+        PlantDrives.model_validate({"profile": "perfect"})
+    plant_file = tmp_path / "plant.toml"
+    plant_file.write_text("[drives]\ntx_loss = 1.5\n")
+    assert main(["plant", "--plant", str(plant_file)]) == 2
+    err = capsys.readouterr().err
+    assert "tx_loss" in err and "1.5" in err
 
 
 def test_an_mit_motor_answers_every_frame_and_runs_its_pd(robot):
@@ -387,7 +370,7 @@ def test_an_mit_motor_answers_every_frame_and_runs_its_pd(robot):
     raw["drives"][0].update(protocol="mit", reply_id=0x7F0, t_min=-30.0, t_max=30.0)
     del raw["drives"][0]["counts_per_rad"], raw["drives"][0]["rated_torque_nm"]
     cfg = can_config_of(validate_robot_file(raw, lambda loc: "robot.toml"))
-    bank = DriveBank(robot, cfg, DriveEmulationConfig(watchdog_s=0.01))
+    bank = DriveBank(robot, cfg, PlantDrives.ideal(rpdo_timeout_ms=10))
     q, v, out = robot.squat_configuration(), np.zeros(9), np.zeros(6)
     bank.set_plant_state(q, v, 0.0, 0.0)
     node = cfg.drives[0].node_id

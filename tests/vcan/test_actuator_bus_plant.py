@@ -71,6 +71,9 @@ class Rig:
         return fb
 
     def enable(self) -> int:
+        from amber_hil.drivers.drive_objects import drive_parameters
+
+        self.master.configure_drives(drive_parameters(self.cfg, self.robot.limits.torque_nm))  # as the loop does
         self.master.enable()
         for k in range(1, ENABLE_CYCLES_MAX + 1):
             self.cycle()
@@ -119,7 +122,7 @@ def test_master_enables_the_emulated_drives_and_holds_the_squat(vcan_links, rig,
     assert all(s is State.OPERATION_ENABLED for s in r.master.states())
     assert set(summary["drive_states"].values()) == {State.OPERATION_ENABLED.name}, summary["drive_states"]
     # The feedback the master decoded is the plant's joint state, to one encoder count.
-    np.testing.assert_allclose(position, plant_q, atol=1.0 / 39113.8961)
+    np.testing.assert_allclose(position, plant_q, atol=1.0 / 39113.9188)
     # Holding the squat target with the drives' own PD (kp 200 N*m/rad against gravity): the robot
     # stands, sagging by a few centiradians at most over these 0.04-0.18 s.
     assert not summary["fell"], summary["fall"]
@@ -137,7 +140,7 @@ def test_silent_master_trips_the_drive_watchdog_and_the_emcy_arrives(vcan_links,
     for _ in range(3):
         r.cycle()
     # SYNC keeps coming but no RPDOs: the drives' command watchdog (20 ms of plant time) must quick stop.
-    watchdog_cycles = int(np.ceil(r.plant.bank.emu.watchdog_s * r.cfg.rate_hz)) + 5
+    watchdog_cycles = int(np.ceil(r.cfg.rpdo_timeout_ms / 1000.0 * r.cfg.rate_hz)) + 5
     for _ in range(watchdog_cycles):
         fb = r.cycle(send_setpoints=False)
     fb = r.cycle(send_setpoints=False)
