@@ -62,13 +62,26 @@ def test_a_support_start_is_not_engaged_when_the_state_is_given(robot):
 
 
 def _holding_drives(robot):
-    bank = DriveBank(robot, can_config(load_robot_file()))
+    """The drives as the master's set-up leaves them, started and enabled on the squat. No RPDO
+    deadline (0x1400:05 = 0): the targets are held as if sent every cycle."""
+    import dataclasses
+
+    import can
+
+    from amber_hil.drivers.drive_objects import drive_parameters
+
+    cfg = can_config(load_robot_file())
+    bank = DriveBank(robot, cfg)
+    bank.preconfigure([dataclasses.replace(p, rpdo_timeout_ms=0)
+                       for p in drive_parameters(cfg, robot.limits.torque_nm)])
+    for c in cfg.channels:
+        bank.handle(c.name, can.Message(arbitration_id=0, data=cia402.encode_nmt(cia402.NmtCommand.START, 0),
+                                        is_extended_id=False), 0.0)
     for d in bank.cia:
-        d.nmt = cia402.NmtState.OPERATIONAL
         for word in (0x06, 0x07, 0x0F):
             d.sm.controlword(word)
         d.target = float(robot.initial_pose_rad[d.index])
-        d.last_rpdo_t = 1e9  # the watchdog stays quiet: the targets are held as if sent every cycle
+        d.changed = True
     bank.commit(0.0)
     return bank
 
