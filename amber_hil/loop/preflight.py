@@ -96,11 +96,13 @@ def sim_realtime_stale_budget(cycles: int, rate_hz: float, interface: str, expli
 def sim_realtime_rpdo_timeout(timeout_ms: int, stale_budget_s: float, interface: str,
                               explicit: bool) -> tuple[int, str | None]:
     """The RPDO deadline written to the drives (0x1400:05) for a sim run: `[can] rpdo_timeout_ms`, for a
-    realtime run over a non-kernel transport at least the stale floor and the loop's own stale budget,
+    realtime run over a non-kernel transport at least twice the stale floor and the loop's stale budget,
     unless the robot file sets it itself: the drives must tolerate the scheduling jitter the master
     tolerates (a master stall shorter than its own budget must not quick-stop the robot).
     Returns (ms, a note for the start-up line or None)."""
-    floor = min(0xFFFF, math.ceil(max(SIM_REALTIME_STALE_FLOOR_S, stale_budget_s) * 1e3 - 1e-9))
+    # Twice the loop's own budget: the drives' deadline is the backstop for a dead master; the master's
+    # own stale check must be what reports a stall it sees.
+    floor = min(0xFFFF, math.ceil(2 * max(SIM_REALTIME_STALE_FLOOR_S, stale_budget_s) * 1e3 - 1e-9))
     if explicit or interface == "socketcan" or timeout_ms == 0 or timeout_ms >= floor:
         return timeout_ms, None
     return floor, (f"drive RPDO deadline {floor} ms instead of {timeout_ms} ms on {interface} "

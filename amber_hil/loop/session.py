@@ -166,7 +166,8 @@ class Session:
         output paths, the ops endpoint, the whole robot file (the controller tables too, whatever
         the controller), and for sim the plant's own configuration and a rate it can step."""
         from amber_hil.loop.preflight import (
-            check_output_path, check_rate_fits_substep, plant_substep_s, sim_realtime_rate, sim_realtime_stale_budget,
+            check_output_path, check_rate_fits_substep, plant_substep_s, sim_realtime_rate, sim_realtime_rpdo_timeout,
+            sim_realtime_stale_budget,
         )
 
         o = self.options
