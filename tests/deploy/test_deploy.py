@@ -3,7 +3,9 @@
 The scripts are shellcheck-clean; can-setup.sh is run against a stand-in `ip` (the real kernel run is
 tests/vcan/test_deploy_on_kernel.py); rt-check.sh against fake /proc + /sys trees; install.sh into a
 temporary prefix (dry run, real run, rerun, an edited robot file); the installed units pass
-`systemd-analyze verify`; deploy/robot.toml builds the whole app configuration.
+`systemd-analyze verify`; deploy/robot.toml builds the whole app configuration; make-certs.sh makes
+certificates openssl verifies, with the usages and names ops needs (that they secure ops end to end
+is tests/amber_hil/test_ops_security.py).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"
-SCRIPTS = ("can-setup.sh", "rt-check.sh", "install.sh")
+SCRIPTS = ("can-setup.sh", "rt-check.sh", "install.sh", "make-certs.sh")
 UNITS = ("amber-hil.service", "amber-hil-can.service")
 
 
@@ -321,3 +323,76 @@ def test_robot_file_builds_the_app_configuration_on_socketcan_fd():
     # The unit must grant at least the priority the loop asks for, on CPUs it is allowed to use.
     service = (DEPLOY / "systemd" / "amber-hil.service").read_text()
     assert app.loop.fifo_priority <= 90 and app.loop.cpu in (2, 3) and "LimitRTPRIO=90" in service
+
+
+# ------------------------------------------------------------------------------------- make-certs.sh
+
+
+def make_certs(*args: str) -> subprocess.CompletedProcess:
+    return run(["bash", str(DEPLOY / "make-certs.sh"), *args])
+
+
+def x509(path: Path) -> str:
+    res = run(["openssl", "x509", "-noout", "-text", "-in", str(path)])
+    assert res.returncode == 0, res.stderr
+    return res.stdout
+
+
+def test_make_certs_makes_a_ca_a_robot_and_an_operator_certificate(tmp_path):
+    out = tmp_path / "certs"
+    res = make_certs("--out", str(out), "--robot", "amber3", "--san", "amber3.lab,192.168.1.10,::1",
+                     "--operator", "alice", "--days", "30")
+    assert res.returncode == 0, res.stderr
+    assert (out.stat().st_mode & 0o777) == 0o700
+    for key in ("ca.key", "robot-amber3.key", "operator-alice.key"):
+        assert ((out / key).stat().st_mode & 0o777) == 0o600, key
+    ca = x509(out / "ca.crt")
+    assert "CA:TRUE, pathlen:0" in ca and "Certificate Sign, CRL Sign" in ca and "Subject: CN = amber-hil lab CA" in ca
+    robot = x509(out / "robot-amber3.crt")
+    assert "Subject: CN = amber3" in robot and "CA:FALSE" in robot and "TLS Web Server Authentication" in robot
+    assert "DNS:amber3.lab, IP Address:192.168.1.10, IP Address:0:0:0:0:0:0:0:1" in robot
+    assert "TLS Web Client Authentication" not in robot  # a robot key is no operator key
+    operator = x509(out / "operator-alice.crt")
+    assert "Subject: CN = alice" in operator and "TLS Web Client Authentication" in operator
+    assert "TLS Web Server Authentication" not in operator and "Subject Alternative Name" not in operator
+    for crt in ("robot-amber3.crt", "operator-alice.crt"):
+        res = run(["openssl", "verify", "-CAfile", str(out / "ca.crt"), str(out / crt)])
+        assert res.returncode == 0 and ": OK" in res.stdout, res.stdout + res.stderr
+    res = run(["openssl", "x509", "-noout", "-checkend", str(31 * 86400), "-in", str(out / "operator-alice.crt")])
+    assert res.returncode == 1  # --days 30: expired in 31 days
+
+
+def test_make_certs_reuses_the_ca_and_renews_only_with_force(tmp_path):
+    out = tmp_path / "certs"
+    assert make_certs("--out", str(out), "--operator", "alice").returncode == 0
+    ca = (out / "ca.crt").read_bytes()
+    later = make_certs("--out", str(out), "--operator", "bob")
+    assert later.returncode == 0 and "using the CA in" in later.stdout
+    assert (out / "ca.crt").read_bytes() == ca
+    assert run(["openssl", "verify", "-CAfile", str(out / "ca.crt"), str(out / "operator-bob.crt")]).returncode == 0
+    key = (out / "operator-alice.key").read_bytes()
+    again = make_certs("--out", str(out), "--operator", "alice")
+    assert again.returncode == 1 and "exists: give --force" in again.stderr
+    assert (out / "operator-alice.key").read_bytes() == key
+    renewed = make_certs("--out", str(out), "--operator", "alice", "--force")
+    assert renewed.returncode == 0 and (out / "operator-alice.key").read_bytes() != key
+    assert (out / "ca.crt").read_bytes() == ca  # --force never replaces the CA
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        ([], "nothing to make"),
+        (["--robot", "amber3"], "--robot needs --san"),
+        (["--san", "amber3.lab", "--operator", "a"], "--san belongs to --robot"),
+        (["--operator", "a b"], "use letters, digits"),
+        (["--robot", "r", "--san", "bad_name!"], "neither a host name nor an IP address"),
+        (["--operator", "a", "--days", "0"], "a whole number of days"),
+        (["--operator"], "--operator needs a value"),
+        (["--frobnicate"], "unknown argument"),
+    ],
+)
+def test_make_certs_rejects_bad_usage_with_exit_2(tmp_path, args, message):
+    res = make_certs("--out", str(tmp_path / "certs"), *args)
+    assert res.returncode == 2 and message in res.stderr, res.stderr
+    assert not (tmp_path / "certs").exists()
