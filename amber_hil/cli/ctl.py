@@ -1,16 +1,23 @@
 """`amber-hil ctl`: the operator's client for a running robot (docs/ops.md).
 
+Who the operator is comes from an operator file (`--operator FILE`, default
+~/.config/amber-hil/operator.toml when it exists): an [operator] table naming the lab CA, the
+operator's certificate and key, and optionally the robot's endpoint and name. Never a secret on the
+command line. A tls/ endpoint needs the file; a non-loopback endpoint needs tls/.
+
 Exit status: 0 the command was accepted (or status answered), 1 the command was rejected (the reason
 is printed): by the robot, or before connecting when a `set` parameter breaks the robot's own rules
 (`amber_hil.ops.commands.check_parameters`, the server's check and text), 2 usage error (bad K=V,
---timeout, --endpoint, --robot) or nothing answered at the endpoint.
+--timeout, --endpoint, --robot, operator file) or nothing answered at the endpoint.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+from pathlib import Path
 
 from amber_hil.ops.commands import GAIT_PARAMETERS, CommandError, check_parameters
 from amber_hil.ops.session import (
@@ -33,12 +40,22 @@ def register(subparsers) -> None:
         help="operate a running robot over Zenoh: status, start, stop, estop, set K=V",
         description=f"Send an operator command to a running amber-hil loop. Gait parameters for set: {ranges}.",
     )
-    p.add_argument("--endpoint", default=DEFAULT_ENDPOINT, help=f"the robot's Zenoh endpoint (default {DEFAULT_ENDPOINT})")
-    p.add_argument("--robot", default=DEFAULT_ROBOT, help=f"robot name in the key expressions (default {DEFAULT_ROBOT})")
-    p.add_argument("--timeout", type=float, default=2.0, help=f"seconds to wait for the robot, > 0 and <= {MAX_TIMEOUT_S:g} (default 2)")
+    p.add_argument("--endpoint", default=None,
+                   help=f"the robot's Zenoh endpoint (default: the operator file's, else {DEFAULT_ENDPOINT})")
+    p.add_argument("--robot", default=None,
+                   help=f"robot name in the key expressions (default: the operator file's, else {DEFAULT_ROBOT})")
+    p.add_argument("--operator", type=Path, default=None, metavar="FILE",
+                   help=f"operator file with your certificate (default {default_operator_file()} if it exists)")
+    p.add_argument("--timeout", type=float, default=2.0,
+                   help=f"seconds to wait for the robot, > 0 and <= {MAX_TIMEOUT_S:g} (default 2)")
     p.add_argument("action", choices=ACTIONS)
     p.add_argument("assignments", nargs="*", metavar="K=V", help="gait parameters, for set")
     p.set_defaults(func=run)
+
+
+def default_operator_file() -> Path:
+    config_home = os.environ.get("XDG_CONFIG_HOME") or str(Path.home() / ".config")
+    return Path(config_home) / "amber-hil" / "operator.toml"
 
 
 def parse_assignments(items: list[str]) -> dict:
@@ -68,8 +85,16 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         check_timeout(args.timeout, "--timeout")
-        check_endpoint(args.endpoint)
-        check_robot(args.robot)
+        operator = None
+        path = args.operator if args.operator is not None else default_operator_file()
+        if args.operator is not None or path.is_file():
+            from amber_hil.ops.security import load_operator_file
+
+            operator = load_operator_file(path)
+        endpoint = args.endpoint or (operator.endpoint if operator else None) or DEFAULT_ENDPOINT
+        robot = args.robot or (operator.robot if operator else None) or DEFAULT_ROBOT
+        check_endpoint(endpoint)
+        check_robot(robot)
         params = parse_assignments(args.assignments)
     except ValueError as exc:
         print(f"amber-hil ctl: {exc}", file=sys.stderr)
@@ -83,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
     from amber_hil.ops.client import OpsClient, OpsConnectionError  # zenoh: only once there is something to send
 
     try:
-        with OpsClient(args.endpoint, args.robot, timeout_s=args.timeout) as client:
+        with OpsClient(endpoint, robot, timeout_s=args.timeout, operator=operator) as client:
             if args.action == "status":
                 print(json.dumps(client.status(), indent=2))
                 return 0

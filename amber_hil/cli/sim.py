@@ -73,7 +73,8 @@ def add_common_arguments(p: argparse.ArgumentParser, modes: tuple[str, ...] = MO
                    help="rotate the CAN log at this size (.log, .asc, .blf): full files become STEM_<time>_#NNN.SUFFIX")
     p.add_argument("--summary", type=Path, default=None, metavar="PATH", help="write the run's JSON summary here")
     p.add_argument("--ops", default=None, metavar="ENDPOINT",
-                   help="Zenoh listen endpoint for operator commands, e.g. tcp/127.0.0.1:7447 (default: off)")
+                   help="Zenoh listen endpoint for operator commands (default: off): tls/HOST:PORT with the robot "
+                        "file's [ops] certificates, or without them loopback only, e.g. tcp/127.0.0.1:7447")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

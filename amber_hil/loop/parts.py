@@ -100,9 +100,11 @@ def build_parts(
         if options.rrd is not None or options.spawn or options.connect:
             telemetry, rrd = _telemetry(options, app)
         if options.ops_endpoint is not None:
+            from amber_hil.ops.security import ops_security_for
             from amber_hil.ops.server import OpsServer
 
-            ops = OpsServer(robot.name, options.ops_endpoint).start()
+            security = ops_security_for(options.ops_endpoint, app.file.ops)
+            ops = OpsServer(robot.name, options.ops_endpoint, security=security).start()
         io_buses = buses
         if options.candump is not None:
             from amber_hil.loop.candump import CandumpWriter

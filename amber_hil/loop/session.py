@@ -183,6 +183,13 @@ class Session:
                 raise OpsConfigError(f"--ops: {exc}") from None
         # the robot file's own [[can.channels]] are checked too, although sim replaces the interface
         as_written = load_app_config(o.config, rate_hz=o.rate_hz, check_budget=False)
+        if o.ops_endpoint is not None:
+            from amber_hil.ops.security import ops_security_for
+
+            try:  # the loopback rule for this endpoint and [ops], and the credential files it names
+                ops_security_for(o.ops_endpoint, as_written.file.ops)
+            except OpsConfigError as exc:
+                raise OpsConfigError(f"--ops: {exc}") from None
         names = [c.name for c in as_written.can.channels]
         choice, bus_text = self._bus(names)
         interface = choice.interface if choice else None

@@ -1,1 +1,2 @@
-"""Operator channel over Zenoh: state publisher, command queryable, status queryable (docs/ops.md)."""
+"""Operator channel over Zenoh: state publisher, command and status queryables, mutual TLS and access
+control (docs/ops.md)."""

@@ -1,17 +1,34 @@
-"""The operator side of ops: connect to a robot's endpoint, query status, send commands, watch state."""
+"""The operator side of ops: connect to a robot's endpoint, query status, send commands, watch state.
+
+A Zenoh client session: it connects to the robot and listens on nothing. To a `tls/` endpoint it
+presents the operator's certificate (an [operator] table, amber_hil.ops.security); anything but
+loopback needs TLS. A refused session says whether nothing listens there or the TLS handshake failed.
+"""
 
 from __future__ import annotations
 
 import json
+import socket
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import zenoh
 
 from amber_hil.ops.commands import encode_command
-from amber_hil.ops.session import DEFAULT_ENDPOINT, DEFAULT_ROBOT, check_endpoint, check_timeout, keys, make_config
+from amber_hil.ops.security import SECURE_PROTOCOL, check_connect, secure_operator_config
+from amber_hil.ops.session import (
+    DEFAULT_ENDPOINT,
+    DEFAULT_ROBOT,
+    check_endpoint,
+    check_timeout,
+    client_config,
+    host_port,
+    keys,
+)
 from amber_hil.ops.state import decode_state
+from amber_hil.schema.ops import OperatorSection
 
 
 class OpsConnectionError(RuntimeError):
@@ -32,20 +49,42 @@ class OpsClient:
         robot_name: str = DEFAULT_ROBOT,
         *,
         timeout_s: float = 2.0,
-        scouting: bool = False,
+        operator: OperatorSection | None = None,
     ) -> None:
+        """`operator`: this operator's certificate files (amber_hil.ops.security.load_operator_file);
+        used on a tls/ endpoint, which needs them."""
         self.endpoint = check_endpoint(endpoint)
         self.robot_name = robot_name
         self.keys = keys(robot_name)
         self.timeout_s = check_timeout(timeout_s)
-        self._session = zenoh.open(make_config(connect=[endpoint], scouting=scouting))
+        check_connect(endpoint, operator)
+        self.secure = endpoint.startswith(SECURE_PROTOCOL + "/")
         self._subscribers: list = []
-        deadline = time.monotonic() + timeout_s
-        while not list(self._session.info.peers_zid()):
-            if time.monotonic() > deadline:
-                self.close()
-                raise OpsConnectionError(f"nothing is listening at {endpoint} (no peer within {timeout_s:g} s)")
-            time.sleep(0.01)
+        self._session = None
+        config = client_config(endpoint, self.timeout_s)
+        if self.secure:
+            secure_operator_config(config, operator)
+        try:
+            self._session = zenoh.open(config)
+        except zenoh.ZError:
+            raise OpsConnectionError(self._unreachable()) from None
+
+    def _unreachable(self) -> str:
+        """Why no session opened: nothing accepts TCP there, or something does and refused the session."""
+        where = host_port(self.endpoint)
+        if where is not None:
+            try:
+                with socket.create_connection(where, timeout=min(self.timeout_s, 2.0)):
+                    pass
+            except OSError:
+                where = None
+        if where is None:
+            return f"nothing is listening at {self.endpoint} (no connection within {self.timeout_s:g} s)"
+        if self.secure:
+            return (f"{self.endpoint} refused the TLS session: the robot's certificate must be signed by your CA "
+                    f"and name {where[0]!r}, and the robot must accept your certificate (signed by its CA, "
+                    "a client certificate, not expired)")
+        return f"something listens at {self.endpoint} but opened no Zenoh session with us (a tls/ endpoint?)"
 
     def close(self) -> None:
         for sub in self._subscribers:
@@ -55,7 +94,7 @@ class OpsClient:
             self._session.close()
             self._session = None
 
-    def __enter__(self) -> "OpsClient":
+    def __enter__(self) -> OpsClient:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -65,6 +104,7 @@ class OpsClient:
         kwargs = {"timeout": self.timeout_s}
         if payload is not None:
             kwargs["payload"] = payload
+        sent = time.monotonic()
         for reply in self._session.get(key, **kwargs):
             if reply.ok is None:
                 raise OpsConnectionError(f"{key}: error reply {reply.err.payload.to_string()!r}")
@@ -72,9 +112,15 @@ class OpsClient:
                 return json.loads(reply.ok.payload.to_bytes())
             except json.JSONDecodeError as exc:
                 raise OpsConnectionError(f"{key}: reply is not JSON ({exc})") from None
+        hint = ("; a secured robot answers only the certificate common names its [ops] operators (and, "
+                "for status, observers) list" if self.secure else "")
+        # Zenoh ends a query at once when nothing it may reach serves the key (no such robot, or the
+        # robot's access control hides it), and after the timeout when a server is too slow.
+        waited = time.monotonic() - sent
+        how = f"none within {self.timeout_s:g} s" if waited >= 0.9 * self.timeout_s else "nothing there serves it"
         raise OpsConnectionError(
-            f"no answer on {key} at {self.endpoint} within {self.timeout_s:g} s: "
-            f"is robot {self.robot_name!r} running an ops server there?"
+            f"no answer on {key} at {self.endpoint} ({how}): "
+            f"is robot {self.robot_name!r} running an ops server there?{hint}"
         )
 
     def status(self) -> dict:

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 from amber_hil.schema.controller import GAIT_SET_FIELDS, GaitParams
 
@@ -84,10 +85,14 @@ def parse_command(payload: bytes, ranges: Mapping[str, ParameterRange] = GAIT_PA
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise CommandError(f'malformed command: not UTF-8 JSON ({exc}); expected e.g. {{"cmd": "start"}}') from None
     if not isinstance(message, dict):
-        raise CommandError(f'malformed command: expected a JSON object like {{"cmd": "start"}}, got {type(message).__name__}')
+        raise CommandError(
+            f'malformed command: expected a JSON object like {{"cmd": "start"}}, got {type(message).__name__}'
+        )
     extra = sorted(set(message) - set(COMMAND_FIELDS))
     if extra:
-        raise CommandError(f"unknown field(s) {', '.join(map(repr, extra))} in command; allowed fields: {', '.join(COMMAND_FIELDS)}")
+        raise CommandError(
+            f"unknown field(s) {', '.join(map(repr, extra))} in command; allowed fields: {', '.join(COMMAND_FIELDS)}"
+        )
     name = message.get("cmd")
     if not isinstance(name, str):
         raise CommandError(f"missing or non-string 'cmd'; the commands are {', '.join(COMMANDS)}")

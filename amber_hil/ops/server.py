@@ -1,10 +1,13 @@
 """The robot side of ops: Zenoh queryables for commands and status, a state publisher.
 
 Everything Zenoh does happens on Zenoh's threads or this module's publisher thread. The loop only
-touches three non-blocking calls: `poll_command()` once per tick (a deque pop), `publish_state(msg)`
-(a copy into one of two preallocated slots) and, at low rate, `set_status(dict)`. Commands are
-validated in the Zenoh callback, before they reach the loop: a bad command is answered with the
-reason and never queued. An e-stop jumps the queue and is never refused for a full queue.
+touches three non-blocking calls: `poll_command()` once per tick, `publish_state(msg)` (a copy into
+one of two preallocated slots) and, at low rate, `set_status(dict)`. Commands are validated in the
+Zenoh callback, before they reach the loop: a bad command is answered with the reason and never
+queued. Memory is bounded: at most `queue_size` commands wait (more are refused `busy` and counted);
+an e-stop is not queued at all but latched (a sequence number and the latest e-stop), so it is
+never refused, never dropped and always the first thing the loop's next poll returns. Who may send
+what is Zenoh's job, with mutual TLS and access control (amber_hil.ops.security).
 """
 
 from __future__ import annotations
@@ -13,14 +16,25 @@ import collections
 import json
 import threading
 import time
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 import zenoh
 
 from amber_hil.ops.commands import GAIT_PARAMETERS, Command, CommandError, ParameterRange, parse_command
-from amber_hil.ops.session import DEFAULT_ENDPOINT, DEFAULT_ROBOT, OpsConfigError, check_robot, keys, make_config
+from amber_hil.ops.security import check_credentials, check_listen, secure_robot_config
+from amber_hil.ops.session import (
+    DEFAULT_ENDPOINT,
+    DEFAULT_ROBOT,
+    OpsConfigError,
+    check_endpoint,
+    check_robot,
+    keys,
+    make_config,
+)
 from amber_hil.ops.state import STATE_DTYPE, decode_state
+from amber_hil.schema.ops import OpsSection
 
 
 class OpsServer:
@@ -29,29 +43,41 @@ class OpsServer:
         robot_name: str = DEFAULT_ROBOT,
         endpoint: str = DEFAULT_ENDPOINT,
         *,
-        connect: Sequence[str] = (),
-        scouting: bool = False,
         state_rate_hz: float = 100.0,
         gait_ranges: Mapping[str, ParameterRange] = GAIT_PARAMETERS,
         queue_size: int = 16,
+        security: OpsSection | None = None,
     ) -> None:
+        """`security`: the robot file's [ops] (amber_hil.ops.security.ops_security_for); None or an
+        empty one is no security, which only a loopback `endpoint` may have (OpsSecurityError)."""
         if not state_rate_hz > 0:
             raise OpsConfigError(f"state_rate_hz must be > 0, got {state_rate_hz}")
         if queue_size < 1:
             raise OpsConfigError(f"queue_size must be >= 1, got {queue_size}")
         self.robot_name = check_robot(robot_name)
-        self.endpoint = endpoint
+        self.endpoint = check_endpoint(endpoint)
         self.keys = keys(robot_name)
-        self._config = make_config(listen=[endpoint], connect=connect, scouting=scouting)
+        self.security = security if security is not None else OpsSection()
+        check_listen(endpoint, self.security)
+        self._config = make_config(listen=[endpoint])
+        if self.security.secure:
+            s = self.security
+            check_credentials(s.ca_certificate, s.certificate, s.private_key)
+            secure_robot_config(self._config, s, self.keys)
         self.state_period_s = 1.0 / state_rate_hz
         self.gait_ranges = dict(gait_ranges)
         self.queue_size = queue_size
-        self._queue: collections.deque[Command] = collections.deque()
-        self._estops: collections.deque[Command] = collections.deque()  # jumps the queue
+        self._queue: collections.deque[Command] = collections.deque()  # at most queue_size (under _lock)
+        # The e-stop latch: callbacks store the e-stop, then count it; the loop takes it when the count
+        # moved since its last take. Two e-stops between two polls are one (the latest); none is lost.
+        self._estop: Command | None = None
+        self._estops_received = 0  # written under _lock
+        self._estops_taken = 0  # loop thread only
         self._next_id = 1
-        self._id_lock = threading.Lock()  # Zenoh may run two callbacks at once
+        self._lock = threading.Lock()  # Zenoh may run two callbacks at once; never taken by the loop
         self.accepted = 0
         self.rejected = 0
+        self.refused_busy = 0  # commands refused because queue_size were waiting (counted in rejected too)
         self.last_rejection: str | None = None
         self._status: Mapping[str, Any] = {}
         self._slots = np.zeros(2, dtype=STATE_DTYPE)
@@ -63,7 +89,7 @@ class OpsServer:
         self._thread: threading.Thread | None = None
 
     # -- lifecycle ------------------------------------------------------------------------------
-    def start(self) -> "OpsServer":
+    def start(self) -> OpsServer:
         try:
             self._session = zenoh.open(self._config)
         except Exception as exc:  # zenoh.ZError: the port is taken, the address is not local, ...
@@ -89,7 +115,7 @@ class OpsServer:
             self._session.close()
             self._session = None
 
-    def __enter__(self) -> "OpsServer":
+    def __enter__(self) -> OpsServer:
         return self.start()
 
     def __exit__(self, *exc) -> None:
@@ -98,11 +124,11 @@ class OpsServer:
     # -- loop side (non-blocking) ---------------------------------------------------------------
     def poll_command(self) -> Command | None:
         """The next command for the loop, e-stop first; None when there is none. Never blocks."""
+        received = self._estops_received
+        if received != self._estops_taken:
+            self._estops_taken = received
+            return self._estop  # stored before the count moved: this e-stop or a later one
         # deque.popleft is atomic under the GIL: a command arriving meanwhile is never lost.
-        try:
-            return self._estops.popleft()
-        except IndexError:
-            pass
         try:
             return self._queue.popleft()
         except IndexError:
@@ -123,29 +149,40 @@ class OpsServer:
         # default=str: a status value the loop passed that JSON cannot hold still gets an answer.
         query.reply(query.key_expr, json.dumps(body, default=str).encode("utf-8"))
 
-    def _on_command(self, query: zenoh.Query) -> None:
-        payload = query.payload.to_bytes() if query.payload is not None else b""
+    def submit(self, payload: bytes) -> dict:
+        """Validate one command payload and hand it to the loop; returns the reply body. What the cmd
+        queryable does with every query (Zenoh threads; tests call it directly)."""
         try:
             name, params = parse_command(payload, self.gait_ranges)
-            if name != "estop" and len(self._queue) >= self.queue_size:
-                raise CommandError(
-                    f"busy: {len(self._queue)} commands are waiting for the loop (limit {self.queue_size}); retry"
-                )
         except CommandError as exc:
+            return self._rejected(str(exc))
+        with self._lock:
+            busy = name != "estop" and len(self._queue) >= self.queue_size
+            if busy:
+                self.refused_busy += 1
+                waiting = len(self._queue)
+            else:
+                command = Command(name, params, self._next_id, time.monotonic())
+                self._next_id += 1
+                self.accepted += 1
+                if name == "estop":
+                    self._estop = command  # stored, then counted: a poll that sees the count sees it
+                    self._estops_received += 1
+                else:
+                    self._queue.append(command)
+        if busy:
+            return self._rejected(f"busy: {waiting} commands are waiting for the loop (limit {self.queue_size}); retry")
+        return {"ok": True, "id": command.id, "cmd": name, "params": params}
+
+    def _rejected(self, reason: str) -> dict:
+        with self._lock:
             self.rejected += 1
-            self.last_rejection = str(exc)
-            self._reply(query, {"ok": False, "error": str(exc)})
-            return
-        with self._id_lock:
-            cid = self._next_id
-            self._next_id += 1
-        command = Command(name, params, cid, time.monotonic())
-        if name == "estop":
-            self._estops.append(command)
-        else:
-            self._queue.append(command)
-        self.accepted += 1
-        self._reply(query, {"ok": True, "id": cid, "cmd": name, "params": params})
+            self.last_rejection = reason
+        return {"ok": False, "error": reason}
+
+    def _on_command(self, query: zenoh.Query) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        self._reply(query, self.submit(payload))
 
     def _on_status(self, query: zenoh.Query) -> None:
         state = None
@@ -161,9 +198,12 @@ class OpsServer:
                 "status": dict(self._status),
                 "state": state,
                 "ops": {
+                    "secure": self.security.secure,
                     "commands_accepted": self.accepted,
                     "commands_rejected": self.rejected,
-                    "commands_pending": len(self._queue) + len(self._estops),
+                    "commands_refused_busy": self.refused_busy,
+                    "commands_pending": len(self._queue) + (self._estops_received != self._estops_taken),
+                    "estops_received": self._estops_received,
                     "last_rejection": self.last_rejection,
                 },
             },

@@ -3,7 +3,7 @@
 `RobotFile.model_validate(doc)` takes the merged TOML document (amber_hil.config merges the user's
 file over the packaged amber3.toml) and either returns frozen models or raises one ValidationError
 listing every problem. Rules across tables run once every table is valid on its own. A new table is
-one field here (e.g. an [ops] table from amber_hil.schema.ops).
+one field here, like [ops] from amber_hil.schema.ops.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from amber_hil.schema.can import CanBus, Drive, Imu
 from amber_hil.schema.controller import ClfParams, GaitParams, MpcParams, QpParams, SetpointConfig, SmoothingConfig
 from amber_hil.schema.errors import Problem, raise_problems
 from amber_hil.schema.loop import LoopSettings
+from amber_hil.schema.ops import OpsSection
 from amber_hil.schema.robot import InitialPose, Limits, RobotTable
 from amber_hil.schema.section import Section
 
@@ -37,6 +38,8 @@ class RobotFile(Section):
                                       description="[setpoints]: torque to drive setpoints.")
     smoothing: SmoothingConfig = Field(default_factory=SmoothingConfig, description="[smoothing]: the Ruckig filter.")
     loop: LoopSettings = Field(default_factory=LoopSettings, description="[loop]: budgets and real-time set-up.")
+    ops: OpsSection = Field(default_factory=OpsSection,
+                            description="[ops]: the operator channel's certificates and who may command.")
 
     @model_validator(mode="after")
     def _across_tables(self) -> RobotFile:

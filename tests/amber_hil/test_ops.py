@@ -147,6 +147,65 @@ def test_a_busy_queue_refuses_commands_but_never_an_estop(server):
     assert [c.name for c in drain(server)] == ["estop", "start", "stop"]
 
 
+def test_the_command_queue_is_bounded_and_counts_what_it_refuses():
+    srv = OpsServer(ROBOT, "tcp/127.0.0.1:7447", queue_size=4)  # not started: submit() is the cmd queryable's work
+    replies = [srv.submit(encode_command("start")) for _ in range(10)]
+    assert [r["ok"] for r in replies] == [True] * 4 + [False] * 6
+    assert all("busy: 4 commands are waiting" in r["error"] for r in replies[4:])
+    assert srv.refused_busy == 6 and srv.rejected == 6 and srv.accepted == 4
+    assert len(drain(srv)) == 4
+    assert srv.submit(encode_command("stop"))["ok"]  # room again once the loop took them
+
+
+def test_estops_are_latched_never_refused_and_the_latest_always_reaches_the_loop():
+    srv = OpsServer(ROBOT, "tcp/127.0.0.1:7447", queue_size=2)
+    for _ in range(5):
+        srv.submit(encode_command("start"))  # the queue is full
+    estops = [srv.submit(encode_command("estop")) for _ in range(1000)]
+    assert all(r["ok"] for r in estops)  # a full queue never refuses an e-stop, and 1000 cost no memory
+    taken = srv.poll_command()
+    assert taken.name == "estop" and taken.id == estops[-1]["id"]  # e-stops between two polls are one
+    assert [c.name for c in drain(srv)] == ["start", "start"]
+
+
+def test_concurrent_estops_are_never_lost():
+    """Four threads send e-stops and starts while a loop thread polls: after the last e-stop is
+    accepted, the loop's next poll returns it (the latch cannot lose the newest one)."""
+    srv = OpsServer(ROBOT, "tcp/127.0.0.1:7447", queue_size=8)
+    stop = threading.Event()
+    delivered: list = []
+
+    def loop():
+        while not stop.is_set():
+            c = srv.poll_command()
+            if c is not None:
+                delivered.append(c)
+
+    def sender(results):
+        for i in range(2000):
+            results.append(srv.submit(encode_command("estop" if i % 3 else "start")))
+
+    poller = threading.Thread(target=loop)
+    poller.start()
+    results = [[] for _ in range(4)]
+    threads = [threading.Thread(target=sender, args=(r,)) for r in results]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    stop.set()
+    poller.join()
+    delivered += drain(srv)
+    replies = [r for rs in results for r in rs]
+    estop_ids = [r["id"] for r in replies if r.get("cmd") == "estop"]
+    assert len(estop_ids) == 4 * 1333  # every e-stop accepted (i % 3 != 0: 1333 of 2000 per thread)
+    delivered_estops = [c.id for c in delivered if c.name == "estop"]
+    assert delivered_estops and max(delivered_estops) == max(estop_ids)
+    assert len(delivered_estops) <= len(estop_ids)
+    starts = [r for r in replies if r.get("cmd") == "start" or "busy" in r.get("error", "")]
+    assert len(starts) == 4 * 667 and srv.accepted + srv.refused_busy == len(replies)
+
+
 # ---------------------------------------------------------------------------------- across processes
 def test_status_query_is_answered_from_another_process(server):
     server.set_status({"mode": "STANDING", "steps_completed": 3})

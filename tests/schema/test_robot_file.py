@@ -37,7 +37,7 @@ def test_an_unknown_key_is_refused_in_every_table(doc, path):
 def test_unknown_table_is_refused_naming_the_tables():
     lines = problems({**load_robot_file().model_dump(), "limts": {"torque_nm": 20.0}})
     assert lines == ["robot.toml: [limts]: unknown table; allowed: [robot], [limits], [initial_pose], [can], [imu], "
-                     "[drives], [controller], [clf], [gait], [mpc], [setpoints], [smoothing], [loop]"]
+                     "[drives], [controller], [clf], [gait], [mpc], [setpoints], [smoothing], [loop], [ops]"]
 
 
 def test_the_simulated_robot_is_not_a_robot_file_table():
