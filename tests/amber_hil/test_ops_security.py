@@ -471,9 +471,8 @@ def _refused(argv: list[str], capsys) -> str:
     return err
 
 
-@pytest.mark.parametrize("host", ["0.0.0.0", "[::]", "NETWORK", "robot.lab"])
-def test_a_network_endpoint_without_security_is_refused_exit_2(host, network, tmp_path, monkeypatch, capsys):
-    host = network.robot_host if host == "NETWORK" else host
+@pytest.mark.parametrize("host", ["0.0.0.0", "[::]", "192.0.2.10", "[2001:db8::1]", "robot.lab"])
+def test_a_network_endpoint_without_security_is_refused_exit_2(host, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     err = _refused(["sim", "--bus", "virtual", "--ops", f"tcp/{host}:7448"], capsys)
     assert f"--ops: tcp/{host}:7448 is reachable from the network and the robot file has no [ops] security" in err
