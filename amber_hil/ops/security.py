@@ -36,7 +36,7 @@ class OpsSecurityError(OpsConfigError):
 # ------------------------------------------------------------------------------ the operator file
 def load_operator_file(path: Path | str) -> OperatorSection:
     """An operator file (`[operator]` table), its credential files checked. Errors in the robot
-    file's one format (docs/config.md), the first one."""
+    file's format (docs/config.md), all of them on one line."""
     path = Path(path).expanduser()
     try:
         with open(path, "rb") as f:
@@ -49,7 +49,7 @@ def load_operator_file(path: Path | str) -> OperatorSection:
         section = OperatorFile.model_validate(doc).operator
     except pydantic.ValidationError as exc:
         lines = format_errors(exc, doc, OperatorFile.model_json_schema(), lambda loc: f"operator file {path}")
-        raise OpsSecurityError(lines[0]) from None
+        raise OpsSecurityError("; ".join(lines)) from None
     check_credentials(section.ca_certificate, section.certificate, section.private_key)
     return section
 
