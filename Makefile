@@ -14,6 +14,8 @@ sim: $(STAMP)
 	$(VENV)/bin/amber-hil sim --steps 10 $(ARGS)
 
 test: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/python -m pytest $(ARGS)
 
 test-vcan: $(STAMP)

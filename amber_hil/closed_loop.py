@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 
 from amber_hil.config import load_robot
-from amber_hil.robot.description import SIDES, RobotDescription
 from amber_hil.controller import make_controller
 from amber_hil.controller.config import ControllerConfig
 from amber_hil.controller.types import ControlResult, RobotState
+from amber_hil.robot.description import SIDES, RobotDescription
 from amber_hil.schema.plant import PlantFile
 from amber_hil.sim_plant.physics import MujocoPlant
 from amber_hil.sim_plant.profile import load_plant_file
@@ -52,12 +52,14 @@ class WalkResult:
     trace: dict[str, np.ndarray] = field(default_factory=dict)
 
     def summary(self) -> str:
-        return (f"{self.controller}: {self.steps_landed}/{self.steps_commanded} steps "
-                f"({self.touchdowns} touchdowns), "
-                f"{'FELL ' + str(self.fall_reason) + f' at {self.fall_time_s:.3f} s' if self.fell else 'no fall'}"
-                f"{', CONTROLLER FAULT' if self.faulted else ''}; min ZMP margin {self.min_zmp_margin_m * 1e3:.1f} mm, "
-                f"max |u| {self.max_abs_torque_nm:.2f}/{self.torque_limit_nm:.0f} N·m, counters {self.counters}, "
-                f"tick p50 {self.tick_time_p50_s * 1e6:.0f} µs p99 {self.tick_time_p99_s * 1e6:.0f} µs")
+        return (
+            f"{self.controller}: {self.steps_landed}/{self.steps_commanded} steps "
+            f"({self.touchdowns} touchdowns), "
+            f"{'FELL ' + str(self.fall_reason) + f' at {self.fall_time_s:.3f} s' if self.fell else 'no fall'}"
+            f"{', CONTROLLER FAULT' if self.faulted else ''}; min ZMP margin {self.min_zmp_margin_m * 1e3:.1f} mm, "
+            f"max |u| {self.max_abs_torque_nm:.2f}/{self.torque_limit_nm:.0f} N·m, counters {self.counters}, "
+            f"tick p50 {self.tick_time_p50_s * 1e6:.0f} µs p99 {self.tick_time_p99_s * 1e6:.0f} µs"
+        )
 
 
 # A swing lasts most of T_SS; a foot re-landing right after a touchdown (it bounced, or the impact
@@ -82,7 +84,7 @@ def _sole_margin(plant: MujocoPlant) -> float:
     """Smallest distance of any loaded sole's CoP to its heel or toe edge (m); +inf if none loaded."""
     margin = math.inf
     f = plant.contact_force
-    for i, side in enumerate(SIDES):
+    for i, _side in enumerate(SIDES):
         fz = f[3 * i + 1]
         if fz <= 1e-6:
             continue
@@ -91,10 +93,19 @@ def _sole_margin(plant: MujocoPlant) -> float:
     return margin
 
 
-def walk(controller_name: str = "unified", steps: int = 30, config: ControllerConfig | None = None,
-         plant: PlantFile | str | None = None, seed: int = 0, robot: RobotDescription | None = None,
-         settle_s: float = 1.0, initial_velocity_noise: float = 0.0, trace: bool = False,
-         record_qp_ticks: tuple[int, ...] = (), record_qp_path: Path | str | None = None) -> WalkResult:
+def walk(
+    controller_name: str = "unified",
+    steps: int = 30,
+    config: ControllerConfig | None = None,
+    plant: PlantFile | str | None = None,
+    seed: int = 0,
+    robot: RobotDescription | None = None,
+    settle_s: float = 1.0,
+    initial_velocity_noise: float = 0.0,
+    trace: bool = False,
+    record_qp_ticks: tuple[int, ...] = (),
+    record_qp_path: Path | str | None = None,
+) -> WalkResult:
     """Walk `steps` steps in-process; `seed` drives the optional initial joint-velocity noise (rad/s std).
 
     `plant`: a plant file, or the name/path of one (default the packaged `ideal` profile).

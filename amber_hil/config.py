@@ -122,8 +122,10 @@ def robot_file_json_schema() -> dict[str, Any]:
             ref = option.get("$ref")
             if ref is not None:
                 schema["$defs"][ref.rsplit("/", 1)[1]].pop("required", None)
-    schema["description"] = f"{schema.get('description', '')} Every table and key is optional: the file is merged " \
-                            f"over the packaged {PACKAGED_NAME}."
+    schema["description"] = (
+        f"{schema.get('description', '')} Every table and key is optional: the file is merged "
+        f"over the packaged {PACKAGED_NAME}."
+    )
     return {"$schema": "https://json-schema.org/draft/2020-12/schema", **schema}
 
 
@@ -194,12 +196,17 @@ def apply_overrides(
         if rate_hz is not None:
             can = at(("can",), lambda: can.updated(rate_hz=float(rate_hz)))
         if bus is not None:
-            channels = tuple(at(("can", "channels", i), lambda c=c: c.updated(interface=bus.interface))
-                             for i, c in enumerate(can.channels))
+            channels = tuple(
+                at(("can", "channels", i), lambda c=c: c.updated(interface=bus.interface))
+                for i, c in enumerate(can.channels)
+            )
             can = at(("can",), lambda: can.updated(channels=channels))
         gait = file.gait if steps is None else at(("gait",), lambda: file.gait.updated(n_steps=steps))
-        mpc = file.mpc if terminal_constraints is None else \
-            at(("mpc",), lambda: file.mpc.updated(terminal_constraints=terminal_constraints))
+        mpc = (
+            file.mpc
+            if terminal_constraints is None
+            else at(("mpc",), lambda: file.mpc.updated(terminal_constraints=terminal_constraints))
+        )
         return file.updated(can=can, gait=gait, mpc=mpc)
     except ValidationError as exc:
         raise AppConfigError(format_errors(exc, doc, robot_file_schema(), lambda loc: "command line")) from None
@@ -247,7 +254,11 @@ class AppConfig:
 
         try:
             return ControllerConfig.build(
-                self.robot, qp=self.file.controller, clf=self.file.clf, gait=self.file.gait, mpc=self.file.mpc,
+                self.robot,
+                qp=self.file.controller,
+                clf=self.file.clf,
+                gait=self.file.gait,
+                mpc=self.file.mpc,
                 control_period_s=self.period_s,
             )
         except ConfigError as exc:

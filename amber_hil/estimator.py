@@ -25,14 +25,14 @@ and "flat on the ground" agree; the loop can watch it as a tip-over or IMU fault
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import pinocchio as pin
 
+from amber_hil.controller.types import RobotState
 from amber_hil.robot.description import N_BASE, SIDES, RobotDescription
 from amber_hil.robot.model_terms import frame_pitch
-from amber_hil.controller.types import RobotState
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _XZ = np.array([0, 2])  # x, z rows of a translation / of a 6-D Jacobian's linear part

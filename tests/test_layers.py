@@ -13,8 +13,20 @@ PACKAGE = Path(__file__).resolve().parents[1] / "amber_hil"
 FORBIDDEN = {
     "robot": {"drivers", "controller", "sim_plant", "loop", "telemetry", "ops", "cli", "bench", "config", "schema"},
     # the schema is a leaf too: every layer reads its own tables' types from it
-    "schema": {"robot", "drivers", "controller", "sim_plant", "loop", "telemetry", "ops", "cli", "bench", "config",
-               "estimator", "closed_loop"},
+    "schema": {
+        "robot",
+        "drivers",
+        "controller",
+        "sim_plant",
+        "loop",
+        "telemetry",
+        "ops",
+        "cli",
+        "bench",
+        "config",
+        "estimator",
+        "closed_loop",
+    },
     "controller": {"drivers", "sim_plant", "loop", "telemetry", "ops", "cli", "bench"},
     "sim_plant": {"controller", "loop", "telemetry", "ops", "cli", "bench"},
     "drivers": {"controller", "sim_plant", "loop", "telemetry", "ops", "cli", "bench"},

@@ -15,7 +15,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_the_wheel_installs_only_the_amber_hil_namespace(tmp_path: Path) -> None:
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path), str(ROOT)], check=True, capture_output=True, timeout=300)
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path), str(ROOT)],
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
     (wheel,) = tmp_path.glob("amber_hil-*.whl")
     tops = {name.split("/")[0] for name in zipfile.ZipFile(wheel).namelist()}
     assert {t for t in tops if not t.endswith(".dist-info")} == {"amber_hil"}
@@ -43,7 +48,11 @@ def _python_310() -> str | None:
 
 @pytest.mark.skipif(_python_310() is None, reason="no Python 3.10 on this machine to try the floor with")
 def test_pip_refuses_to_install_below_the_floor(tmp_path: Path) -> None:
-    done = subprocess.run([_python_310(), "-m", "pip", "install", "--dry-run", "--no-deps",
-                           "--target", str(tmp_path), str(ROOT)], capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [_python_310(), "-m", "pip", "install", "--dry-run", "--no-deps", "--target", str(tmp_path), str(ROOT)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode != 0
     assert "requires a different Python" in done.stdout + done.stderr

@@ -27,8 +27,9 @@ import json
 import math
 import os
 import platform
+from collections.abc import Iterable, Mapping, Sequence
 from types import ModuleType
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any
 
 _GROUPED = ("_p50", "_median", "_p99", "_max", "_mean")
 
@@ -59,7 +60,11 @@ def check_result(name: str, result: Any) -> dict[str, float]:
     """The module's result, verified to be a flat dict of named numbers."""
     if not isinstance(result, Mapping):
         raise TypeError(f"benchmark {name}: run() must return a dict of named numbers, got {type(result).__name__}")
-    bad = {k: v for k, v in result.items() if not isinstance(k, str) or isinstance(v, bool) or not isinstance(v, (int, float))}
+    bad = {
+        k: v
+        for k, v in result.items()
+        if not isinstance(k, str) or isinstance(v, bool) or not isinstance(v, (int, float))
+    }
     if bad:
         raise TypeError(f"benchmark {name}: run() returned non-numbers (flat dict of numbers expected): {bad!r}")
     return dict(result)

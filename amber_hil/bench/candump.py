@@ -42,8 +42,9 @@ def run(args) -> dict:
     from amber_hil.loop.candump import CandumpWriter, RecordingBus
 
     n, repeats = (2000, 5) if args.quick else (20000, 20)
-    msg = can.Message(arbitration_id=0x201, data=bytes(range(12)), is_fd=True, bitrate_switch=True,
-                      is_extended_id=False)
+    msg = can.Message(
+        arbitration_id=0x201, data=bytes(range(12)), is_fd=True, bitrate_switch=True, is_extended_id=False
+    )
     result: dict[str, float] = {}
     with tempfile.TemporaryDirectory() as tmp:
         writer = CandumpWriter(Path(tmp) / "hot.log")

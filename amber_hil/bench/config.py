@@ -18,8 +18,9 @@ from amber_hil.bench import main, percentiles_us
 NAME = "config"
 DESCRIPTION = "robot file: schema build, whole-file validation and load times (CPU)"
 DEPLOY_ROBOT_FILE = Path(__file__).resolve().parents[2] / "deploy" / "robot.toml"
-_BUILD = ("import time, pydantic\nt = time.process_time()\nimport amber_hil.schema.robot_file\n"
-          "print(time.process_time() - t)")
+_BUILD = (
+    "import time, pydantic\nt = time.process_time()\nimport amber_hil.schema.robot_file\nprint(time.process_time() - t)"
+)
 
 
 def _cpu(f, n: int) -> list[float]:
@@ -37,12 +38,20 @@ def run(args) -> dict:
     from amber_hil.schema import RobotFile
 
     quick = getattr(args, "quick", False)
-    builds = [float(subprocess.run([sys.executable, "-c", _BUILD], capture_output=True, text=True, check=True)
-                    .stdout.split()[-1]) for _ in range(3 if quick else 15)]
+    builds = [
+        float(
+            subprocess.run([sys.executable, "-c", _BUILD], capture_output=True, text=True, check=True).stdout.split()[
+                -1
+            ]
+        )
+        for _ in range(3 if quick else 15)
+    ]
     path = DEPLOY_ROBOT_FILE if DEPLOY_ROBOT_FILE.exists() else None
     doc = read_robot_document(path).doc
-    result = {"schema_build_ms_median": sorted(builds)[len(builds) // 2] * 1e3,
-              "schema_build_ms_max": max(builds) * 1e3}
+    result = {
+        "schema_build_ms_median": sorted(builds)[len(builds) // 2] * 1e3,
+        "schema_build_ms_max": max(builds) * 1e3,
+    }
     result.update(percentiles_us(_cpu(lambda: RobotFile.model_validate(doc), 200 if quick else 2000), "validate"))
     result.update(percentiles_us(_cpu(lambda: load_app_config(path), 5 if quick else 30), "load_app_config"))
     return result

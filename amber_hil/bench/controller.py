@@ -30,10 +30,15 @@ DESCRIPTION = "controller tick (state -> torques) median/p99: unified vs sequent
 
 
 def add_arguments(group: argparse._ArgumentGroup) -> None:
-    group.add_argument("--controller-steps", type=int, default=2,
-                       help="steps of the walk whose states are replayed (default 2: ~7 s, 7000 ticks)")
-    group.add_argument("--controller-solvers", default="osqp,daqp",
-                       help="comma-separated QP backends to time (default osqp,daqp)")
+    group.add_argument(
+        "--controller-steps",
+        type=int,
+        default=2,
+        help="steps of the walk whose states are replayed (default 2: ~7 s, 7000 ticks)",
+    )
+    group.add_argument(
+        "--controller-solvers", default="osqp,daqp", help="comma-separated QP backends to time (default osqp,daqp)"
+    )
 
 
 def record_states(steps: int):
@@ -97,8 +102,11 @@ def time_ticks(robot, config, states, name: str, solver: str, gc_on: bool = True
         gc.enable()
     c = ctrl.counters
     key = f"{name}_{solver}" + ("" if gc_on else "_nogc")
-    res = {**percentiles_us(tick, f"{key}_tick"), **percentiles_us(cpu, f"{key}_tick_cpu"),
-           **percentiles_us(solve, f"{key}_solve")}
+    res = {
+        **percentiles_us(tick, f"{key}_tick"),
+        **percentiles_us(cpu, f"{key}_tick_cpu"),
+        **percentiles_us(solve, f"{key}_solve"),
+    }
     res[f"{key}_ticks_count"] = len(states)
     res[f"{key}_not_solved_count"] = c.failures
     res[f"{key}_fallbacks_count"] = c.fallbacks

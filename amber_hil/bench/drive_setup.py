@@ -45,8 +45,7 @@ def run(args) -> dict:
     process = PlantProcess(robot, cfg, plant_buses, mode="lockstep")
     process.start()
     walls, cpus, transfers = [], [], 0
-    reset = can.Message(arbitration_id=0, data=cia402.encode_nmt(cia402.NmtCommand.RESET_NODE, 0),
-                        is_extended_id=False)
+    reset = can.Message(arbitration_id=0, data=cia402.encode_nmt(cia402.NmtCommand.RESET_NODE, 0), is_extended_id=False)
     try:
         for _ in range(repeats):
             for bus in master.values():
@@ -62,9 +61,13 @@ def run(args) -> dict:
         for b in list(master.values()) + list(plant_buses.values()):
             b.shutdown()
     walls.sort()
-    return {"drives_count": len(params), "sdo_transfers_count": transfers,
-            **percentiles_us(walls, "setup_wall"), **percentiles_us(cpus, "setup_cpu"),
-            "transfer_wall_us_median": walls[len(walls) // 2] / transfers * 1e6}
+    return {
+        "drives_count": len(params),
+        "sdo_transfers_count": transfers,
+        **percentiles_us(walls, "setup_wall"),
+        **percentiles_us(cpus, "setup_cpu"),
+        "transfer_wall_us_median": walls[len(walls) // 2] / transfers * 1e6,
+    }
 
 
 if __name__ == "__main__":

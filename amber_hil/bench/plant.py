@@ -52,8 +52,11 @@ def _enabled_bank(robot, can_config, settings):
     bank = DriveBank(robot, can_config, settings)
     bank.preconfigure(drive_parameters(can_config, robot.limits.torque_nm))
     for c in can_config.channels:
-        bank.handle(c.name, can.Message(arbitration_id=0, data=cia402.encode_nmt(cia402.NmtCommand.START, 0),
-                                        is_extended_id=False), 0.0)
+        bank.handle(
+            c.name,
+            can.Message(arbitration_id=0, data=cia402.encode_nmt(cia402.NmtCommand.START, 0), is_extended_id=False),
+            0.0,
+        )
     for d in bank.cia:
         for word in (0x06, 0x07, 0x0F):
             d.sm.controlword(word)
@@ -83,17 +86,21 @@ def _master_frames(robot, can_config) -> list:
 def _owned(msg):
     import can
 
-    return can.Message(arbitration_id=msg.arbitration_id, data=bytes(msg.data), is_extended_id=False,
-                       is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch)
+    return can.Message(
+        arbitration_id=msg.arbitration_id,
+        data=bytes(msg.data),
+        is_extended_id=False,
+        is_fd=msg.is_fd,
+        bitrate_switch=msg.bitrate_switch,
+    )
 
 
 def _plant_alone(robot, can_config, seconds: float, period: float, profile: str) -> dict:
     import gc
 
+    from amber_hil.schema.plant_drives import PlantDrives
     from amber_hil.sim_plant.physics import MujocoPlant
     from amber_hil.sim_plant.profile import load_plant_file
-
-    from amber_hil.schema.plant_drives import PlantDrives
 
     plant = MujocoPlant(robot, load_plant_file())
     bank = _enabled_bank(robot, can_config, PlantDrives(profile=profile))
@@ -129,11 +136,14 @@ def _plant_alone(robot, can_config, seconds: float, period: float, profile: str)
     if any(s != "OPERATION_ENABLED" for s in bank.drive_states().values()):
         raise RuntimeError(f"benchmark invalid: a drive left operation enabled ({bank.drive_states()})")
     name = "plant" if profile == "ideal" else f"plant_{profile}_drives"
-    return {f"{name}_sim_s_per_wall_s": plant.t / wall, f"{name}_sim_s_per_cpu_s": plant.t / cpu,
-            **percentiles_us(times, f"{name}_cycle"),
-            f"{name}_substep_us_mean": wall / (n * plant.substeps(period)) * 1e6,
-            f"{name}_cycles_over_1ms_count": sum(1 for x in times if x > 1e-3),
-            f"{name}_gc_collections_count": len(collections)}
+    return {
+        f"{name}_sim_s_per_wall_s": plant.t / wall,
+        f"{name}_sim_s_per_cpu_s": plant.t / cpu,
+        **percentiles_us(times, f"{name}_cycle"),
+        f"{name}_substep_us_mean": wall / (n * plant.substeps(period)) * 1e6,
+        f"{name}_cycles_over_1ms_count": sum(1 for x in times if x > 1e-3),
+        f"{name}_gc_collections_count": len(collections),
+    }
 
 
 class _PdHold:
@@ -184,8 +194,12 @@ def _physics_alone(robot, seconds: float, period: float) -> dict:
         gc.enable()
     if plant.fallen:
         raise RuntimeError(f"benchmark invalid: the holding plant fell ({plant.fall})")
-    return {"physics_sim_s_per_cpu_s": n * period / cpu, **percentiles_us(times, "physics_step_cpu"),
-            "physics_allocated_blocks_left_count": blocks, "physics_steps_count": n * steps}
+    return {
+        "physics_sim_s_per_cpu_s": n * period / cpu,
+        **percentiles_us(times, "physics_step_cpu"),
+        "physics_allocated_blocks_left_count": blocks,
+        "physics_steps_count": n * steps,
+    }
 
 
 def _lockstep_can(robot, can_config, seconds: float) -> dict:
@@ -211,8 +225,10 @@ def _lockstep_can(robot, can_config, seconds: float) -> dict:
         from amber_hil.drivers.drive_setup import configure_drives
 
         configure_drives(master, can_config, drive_parameters(can_config, robot.limits.torque_nm))
-        for name, bus in master.items():
-            bus.send(can.Message(arbitration_id=0, data=cia402.encode_nmt(cia402.NmtCommand.START), is_extended_id=False))
+        for _name, bus in master.items():
+            bus.send(
+                can.Message(arbitration_id=0, data=cia402.encode_nmt(cia402.NmtCommand.START), is_extended_id=False)
+            )
         n = round(seconds * process.rate_hz)
         times = []
         wall0 = time.perf_counter()
@@ -242,8 +258,12 @@ def _lockstep_can(robot, can_config, seconds: float) -> dict:
             b.shutdown()
     if summary["fell"]:
         raise RuntimeError(f"benchmark invalid: the holding plant fell ({summary['fall']})")
-    return {"lockstep_can_sim_s_per_wall_s": summary["sim_time_s"] / wall, **percentiles_us(times, "lockstep_can_cycle"),
-            "lockstep_can_plant_step_us_p50": summary["step_us_p50"], "lockstep_can_plant_step_us_p99": summary["step_us_p99"]}
+    return {
+        "lockstep_can_sim_s_per_wall_s": summary["sim_time_s"] / wall,
+        **percentiles_us(times, "lockstep_can_cycle"),
+        "lockstep_can_plant_step_us_p50": summary["step_us_p50"],
+        "lockstep_can_plant_step_us_p99": summary["step_us_p99"],
+    }
 
 
 def run(args) -> dict:

@@ -21,8 +21,8 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -234,11 +234,20 @@ def run(args: argparse.Namespace) -> dict[str, float]:
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--setpoints-seconds", type=float, default=2.0,
-                        help="length of the hold and steps streams; the swing runs twice as long (default 2)")
+    parser.add_argument(
+        "--setpoints-seconds",
+        type=float,
+        default=2.0,
+        help="length of the hold and steps streams; the swing runs twice as long (default 2)",
+    )
     for name, unit in (("velocity", "rad/s"), ("acceleration", "rad/s^2"), ("jerk", "rad/s^3")):
-        parser.add_argument(f"--setpoints-max-{name}", type=float, default=None,
-                            help=f"filter limit, {unit} (default: SmoothingConfig's)")
+        parser.add_argument(
+            f"--setpoints-max-{name}",
+            type=float,
+            default=None,
+            help=f"filter limit, {unit} (default: SmoothingConfig's)",
+        )
+
 
 if __name__ == "__main__":
     sys.exit(main(sys.modules[__name__]))

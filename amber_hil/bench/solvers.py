@@ -35,14 +35,19 @@ BACKENDS = ("osqp", "daqp")
 
 
 def add_arguments(group) -> None:
-    group.add_argument("--solvers-sources", default="walk,mpc,synthetic",
-                       help="comma-separated QP sources: walk, mpc, synthetic (default all)")
+    group.add_argument(
+        "--solvers-sources",
+        default="walk,mpc,synthetic",
+        help="comma-separated QP sources: walk, mpc, synthetic (default all)",
+    )
     group.add_argument("--solvers-steps", type=int, default=2, help="steps of the recorded walk (default 2)")
-    group.add_argument("--solvers-ticks", type=int, default=4000,
-                       help="at most this many QPs per source (default 4000)")
+    group.add_argument(
+        "--solvers-ticks", type=int, default=4000, help="at most this many QPs per source (default 4000)"
+    )
     group.add_argument("--solvers-record", metavar="PATH", help="npz of QPs recorded by closed_loop.walk")
-    group.add_argument("--solvers-reference-every", type=int, default=1,
-                       help="check every k-th QP against clarabel (default 1: all)")
+    group.add_argument(
+        "--solvers-reference-every", type=int, default=1, help="check every k-th QP against clarabel (default 1: all)"
+    )
 
 
 # ---------------------------------------------------------------------------------------- sources
@@ -51,11 +56,20 @@ def _qps_from_npz(path: Path, limit: int) -> list[dict]:
     ticks = sorted({int(k.split("_", 1)[0][4:]) for k in data.files if k.startswith("tick")})[:limit]
     out = []
     for k in ticks:
-        g = lambda name: data[f"tick{k}_{name}"]  # noqa: E731
+
+        def g(name, k=k):
+            return data[f"tick{k}_{name}"]
+
         m, n = (int(v) for v in g("shape"))
-        out.append(dict(P=(g("P_data"), g("P_indices"), g("P_indptr"), (n, n)),
-                        A=(g("A_data"), g("A_indices"), g("A_indptr"), (m, n)),
-                        q=g("q"), l=g("l"), u=g("u")))
+        out.append(
+            dict(
+                P=(g("P_data"), g("P_indices"), g("P_indptr"), (n, n)),
+                A=(g("A_data"), g("A_indices"), g("A_indptr"), (m, n)),
+                q=g("q"),
+                l=g("l"),
+                u=g("u"),
+            )
+        )
     return out
 
 
@@ -66,11 +80,13 @@ def _walk_qps(steps: int, limit: int, record: str | None) -> tuple[list[dict], d
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "qps.npz"
-        r = walk("unified", steps=steps, settle_s=0.0, record_qp_ticks=tuple(range(limit)),
-                 record_qp_path=path)
+        r = walk("unified", steps=steps, settle_s=0.0, record_qp_ticks=tuple(range(limit)), record_qp_path=path)
         qps = _qps_from_npz(path, limit)
-    return qps, {"walk_fell_count": int(r.fell), "walk_touchdowns_count": r.touchdowns,
-                 "walk_simulated_s": float(r.duration_s)}
+    return qps, {
+        "walk_fell_count": int(r.fell),
+        "walk_touchdowns_count": r.touchdowns,
+        "walk_simulated_s": float(r.duration_s),
+    }
 
 
 # The LIP-MPC alone (no whole-body QP): capture weight and bridge sample of the LIP tests.
@@ -99,9 +115,15 @@ def _mpc_qps(limit: int) -> list[dict]:
         g.horizon(t, h)
         sol = mpc.solve(x, h)
         b = mpc.blocks
-        out.append(dict(P=(P.data.copy(), P.indices, P.indptr, P.shape),
-                        A=(A.data.copy(), A.indices, A.indptr, A.shape),
-                        q=b.f.copy(), l=b.lower.copy(), u=b.upper.copy()))
+        out.append(
+            dict(
+                P=(P.data.copy(), P.indices, P.indptr, P.shape),
+                A=(A.data.copy(), A.indices, A.indptr, A.shape),
+                q=b.f.copy(),
+                l=b.lower.copy(),
+                u=b.upper.copy(),
+            )
+        )
         if sol.solved:
             x = Ad @ x + Bd * sol.U[0]
     return out
@@ -136,11 +158,11 @@ def _synthetic_qps(limit: int, seed: int = 0) -> list[dict]:
         Hc = Aclf.T @ Aclf + 1e-3 * np.eye(n_u)  # ūᵀAᵀAū + regularisation (eq. 14)
         P = np.zeros((n, n))
         P[:n_u, :n_u] = Hc
-        P[n_u:n_u + N, n_u:n_u + N] = mpc.blocks.H
+        P[n_u : n_u + N, n_u : n_u + N] = mpc.blocks.H
         P[-1, -1] = 10.0  # p δ²
         q = np.zeros(n)
         q[:n_u] = q_noise + 5.0 * np.cos(2 * np.pi * k / 700.0)
-        q[n_u:n_u + N] = np.linspace(-1, 1, N) * 0.5 * s
+        q[n_u : n_u + N] = np.linspace(-1, 1, N) * 0.5 * s
         rows = np.zeros((55, n))
         rows[0:11, :n_u] = C0 + 0.02 * s
         rows[0, -1] = -1.0  # CLF row relaxed by δ (eq. 12)
@@ -148,7 +170,7 @@ def _synthetic_qps(limit: int, seed: int = 0) -> list[dict]:
         rows[17:23, :n_u] = J0 + s * J1  # holonomic equalities (eq. 13)
         rows[23, :n_u] = bridge0  # bridge (eq. 22): COM accel row ...
         rows[23, n_u] = mpc.params.dt  # ... + the first predicted ZMP
-        rows[24:54, n_u:n_u + N] = mpc.B_zmp  # MPC ZMP rows (eq. 18)
+        rows[24:54, n_u : n_u + N] = mpc.B_zmp  # MPC ZMP rows (eq. 18)
         rows[54, -1] = 1.0  # δ ≥ 0
         z_f = z_f0 + s * z_dir  # a feasible point, drifting
         Az = rows @ z_f
@@ -160,8 +182,15 @@ def _synthetic_qps(limit: int, seed: int = 0) -> list[dict]:
         l[54], u[54] = 0.0, np.inf
         Ps = sp.csc_matrix(P)
         As = sp.csc_matrix(rows)
-        out.append(dict(P=(Ps.data, Ps.indices, Ps.indptr, Ps.shape), A=(As.data, As.indices, As.indptr, As.shape),
-                        q=q, l=l, u=u))
+        out.append(
+            dict(
+                P=(Ps.data, Ps.indices, Ps.indptr, Ps.shape),
+                A=(As.data, As.indices, As.indptr, As.shape),
+                q=q,
+                l=l,
+                u=u,
+            )
+        )
     # one pattern for the whole sequence (values only change, like the controller's QP)
     base_P, base_A = out[0]["P"], out[0]["A"]
     for qp in out:
@@ -248,15 +277,20 @@ def run(args: argparse.Namespace) -> dict:
     for src in sources:
         t0 = time.perf_counter()
         if src == "walk":
-            qps, extra = _walk_qps(1 if quick else int(getattr(args, "solvers_steps", 2)), limit,
-                                   getattr(args, "solvers_record", None))
+            qps, extra = _walk_qps(
+                1 if quick else int(getattr(args, "solvers_steps", 2)), limit, getattr(args, "solvers_record", None)
+            )
             result.update(extra)
         elif src == "mpc":
             qps = _mpc_qps(limit)
         else:
             qps = _synthetic_qps(limit)
-        print(f"  {src}: {len(qps)} QPs ({qps[0]['P'][3][0]} vars × {qps[0]['A'][3][0]} rows) in "
-              f"{time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+        print(
+            f"  {src}: {len(qps)} QPs ({qps[0]['P'][3][0]} vars × {qps[0]['A'][3][0]} rows) in "
+            f"{time.perf_counter() - t0:.1f} s",
+            file=sys.stderr,
+            flush=True,
+        )
         ref = _reference(qps, every)
         result[f"{src}_qp_count"] = len(qps)
         result[f"{src}_reference_count"] = len(ref)

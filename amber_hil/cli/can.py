@@ -46,14 +46,22 @@ def register(subparsers) -> None:
     d = sub.add_parser("dbc", help="write a CAN database (DBC, KCD or SYM) of every frame the stack uses")
     d.add_argument("--config", help="robot file merged over the packaged amber3.toml")
     d.add_argument("--channel", action="append", help="only this channel (repeatable; needed if ids collide)")
-    d.add_argument("--format", choices=FORMATS, default="dbc",
-                   help="dbc (Vector; marks CAN FD frames), kcd (Kayak) or sym (PEAK); written by cantools")
+    d.add_argument(
+        "--format",
+        choices=FORMATS,
+        default="dbc",
+        help="dbc (Vector; marks CAN FD frames), kcd (Kayak) or sym (PEAK); written by cantools",
+    )
     d.add_argument("-o", "--output", help="file to write (default: stdout)")
     d.set_defaults(func=run_dbc)
 
     x = sub.add_parser("decode", help="print a candump/.asc/.blf/.mf4 log as named signals")
-    x.add_argument("log", nargs="+", help="log file(s), read in the order given (.log candump -l, .asc, .blf, .mf4, "
-                   "...; a rotated log: its parts oldest first, e.g. run_*.blf run.blf)")
+    x.add_argument(
+        "log",
+        nargs="+",
+        help="log file(s), read in the order given (.log candump -l, .asc, .blf, .mf4, "
+        "...; a rotated log: its parts oldest first, e.g. run_*.blf run.blf)",
+    )
     x.add_argument("--config", help="robot file merged over the packaged amber3.toml")
     x.set_defaults(func=run_decode)
 
@@ -114,8 +122,10 @@ def _flags_config(args) -> CanConfig:
     can = CanBus(rate_hz=args.rate, max_load_pct=70.0 if args.max_load is None else args.max_load, channels=(channel,))
     joints = tuple(f"joint{i + 1}" for i in range(args.drives))
     # Scale and gains do not change a frame's length: placeholders of the right type.
-    drives = [Drive(joint=j, channel="bus", node_id=i + 1, counts_per_rad=1.0, rated_torque_nm=1.0, kp=1.0, kd=0.0)
-              for i, j in enumerate(joints)]
+    drives = [
+        Drive(joint=j, channel="bus", node_id=i + 1, counts_per_rad=1.0, rated_torque_nm=1.0, kp=1.0, kd=0.0)
+        for i, j in enumerate(joints)
+    ]
     imu = None if args.no_imu else Imu(channel="bus", node_id=IMU_NODE_FOR_FLAGS)
     return build_can_config(can, imu, drives, joints, check_budget=False)
 
@@ -143,6 +153,7 @@ def _stdout_may_close(handler):
     """A reader of our stdout that goes away (`| head`) stops the tool quietly, exit 1, as cat would,
     instead of a BrokenPipeError traceback; stdout then points at /dev/null so the interpreter's
     final flush has somewhere to go."""
+
     @functools.wraps(handler)
     def run(args) -> int:
         try:
@@ -171,8 +182,10 @@ def run_budget(args) -> int:
         if load.load_pct > threshold:
             fits = False
             with_imu = any(f.name == "IMU" for f in load.frames)
-            print(f"  REFUSED: {load.load_pct:.1f} % > {threshold:g} %. What would fit: "
-                  f"{budget.what_would_fit(load, threshold, with_imu)}")
+            print(
+                f"  REFUSED: {load.load_pct:.1f} % > {threshold:g} %. What would fit: "
+                f"{budget.what_would_fit(load, threshold, with_imu)}"
+            )
         else:
             print(f"  fits: {load.load_pct:.1f} % <= {threshold:g} %")
     return 0 if fits else 1
@@ -184,8 +197,11 @@ def run_dbc(args) -> int:
     text = export(cfg, args.channel, args.format)
     names = args.channel or [c.name for c in cfg.channels]
     if not FD_MARKED[args.format] and any(cfg.channel(n).fd for n in names):
-        print(f"note: {args.format.upper()} as cantools writes it does not mark CAN FD frames; "
-              "tell the tool the bus is CAN FD (or use --format dbc)", file=sys.stderr)
+        print(
+            f"note: {args.format.upper()} as cantools writes it does not mark CAN FD frames; "
+            "tell the tool the bus is CAN FD (or use --format dbc)",
+            file=sys.stderr,
+        )
     if args.output is not None:
         _write_text(args.output, text)
         print(f"wrote {args.output}", file=sys.stderr)

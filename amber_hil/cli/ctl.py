@@ -40,14 +40,29 @@ def register(subparsers) -> None:
         help="operate a running robot over Zenoh: status, start, stop, estop, set K=V",
         description=f"Send an operator command to a running amber-hil loop. Gait parameters for set: {ranges}.",
     )
-    p.add_argument("--endpoint", default=None,
-                   help=f"the robot's Zenoh endpoint (default: the operator file's, else {DEFAULT_ENDPOINT})")
-    p.add_argument("--robot", default=None,
-                   help=f"robot name in the key expressions (default: the operator file's, else {DEFAULT_ROBOT})")
-    p.add_argument("--operator", type=Path, default=None, metavar="FILE",
-                   help=f"operator file with your certificate (default {default_operator_file()} if it exists)")
-    p.add_argument("--timeout", type=float, default=2.0,
-                   help=f"seconds to wait for the robot, > 0 and <= {MAX_TIMEOUT_S:g} (default 2)")
+    p.add_argument(
+        "--endpoint",
+        default=None,
+        help=f"the robot's Zenoh endpoint (default: the operator file's, else {DEFAULT_ENDPOINT})",
+    )
+    p.add_argument(
+        "--robot",
+        default=None,
+        help=f"robot name in the key expressions (default: the operator file's, else {DEFAULT_ROBOT})",
+    )
+    p.add_argument(
+        "--operator",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help=f"operator file with your certificate (default {default_operator_file()} if it exists)",
+    )
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=2.0,
+        help=f"seconds to wait for the robot, > 0 and <= {MAX_TIMEOUT_S:g} (default 2)",
+    )
     p.add_argument("action", choices=ACTIONS)
     p.add_argument("assignments", nargs="*", metavar="K=V", help="gait parameters, for set")
     p.set_defaults(func=run)

@@ -50,47 +50,80 @@ def _flag_value(flag: str, text: str, build):
     try:
         return build()
     except ValidationError as exc:
-        problems = "; ".join(f"{'.'.join(map(str, e['loc']))} = {toml_value(e['input'])}: {e['msg']}"
-                             for e in exc.errors(include_url=False))
+        problems = "; ".join(
+            f"{'.'.join(map(str, e['loc']))} = {toml_value(e['input'])}: {e['msg']}"
+            for e in exc.errors(include_url=False)
+        )
         raise PlantArgumentError(f"{flag}{' ' + text if text else ''}: {problems}") from None
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
-        "plant", help="run the simulated AMBER 3 (drives + IMU) on CAN",
+        "plant",
+        help="run the simulated AMBER 3 (drives + IMU) on CAN",
         description="Serve the simulated AMBER 3 on CAN buses until SIGINT/SIGTERM or --duration.",
     )
     p.add_argument("--bus", choices=INTERFACES, default="virtual", help="python-can interface")
-    p.add_argument("--channels", default=None,
-                   help="python-can channel per robot channel, in [[can.channels]] order, comma separated "
-                        "(udp_multicast: GROUP or GROUP:PORT); default: the robot file's names")
+    p.add_argument(
+        "--channels",
+        default=None,
+        help="python-can channel per robot channel, in [[can.channels]] order, comma separated "
+        "(udp_multicast: GROUP or GROUP:PORT); default: the robot file's names",
+    )
     p.add_argument("--port", type=int, default=None, help="udp_multicast port for groups given without one")
     p.add_argument("--namespace", default="", help="run namespace for virtual/udp_multicast naming (drivers.bus)")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--config", type=Path, default=None, help="robot file merged over the packaged amber3.toml")
-    p.add_argument("--plant", default=None, metavar="NAME|FILE",
-                   help="the robot as built: a packaged profile (realistic, ideal; default realistic) or a plant file")
-    p.add_argument("--start", choices=("ground", "support"), default=None,
-                   help="start on the floor in the squat, or hanging in the lab's support (default: the plant file's)")
+    p.add_argument(
+        "--plant",
+        default=None,
+        metavar="NAME|FILE",
+        help="the robot as built: a packaged profile (realistic, ideal; default realistic) or a plant file",
+    )
+    p.add_argument(
+        "--start",
+        choices=("ground", "support"),
+        default=None,
+        help="start on the floor in the squat, or hanging in the lab's support (default: the plant file's)",
+    )
     p.add_argument("--rate", type=float, default=None, help="control rate in Hz (default: [can] rate_hz)")
     p.add_argument("--seed", type=int, default=0, help="seed of noise and frame loss")
     p.add_argument("--duration", type=float, default=None, help="stop after this many simulated seconds")
     p.add_argument("--summary", type=Path, default=None, help="write the summary as JSON here")
     d = p.add_argument_group("disturbances")
-    d.add_argument("--push", action="append", default=[], metavar="T,IMPULSE[,DURATION]",
-                   help="horizontal push on the torso COM: time s, impulse N*s (+ forward), duration s (default one "
-                        "physics step); repeatable")
+    d.add_argument(
+        "--push",
+        action="append",
+        default=[],
+        metavar="T,IMPULSE[,DURATION]",
+        help="horizontal push on the torso COM: time s, impulse N*s (+ forward), duration s (default one "
+        "physics step); repeatable",
+    )
     d.add_argument("--mass-scale", type=float, default=None, help="scale every link's mass (and inertia) of the plant")
     d.add_argument("--inertia-scale", type=float, default=None, help="scale every link's inertia about its COM")
     d.add_argument("--ground-step", default=None, metavar="X,H", help="ground at height H m for x >= X m")
     d.add_argument("--friction", type=float, default=None, metavar="MU", help="sole-floor friction coefficient")
-    d.add_argument("--joint-friction", default=None, metavar="VISCOUS,COULOMB",
-                   help="every joint's friction: N*m*s/rad, N*m (replaces the plant file's)")
-    d.add_argument("--sensor-noise", type=float, default=None, metavar="X",
-                   help="factor on the nominal encoder (1 count) and IMU (0.1 mrad, 1 mrad/s) noise")
+    d.add_argument(
+        "--joint-friction",
+        default=None,
+        metavar="VISCOUS,COULOMB",
+        help="every joint's friction: N*m*s/rad, N*m (replaces the plant file's)",
+    )
+    d.add_argument(
+        "--sensor-noise",
+        type=float,
+        default=None,
+        metavar="X",
+        help="factor on the nominal encoder (1 count) and IMU (0.1 mrad, 1 mrad/s) noise",
+    )
     d.add_argument("--frame-loss", type=float, default=None, metavar="P", help="probability a frame is lost (each way)")
-    d.add_argument("--delay", type=int, default=None, metavar="CYCLES",
-                   help="feedback latency: the TPDOs and IMU frame answering SYNC k carry the state of SYNC k-CYCLES")
+    d.add_argument(
+        "--delay",
+        type=int,
+        default=None,
+        metavar="CYCLES",
+        help="feedback latency: the TPDOs and IMU frame answering SYNC k carry the state of SYNC k-CYCLES",
+    )
     p.set_defaults(func=handle)
 
 
@@ -176,17 +209,22 @@ def with_disturbances(plant, args: argparse.Namespace, joints: tuple[str, ...]):
         table["ground"]["step"] = {"x_m": x, "height_m": h}
     if args.friction is not None:
         if not 0.0 < args.friction <= 5.0:
-            raise PlantArgumentError(f"--friction is the sole-floor friction coefficient, within (0, 5], "
-                                     f"got {args.friction}")
+            raise PlantArgumentError(
+                f"--friction is the sole-floor friction coefficient, within (0, 5], got {args.friction}"
+            )
         table["ground"]["friction"] = args.friction
     if args.joint_friction is not None:
         viscous, coulomb = _numbers("--joint-friction", args.joint_friction, "VISCOUS,COULOMB", (2,))
         if not (viscous >= 0.0 and coulomb >= 0.0):
-            raise PlantArgumentError(f"--joint-friction takes VISCOUS,COULOMB >= 0 (N*m*s/rad, N*m), "
-                                     f"got {args.joint_friction!r}")
+            raise PlantArgumentError(
+                f"--joint-friction takes VISCOUS,COULOMB >= 0 (N*m*s/rad, N*m), got {args.joint_friction!r}"
+            )
         for name in joints:
-            table["joints"][name] = {**table["joints"].get(name, {}), "viscous_nms_per_rad": viscous,
-                                     "coulomb_nm": coulomb}
+            table["joints"][name] = {
+                **table["joints"].get(name, {}),
+                "viscous_nms_per_rad": viscous,
+                "coulomb_nm": coulomb,
+            }
     if args.start is not None:
         table["start"]["mode"] = args.start
     try:
@@ -226,12 +264,22 @@ def handle(args: argparse.Namespace) -> int:
     _exit_with_parent()
     try:
         process = PlantProcess(
-            built["robot"], built["can"], buses, mode=args.mode, plant=built["plant"],
-            drive_config=built["drives"], seed=args.seed, rate_hz=args.rate, duration_s=args.duration,
+            built["robot"],
+            built["can"],
+            buses,
+            mode=args.mode,
+            plant=built["plant"],
+            drive_config=built["drives"],
+            seed=args.seed,
+            rate_hz=args.rate,
+            duration_s=args.duration,
         )
         on = ", ".join(f"{k}={b.channel_info}" for k, b in buses.items())
-        print(f"amber-hil plant: {built['plant'].name}, {args.mode} on {args.bus} {on}; stop with Ctrl-C",
-              file=sys.stderr, flush=True)
+        print(
+            f"amber-hil plant: {built['plant'].name}, {args.mode} on {args.bus} {on}; stop with Ctrl-C",
+            file=sys.stderr,
+            flush=True,
+        )
         summary = process.run(stop)
         if stop.is_set() and summary["stopped_by"] == "stop":
             summary["stopped_by"] = "signal"
@@ -252,8 +300,10 @@ def _drives_line(s: dict[str, Any]) -> str:
     m = s["drive_model"]
     loop = f"{m['position_loop_hz']:g} Hz" if m["position_loop_hz"] else "every physics step"
     gains = ", ".join(f"{j} Kp {d['kp']:g} Kd {d['kd']:g} ({d['gains']})" for j, d in s["drives"].items() if "kp" in d)
-    return (f"drive model: {m['profile']} (loop {loop}, current lag {m['current_time_constant_s'] * 1e3:g} ms, "
-            f"velocity {m['velocity_source']}); {gains}")
+    return (
+        f"drive model: {m['profile']} (loop {loop}, current lag {m['current_time_constant_s'] * 1e3:g} ms, "
+        f"velocity {m['velocity_source']}); {gains}"
+    )
 
 
 def _table(s: dict[str, Any]) -> str:
@@ -274,5 +324,8 @@ def _table(s: dict[str, Any]) -> str:
         _drives_line(s),
     ]
     if s["emcy"]:
-        lines.append("EMCY: " + "; ".join(f"{e['joint']} 0x{e['code']:04X} at {e['t']:.3f} s ({e['reason']})" for e in s["emcy"][:10]))
+        lines.append(
+            "EMCY: "
+            + "; ".join(f"{e['joint']} 0x{e['code']:04X} at {e['t']:.3f} s ({e['reason']})" for e in s["emcy"][:10])
+        )
     return "\n".join(lines)

@@ -13,8 +13,12 @@ from amber_hil.loop.options import OptionError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("run", help="run the walking loop on the robot's real CAN buses (no plant)",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "run",
+        help="run the walking loop on the robot's real CAN buses (no plant)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     add_common_arguments(p, modes=("realtime",))
     p.set_defaults(func=handle)
 

@@ -23,8 +23,9 @@ import scipy.linalg
 class RapidClf:
     """RES-CLF for n relative-degree-two outputs with convergence parameter ε."""
 
-    def __init__(self, n: int, epsilon: float, q_position: float = 1.0, q_velocity: float = 1.0,
-                 rate_scale: float = 1.0) -> None:
+    def __init__(
+        self, n: int, epsilon: float, q_position: float = 1.0, q_velocity: float = 1.0, rate_scale: float = 1.0
+    ) -> None:
         if n < 1:
             raise ValueError(f"the CLF needs at least one output, got n = {n}")
         if not 0 < epsilon:

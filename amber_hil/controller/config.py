@@ -27,9 +27,16 @@ class ControllerConfig:
     control_period_s: float = 1.0e-3  # 1 / [can] rate_hz: the loop's period
 
     @classmethod
-    def build(cls, robot: RobotDescription, *, qp: QpParams | None = None, clf: ClfParams | None = None,
-              gait: GaitParams | None = None, mpc: MpcParams | None = None,
-              control_period_s: float = 1.0e-3) -> ControllerConfig:
+    def build(
+        cls,
+        robot: RobotDescription,
+        *,
+        qp: QpParams | None = None,
+        clf: ClfParams | None = None,
+        gait: GaitParams | None = None,
+        mpc: MpcParams | None = None,
+        control_period_s: float = 1.0e-3,
+    ) -> ControllerConfig:
         """The tables (defaults where not given) with [mpc] z0 from the robot's squat if unset."""
         mpc = MpcParams() if mpc is None else mpc
         if mpc.z0 is None:
@@ -37,13 +44,21 @@ class ControllerConfig:
         gait = GaitParams() if gait is None else gait
         sole = robot.sole
         if 2 * gait.zmp_margin >= sole.toe_m + sole.heel_m:
-            raise ConfigError(("gait", "zmp_margin"), gait.zmp_margin,
-                              f"leaves no single-support region: must be < {(sole.toe_m + sole.heel_m) / 2:g} m "
-                              "(half the sole's length, from the URDF)")
+            raise ConfigError(
+                ("gait", "zmp_margin"),
+                gait.zmp_margin,
+                f"leaves no single-support region: must be < {(sole.toe_m + sole.heel_m) / 2:g} m "
+                "(half the sole's length, from the URDF)",
+            )
         if not control_period_s > 0:
             raise ValueError(f"control period must be > 0 s, got {control_period_s!r}")
-        return cls(mpc=mpc, qp=QpParams() if qp is None else qp, clf=ClfParams() if clf is None else clf,
-                   gait=gait, control_period_s=float(control_period_s))
+        return cls(
+            mpc=mpc,
+            qp=QpParams() if qp is None else qp,
+            clf=ClfParams() if clf is None else clf,
+            gait=gait,
+            control_period_s=float(control_period_s),
+        )
 
     def with_gait(self, **changes) -> ControllerConfig:
         """The same controller on a [gait] with `changes` (validated by the schema's ranges)."""

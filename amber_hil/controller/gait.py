@@ -105,12 +105,21 @@ class Horizon:
 class GaitSchedule:
     """The phase table of one walk, built once; phase(t) and horizon(t) look it up."""
 
-    def __init__(self, params: GaitParams, *, heel: float, toe: float, left_x0: float = 0.0, right_x0: float = 0.0,
-                 zmp_x0: float | None = None) -> None:
+    def __init__(
+        self,
+        params: GaitParams,
+        *,
+        heel: float,
+        toe: float,
+        left_x0: float = 0.0,
+        right_x0: float = 0.0,
+        zmp_x0: float | None = None,
+    ) -> None:
         """`heel`, `toe`: the sole's edges behind and ahead of its sole point, m (`robot.sole`)."""
         if not 2 * params.zmp_margin < heel + toe:
-            raise ValueError(f"[gait] zmp_margin {params.zmp_margin} m leaves no single-support region on a "
-                             f"{heel + toe} m sole")
+            raise ValueError(
+                f"[gait] zmp_margin {params.zmp_margin} m leaves no single-support region on a {heel + toe} m sole"
+            )
         self.params = params
         self.heel, self.toe = heel, toe
         p = params
@@ -124,26 +133,54 @@ class GaitSchedule:
         t = 0.0
         final = p.n_steps == 0
         start_goal = feet[first_stance] + centre if zmp_x0 is None else float(zmp_x0)
-        rows.append(self._ds_row(0, 0, t, np.inf if final else p.t_start_ds, feet, start_goal,
-                                 feet[first_stance] + centre if not final else
-                                 (feet["left"] + feet["right"]) / 2 + centre, p.t_start_ds, final, m))
+        rows.append(
+            self._ds_row(
+                0,
+                0,
+                t,
+                np.inf if final else p.t_start_ds,
+                feet,
+                start_goal,
+                feet[first_stance] + centre if not final else (feet["left"] + feet["right"]) / 2 + centre,
+                p.t_start_ds,
+                final,
+                m,
+            )
+        )
         t += p.t_start_ds
         for k in range(1, p.n_steps + 1):
             swing = p.first_swing if k % 2 == 1 else other[p.first_swing]
             stance = other[swing]
             target = feet[stance] + p.step_length
             xs = feet[stance]
-            rows.append(dict(domain=SS, step=k, t_start=t, duration=p.t_ss, stance=(stance,), swing=swing,
-                             left_x=feet["left"], right_x=feet["right"], swing_start_x=feet[swing],
-                             swing_target_x=target, a=xs - heel + m, b=xs + toe - m,
-                             goal0=xs + centre, goal1=xs + centre, ramp=p.t_ss, finished=False))
+            rows.append(
+                dict(
+                    domain=SS,
+                    step=k,
+                    t_start=t,
+                    duration=p.t_ss,
+                    stance=(stance,),
+                    swing=swing,
+                    left_x=feet["left"],
+                    right_x=feet["right"],
+                    swing_start_x=feet[swing],
+                    swing_target_x=target,
+                    a=xs - heel + m,
+                    b=xs + toe - m,
+                    goal0=xs + centre,
+                    goal1=xs + centre,
+                    ramp=p.t_ss,
+                    finished=False,
+                )
+            )
             t += p.t_ss
             feet[swing] = target
             final = k == p.n_steps
             rear_centre = xs + centre
             goal1 = (feet["left"] + feet["right"]) / 2 + centre if final else target + centre
-            rows.append(self._ds_row(len(rows), k, t, np.inf if final else p.t_ds, feet, rear_centre,
-                                     goal1, p.t_ds, final, m))
+            rows.append(
+                self._ds_row(len(rows), k, t, np.inf if final else p.t_ds, feet, rear_centre, goal1, p.t_ds, final, m)
+            )
             if not final:
                 t += p.t_ds
         self._rows = rows
@@ -159,10 +196,24 @@ class GaitSchedule:
 
     def _ds_row(self, index, step, t, duration, feet, goal0, goal1, ramp, final, m) -> dict[str, Any]:
         rear, front = min(feet.values()), max(feet.values())
-        return dict(domain=DS, step=step, t_start=t, duration=duration, stance=SIDES, swing=None,
-                    left_x=feet["left"], right_x=feet["right"], swing_start_x=None, swing_target_x=None,
-                    a=rear - self.heel + m, b=front + self.toe - m, goal0=goal0, goal1=goal1,
-                    ramp=ramp, finished=final)
+        return dict(
+            domain=DS,
+            step=step,
+            t_start=t,
+            duration=duration,
+            stance=SIDES,
+            swing=None,
+            left_x=feet["left"],
+            right_x=feet["right"],
+            swing_start_x=None,
+            swing_target_x=None,
+            a=rear - self.heel + m,
+            b=front + self.toe - m,
+            goal0=goal0,
+            goal1=goal1,
+            ramp=ramp,
+            finished=final,
+        )
 
     def _index(self, t: float) -> int:
         if not t >= 0.0:
@@ -173,9 +224,21 @@ class GaitSchedule:
         """The phase in force at time t (s since the walk's start)."""
         i = self._index(t)
         r = self._rows[i]
-        return GaitPhase(DOMAIN_NAMES[r["domain"]], i, r["step"], r["t_start"], t - r["t_start"],
-                         r["duration"], r["stance"], r["swing"], r["left_x"], r["right_x"],
-                         r["swing_start_x"], r["swing_target_x"], r["finished"])
+        return GaitPhase(
+            DOMAIN_NAMES[r["domain"]],
+            i,
+            r["step"],
+            r["t_start"],
+            t - r["t_start"],
+            r["duration"],
+            r["stance"],
+            r["swing"],
+            r["left_x"],
+            r["right_x"],
+            r["swing_start_x"],
+            r["swing_target_x"],
+            r["finished"],
+        )
 
     def zmp_bounds(self, t: float) -> tuple[float, float]:
         """The instantaneous ZMP interval [a, b], world x, at time t."""

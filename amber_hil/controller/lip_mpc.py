@@ -148,15 +148,27 @@ class LipMpc:
         # the stable component s = x_c − ẋ_c/ω at N: decays, so its row is well scaled as is
         self.a_s = self.A_com[-1] - self.A_comv[-1] / w
         self.c_s = self.B_com[-1] - self.B_comv[-1] / w
-        H = 2.0 * p.w_input * np.eye(n) + 2.0 * p.w_zmp * self._Bz_T @ self.B_zmp \
+        H = (
+            2.0 * p.w_input * np.eye(n)
+            + 2.0 * p.w_zmp * self._Bz_T @ self.B_zmp
             + 2.0 * p.w_capture * np.outer(self.c_xi, self.c_xi)
+        )
         H = 0.5 * (H + H.T)
         bridge_row = np.zeros(n)
         bridge_row[0] = p.lead
         self.blocks = MpcBlocks(
-            H=H, f=np.zeros(n), G=self.B_zmp, lower=np.zeros(n), upper=np.zeros(n),
-            T=np.vstack([self.c_xi, self.c_s]), t_rhs=np.zeros(2), x_goal=np.zeros(2),
-            bridge_row=bridge_row, bridge_const=np.zeros(1), zmp_free=np.zeros(n))
+            H=H,
+            f=np.zeros(n),
+            G=self.B_zmp,
+            lower=np.zeros(n),
+            upper=np.zeros(n),
+            T=np.vstack([self.c_xi, self.c_s]),
+            t_rhs=np.zeros(2),
+            x_goal=np.zeros(2),
+            bridge_row=bridge_row,
+            bridge_const=np.zeros(1),
+            zmp_free=np.zeros(n),
+        )
         self._err = np.zeros(n)
         self._tmp = np.zeros(n)
         # own QP for the standalone / sequential use: U only; rows = ZMP bounds (+ 2 terminal rows)
@@ -168,8 +180,16 @@ class LipMpc:
         self._l = np.zeros(m)
         self._u = np.zeros(m)
         self._is_setup = False
-        self.solution = MpcSolution(np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), 0.0, 0.0, 0.0,
-                                    QpSolution(np.zeros(n), "unsolved", False, 0, 0.0))
+        self.solution = MpcSolution(
+            np.zeros(n),
+            np.zeros(n),
+            np.zeros(n),
+            np.zeros(n),
+            0.0,
+            0.0,
+            0.0,
+            QpSolution(np.zeros(n), "unsolved", False, 0, 0.0),
+        )
         self._x0 = np.zeros(3)
 
     @property
@@ -180,8 +200,10 @@ class LipMpc:
         """Fill self.blocks for state x0 = (x_c, ẋ_c, x_z) and the horizon's bounds and goals."""
         p, b = self.params, self.blocks
         if horizon.n != p.n or not np.isclose(horizon.dt, p.dt):
-            raise ValueError(f"horizon has n={horizon.n}, dt={horizon.dt}; this MPC needs n={p.n}, dt={p.dt}: "
-                             f"make it with schedule.new_horizon({p.n}, {p.dt})")
+            raise ValueError(
+                f"horizon has n={horizon.n}, dt={horizon.dt}; this MPC needs n={p.n}, dt={p.dt}: "
+                f"make it with schedule.new_horizon({p.n}, {p.dt})"
+            )
         x0 = np.asarray(x0, dtype=float)
         if x0.shape != (3,) or not np.isfinite(x0).all():
             raise ValueError(f"MPC state x0 must be finite (x_c, ẋ_c, x_z), got {x0!r}")
@@ -191,8 +213,7 @@ class LipMpc:
         np.subtract(b.zmp_free, goal, out=self._err)
         np.dot(self._Bz_T, self._err, out=b.f)
         b.f *= 2.0 * p.w_zmp
-        np.multiply(self.c_xi, 2.0 * p.w_capture * (self.a_xi @ x0 - goal[-1] / self.unstable_gain),
-                    out=self._tmp)
+        np.multiply(self.c_xi, 2.0 * p.w_capture * (self.a_xi @ x0 - goal[-1] / self.unstable_gain), out=self._tmp)
         b.f += self._tmp
         # eq. 18: a − A_zmp x0 ≤ B_zmp U ≤ b − A_zmp x0
         np.subtract(horizon.a, b.zmp_free, out=b.lower)
@@ -228,13 +249,16 @@ class LipMpc:
         s.qp = qp
         np.copyto(self._x0, x0)
         np.copyto(s.U, qp.x)
-        for X, A, B in ((s.X_c, self.A_com, self.B_com), (s.X_cv, self.A_comv, self.B_comv),
-                        (s.X_z, self.A_zmp, self.B_zmp)):
+        for X, A, B in (
+            (s.X_c, self.A_com, self.B_com),
+            (s.X_cv, self.A_comv, self.B_comv),
+            (s.X_z, self.A_zmp, self.B_zmp),
+        ):
             np.dot(A, self._x0, out=X)
             np.dot(B, s.U, out=self._tmp)
             X += self._tmp
         s.zmp_bridge = float(b.bridge_row @ s.U + b.bridge_const[0])
-        s.com_acceleration = self.omega ** 2 * (self._x0[0] - s.zmp_bridge)
+        s.com_acceleration = self.omega**2 * (self._x0[0] - s.zmp_bridge)
         s.capture_gap = float(self.a_xi @ self._x0 + self.c_xi @ s.U - horizon.zmp_goal[-1] / self.unstable_gain)
         return s
 

@@ -56,17 +56,17 @@ def _blend(s: float) -> tuple[float, float, float]:
     """Quintic 0→1 with zero first and second derivative at both ends: value, d/ds, d²/ds²."""
     s2 = s * s
     s3 = s2 * s
-    return (10 * s3 - 15 * s3 * s + 6 * s3 * s2,
-            30 * s2 - 60 * s3 + 30 * s2 * s2,
-            60 * s - 180 * s2 + 120 * s3)
+    return (10 * s3 - 15 * s3 * s + 6 * s3 * s2, 30 * s2 - 60 * s3 + 30 * s2 * s2, 60 * s - 180 * s2 + 120 * s3)
 
 
 def _bump(s: float) -> tuple[float, float, float]:
     """64 s³(1 − s)³: 0 at both ends with zero first and second derivatives, 1 at s = ½."""
     a, b = s, 1.0 - s
-    return (64 * a**3 * b**3,
-            64 * (3 * a * a * b**3 - 3 * a**3 * b * b),
-            64 * (6 * a * b**3 - 18 * a * a * b * b + 6 * a**3 * b))
+    return (
+        64 * a**3 * b**3,
+        64 * (3 * a * a * b**3 - 3 * a**3 * b * b),
+        64 * (6 * a * b**3 - 18 * a * a * b * b + 6 * a**3 * b),
+    )
 
 
 class SwingTrajectory:
@@ -135,8 +135,8 @@ class AffineDynamics:
     def update(self, terms: ModelTerms) -> None:
         rhs = self._rhs
         rhs[:, :N_U] = self._B
-        rhs[:, N_U:N_U + N_F] = terms.sole_jacobian["left"].T
-        rhs[:, N_U + N_F:N_UBAR] = terms.sole_jacobian["right"].T
+        rhs[:, N_U : N_U + N_F] = terms.sole_jacobian["left"].T
+        rhs[:, N_U + N_F : N_UBAR] = terms.sole_jacobian["right"].T
         rhs[:, N_UBAR] = terms.H
         self._D[:] = terms.D
         # D is symmetric positive definite: one LAPACK Cholesky solve (dposv) for all 13 right-hand
@@ -173,8 +173,9 @@ class WalkingOutputs:
         self.Lf2 = np.zeros(self.n)  # L_f²y_a − ÿ_d: the μ of eq. (8) at ū = 0
         self.com_x_desired = np.zeros(3)  # x_c^d, ẋ_c^d, ẍ_c^d (sequential baseline)
 
-    def evaluate(self, terms: ModelTerms, q: np.ndarray, v: np.ndarray, swing_side: str | None,
-                 swing: SwingTrajectory | None) -> None:
+    def evaluate(
+        self, terms: ModelTerms, q: np.ndarray, v: np.ndarray, swing_side: str | None, swing: SwingTrajectory | None
+    ) -> None:
         """Fill y, ẏ, J, drift, ÿ_d for the current domain (swing_side None: double support)."""
         self.y.fill(0.0)
         self.dy.fill(0.0)

@@ -51,9 +51,15 @@ class QpSolver(Protocol):
 
     def setup(self, P: sp.csc_matrix, q: np.ndarray, A: sp.csc_matrix, l: np.ndarray, u: np.ndarray) -> None: ...
 
-    def update(self, *, P: sp.csc_matrix | None = None, q: np.ndarray | None = None,
-               A: sp.csc_matrix | None = None, l: np.ndarray | None = None,
-               u: np.ndarray | None = None) -> None: ...
+    def update(
+        self,
+        *,
+        P: sp.csc_matrix | None = None,
+        q: np.ndarray | None = None,
+        A: sp.csc_matrix | None = None,
+        l: np.ndarray | None = None,
+        u: np.ndarray | None = None,
+    ) -> None: ...
 
     def solve(self) -> QpSolution: ...
 
@@ -64,8 +70,10 @@ def _check_csc(name: str, M, shape: tuple[int, int]) -> None:
     if M.shape != shape:
         raise QpShapeError(f"{name} has shape {M.shape}, expected {shape}")
     if not M.has_canonical_format:
-        raise QpShapeError(f"{name} must be canonical (sorted indices, no duplicates): call "
-                           f"{name}.sum_duplicates() before setup and keep that pattern")
+        raise QpShapeError(
+            f"{name} must be canonical (sorted indices, no duplicates): call "
+            f"{name}.sum_duplicates() before setup and keep that pattern"
+        )
 
 
 class _Base:
@@ -92,8 +100,10 @@ class _Base:
         PT = P.T.tocsc()
         PT.sort_indices()
         if not (np.array_equal(PT.indptr, P.indptr) and np.array_equal(PT.indices, P.indices)):
-            raise QpShapeError("P must be the FULL symmetric Hessian (both triangles, symmetric pattern); "
-                               "it is not (an upper-triangular P is the usual mistake)")
+            raise QpShapeError(
+                "P must be the FULL symmetric Hessian (both triangles, symmetric pattern); "
+                "it is not (an upper-triangular P is the usual mistake)"
+            )
         scale = max(1.0, float(np.abs(P.data).max())) if P.nnz else 1.0
         if P.nnz and np.abs(PT.data - P.data).max() > 1e-9 * scale:
             raise QpShapeError("P must be symmetric: P - Pᵀ is not ~0")
@@ -125,13 +135,17 @@ class _Base:
 
     def _check_pattern(self, name: str, M, indptr, indices, src, shape) -> None:
         if not sp.issparse(M) or M.format != "csc" or M.shape != shape:
-            raise QpShapeError(f"{name} must be a csc_matrix of shape {shape} with the setup() pattern, "
-                               f"got {type(M).__name__} {getattr(M, 'shape', None)}")
+            raise QpShapeError(
+                f"{name} must be a csc_matrix of shape {shape} with the setup() pattern, "
+                f"got {type(M).__name__} {getattr(M, 'shape', None)}"
+            )
         if M.indptr is src[0] and M.indices is src[1]:
             return  # the caller refilled the same matrix's .data in place: pattern unchanged
         if not (np.array_equal(M.indptr, indptr) and np.array_equal(M.indices, indices)):
-            raise QpShapeError(f"{name}'s sparsity pattern differs from setup() ({M.nnz} entries vs "
-                               f"{indices.size}): keep explicit structural entries, change values only")
+            raise QpShapeError(
+                f"{name}'s sparsity pattern differs from setup() ({M.nnz} entries vs "
+                f"{indices.size}): keep explicit structural entries, change values only"
+            )
 
     def _require_setup(self) -> None:
         if not self._is_setup:
@@ -157,8 +171,17 @@ class OsqpSolver(_Base):
     """
 
     name = "osqp"
-    DEFAULTS = dict(verbose=False, eps_abs=1e-5, eps_rel=1e-5, polishing=False, warm_starting=True,
-                    adaptive_rho=True, max_iter=1000, time_limit=1e10, check_termination=10)
+    DEFAULTS = dict(
+        verbose=False,
+        eps_abs=1e-5,
+        eps_rel=1e-5,
+        polishing=False,
+        warm_starting=True,
+        adaptive_rho=True,
+        max_iter=1000,
+        time_limit=1e10,
+        check_termination=10,
+    )
 
     def __init__(self, **settings) -> None:
         super().__init__()
@@ -238,8 +261,16 @@ class DaqpSolver(_Base):
     """
 
     name = "daqp"
-    EXIT = {2: "solved (soft)", 1: "solved", -1: "primal infeasible", -2: "cycling", -3: "unbounded",
-            -4: "iteration limit", -5: "nonconvex", -6: "overdetermined initial active set"}
+    EXIT = {
+        2: "solved (soft)",
+        1: "solved",
+        -1: "primal infeasible",
+        -2: "cycling",
+        -3: "unbounded",
+        -4: "iteration limit",
+        -5: "nonconvex",
+        -6: "overdetermined initial active set",
+    }
     DEFAULTS = dict(iter_limit=1000, primal_tol=1e-6, time_limit=0.0)
     SENSE_EQUALITY = 5
     SENSE_INEQUALITY = 0
@@ -305,10 +336,14 @@ class DaqpSolver(_Base):
             self._refresh_sense()
             sense = self._sense
             self._cold = False
-        self._model.update(H=self._H if P is not None else None, f=self._q if q is not None else None,
-                           A=self._A if A is not None else None,
-                           bupper=self._u if bounds else None, blower=self._l if bounds else None,
-                           sense=sense)
+        self._model.update(
+            H=self._H if P is not None else None,
+            f=self._q if q is not None else None,
+            A=self._A if A is not None else None,
+            bupper=self._u if bounds else None,
+            blower=self._l if bounds else None,
+            sense=sense,
+        )
 
     def solve(self) -> QpSolution:
         self._require_setup()

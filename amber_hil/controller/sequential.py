@@ -13,9 +13,9 @@ fallback budget; the CLF-QP's own failures follow the unified controller's ladde
 
 from __future__ import annotations
 
-from amber_hil.robot.description import RobotDescription
 from amber_hil.controller.config import ControllerConfig
 from amber_hil.controller.unified import ClfQpController
+from amber_hil.robot.description import RobotDescription
 
 
 class SequentialController(ClfQpController):

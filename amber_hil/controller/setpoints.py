@@ -18,7 +18,7 @@ torque the drive will produce, so every clamp is counted per joint and the loop 
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -31,7 +31,7 @@ MODES = ("setpoints", "feedforward")
 
 
 def drive_gains(robot: RobotDescription, drives: Sequence[Drive]) -> tuple[np.ndarray, np.ndarray]:
-    """(K_p, K_d) per actuated joint, model order, from the robot file's [[drives]] (one per joint: RobotFile checks)."""
+    """(K_p, K_d) per actuated joint in model order, from the robot file's [[drives]] (one per joint)."""
     by_joint = {d.joint: d for d in drives}
     missing = [n for n in robot.joint_names if n not in by_joint]
     if missing:
@@ -59,8 +59,13 @@ def drive_torque(
 class SetpointConverter:
     """Turns one tick's (state, u*, q̈*) into drive setpoints, in place, with per-joint clamp counts."""
 
-    def __init__(self, robot: RobotDescription, gains: tuple[np.ndarray, np.ndarray], period_s: float,
-                 config: SetpointConfig | None = None) -> None:
+    def __init__(
+        self,
+        robot: RobotDescription,
+        gains: tuple[np.ndarray, np.ndarray],
+        period_s: float,
+        config: SetpointConfig | None = None,
+    ) -> None:
         """`gains`: the drives' (K_p, K_d) per joint (`drive_gains`); `period_s`: the setpoint period Δt."""
         if not (math.isfinite(period_s) and period_s > 0):
             raise ValueError(f"setpoint period must be a number of seconds > 0, got {period_s!r}")

@@ -45,6 +45,7 @@ import ruckig
 from amber_hil.controller.types import Setpoints
 from amber_hil.schema.controller import SmoothingConfig
 
+
 class SmoothingError(RuntimeError):
     """The filter was used wrongly (filter before reset)."""
 

@@ -28,7 +28,7 @@ class RobotState:
     v: np.ndarray = field(default_factory=lambda: np.zeros(NQ))
     contact: np.ndarray = field(default_factory=lambda: np.ones(2, dtype=bool))
 
-    def copy(self) -> "RobotState":
+    def copy(self) -> RobotState:
         return RobotState(self.t, self.q.copy(), self.v.copy(), self.contact.copy())
 
 
@@ -43,7 +43,7 @@ class Setpoints:
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(NJ))
     torque_offset: np.ndarray = field(default_factory=lambda: np.zeros(NJ))
 
-    def copy(self) -> "Setpoints":
+    def copy(self) -> Setpoints:
         return Setpoints(self.position.copy(), self.velocity.copy(), self.torque_offset.copy())
 
 

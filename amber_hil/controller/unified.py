@@ -49,8 +49,6 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from amber_hil.robot.description import SIDES, RobotDescription
-from amber_hil.robot.model_terms import ModelTerms, compute_terms
 from amber_hil.controller.clf import RapidClf
 from amber_hil.controller.config import ControllerConfig
 from amber_hil.controller.gait import GaitSchedule
@@ -66,6 +64,8 @@ from amber_hil.controller.outputs import (
 )
 from amber_hil.controller.qp_solver import make_solver
 from amber_hil.controller.types import ControlResult, RobotState
+from amber_hil.robot.description import SIDES, RobotDescription
+from amber_hil.robot.model_terms import ModelTerms, compute_terms
 
 INF = math.inf
 
@@ -116,8 +116,9 @@ class _Pattern:
 class ClfQp:
     """The rows and cost above for one problem instance; `slack` adds the ZMP slacks (fallback)."""
 
-    def __init__(self, robot: RobotDescription, config: ControllerConfig, n_mpc: int, terminal: bool,
-                 slack: bool) -> None:
+    def __init__(
+        self, robot: RobotDescription, config: ControllerConfig, n_mpc: int, terminal: bool, slack: bool
+    ) -> None:
         qp = config.qp
         self.n_mpc = N = n_mpc
         self.iU = slice(N_UBAR, N_UBAR + N)
@@ -126,17 +127,28 @@ class ClfQp:
         self.i_sm = self.i_delta + 2 if slack and N else None
         self.n = self.i_delta + 1 + (1 if slack else 0) + (1 if slack and N else 0)
         r = 0
-        self.r_clf = r; r += 1
-        self.r_hol = slice(r, r + 6); r += 6
-        self.r_zmp = slice(r, r + 4); r += 4
-        self.r_fric = slice(r, r + 4); r += 4
-        self.r_box = slice(r, r + N_UBAR); r += N_UBAR
-        self.r_delta = r; r += 1
-        self.r_mpc = slice(r, r + N); r += N
-        self.r_term = slice(r, r + (2 if terminal and N else 0)); r += 2 if terminal and N else 0
-        self.r_bridge = r if N else None; r += 1 if N else 0
-        self.r_slack = slice(r, r + (self.n - self.i_delta - 1)); r += self.n - self.i_delta - 1
-        self.r_mpc2 = slice(r, r + (N if slack else 0)); r += N if slack else 0
+        self.r_clf = r
+        r += 1
+        self.r_hol = slice(r, r + 6)
+        r += 6
+        self.r_zmp = slice(r, r + 4)
+        r += 4
+        self.r_fric = slice(r, r + 4)
+        r += 4
+        self.r_box = slice(r, r + N_UBAR)
+        r += N_UBAR
+        self.r_delta = r
+        r += 1
+        self.r_mpc = slice(r, r + N)
+        r += N
+        self.r_term = slice(r, r + (2 if terminal and N else 0))
+        r += 2 if terminal and N else 0
+        self.r_bridge = r if N else None
+        r += 1 if N else 0
+        self.r_slack = slice(r, r + (self.n - self.i_delta - 1))
+        r += self.n - self.i_delta - 1
+        self.r_mpc2 = slice(r, r + (N if slack else 0))
+        r += N if slack else 0
         self.m = r
 
         n, m = self.n, self.m
@@ -164,11 +176,11 @@ class ClfQp:
             Ad[zr + 1, ty], Ad[zr + 1, fz] = -1.0, -toe  # −τ_y − toe F_z ≤ 0
             Ad[fr, fx], Ad[fr, fz] = 1.0, -mu  # F_x − μF_z ≤ 0
             Ad[fr + 1, fx], Ad[fr + 1, fz] = 1.0, mu  # F_x + μF_z ≥ 0
-            maskA[zr:zr + 2, [ty, fz]] = True
-            maskA[fr:fr + 2, [fx, fz]] = True
+            maskA[zr : zr + 2, [ty, fz]] = True
+            maskA[fr : fr + 2, [fx, fz]] = True
             if slack:
                 Ad[zr, self.i_sf], Ad[zr + 1, self.i_sf] = 1.0, -1.0
-                maskA[zr:zr + 2, self.i_sf] = True
+                maskA[zr : zr + 2, self.i_sf] = True
         Ad[self.r_box, :N_UBAR] = np.eye(N_UBAR)
         Ad[self.r_delta, self.i_delta] = 1.0
         Ad[self.r_clf, self.i_delta] = -1.0
@@ -207,7 +219,7 @@ class ClfQp:
         self.reg = np.r_[np.full(N_U, qp.regularisation_torque), np.full(2 * 3, qp.regularisation_force)]
         self.q = np.zeros(n)
         if slack:
-            self.q[self.i_delta + 1:] = qp.zmp_slack_weight  # linear part: an exact penalty
+            self.q[self.i_delta + 1 :] = qp.zmp_slack_weight  # linear part: an exact penalty
         self.l = np.full(m, -INF)
         self.u = np.full(m, INF)
         self.l[self.r_zmp] = [0.0, -INF, 0.0, -INF]
@@ -217,8 +229,8 @@ class ClfQp:
         self.l[self.r_delta] = 0.0
         self.l[self.r_slack] = 0.0
         self.u_max = robot.limits.torque_nm
-        self.l[self.r_box.start:self.r_box.start + N_U] = -self.u_max
-        self.u[self.r_box.start:self.r_box.start + N_U] = self.u_max
+        self.l[self.r_box.start : self.r_box.start + N_U] = -self.u_max
+        self.u[self.r_box.start : self.r_box.start + N_U] = self.u_max
         self.solver = make_solver(qp.solver)
         np.multiply(self.q, self.scale, out=self._q_scaled)
         self.solver.setup(self.Ppat.refresh(), self._q_scaled, self.Apat.refresh(), self.l, self.u)
@@ -253,8 +265,9 @@ class ClfQpController:
         self.terms = ModelTerms.empty(robot)
         self.dyn = AffineDynamics(robot)
         self.outputs = WalkingOutputs(robot, self.z0, self.com_x_output)
-        self.clf = RapidClf(self.outputs.n, config.clf.epsilon, config.clf.q_position,
-                            config.clf.q_velocity, config.clf.rate_scale)
+        self.clf = RapidClf(
+            self.outputs.n, config.clf.epsilon, config.clf.q_position, config.clf.q_velocity, config.clf.rate_scale
+        )
         self.swing = SwingTrajectory(SwingProfile(config.gait.stride_height, qp.touchdown_depth, qp.swing_x_fraction))
         self.mpc = LipMpc(config.mpc, solver=qp.solver)  # its own QP is used by the sequential baseline
         self.N = config.mpc.n
@@ -310,8 +323,9 @@ class ClfQpController:
         compute_terms(self.robot, self.data, state.q, state.v, self.terms)
         left = self.terms.sole_pose["left"][0]
         right = self.terms.sole_pose["right"][0]
-        self.schedule = GaitSchedule(self.config.gait, left_x0=left, right_x0=right,
-                                     heel=self.plan_heel, toe=self.plan_toe)
+        self.schedule = GaitSchedule(
+            self.config.gait, left_x0=left, right_x0=right, heel=self.plan_heel, toe=self.plan_toe
+        )
         self.horizon = self.schedule.new_horizon(self.N, self.config.mpc.dt)
         self.counters = Counters()
         self.x0[:] = (self.terms.com[0], self.terms.com_velocity[0], self.terms.com[0])
@@ -550,16 +564,16 @@ class ClfQpController:
             fs = FORCE_SLICE[side]
             b = box + fs.start
             if self._support[k]:
-                val = self.JhM[3 * k:3 * k + 3, N_UBAR] - self.drift_h[3 * k:3 * k + 3]
-                P.l[rh + 3 * k:rh + 3 * k + 3] = val
-                P.u[rh + 3 * k:rh + 3 * k + 3] = val
-                P.l[b:b + 3] = (-INF, Fmin, -INF)
-                P.u[b:b + 3] = INF
+                val = self.JhM[3 * k : 3 * k + 3, N_UBAR] - self.drift_h[3 * k : 3 * k + 3]
+                P.l[rh + 3 * k : rh + 3 * k + 3] = val
+                P.u[rh + 3 * k : rh + 3 * k + 3] = val
+                P.l[b : b + 3] = (-INF, Fmin, -INF)
+                P.u[b : b + 3] = INF
             else:
-                P.l[rh + 3 * k:rh + 3 * k + 3] = -INF
-                P.u[rh + 3 * k:rh + 3 * k + 3] = INF
-                P.l[b:b + 3] = 0.0
-                P.u[b:b + 3] = 0.0
+                P.l[rh + 3 * k : rh + 3 * k + 3] = -INF
+                P.u[rh + 3 * k : rh + 3 * k + 3] = INF
+                P.l[b : b + 3] = 0.0
+                P.u[b : b + 3] = 0.0
         if P.n_mpc:
             self._fill_mpc(P, horizon)
 
@@ -568,7 +582,7 @@ class ClfQpController:
         b = self.mpc.blocks
         P.Ppat.dense[P.iU, P.iU] = self.config.qp.mpc_weight * b.H
         P.Apat.dense[P.r_mpc, P.iU] = b.G
-        P.Apat.dense[P.r_term, P.iU] = b.T[:P.r_term.stop - P.r_term.start]
+        P.Apat.dense[P.r_term, P.iU] = b.T[: P.r_term.stop - P.r_term.start]
         P.Apat.dense[P.r_bridge, P.iU] = b.bridge_row
         if P.r_mpc2.stop > P.r_mpc2.start:
             P.Apat.dense[P.r_mpc2, P.iU] = b.G
@@ -620,10 +634,20 @@ class ClfQpController:
         ½z̃ᵀPz̃ + qᵀz̃, l ≤ Az̃ ≤ u) and its scaled solution, for records and solver benchmarks."""
         P = self.problem
         Pm, Am = P.Ppat.csc, P.Apat.csc
-        return {"P_data": Pm.data.copy(), "P_indices": Pm.indices.copy(), "P_indptr": Pm.indptr.copy(),
-                "A_data": Am.data.copy(), "A_indices": Am.indices.copy(), "A_indptr": Am.indptr.copy(),
-                "shape": np.array([P.m, P.n]), "q": P._q_scaled.copy(), "l": P.l.copy(), "u": P.u.copy(),
-                "x": P.solver._x.copy(), "scale": P.scale.copy()}
+        return {
+            "P_data": Pm.data.copy(),
+            "P_indices": Pm.indices.copy(),
+            "P_indptr": Pm.indptr.copy(),
+            "A_data": Am.data.copy(),
+            "A_indices": Am.indices.copy(),
+            "A_indptr": Am.indptr.copy(),
+            "shape": np.array([P.m, P.n]),
+            "q": P._q_scaled.copy(),
+            "l": P.l.copy(),
+            "u": P.u.copy(),
+            "x": P.solver._x.copy(),
+            "scale": P.scale.copy(),
+        }
 
     # --------------------------------------------------------------------------- the result
     def _accept(self, x: np.ndarray, P: ClfQp) -> None:

@@ -21,13 +21,14 @@ from __future__ import annotations
 
 import select
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, fields
-from typing import Callable, Mapping
 
 import can
 import numpy as np
 
-from amber_hil.drivers import cia402, imu as imu_codec, mit
+from amber_hil.drivers import cia402, mit
+from amber_hil.drivers import imu as imu_codec
 from amber_hil.drivers.cia402 import State
 from amber_hil.drivers.config import CanConfig
 from amber_hil.drivers.feedback import JointFeedback
@@ -57,9 +58,26 @@ class ChannelCounters:
 
 class _Drive:
     __slots__ = (
-        "index", "cfg", "channel", "cia", "frames", "scaling", "rx", "tx", "full", "received",
-        "window", "complete_at", "state", "goal", "previous_cw", "reset_allowed", "mit_mode",
-        "mit_p", "mit_v", "mit_t",
+        "index",
+        "cfg",
+        "channel",
+        "cia",
+        "frames",
+        "scaling",
+        "rx",
+        "tx",
+        "full",
+        "received",
+        "window",
+        "complete_at",
+        "state",
+        "goal",
+        "previous_cw",
+        "reset_allowed",
+        "mit_mode",
+        "mit_p",
+        "mit_v",
+        "mit_t",
     )
 
     def __init__(self, index: int, cfg, channel: int, fd: bool, brs: bool) -> None:
@@ -146,11 +164,24 @@ class ActuatorBus:
             if self._has_sync[k]:
                 self._tables[k][cia402.SYNC_ID] = (_ECHO, None, 0)
                 self._tables[k][cia402.NMT_ID] = self._tables[k].get(cia402.NMT_ID, (_ECHO, None, 0))
-            self._sync.append(can.Message(arbitration_id=cia402.SYNC_ID, data=bytearray(0), is_extended_id=False,
-                                          is_fd=c.fd, bitrate_switch=c.brs))
+            self._sync.append(
+                can.Message(
+                    arbitration_id=cia402.SYNC_ID,
+                    data=bytearray(0),
+                    is_extended_id=False,
+                    is_fd=c.fd,
+                    bitrate_switch=c.brs,
+                )
+            )
             buf = bytearray(2)
-            self._nmt_buf.append((buf, can.Message(arbitration_id=cia402.NMT_ID, data=buf, is_extended_id=False,
-                                                   is_fd=c.fd, bitrate_switch=c.brs)))
+            self._nmt_buf.append(
+                (
+                    buf,
+                    can.Message(
+                        arbitration_id=cia402.NMT_ID, data=buf, is_extended_id=False, is_fd=c.fd, bitrate_switch=c.brs
+                    ),
+                )
+            )
         self._pending = 0
         self._fds = None
         if len(self._buses) > 1:
@@ -176,9 +207,13 @@ class ActuatorBus:
         from amber_hil.drivers.drive_setup import SDO_TIMEOUT_S, configure_drives
 
         index = {n: k for k, n in enumerate(self.channel_names)}
-        return configure_drives(dict(zip(self.channel_names, self._buses)), self.cfg, parameters,
-                                timeout_s=SDO_TIMEOUT_S if timeout_s is None else timeout_s,
-                                on_frame=lambda channel, msg: self._handle(index[channel], msg))
+        return configure_drives(
+            dict(zip(self.channel_names, self._buses)),
+            self.cfg,
+            parameters,
+            timeout_s=SDO_TIMEOUT_S if timeout_s is None else timeout_s,
+            on_frame=lambda channel, msg: self._handle(index[channel], msg),
+        )
 
     def enable(self) -> None:
         """NMT start, then drive every joint to operation enabled over the next cycles (0x06, 0x07,
@@ -276,8 +311,14 @@ class ActuatorBus:
                 d.mit_mode = True
                 d.state = State.OPERATION_ENABLED
                 return d.frames.special(mit.ENTER_MOTOR_MODE)
-            return d.frames.command(s.position_to_motor(float(p)), s.velocity_to_motor(float(v)),
-                                    cfg.kp, cfg.kd, s.torque_to_motor(float(t)), r)
+            return d.frames.command(
+                s.position_to_motor(float(p)),
+                s.velocity_to_motor(float(v)),
+                cfg.kp,
+                cfg.kd,
+                s.torque_to_motor(float(t)),
+                r,
+            )
         if d.goal is State.QUICK_STOP_ACTIVE and d.mit_mode:
             d.state = State.QUICK_STOP_ACTIVE
             return d.frames.command(d.mit_p, 0.0, 0.0, cfg.kd, 0.0, r)  # damping: brakes, no spring

@@ -17,10 +17,11 @@ left out: they are what the remaining headroom is for.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
-from amber_hil.drivers import cia402, imu as imu_codec, mit
+from amber_hil.drivers import cia402, mit
+from amber_hil.drivers import imu as imu_codec
 from amber_hil.drivers.config import CanConfig, CanConfigError, ChannelConfig, DriveConfig, ImuConfig
 
 # include/linux/can/length.h
@@ -127,7 +128,9 @@ class ChannelLoad:
                 f"  {f.name:<16} x{f.per_cycle:<2} {f.data_len:>2} B {'FD' if f.fd else 'CC'}  {bits:<28} "
                 f"{f.time_us:7.1f} us each  {f.cycle_time_us:8.1f} us/cycle"
             )
-        lines.append(f"  total {self.cycle_time_us:.1f} us per {1e6 / self.rate_hz:.0f} us cycle = {self.load_pct:.1f} % load")
+        lines.append(
+            f"  total {self.cycle_time_us:.1f} us per {1e6 / self.rate_hz:.0f} us cycle = {self.load_pct:.1f} % load"
+        )
         return "\n".join(lines)
 
 
@@ -170,8 +173,11 @@ class BusBudgetError(CanConfigError):
     """A layout's worst-case load exceeds the threshold; the message says what would fit."""
 
 
-def max_drives(channel: ChannelConfig, rate_hz: float, max_load_pct: float, with_imu: bool, protocol: str = "cia402") -> int:
+def max_drives(
+    channel: ChannelConfig, rate_hz: float, max_load_pct: float, with_imu: bool, protocol: str = "cia402"
+) -> int:
     """Most drives of `protocol` one channel carries at `rate_hz` under `max_load_pct` (with SYNC/IMU)."""
+
     def probe(n: int) -> float:
         ds = [DriveConfig("", channel.name, i + 1, protocol, 1, 0.0, 1.0, 1.0, 0.0, 0.0) for i in range(n)]
         return channel_load(channel, ds, ImuConfig(channel.name, 127) if with_imu else None, rate_hz).load_pct

@@ -9,7 +9,7 @@ transport (e.g. the plant and the loop over `udp_multicast`) without editing the
 from __future__ import annotations
 
 import zlib
-from typing import Mapping
+from collections.abc import Mapping
 
 import can
 
@@ -41,7 +41,9 @@ def open_bus(channel: ChannelConfig, interface: str | None = None, namespace: st
         return can.Bus(interface="socketcan", channel=channel.name, fd=channel.fd, receive_own_messages=False)
     if kind == "virtual":
         return can.Bus(
-            interface="virtual", channel=f"{namespace}{channel.name}", receive_own_messages=False,
+            interface="virtual",
+            channel=f"{namespace}{channel.name}",
+            receive_own_messages=False,
             protocol=can.CanProtocol.CAN_FD if channel.fd else can.CanProtocol.CAN_20,
         )
     group, port = udp_multicast_address(channel.name, namespace)

@@ -294,7 +294,7 @@ class Cia402Scaling:
     rated_torque_nm: float
 
     @classmethod
-    def from_drive(cls, drive) -> "Cia402Scaling":
+    def from_drive(cls, drive) -> Cia402Scaling:
         """From any object with direction, offset_rad, counts_per_rad, rated_torque_nm (a DriveConfig)."""
         return cls(drive.direction, drive.offset_rad, drive.counts_per_rad, drive.rated_torque_nm)
 
@@ -417,8 +417,12 @@ TRANSITIONS: tuple[Transition, ...] = (
     *(
         Transition(13, src, S.FAULT_REACTION_ACTIVE, E.FAULT)
         for src in (
-            S.NOT_READY_TO_SWITCH_ON, S.SWITCH_ON_DISABLED, S.READY_TO_SWITCH_ON,
-            S.SWITCHED_ON, S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE,
+            S.NOT_READY_TO_SWITCH_ON,
+            S.SWITCH_ON_DISABLED,
+            S.READY_TO_SWITCH_ON,
+            S.SWITCHED_ON,
+            S.OPERATION_ENABLED,
+            S.QUICK_STOP_ACTIVE,
         )
     ),
     Transition(14, S.FAULT_REACTION_ACTIVE, S.FAULT, E.FAULT_REACTION_DONE),

@@ -8,8 +8,8 @@ channel, and (optionally) the worst-case bus load under [can] max_load_pct. A fa
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 from amber_hil.drivers import cia402, mit
 from amber_hil.schema import can as schema_can
@@ -82,11 +82,33 @@ def _channel(c: schema_can.Channel) -> ChannelConfig:
 
 def _drive(d: schema_can.Drive) -> DriveConfig:
     if d.protocol == "cia402":
-        return DriveConfig(d.joint, d.channel, d.node_id, d.protocol, d.direction, d.offset_rad,
-                           float(d.counts_per_rad), float(d.rated_torque_nm), d.kp, d.kd)
+        return DriveConfig(
+            d.joint,
+            d.channel,
+            d.node_id,
+            d.protocol,
+            d.direction,
+            d.offset_rad,
+            float(d.counts_per_rad),
+            float(d.rated_torque_nm),
+            d.kp,
+            d.kd,
+        )
     ranges = mit.MitRanges(**{k: getattr(d, k) for k in schema_can.MIT_FIELDS if k != "reply_id"})
-    return DriveConfig(d.joint, d.channel, d.node_id, d.protocol, d.direction, d.offset_rad, 0.0, ranges.t_max,
-                       d.kp, d.kd, d.reply_id, ranges)
+    return DriveConfig(
+        d.joint,
+        d.channel,
+        d.node_id,
+        d.protocol,
+        d.direction,
+        d.offset_rad,
+        0.0,
+        ranges.t_max,
+        d.kp,
+        d.kd,
+        d.reply_id,
+        ranges,
+    )
 
 
 def frame_ids(cfg_channel: ChannelConfig, drives: Sequence[DriveConfig], imu: ImuConfig | None) -> dict[int, str]:
@@ -141,9 +163,18 @@ def build_can_config(
     channels = tuple(_channel(c) for c in can.channels)
     imu_cfg = None if imu is None else ImuConfig(imu.channel, imu.node_id)
     for c in channels:
-        frame_ids(c, [d for d in ordered if d.channel == c.name], imu_cfg if imu_cfg and imu_cfg.channel == c.name else None)
-    cfg = CanConfig(channels, ordered, imu_cfg, float(can.rate_hz), float(can.max_load_pct),
-                    int(can.heartbeat_ms), int(can.rpdo_timeout_ms))
+        frame_ids(
+            c, [d for d in ordered if d.channel == c.name], imu_cfg if imu_cfg and imu_cfg.channel == c.name else None
+        )
+    cfg = CanConfig(
+        channels,
+        ordered,
+        imu_cfg,
+        float(can.rate_hz),
+        float(can.max_load_pct),
+        int(can.heartbeat_ms),
+        int(can.rpdo_timeout_ms),
+    )
     if check_budget:
         from amber_hil.drivers.budget import check_budget as _check
 

@@ -40,9 +40,16 @@ SUPPORTED_MODES = 0x6502
 CIA402_PROFILE = 402  # low 16 bits of the device type
 CSP = 8
 
-MODE_NAMES = {1: "profile position", 3: "profile velocity", 4: "profile torque", 6: "homing",
-              7: "interpolated position", 8: "cyclic synchronous position", 9: "cyclic synchronous velocity",
-              10: "cyclic synchronous torque"}
+MODE_NAMES = {
+    1: "profile position",
+    3: "profile velocity",
+    4: "profile torque",
+    6: "homing",
+    7: "interpolated position",
+    8: "cyclic synchronous position",
+    9: "cyclic synchronous velocity",
+    10: "cyclic synchronous torque",
+}
 
 
 def supported_modes_word(modes: Sequence[int]) -> int:
@@ -71,8 +78,15 @@ def gear_fraction(ratio: float) -> Fraction:
 
 
 # Objects that are plain variables (named without a sub-index); the rest are records.
-_VARIABLES = (DEVICE_TYPE, PRODUCER_HEARTBEAT, MODES_OF_OPERATION, MODES_DISPLAY, MAX_TORQUE, MOTOR_RATED_TORQUE,
-              SUPPORTED_MODES)
+_VARIABLES = (
+    DEVICE_TYPE,
+    PRODUCER_HEARTBEAT,
+    MODES_OF_OPERATION,
+    MODES_DISPLAY,
+    MAX_TORQUE,
+    MOTOR_RATED_TORQUE,
+    SUPPORTED_MODES,
+)
 
 
 class Check(Enum):
@@ -132,9 +146,18 @@ def drive_parameters(can_config: CanConfig, torque_limit_nm: Sequence[float]) ->
 
 def _parameters(d: DriveConfig, can_config: CanConfig, limit: float) -> DriveParameters:
     permille = round(limit * 1000.0 / d.rated_torque_nm)
-    return DriveParameters(d.joint, d.node_id, can_config.channel(d.channel).fd, d.kp, d.kd,
-                           min(max(permille, 0), 0xFFFF), d.rated_torque_nm, d.counts_per_rad,
-                           can_config.heartbeat_ms, can_config.rpdo_timeout_ms)
+    return DriveParameters(
+        d.joint,
+        d.node_id,
+        can_config.channel(d.channel).fd,
+        d.kp,
+        d.kd,
+        min(max(permille, 0), 0xFFFF),
+        d.rated_torque_nm,
+        d.counts_per_rad,
+        can_config.heartbeat_ms,
+        can_config.rpdo_timeout_ms,
+    )
 
 
 def setup_steps(p: DriveParameters) -> tuple[SetupStep, ...]:
@@ -142,25 +165,57 @@ def setup_steps(p: DriveParameters) -> tuple[SetupStep, ...]:
     PDO, clear its mapping, write the entries, set their number, enable the PDO). Pre-operational only."""
     drives = "[[drives]] " + p.joint
     steps: list[SetupStep] = [
-        SetupStep(DEVICE_TYPE, 0, CIA402_PROFILE, "device type (profile)", "a CiA 402 drive (402)",
-                  write=False, check=Check.PROFILE),
+        SetupStep(
+            DEVICE_TYPE,
+            0,
+            CIA402_PROFILE,
+            "device type (profile)",
+            "a CiA 402 drive (402)",
+            write=False,
+            check=Check.PROFILE,
+        ),
         SetupStep(SUPPORTED_MODES, 0, CSP, "supported drive modes", "", write=False, check=Check.MODE_SUPPORTED),
-        SetupStep(MOTOR_RATED_TORQUE, 0, round(p.rated_torque_nm * 1000.0), "motor rated torque (mN*m)",
-                  f"{drives} rated_torque_nm = {p.rated_torque_nm}", write=False),
-        SetupStep(ENCODER_RESOLUTION, 1, p.counts_per_rad, "encoder resolution x gear ratio 0x6091 (counts/rad)",
-                  f"{drives} counts_per_rad = {p.counts_per_rad}", write=False, check=Check.RESOLUTION),
+        SetupStep(
+            MOTOR_RATED_TORQUE,
+            0,
+            round(p.rated_torque_nm * 1000.0),
+            "motor rated torque (mN*m)",
+            f"{drives} rated_torque_nm = {p.rated_torque_nm}",
+            write=False,
+        ),
+        SetupStep(
+            ENCODER_RESOLUTION,
+            1,
+            p.counts_per_rad,
+            "encoder resolution x gear ratio 0x6091 (counts/rad)",
+            f"{drives} counts_per_rad = {p.counts_per_rad}",
+            write=False,
+            check=Check.RESOLUTION,
+        ),
         SetupStep(MODES_OF_OPERATION, 0, CSP, "modes of operation", "", verify=False),
         SetupStep(MODES_DISPLAY, 0, CSP, "modes of operation display", "", write=False),
         SetupStep(POSITION_GAINS, 1, float32(p.kp), "position loop Kp", f"{drives} kp = {p.kp}"),
         SetupStep(POSITION_GAINS, 2, float32(p.kd), "position loop Kd", f"{drives} kd = {p.kd}"),
-        SetupStep(MAX_TORQUE, 0, p.max_torque_permille, "max torque (per mille of rated)",
-                  f"[limits] torque_nm / rated_torque_nm = {p.max_torque_permille}"),
-        SetupStep(PRODUCER_HEARTBEAT, 0, p.heartbeat_ms, "producer heartbeat time (ms)",
-                  f"[can] heartbeat_ms = {p.heartbeat_ms}"),
+        SetupStep(
+            MAX_TORQUE,
+            0,
+            p.max_torque_permille,
+            "max torque (per mille of rated)",
+            f"[limits] torque_nm / rated_torque_nm = {p.max_torque_permille}",
+        ),
+        SetupStep(
+            PRODUCER_HEARTBEAT,
+            0,
+            p.heartbeat_ms,
+            "producer heartbeat time (ms)",
+            f"[can] heartbeat_ms = {p.heartbeat_ms}",
+        ),
     ]
     layout = cia402.layout_for(p.fd)
-    for comm, mapping, frames, rx in ((RPDO_COMM, RPDO_MAP, layout.rpdo, True),
-                                      (TPDO_COMM, TPDO_MAP, layout.tpdo, False)):
+    for comm, mapping, frames, rx in (
+        (RPDO_COMM, RPDO_MAP, layout.rpdo, True),
+        (TPDO_COMM, TPDO_MAP, layout.tpdo, False),
+    ):
         kind = "RPDO" if rx else "TPDO"
         for k in range(N_PDO):
             frame = frames[k] if k < len(frames) else None
@@ -168,20 +223,32 @@ def setup_steps(p: DriveParameters) -> tuple[SetupStep, ...]:
             src = f"the {'FD' if p.fd else 'classic'} PDO layout (drivers/__init__.py)"
             cob = (0x200 if rx else 0x180) + 0x100 * k + p.node_id  # CiA 301 predefined connection set
             if frame is None:
-                steps.append(SetupStep(c, PDO_COB_ID, cob | COB_INVALID, f"{kind}{k + 1} COB-ID (unused: disabled)",
-                                       src))
+                steps.append(
+                    SetupStep(c, PDO_COB_ID, cob | COB_INVALID, f"{kind}{k + 1} COB-ID (unused: disabled)", src)
+                )
                 continue
             cob = frame.cob_id(p.node_id)
-            steps.append(SetupStep(c, PDO_COB_ID, cob | COB_INVALID, f"{kind}{k + 1} COB-ID (disabled)", src,
-                                   verify=False))
+            steps.append(
+                SetupStep(c, PDO_COB_ID, cob | COB_INVALID, f"{kind}{k + 1} COB-ID (disabled)", src, verify=False)
+            )
             steps.append(SetupStep(c, PDO_TRANSMISSION, SYNC_EVERY_CYCLE, f"{kind}{k + 1} transmission type", src))
             if rx:
-                steps.append(SetupStep(c, PDO_EVENT_TIMER, p.rpdo_timeout_ms, f"{kind}{k + 1} event timer "
-                                       "(RPDO deadline, ms)", f"[can] rpdo_timeout_ms = {p.rpdo_timeout_ms}"))
+                steps.append(
+                    SetupStep(
+                        c,
+                        PDO_EVENT_TIMER,
+                        p.rpdo_timeout_ms,
+                        f"{kind}{k + 1} event timer (RPDO deadline, ms)",
+                        f"[can] rpdo_timeout_ms = {p.rpdo_timeout_ms}",
+                    )
+                )
             steps.append(SetupStep(m, 0, 0, f"{kind}{k + 1} mapping cleared", src, verify=False))
             for j, fld in enumerate(frame.fields, start=1):
-                steps.append(SetupStep(m, j, mapping_entry(fld), f"{kind}{k + 1} mapping entry {j} "
-                                       f"({fld.name} 0x{fld.index:04X})", src))
+                steps.append(
+                    SetupStep(
+                        m, j, mapping_entry(fld), f"{kind}{k + 1} mapping entry {j} ({fld.name} 0x{fld.index:04X})", src
+                    )
+                )
             steps.append(SetupStep(m, 0, len(frame.fields), f"{kind}{k + 1} number of mapped objects", src))
             steps.append(SetupStep(c, PDO_COB_ID, cob, f"{kind}{k + 1} COB-ID", src))
     return tuple(steps)

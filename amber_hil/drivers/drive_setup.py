@@ -68,8 +68,10 @@ class DriveSetupReport:
         return {"wall_s": self.wall_s, "sdo_transfers": self.transfers, "drives": self.drives}
 
     def line(self) -> str:
-        return (f"{len(self.drives)} drive(s) configured over SDO in {self.wall_s * 1e3:.0f} ms "
-                f"({self.transfers} transfers, every value read back)")
+        return (
+            f"{len(self.drives)} drive(s) configured over SDO in {self.wall_s * 1e3:.0f} ms "
+            f"({self.transfers} transfers, every value read back)"
+        )
 
 
 class _Forward(can.Listener):
@@ -118,8 +120,11 @@ def configure_drives(
         for p in parameters:
             node = networks[channel_of[p.joint]].add_node(p.node_id, canopen.import_od(str(CIA402_EDS), p.node_id))
             node.sdo.RESPONSE_TIMEOUT = timeout_s
-            t = threading.Thread(target=lambda p=p, node=node: results.__setitem__(p.joint, _configure(node, p)),
-                                 name=f"sdo-setup-{p.joint}", daemon=True)
+            t = threading.Thread(
+                target=lambda p=p, node=node: results.__setitem__(p.joint, _configure(node, p)),
+                name=f"sdo-setup-{p.joint}",
+                daemon=True,
+            )
             threads.append(t)
             t.start()
         for t in threads:
@@ -133,8 +138,13 @@ def configure_drives(
     for p in parameters:
         transfers, seconds, error = results.get(p.joint, (0, 0.0, "the set-up thread did not finish"))
         report.transfers += transfers
-        report.drives[p.joint] = {"node_id": p.node_id, "channel": by_node[(channel_of[p.joint], p.node_id)].channel,
-                                  "sdo_transfers": transfers, "seconds": seconds, "error": error}
+        report.drives[p.joint] = {
+            "node_id": p.node_id,
+            "channel": by_node[(channel_of[p.joint], p.node_id)].channel,
+            "sdo_transfers": transfers,
+            "seconds": seconds,
+            "error": error,
+        }
         if error is not None:
             errors.append(f"drive {p.joint} (node {p.node_id}): {error}")
     if errors:
@@ -156,12 +166,21 @@ def _configure(node: canopen.RemoteNode, p: DriveParameters) -> tuple[int, float
             got, n = _read(node, step)
             transfers += n
         except canopen.SdoAbortedError as exc:
-            verb = f"writing {step.name} {step.what} = {_fmt(step, step.value)}" if step.write else \
-                f"reading {step.name} {step.what}"
+            verb = (
+                f"writing {step.name} {step.what} = {_fmt(step, step.value)}"
+                if step.write
+                else f"reading {step.name} {step.what}"
+            )
             return transfers, time.perf_counter() - t0, f"{verb} refused by the drive: SDO abort {exc}"
         except canopen.SdoCommunicationError as exc:
-            return transfers, time.perf_counter() - t0, (f"no SDO answer for {step.name} {step.what} ({exc}); "
-                                                         "is the drive powered, on this channel, with this node id?")
+            return (
+                transfers,
+                time.perf_counter() - t0,
+                (
+                    f"no SDO answer for {step.name} {step.what} ({exc}); "
+                    "is the drive powered, on this channel, with this node id?"
+                ),
+            )
         problem = _compare(step, got)
         if problem is not None:
             return transfers, time.perf_counter() - t0, problem
@@ -175,8 +194,12 @@ def _sdo(node: canopen.RemoteNode, index: int, sub: int):
 
 def _read(node: canopen.RemoteNode, step: SetupStep) -> tuple[int | float | tuple, int]:
     if step.check is Check.RESOLUTION:
-        values = (_sdo(node, ENCODER_RESOLUTION, 1).raw, _sdo(node, ENCODER_RESOLUTION, 2).raw,
-                  _sdo(node, GEAR_RATIO, 1).raw, _sdo(node, GEAR_RATIO, 2).raw)
+        values = (
+            _sdo(node, ENCODER_RESOLUTION, 1).raw,
+            _sdo(node, ENCODER_RESOLUTION, 2).raw,
+            _sdo(node, GEAR_RATIO, 1).raw,
+            _sdo(node, GEAR_RATIO, 2).raw,
+        )
         return values, 4
     return _sdo(node, step.index, step.sub).raw, 1
 
@@ -192,8 +215,10 @@ def _compare(step: SetupStep, got) -> str | None:
         # Equal to within half an increment over a whole joint revolution (the file's decimals).
         if abs(have - want) * 2 * math.pi <= 0.5:
             return None
-        return (f"0x608F/0x6091 encoder resolution reads {inc} increments per {revs} motor rev x gear {gm}:{gs} "
-                f"= {have:.4f} counts/rad, robot file says {want} ({step.source})")
+        return (
+            f"0x608F/0x6091 encoder resolution reads {inc} increments per {revs} motor rev x gear {gm}:{gs} "
+            f"= {have:.4f} counts/rad, robot file says {want} ({step.source})"
+        )
     if step.check is Check.PROFILE:
         if got & 0xFFFF == want:
             return None
@@ -202,14 +227,17 @@ def _compare(step: SetupStep, got) -> str | None:
         if got >> (want - 1) & 1:
             return None
         modes = [f"{m} {MODE_NAMES.get(m, '?')}" for m in range(1, 11) if got >> (m - 1) & 1]
-        return (f"{step.name} {step.what} reads 0x{got:08X} ({', '.join(modes) or 'none'}): no "
-                f"{MODE_NAMES[want]} ({want}); the stack runs the drives in CSP only")
+        return (
+            f"{step.name} {step.what} reads 0x{got:08X} ({', '.join(modes) or 'none'}): no "
+            f"{MODE_NAMES[want]} ({want}); the stack runs the drives in CSP only"
+        )
     if got == want:
         return None
     if step.source.startswith("["):
         return f"{step.name} {step.what} reads {_fmt(step, got)}, robot file says {_fmt(step, want)} ({step.source})"
-    return (f"{step.name} {step.what} reads {_fmt(step, got)}, expected {_fmt(step, want)}"
-            + (f" ({step.source})" if step.source else ""))
+    return f"{step.name} {step.what} reads {_fmt(step, got)}, expected {_fmt(step, want)}" + (
+        f" ({step.source})" if step.source else ""
+    )
 
 
 def _fmt(step: SetupStep, value) -> str:

@@ -11,9 +11,24 @@ import numpy as np
 
 class JointFeedback:
     __slots__ = (
-        "n", "position", "velocity", "torque", "statusword", "state", "fresh", "stamp", "stale_cycles",
-        "nmt_state", "emcy_code", "emcy_time", "emcy_count", "imu_pitch", "imu_rate", "imu_fresh",
-        "imu_stamp", "cycle",
+        "n",
+        "position",
+        "velocity",
+        "torque",
+        "statusword",
+        "state",
+        "fresh",
+        "stamp",
+        "stale_cycles",
+        "nmt_state",
+        "emcy_code",
+        "emcy_time",
+        "emcy_count",
+        "imu_pitch",
+        "imu_rate",
+        "imu_fresh",
+        "imu_stamp",
+        "cycle",
     )
 
     def __init__(self, n: int = 6) -> None:

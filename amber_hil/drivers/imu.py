@@ -25,9 +25,7 @@ def imu_cob_id(node_id: int) -> int:
 
 def pack_imu(buf: bytearray, pitch_rad: float, pitch_rate_rad_s: float) -> bytearray:
     """Device side: fill an 8-byte buffer (rounded to the nearest µrad, saturated to int32)."""
-    _IMU.pack_into(
-        buf, 0, saturate(round(pitch_rad * MICRO), "i"), saturate(round(pitch_rate_rad_s * MICRO), "i")
-    )
+    _IMU.pack_into(buf, 0, saturate(round(pitch_rad * MICRO), "i"), saturate(round(pitch_rate_rad_s * MICRO), "i"))
     return buf
 
 

@@ -42,8 +42,15 @@ def _fmt(v: object) -> str:
 def spell_statusword(word: int) -> str:
     """'0x0237 OPERATION_ENABLED' plus the flags that are set (warning, target reached, ...)."""
     state = cia402.decode_statusword(word)
-    flags = [n for bit, n in ((cia402.SW_WARNING, "warning"), (cia402.SW_TARGET_REACHED, "target_reached"),
-                              (cia402.SW_FOLLOWING_ERROR, "following_error")) if word & bit]
+    flags = [
+        n
+        for bit, n in (
+            (cia402.SW_WARNING, "warning"),
+            (cia402.SW_TARGET_REACHED, "target_reached"),
+            (cia402.SW_FOLLOWING_ERROR, "following_error"),
+        )
+        if word & bit
+    ]
     return f"0x{word:04X}:{state.name}" + "".join(f"+{f}" for f in flags)
 
 
@@ -142,8 +149,11 @@ class LogDecoder:
             return f"{frame.name} {d.joint}", out
         if kind == "EMCY":
             code, register, vendor = cia402.decode_emcy(data)
-            return f"EMCY {d.joint}", {"error_code": f"0x{code:04X}", "error_register": f"0x{register:02X}",
-                                       "vendor": vendor.hex()}
+            return f"EMCY {d.joint}", {
+                "error_code": f"0x{code:04X}",
+                "error_register": f"0x{register:02X}",
+                "vendor": vendor.hex(),
+            }
         if kind == "HEARTBEAT":
             if len(data) != 1:
                 raise ValueError(f"{len(data)} bytes, expected 1")
@@ -164,17 +174,23 @@ class LogDecoder:
             if len(data) != mit.COMMAND_LEN:
                 raise ValueError(f"{len(data)} bytes, expected {mit.COMMAND_LEN}")
             p, v, kp, kd, t = mit.unpack_command(data, extra.ranges)
-            return f"MIT_COMMAND {d.joint}", {"position_rad": extra.motor_to_position(p),
-                                             "velocity_rad_s": extra.motor_to_velocity(v), "kp": kp, "kd": kd,
-                                             "torque_nm": extra.motor_to_torque(t)}
+            return f"MIT_COMMAND {d.joint}", {
+                "position_rad": extra.motor_to_position(p),
+                "velocity_rad_s": extra.motor_to_velocity(v),
+                "kp": kp,
+                "kd": kd,
+                "torque_nm": extra.motor_to_torque(t),
+            }
         if len(data) != mit.REPLY_LEN:
             raise ValueError(f"{len(data)} bytes, expected {mit.REPLY_LEN}")
         drive = d[data[0]]
         s = mit.MitScaling.from_drive(drive)
         _, p, v, t = mit.unpack_reply(data, s.ranges)
-        return f"MIT_REPLY {drive.joint}", {"position_rad": s.motor_to_position(p),
-                                            "velocity_rad_s": s.motor_to_velocity(v),
-                                            "torque_nm": s.motor_to_torque(t)}
+        return f"MIT_REPLY {drive.joint}", {
+            "position_rad": s.motor_to_position(p),
+            "velocity_rad_s": s.motor_to_velocity(v),
+            "torque_nm": s.motor_to_torque(t),
+        }
 
 
 ACCEPTED_FORMATS = (

@@ -61,9 +61,7 @@ def uint_to_float(u: int, lo: float, hi: float, bits: int) -> float:
     return u * (hi - lo) / ((1 << bits) - 1) + lo
 
 
-def pack_command(
-    buf: bytearray, p: float, v: float, kp: float, kd: float, t: float, r: MitRanges
-) -> bytearray:
+def pack_command(buf: bytearray, p: float, v: float, kp: float, kd: float, t: float, r: MitRanges) -> bytearray:
     """Fill an 8-byte buffer with a command (motor-side values)."""
     pi = float_to_uint(p, r.p_min, r.p_max, P_BITS)
     vi = float_to_uint(v, r.v_min, r.v_max, V_BITS)
@@ -153,7 +151,7 @@ class MitScaling:
     ranges: MitRanges
 
     @classmethod
-    def from_drive(cls, drive) -> "MitScaling":
+    def from_drive(cls, drive) -> MitScaling:
         """From any object with direction, offset_rad, mit_ranges (a DriveConfig)."""
         return cls(drive.direction, drive.offset_rad, drive.mit_ranges)
 

@@ -15,9 +15,9 @@ from __future__ import annotations
 import os
 import socket
 import struct
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
 
 BUSES = ("auto", "socketcan", "udp_multicast", "virtual")
 ARPHRD_CAN = 280  # /sys/class/net/<if>/type of CAN and vcan links
@@ -70,14 +70,20 @@ def af_can_available() -> str | None:
     return None
 
 
-def multicast_loops_back(group: str = MULTICAST_GROUP_PREFIX + "250", port: int = 43199, timeout_s: float = 0.3) -> str | None:
+def multicast_loops_back(
+    group: str = MULTICAST_GROUP_PREFIX + "250", port: int = 43199, timeout_s: float = 0.3
+) -> str | None:
     """None if an IPv4 multicast datagram sent on this host comes back to a member socket, else why not."""
     rx = tx = None
     try:
         rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
         rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         rx.bind(("", port))
-        rx.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, struct.pack("4s4s", socket.inet_aton(group), socket.inet_aton("0.0.0.0")))
+        rx.setsockopt(
+            socket.IPPROTO_IP,
+            socket.IP_ADD_MEMBERSHIP,
+            struct.pack("4s4s", socket.inet_aton(group), socket.inet_aton("0.0.0.0")),
+        )
         rx.settimeout(timeout_s)
         tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
         tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
@@ -88,8 +94,8 @@ def multicast_loops_back(group: str = MULTICAST_GROUP_PREFIX + "250", port: int 
             data, _ = rx.recvfrom(64)
             if data == token:
                 return None
-    except socket.timeout:
-        return "a multicast datagram did not loop back (no multicast route: see notes on `ip route add 239.0.0.0/8 dev lo`)"
+    except TimeoutError:
+        return "a multicast datagram did not loop back (no multicast route: try `ip route add 239.0.0.0/8 dev lo`)"
     except OSError as exc:
         return f"multicast is not usable here ({exc})"
     finally:
@@ -138,6 +144,7 @@ def select_bus(
                 up,
             )
         return None, list(channel_names)
+
     if requested == "socketcan":
         why, up = socketcan_problem()
         if why is not None:
@@ -149,18 +156,30 @@ def select_bus(
             raise BusSelectError(f"--bus udp_multicast: {why}; use --bus virtual on this host")
         return BusChoice("udp_multicast", "requested", _channels("udp_multicast", channel_names, run_id, []), port)
     if requested == "virtual":
-        return BusChoice("virtual", "requested; plant in-process, as a thread", _channels("virtual", channel_names, run_id, []))
+        return BusChoice(
+            "virtual", "requested; plant in-process, as a thread", _channels("virtual", channel_names, run_id, [])
+        )
 
     why_not_can, up = socketcan_problem()
     if why_not_can is None:
-        return BusChoice("socketcan", f"auto: SocketCAN links {', '.join(up[: len(channel_names)])} are up",
-                         _channels("socketcan", channel_names, run_id, up))
+        return BusChoice(
+            "socketcan",
+            f"auto: SocketCAN links {', '.join(up[: len(channel_names)])} are up",
+            _channels("socketcan", channel_names, run_id, up),
+        )
     why_not_mc = multicast()
     if why_not_mc is None:
-        return BusChoice("udp_multicast", f"auto: no SocketCAN, {why_not_can}; IPv4 multicast works on this host",
-                         _channels("udp_multicast", channel_names, run_id, []), port)
-    return BusChoice("virtual", f"auto: no SocketCAN, {why_not_can}; no multicast, {why_not_mc}; plant in-process",
-                     _channels("virtual", channel_names, run_id, []))
+        return BusChoice(
+            "udp_multicast",
+            f"auto: no SocketCAN, {why_not_can}; IPv4 multicast works on this host",
+            _channels("udp_multicast", channel_names, run_id, []),
+            port,
+        )
+    return BusChoice(
+        "virtual",
+        f"auto: no SocketCAN, {why_not_can}; no multicast, {why_not_mc}; plant in-process",
+        _channels("virtual", channel_names, run_id, []),
+    )
 
 
 def bound_udp_ports(proc_net: Path = Path("/proc/net")) -> set[int]:
@@ -178,9 +197,14 @@ def bound_udp_ports(proc_net: Path = Path("/proc/net")) -> set[int]:
     return ports
 
 
-def sim_namespace(interface: str, channel_names: Sequence[str], run_id: int,
-                  address: Callable[[str, str], tuple[str, int]] | None = None,
-                  in_use: Callable[[], set[int]] = bound_udp_ports, tries: int = 64) -> str:
+def sim_namespace(
+    interface: str,
+    channel_names: Sequence[str],
+    run_id: int,
+    address: Callable[[str, str], tuple[str, int]] | None = None,
+    in_use: Callable[[], set[int]] = bound_udp_ports,
+    tries: int = 64,
+) -> str:
     """The channel namespace of one sim run (loop and plant open their buses under it).
 
     On udp_multicast only the port keeps runs apart: Linux hands a multicast datagram to every socket
@@ -201,5 +225,7 @@ def sim_namespace(interface: str, channel_names: Sequence[str], run_id: int,
         ports = {address(name, namespace)[1] for name in channel_names}
         if len(ports) == len(channel_names) and not ports & used:
             return namespace
-    raise BusSelectError(f"no free UDP ports for the channels {list(channel_names)} after {tries} namespaces "
-                         "(udp_multicast); stop other runs or use --bus virtual")
+    raise BusSelectError(
+        f"no free UDP ports for the channels {list(channel_names)} after {tries} namespaces "
+        "(udp_multicast); stop other runs or use --bus virtual"
+    )

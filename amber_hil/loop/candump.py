@@ -25,8 +25,12 @@ from typing import Any
 
 import can
 
-FORMATS = {".log": "candump -L text", ".asc": "Vector ASCII", ".blf": "Vector BLF",
-           ".mf4": "ASAM MDF 4 (needs asammdf)"}
+FORMATS = {
+    ".log": "candump -L text",
+    ".asc": "Vector ASCII",
+    ".blf": "Vector BLF",
+    ".mf4": "ASAM MDF 4 (needs asammdf)",
+}
 ROTATING = (".log", ".asc", ".blf")  # what can.SizedRotatingLogger rotates
 MAX_MB_LIMIT = 100_000
 
@@ -40,17 +44,23 @@ def check_candump(path: Path, max_mb: float | None) -> None:
     suffix = path.suffix.lower()
     accepted = ", ".join(f"{s} ({what})" for s, what in FORMATS.items())
     if suffix not in FORMATS:
-        raise CandumpError(f"--candump {path}: the suffix {suffix or '(none)'!r} names no CAN log format we write; "
-                           f"use one of {accepted}")
+        raise CandumpError(
+            f"--candump {path}: the suffix {suffix or '(none)'!r} names no CAN log format we write; "
+            f"use one of {accepted}"
+        )
     if suffix == ".mf4" and importlib.util.find_spec("asammdf") is None:
-        raise CandumpError(f"--candump {path}: python-can writes MF4 through asammdf, which is not installed "
-                           "(pip install 'amber-hil[mf4]'), or use .blf")
+        raise CandumpError(
+            f"--candump {path}: python-can writes MF4 through asammdf, which is not installed "
+            "(pip install 'amber-hil[mf4]'), or use .blf"
+        )
     if max_mb is not None:
         if not 0 < max_mb <= MAX_MB_LIMIT:
             raise CandumpError(f"--candump-max-mb must be > 0 and <= {MAX_MB_LIMIT} (MB per file), got {max_mb:g}")
         if suffix not in ROTATING:
-            raise CandumpError(f"--candump-max-mb: python-can rotates only {', '.join(ROTATING)} logs, "
-                               f"not {suffix}; log to .blf to rotate")
+            raise CandumpError(
+                f"--candump-max-mb: python-can rotates only {', '.join(ROTATING)} logs, "
+                f"not {suffix}; log to .blf to rotate"
+            )
 
 
 def rotated_files(path: Path | str) -> list[Path]:
@@ -99,8 +109,20 @@ class CandumpWriter:
         self._thread.start()
 
     def push(self, t: float, channel: str, msg: can.Message, rx: bool) -> None:
-        self._append((t, channel, msg.arbitration_id, bytes(msg.data), msg.is_fd, msg.bitrate_switch,
-                      msg.is_extended_id, msg.is_error_frame, msg.is_remote_frame, rx))
+        self._append(
+            (
+                t,
+                channel,
+                msg.arbitration_id,
+                bytes(msg.data),
+                msg.is_fd,
+                msg.bitrate_switch,
+                msg.is_extended_id,
+                msg.is_error_frame,
+                msg.is_remote_frame,
+                rx,
+            )
+        )
 
     def wrap(self, buses: Mapping[str, can.BusABC]) -> dict[str, RecordingBus]:
         return {name: RecordingBus(bus, name, self) for name, bus in buses.items()}
@@ -110,8 +132,20 @@ class CandumpWriter:
         write = self._writer.on_message_received
         while q:
             t, ch, cob, data, fd, brs, ext, err, rtr, rx = q.popleft()
-            write(can.Message(timestamp=t, channel=ch, arbitration_id=cob, data=data, is_fd=fd, bitrate_switch=brs,
-                              is_extended_id=ext, is_error_frame=err, is_remote_frame=rtr, is_rx=rx))
+            write(
+                can.Message(
+                    timestamp=t,
+                    channel=ch,
+                    arbitration_id=cob,
+                    data=data,
+                    is_fd=fd,
+                    bitrate_switch=brs,
+                    is_extended_id=ext,
+                    is_error_frame=err,
+                    is_remote_frame=rtr,
+                    is_rx=rx,
+                )
+            )
             self.frames += 1
 
     def _drain_loop(self) -> None:

@@ -13,8 +13,8 @@ timeout (a plant that is computing is not late; a plant that has gone is).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 MODES = ("lockstep", "realtime")
 

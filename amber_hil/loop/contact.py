@@ -31,7 +31,6 @@ no base velocity estimate enters):
 - never a contact while its lowest point is estimated more than `max_height_m` above the ground.
 """
 
-
 from __future__ import annotations
 
 import numpy as np
@@ -44,10 +43,19 @@ _SAGITTAL = np.array([0, 2, 4])
 
 
 class ContactEstimator:
-    def __init__(self, robot: RobotDescription, on_n: float = 40.0, off_n: float = 15.0,
-                 max_height_m: float = 0.02, lift_m: float = 0.002, touch_m: float = 2.0e-5,
-                 separation_mps: float = 0.008, settle_ticks: int = 2, rest_band_m: float = 3.0e-4,
-                 rest_mps: float = 0.005) -> None:
+    def __init__(
+        self,
+        robot: RobotDescription,
+        on_n: float = 40.0,
+        off_n: float = 15.0,
+        max_height_m: float = 0.02,
+        lift_m: float = 0.002,
+        touch_m: float = 2.0e-5,
+        separation_mps: float = 0.008,
+        settle_ticks: int = 2,
+        rest_band_m: float = 3.0e-4,
+        rest_mps: float = 0.005,
+    ) -> None:
         self.robot = robot
         self.model = robot.model
         self.data = robot.new_data()
@@ -93,7 +101,7 @@ class ContactEstimator:
         pin.updateFramePlacements(model, data)
         for i, fid in enumerate(self.sole):
             self._J6[:] = pin.getFrameJacobian(model, data, fid, _LWA)
-            self._JT[:, 3 * i:3 * i + 3] = self._J6[_SAGITTAL].T
+            self._JT[:, 3 * i : 3 * i + 3] = self._J6[_SAGITTAL].T
             p = data.oMf[fid].translation
             self.sole_x[i], self.sole_height[i] = p[0], p[2]
             toe, heel = self.edges[i]
@@ -127,8 +135,9 @@ class ContactEstimator:
                 # Touchdown: back at the ground (kinematics see the landing the tick it happens;
                 # the torques only once the controller has reacted to it) or loaded, and not leaving.
                 stopped_near = height < self.rest_band_m and abs(rising) < self.rest_mps
-                self.contact[i] = rising < self.separation_mps and (height < self.touch_m or stopped_near
-                                                                     or fz > self.on_n)
+                self.contact[i] = rising < self.separation_mps and (
+                    height < self.touch_m or stopped_near or fz > self.on_n
+                )
         if self._both_down >= self.settle_ticks and self.contact[0] and self.contact[1]:
             # Two flat soles on the ground do not move apart: the one rising relative to the other
             # has left it (the trailing foot after a touchdown impulse, a swing foot lifting). Not

@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from amber_hil.controller.types import ControlResult, RobotState, Setpoints
+from amber_hil.drivers.cia402 import NmtCommand, State
 from amber_hil.loop.clock import LoopClock
 from amber_hil.loop.contact import ContactEstimator
 from amber_hil.loop.modes import Mode, ModeMachine
@@ -37,8 +39,6 @@ from amber_hil.loop.safety import SafetyMonitor
 from amber_hil.loop.settings import LoopSettings
 from amber_hil.loop.summary import RunSummary
 from amber_hil.robot.description import N_BASE, RobotDescription
-from amber_hil.controller.types import ControlResult, RobotState, Setpoints
-from amber_hil.drivers.cia402 import NmtCommand, State
 
 log = logging.getLogger("amber_hil.loop")
 
@@ -48,8 +48,14 @@ log = logging.getLogger("amber_hil.loop")
 SAFE_STOP_CYCLES = 200
 SAFE_STOP_S = 0.5
 SAFE_STOP_WALL_S = 3.0
-_STOPPED = (int(State.QUICK_STOP_ACTIVE), int(State.SWITCH_ON_DISABLED), int(State.FAULT),
-            int(State.FAULT_REACTION_ACTIVE), int(State.READY_TO_SWITCH_ON), int(State.SWITCHED_ON))
+_STOPPED = (
+    int(State.QUICK_STOP_ACTIVE),
+    int(State.SWITCH_ON_DISABLED),
+    int(State.FAULT),
+    int(State.FAULT_REACTION_ACTIVE),
+    int(State.READY_TO_SWITCH_ON),
+    int(State.SWITCHED_ON),
+)
 
 
 MODE_CODES = {m: i for i, m in enumerate(Mode)}
@@ -189,8 +195,10 @@ class HilLoop:
         s.stopped_by = self.stopped_by
         s.timing.overruns = self.clock.overruns
         s.timing.skipped_periods = self.clock.skipped_periods
-        s.modes = [{"t": round(h.t, 6), "from": h.source.value, "to": h.target.value, "reason": h.reason}
-                   for h in self.modes.history]
+        s.modes = [
+            {"t": round(h.t, 6), "from": h.source.value, "to": h.target.value, "reason": h.reason}
+            for h in self.modes.history
+        ]
         for e in self.gait_sets:
             if e["status"] == "held":
                 e["reason"] += "; not applied: the run ended before the robot stood before another walk"
@@ -275,8 +283,12 @@ class HilLoop:
         stale = fb.stale_cycles
         if int(stale.max()) >= budget:
             i = int(np.argmax(stale))
-            self._fault("feedback", f"no feedback from drive {names[i]} for {int(stale[i])} cycles (budget {budget})",
-                        "fault", t)
+            self._fault(
+                "feedback",
+                f"no feedback from drive {names[i]} for {int(stale[i])} cycles (budget {budget})",
+                "fault",
+                t,
+            )
             return
         self._imu_stale = 0 if fb.imu_fresh else self._imu_stale + 1
         if self._imu_stale >= budget:
@@ -289,21 +301,31 @@ class HilLoop:
         if mode is Mode.ENABLING:
             if (states == int(State.FAULT)).any():
                 i = int(np.argmax(states == int(State.FAULT)))
-                self._fault(f"drive {names[i]}", f"drive {names[i]} in FAULT while enabling (statusword "
-                            f"0x{int(fb.statusword[i]):04X})", "fault", t)
+                self._fault(
+                    f"drive {names[i]}",
+                    f"drive {names[i]} in FAULT while enabling (statusword 0x{int(fb.statusword[i]):04X})",
+                    "fault",
+                    t,
+                )
             elif self.bus.all_enabled:
                 self.smoother.reset(fb.position, np.zeros_like(fb.velocity))
                 self._to(Mode.STANDING, "all drives in operation enabled", t)
             elif t - self.mode_since > self.settings.enable_timeout_s:
                 late = [f"{n} {State(int(v)).name}" for n, v in zip(names, states) if v != int(State.OPERATION_ENABLED)]
-                self._fault("drives", f"not enabled within {self.settings.enable_timeout_s} s: {', '.join(late)}",
-                            "fault", t)
+                self._fault(
+                    "drives", f"not enabled within {self.settings.enable_timeout_s} s: {', '.join(late)}", "fault", t
+                )
         elif mode in (Mode.STANDING, Mode.WALKING) and not self.limp:
             off = states != int(State.OPERATION_ENABLED)
             if off.any():
                 i = int(np.argmax(off))
-                self._fault(f"drive {names[i]}", f"drive {names[i]} left operation enabled: now "
-                            f"{State(int(states[i])).name} (statusword 0x{int(fb.statusword[i]):04X})", "fault", t)
+                self._fault(
+                    f"drive {names[i]}",
+                    f"drive {names[i]} left operation enabled: now "
+                    f"{State(int(states[i])).name} (statusword 0x{int(fb.statusword[i]):04X})",
+                    "fault",
+                    t,
+                )
 
     def _record_emcy(self, fb: Any, t: float) -> bool:
         """Every drive with a new EMCY since the last look becomes a fault entry; True if there was one."""
@@ -313,7 +335,9 @@ class HilLoop:
             return False
         names = self.robot.joint_names
         for i in np.flatnonzero(changed):
-            self._fault(f"drive {names[i]}", f"EMCY 0x{int(fb.emcy_code[i]):04X} from the node of {names[i]}", "fault", t)
+            self._fault(
+                f"drive {names[i]}", f"EMCY 0x{int(fb.emcy_code[i]):04X} from the node of {names[i]}", "fault", t
+            )
         self._emcy_seen[:] = fb.emcy_count
         return True
 
@@ -323,7 +347,9 @@ class HilLoop:
         # Base from the feet believed on the ground (last tick's contact estimate), then contact anew
         # from the drives' torques and the kinematics (loop.contact): no force sensor, no truth.
         c = self.contacts.contact
-        self.estimator.update(t, fb.position, fb.velocity, fb.imu_pitch, fb.imu_rate, (bool(c[0]), bool(c[1])), self.state)
+        self.estimator.update(
+            t, fb.position, fb.velocity, fb.imu_pitch, fb.imu_rate, (bool(c[0]), bool(c[1])), self.state
+        )
         if self._seen_feedback:
             qdd = self.result.acceleration if self.result is not None and self.phase is not None else None
             before_l, before_r = bool(c[0]), bool(c[1])
@@ -402,8 +428,12 @@ class HilLoop:
         s = self.summary
         s.qp_time.record(r.solve_time_s * 1e6)
         if self.controller.faulted:
-            self._fault("qp", f"controller fault: QP status {r.status!r} after "
-                        f"{self.controller.counters.fallbacks} fallbacks", "fault", t)
+            self._fault(
+                "qp",
+                f"controller fault: QP status {r.status!r} after {self.controller.counters.fallbacks} fallbacks",
+                "fault",
+                t,
+            )
             return
         why = self.safety.torque(r.torque, "commanded")
         if why is not None:
@@ -447,8 +477,13 @@ class HilLoop:
         """An operator `set` (validated by amber_hil.ops against GAIT_PARAMETERS): refused in FAULT /
         DISABLED and by hold / limp (no gait), otherwise held and applied at the next safe point:
         STANDING before the walk (`_apply_gait`), never during a walk or its final stand."""
-        entry = {"id": command.id, "t_received": round(t, 6), "params": dict(command.params),
-                 "status": "held", "mode_received": self.modes.mode.value}
+        entry = {
+            "id": command.id,
+            "t_received": round(t, 6),
+            "params": dict(command.params),
+            "status": "held",
+            "mode_received": self.modes.mode.value,
+        }
         self.gait_sets.append(entry)
         if self.modes.terminal:
             self._gait_outcome(entry, "refused", t, f"the loop is in {self.modes.mode.value}: no walk will follow")
@@ -460,7 +495,9 @@ class HilLoop:
             self._gait_outcome(entry, "held", t, "standing: applied at the next tick, before the walk starts")
         else:
             where = "STANDING after the walk" if self.modes.mode is Mode.STANDING else self.modes.mode.value
-            self._gait_outcome(entry, "held", t, f"received in {where}: applied when the robot next stands before a walk")
+            self._gait_outcome(
+                entry, "held", t, f"received in {where}: applied when the robot next stands before a walk"
+            )
 
     def _gait_outcome(self, entry: dict, status: str, t: float, reason: str) -> None:
         entry["status"] = status
@@ -497,12 +534,23 @@ class HilLoop:
             e["t_applied"] = round(t, 6)
             e["rebuild_ms"] = round(rebuild_ms, 3)
             e["rebuild_overran_period"] = overran
-            self._gait_outcome(e, "applied", t, f"new {self.controller_name} controller with gait {params} "
-                               f"built in {rebuild_ms:.1f} ms"
-                               + (f" (longer than the {self.clock.period_s * 1e3:g} ms period: "
-                                  + ("the clock counts the overrun; the drives hold the squat meanwhile)"
-                                     if self.clock.realtime else "lockstep: the plant waits for the next SYNC)")
-                                  if overran else ""))
+            self._gait_outcome(
+                e,
+                "applied",
+                t,
+                f"new {self.controller_name} controller with gait {params} "
+                f"built in {rebuild_ms:.1f} ms"
+                + (
+                    f" (longer than the {self.clock.period_s * 1e3:g} ms period: "
+                    + (
+                        "the clock counts the overrun; the drives hold the squat meanwhile)"
+                        if self.clock.realtime
+                        else "lockstep: the plant waits for the next SYNC)"
+                    )
+                    if overran
+                    else ""
+                ),
+            )
         self.summary.extra["gait"] = _gait_dict(gait)
 
     # ------------------------------------------------------------------------------ telemetry, ops
@@ -666,16 +714,27 @@ class HilLoop:
                 for i in range(n)
             }
             if unconfirmed:
-                s.add_fault(self.clock.time_s, "drives", "quick stop not confirmed by " + ", ".join(
-                    f"{names[i]} (last seen {State(int(fb.state[i])).name})" for i in np.flatnonzero(~confirmed))
-                    + "; NMT stop sent to their nodes")
+                s.add_fault(
+                    self.clock.time_s,
+                    "drives",
+                    "quick stop not confirmed by "
+                    + ", ".join(
+                        f"{names[i]} (last seen {State(int(fb.state[i])).name})" for i in np.flatnonzero(~confirmed)
+                    )
+                    + "; NMT stop sent to their nodes",
+                )
                 self._nmt_stop(np.flatnonzero(~confirmed))
         except BaseException as exc:  # noqa: BLE001 (the bus itself failed: report, do not mask the first error)
             s.extra["quick_stop_confirmed"] = False
             s.add_fault(self.clock.time_s, "bus", f"quick stop could not be sent: {exc!r}")
         if self.modes.mode is Mode.STOPPING:
-            self._to(Mode.DISABLED, "every drive in quick stop" if s.extra.get("quick_stop_confirmed")
-                     else "quick stop requested (not confirmed by every drive)", self.clock.time_s)
+            self._to(
+                Mode.DISABLED,
+                "every drive in quick stop"
+                if s.extra.get("quick_stop_confirmed")
+                else "quick stop requested (not confirmed by every drive)",
+                self.clock.time_s,
+            )
 
     def _nmt_stop(self, indices: np.ndarray) -> None:
         """NMT stop to the nodes of the drives at `indices` (the bus sends it on every channel with

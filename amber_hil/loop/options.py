@@ -57,11 +57,16 @@ class Disturbances:
             "mass_scale": self.mass_scale,
             "frame_loss": self.frame_loss,
             "sensor_noise": self.sensor_noise,
-            "ground_step": None if self.ground_step is None else {"x_m": self.ground_step.x_m, "height_m": self.ground_step.height_m},
+            "ground_step": None
+            if self.ground_step is None
+            else {"x_m": self.ground_step.x_m, "height_m": self.ground_step.height_m},
             "friction": self.friction,
-            "joint_friction": None if self.joint_friction is None else {
+            "joint_friction": None
+            if self.joint_friction is None
+            else {
                 "viscous_nms_per_rad": self.joint_friction.viscous_nms_per_rad,
-                "coulomb_nm": self.joint_friction.coulomb_nm},
+                "coulomb_nm": self.joint_friction.coulomb_nm,
+            },
             "delay_cycles": self.delay_cycles,
         }
 
@@ -158,8 +163,9 @@ def parse_friction(text: str) -> float:
 def parse_joint_friction(text: str) -> JointFriction:
     viscous, coulomb = _pair("--joint-friction", text, "VISCOUS,COULOMB (N*m*s/rad, N*m)")
     if not (0.0 <= viscous <= 50.0 and 0.0 <= coulomb <= 30.0):
-        raise OptionError(f"--joint-friction: viscous within 0..50 N*m*s/rad and Coulomb within 0..30 N*m, "
-                          f"got {text!r}")
+        raise OptionError(
+            f"--joint-friction: viscous within 0..50 N*m*s/rad and Coulomb within 0..30 N*m, got {text!r}"
+        )
     return JointFriction(viscous, coulomb)
 
 
@@ -217,6 +223,10 @@ def validate(options: RunOptions) -> RunOptions:
         raise OptionError("--candump-max-mb sizes the --candump log: give --candump PATH too")
     if options.spawn and options.connect:
         raise OptionError("--spawn and --connect are two sinks for the same viewer: give one")
-    if options.connect is not None and not options.connect.startswith(("rerun+http://", "rerun://", "http://", "rerun+https://")):
-        raise OptionError(f"--connect takes a Rerun gRPC URL like rerun+http://HOST:9876/proxy, got {options.connect!r}")
+    if options.connect is not None and not options.connect.startswith(
+        ("rerun+http://", "rerun://", "http://", "rerun+https://")
+    ):
+        raise OptionError(
+            f"--connect takes a Rerun gRPC URL like rerun+http://HOST:9876/proxy, got {options.connect!r}"
+        )
     return options

@@ -44,10 +44,15 @@ class Parts:
         try:
             if self.telemetry is not None:
                 stats = self.telemetry.close()
-                report = {"rows_recorded": stats.rows_recorded, "rows_logged": stats.rows_logged,
-                          "rows_dropped": stats.rows_dropped, "blocks": stats.blocks,
-                          "block_log_ms_p50": stats.block_log_ms(50), "block_log_ms_p99": stats.block_log_ms(99),
-                          "error": stats.error}
+                report = {
+                    "rows_recorded": stats.rows_recorded,
+                    "rows_logged": stats.rows_logged,
+                    "rows_dropped": stats.rows_dropped,
+                    "blocks": stats.blocks,
+                    "block_log_ms_p50": stats.block_log_ms(50),
+                    "block_log_ms_p99": stats.block_log_ms(99),
+                    "error": stats.error,
+                }
         finally:
             if self.ops is not None:
                 self.ops.close()
@@ -66,11 +71,11 @@ def build_parts(
     interface: str | None,
     stop_request: threading.Event,
 ) -> Parts:
-    from amber_hil.estimator import StateEstimator
     from amber_hil.controller.setpoints import SetpointConverter, drive_gains
     from amber_hil.controller.smoothing import SetpointSmoother
     from amber_hil.drivers.actuator_bus import ActuatorBus
     from amber_hil.drivers.bus import open_buses
+    from amber_hil.estimator import StateEstimator
 
     robot = app.robot
     controller = None
@@ -81,10 +86,14 @@ def build_parts(
         controller = make_controller(options.controller, robot, app.controller_config())
         converter = SetpointConverter(robot, drive_gains(robot, app.file.drives), app.period_s, app.setpoints)
     smoother = SetpointSmoother(app.smoothing, app.period_s)
-    clock = LoopClock(ClockSettings(
-        mode=options.mode, rate_hz=app.rate_hz, feedback_fraction=app.loop.feedback_fraction,
-        lockstep_timeout_s=app.loop.lockstep_timeout_s,
-    ))
+    clock = LoopClock(
+        ClockSettings(
+            mode=options.mode,
+            rate_hz=app.rate_hz,
+            feedback_fraction=app.loop.feedback_fraction,
+            lockstep_timeout_s=app.loop.lockstep_timeout_s,
+        )
+    )
     try:
         buses = open_buses(app.can, interface, namespace)
     except (OSError, ImportError, can.CanError) as exc:
@@ -116,12 +125,24 @@ def build_parts(
         from amber_hil.drivers.drive_objects import drive_parameters
 
         loop = HilLoop(
-            robot=robot, settings=app.loop, clock=clock, bus=bus, controller_name=options.controller,
-            controller=controller, estimator=StateEstimator(robot), converter=converter, smoother=smoother,
-            summary=summary, steps=options.steps_requested,
+            robot=robot,
+            settings=app.loop,
+            clock=clock,
+            bus=bus,
+            controller_name=options.controller,
+            controller=controller,
+            estimator=StateEstimator(robot),
+            converter=converter,
+            smoother=smoother,
+            summary=summary,
+            steps=options.steps_requested,
             duration_s=options.duration_s if options.walking else options.static_duration_s,
-            stop_request=stop_request, rt=rt_settings(app.loop), telemetry=telemetry, ops=ops,
-            wait_for_start=ops is not None and not options.plant, bus_load_pct=_bus_load(app),
+            stop_request=stop_request,
+            rt=rt_settings(app.loop),
+            telemetry=telemetry,
+            ops=ops,
+            wait_for_start=ops is not None and not options.plant,
+            bus_load_pct=_bus_load(app),
             drive_parameters=drive_parameters(app.can, robot.limits.torque_nm),
         )
     except BaseException:
@@ -148,9 +169,13 @@ def _telemetry(options: RunOptions, app: AppConfig):
     if step is not None:
         ground = np.array([[-1.0, 0.0], [step.x_m, 0.0], [step.x_m, step.height_m], [50.0, step.height_m]])
     recorder = TelemetryRecorder(
-        app.robot, TelemetrySinks(rrd=options.rrd, spawn=options.spawn, connect=options.connect),
-        TelemetryConfig(horizon=app.file.mpc.n), channel_names=[c.name for c in app.can.channels],
-        mode_names=MODE_NAMES, ground=ground, period_s=app.period_s,
+        app.robot,
+        TelemetrySinks(rrd=options.rrd, spawn=options.spawn, connect=options.connect),
+        TelemetryConfig(horizon=app.file.mpc.n),
+        channel_names=[c.name for c in app.can.channels],
+        mode_names=MODE_NAMES,
+        ground=ground,
+        period_s=app.period_s,
         recording_name=f"amber-hil {'sim' if options.plant else 'run'} {options.controller}",
     )
     recorder.start()

@@ -30,11 +30,22 @@ class PlantStartError(RuntimeError):
     """The plant did not come up; the message carries its last lines of output."""
 
 
-def plant_argv(options: RunOptions, interface: str, namespace: str, rate_hz: float,
-               summary_path: Path | None = None) -> list[str]:
+def plant_argv(
+    options: RunOptions, interface: str, namespace: str, rate_hz: float, summary_path: Path | None = None
+) -> list[str]:
     d = options.disturbances
-    argv = ["--bus", interface, "--namespace", namespace, "--mode", options.mode, "--rate", repr(float(rate_hz)),
-            "--seed", str(options.seed)]
+    argv = [
+        "--bus",
+        interface,
+        "--namespace",
+        namespace,
+        "--mode",
+        options.mode,
+        "--rate",
+        repr(float(rate_hz)),
+        "--seed",
+        str(options.seed),
+    ]
     if summary_path is not None:
         argv += ["--summary", str(summary_path)]
     if options.config is not None:
@@ -74,8 +85,14 @@ class PlantThread:
         built = build(args)
         self._buses = open_buses(built["spec"], built["can"])
         self.process = PlantProcess(
-            built["robot"], built["can"], self._buses, mode=args.mode, plant=built["plant"],
-            drive_config=built["drives"], seed=args.seed, rate_hz=args.rate,
+            built["robot"],
+            built["can"],
+            self._buses,
+            mode=args.mode,
+            plant=built["plant"],
+            drive_config=built["drives"],
+            seed=args.seed,
+            rate_hz=args.rate,
         )
         self.description = "plant thread (in-process virtual bus)"
 
@@ -105,18 +122,33 @@ class PlantSubprocess:
 
     def start(self) -> None:
         read_end, write_end = os.pipe()
-        cmd = [sys.executable, "-c", "import sys; from amber_hil.cli import main; sys.exit(main(sys.argv[1:]))",
-               "plant", *self.argv, "--summary", f"/dev/fd/{write_end}"]
+        cmd = [
+            sys.executable,
+            "-c",
+            "import sys; from amber_hil.cli import main; sys.exit(main(sys.argv[1:]))",
+            "plant",
+            *self.argv,
+            "--summary",
+            f"/dev/fd/{write_end}",
+        ]
         env = dict(os.environ, RERUN_ANALYTICS="0")
         try:
-            self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                         stderr=subprocess.PIPE, text=True, env=env, start_new_session=True,
-                                         pass_fds=(write_end,))
+            self.proc = subprocess.Popen(
+                cmd,
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+                text=True,
+                env=env,
+                start_new_session=True,
+                pass_fds=(write_end,),
+            )
         finally:
             os.close(write_end)  # the plant holds the only write end: EOF when it exits
         summary_pipe = os.fdopen(read_end, "r")
-        self._summary_reader = threading.Thread(target=self._read_summary, args=(summary_pipe,),
-                                                name="plant-summary", daemon=True)
+        self._summary_reader = threading.Thread(
+            target=self._read_summary, args=(summary_pipe,), name="plant-summary", daemon=True
+        )
         self._summary_reader.start()
         self._reader = threading.Thread(target=self._read, name="plant-stderr", daemon=True)
         self._reader.start()
@@ -133,7 +165,7 @@ class PlantSubprocess:
             line = line.rstrip("\n")
             self._lines.append(line)
             if line.startswith(READY_PREFIX) and not self._ready.is_set():
-                self._ready_line = line[len(READY_PREFIX):].strip()
+                self._ready_line = line[len(READY_PREFIX) :].strip()
                 self._ready.set()
         self._ready.set()  # EOF: the process ended; start() looks at poll()
 

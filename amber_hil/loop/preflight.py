@@ -27,7 +27,9 @@ def check_rate_fits_substep(rate_hz: float, substep_s: float, flag: str) -> None
     substeps = period / substep_s
     if abs(substeps - round(substeps)) <= 1e-6 and round(substeps) >= 1:
         return
-    fitting = ", ".join(f"{1.0 / (k * substep_s):g}" for k in _FITTING_MULTIPLES if 10 <= 1.0 / (k * substep_s) <= 10000)
+    fitting = ", ".join(
+        f"{1.0 / (k * substep_s):g}" for k in _FITTING_MULTIPLES if 10 <= 1.0 / (k * substep_s) <= 10000
+    )
     raise PreflightError(
         f"{flag} {rate_hz:g} Hz gives a {period * 1e3:g} ms period, not a whole number of the plant's "
         f"{substep_s * 1e3:g} ms physics steps (plant file [physics] timestep_s); rates that fit: {fitting} Hz"
@@ -76,8 +78,10 @@ def sim_realtime_rate(file_rate_hz: float, interface: str) -> tuple[float, str |
     if interface == "socketcan" or file_rate_hz <= SIM_REALTIME_MAX_DEFAULT_RATE_HZ:
         return file_rate_hz, None
     rate = SIM_REALTIME_MAX_DEFAULT_RATE_HZ
-    return rate, (f"{rate:g} Hz, not the robot file's {file_rate_hz:g} Hz: a simulated {interface} bus on a shared "
-                  "host cannot carry more in realtime (give --rate to choose)")
+    return rate, (
+        f"{rate:g} Hz, not the robot file's {file_rate_hz:g} Hz: a simulated {interface} bus on a shared "
+        "host cannot carry more in realtime (give --rate to choose)"
+    )
 
 
 def sim_realtime_stale_budget(cycles: int, rate_hz: float, interface: str, explicit: bool) -> tuple[int, str | None]:
@@ -89,12 +93,15 @@ def sim_realtime_stale_budget(cycles: int, rate_hz: float, interface: str, expli
     floor = math.ceil(SIM_REALTIME_STALE_FLOOR_S * rate_hz - 1e-9)
     if floor <= cycles:
         return cycles, None
-    return floor, (f"stale-feedback budget {floor} cycles ({SIM_REALTIME_STALE_FLOOR_S * 1e3:g} ms) instead of "
-                   f"{cycles} on {interface} (set [loop] stale_budget_cycles to choose)")
+    return floor, (
+        f"stale-feedback budget {floor} cycles ({SIM_REALTIME_STALE_FLOOR_S * 1e3:g} ms) instead of "
+        f"{cycles} on {interface} (set [loop] stale_budget_cycles to choose)"
+    )
 
 
-def sim_realtime_rpdo_timeout(timeout_ms: int, stale_budget_s: float, interface: str,
-                              explicit: bool) -> tuple[int, str | None]:
+def sim_realtime_rpdo_timeout(
+    timeout_ms: int, stale_budget_s: float, interface: str, explicit: bool
+) -> tuple[int, str | None]:
     """The RPDO deadline written to the drives (0x1400:05) for a sim run: `[can] rpdo_timeout_ms`, for a
     realtime run over a non-kernel transport at least twice the stale floor and the loop's stale budget,
     unless the robot file sets it itself: the drives must tolerate the scheduling jitter the master
@@ -105,5 +112,7 @@ def sim_realtime_rpdo_timeout(timeout_ms: int, stale_budget_s: float, interface:
     floor = min(0xFFFF, math.ceil(2 * max(SIM_REALTIME_STALE_FLOOR_S, stale_budget_s) * 1e3 - 1e-9))
     if explicit or interface == "socketcan" or timeout_ms == 0 or timeout_ms >= floor:
         return timeout_ms, None
-    return floor, (f"drive RPDO deadline {floor} ms instead of {timeout_ms} ms on {interface} "
-                   "(set [can] rpdo_timeout_ms to choose)")
+    return floor, (
+        f"drive RPDO deadline {floor} ms instead of {timeout_ms} ms on {interface} "
+        "(set [can] rpdo_timeout_ms to choose)"
+    )

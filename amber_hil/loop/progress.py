@@ -70,17 +70,29 @@ class Progress:
 
             console = Console(file=stream)
             self._bar = RichProgress(
-                TextColumn("[bold]{task.fields[what]}"), BarColumn(), TextColumn("sim {task.fields[sim]}"),
-                TextColumn("real-time x{task.fields[rtf]}"), TextColumn("[cyan]{task.fields[mode]}"),
-                TimeElapsedColumn(), console=console, auto_refresh=False, transient=False,
+                TextColumn("[bold]{task.fields[what]}"),
+                BarColumn(),
+                TextColumn("sim {task.fields[sim]}"),
+                TextColumn("real-time x{task.fields[rtf]}"),
+                TextColumn("[cyan]{task.fields[mode]}"),
+                TimeElapsedColumn(),
+                console=console,
+                auto_refresh=False,
+                transient=False,
             )
             self._task = self._bar.add_task("run", total=1.0, what="", sim="0.00 s", rtf="0.00", mode="")
             self._bar.start()
 
     def update(self, p: RunProgress) -> None:
         if self._bar is not None:
-            self._bar.update(self._task, completed=p.fraction, what=p.what(), sim=f"{p.sim_s:.2f} s",
-                             rtf=f"{p.realtime_factor:.2f}", mode=p.mode)
+            self._bar.update(
+                self._task,
+                completed=p.fraction,
+                what=p.what(),
+                sim=f"{p.sim_s:.2f} s",
+                rtf=f"{p.realtime_factor:.2f}",
+                mode=p.mode,
+            )
             self._bar.refresh()
         elif p.wall_s >= self._next_line:
             self.stream.write(progress_line(p) + "\n")

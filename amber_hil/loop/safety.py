@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from amber_hil.controller.types import RobotState
 from amber_hil.loop.settings import LoopSettings
 from amber_hil.robot.description import N_BASE, RobotDescription
-from amber_hil.controller.types import RobotState
 
 
 class SafetyMonitor:

@@ -49,8 +49,10 @@ def _can_summary(app: AppConfig, bus: Any, summary: RunSummary, plant: dict[str,
         # udp_multicast loops every frame back to its sender; the driver counts those in frames_rx and
         # separately as echo. rx here is what others sent, so one run counts the same on every transport.
         c["frames_rx"] -= c["echo"]
-    total = {k: sum(c[k] for c in counters.values())
-             for k in ("frames_tx", "frames_rx", "unknown", "bad_length", "late", "echo")}
+    total = {
+        k: sum(c[k] for c in counters.values())
+        for k in ("frames_tx", "frames_rx", "unknown", "bad_length", "late", "echo")
+    }
     loads = {load.channel.name: round(load.load_pct, 2) for load in layout_load(app.can)}
     out = {
         **{k: total[k] for k in ("frames_tx", "frames_rx", "unknown", "bad_length", "echo")},
@@ -63,8 +65,10 @@ def _can_summary(app: AppConfig, bus: Any, summary: RunSummary, plant: dict[str,
     }
     if plant:
         pc = plant.get("can", {})
-        out["plant"] = {k: pc.get(k) for k in ("rx", "tx", "unknown_id", "bad_length", "tx_lost", "rx_lost",
-                                               "watchdog_quick_stops", "faults")}
+        out["plant"] = {
+            k: pc.get(k)
+            for k in ("rx", "tx", "unknown_id", "bad_length", "tx_lost", "rx_lost", "watchdog_quick_stops", "faults")
+        }
     return out
 
 
@@ -95,10 +99,16 @@ class Session:
         note = "".join(f"; {n}" for n in notes)
         _say(f"bus {bus_text}; {o.controller} controller, {o.mode} at {app.rate_hz:g} Hz{note}")
         summary = RunSummary(
-            controller=o.controller, bus=interface or ",".join(sorted({c.interface for c in app.can.channels})),
-            mode=o.mode, rate_hz=app.rate_hz, steps_requested=o.steps_requested,
-            torque_limit_nm=float(app.robot.limits.torque_nm.max()), bus_reason=bus_text, seed=o.seed if o.plant else None,
-            terminal_constraints=o.terminal_constraints, duration_s=o.duration_s if o.walking else o.static_duration_s,
+            controller=o.controller,
+            bus=interface or ",".join(sorted({c.interface for c in app.can.channels})),
+            mode=o.mode,
+            rate_hz=app.rate_hz,
+            steps_requested=o.steps_requested,
+            torque_limit_nm=float(app.robot.limits.torque_nm.max()),
+            bus_reason=bus_text,
+            seed=o.seed if o.plant else None,
+            terminal_constraints=o.terminal_constraints,
+            duration_s=o.duration_s if o.walking else o.static_duration_s,
             disturbances=o.disturbances.as_dict() if o.plant else {},
         )
         loop, parts = self._build(app, summary, namespace, interface)
@@ -142,7 +152,9 @@ class Session:
             if summary.stopped_by == "completed":
                 summary.stopped_by = "fall"
         summary.extra["fall_detected_by"] = (
-            None if not summary.fell else ("plant" if summary.fall_reason and summary.fall_reason.startswith("plant") else "estimate")
+            None
+            if not summary.fell
+            else ("plant" if summary.fall_reason and summary.fall_reason.startswith("plant") else "estimate")
         )
         summary.can = _can_summary(app, parts.bus, summary, plant_summary)
         summary.rrd = parts.rrd
@@ -166,7 +178,11 @@ class Session:
         output paths, the ops endpoint, the whole robot file (the controller tables too, whatever
         the controller), and for sim the plant's own configuration and a rate it can step."""
         from amber_hil.loop.preflight import (
-            check_output_path, check_rate_fits_substep, plant_substep_s, sim_realtime_rate, sim_realtime_rpdo_timeout,
+            check_output_path,
+            check_rate_fits_substep,
+            plant_substep_s,
+            sim_realtime_rate,
+            sim_realtime_rpdo_timeout,
             sim_realtime_stale_budget,
         )
 
@@ -200,7 +216,9 @@ class Session:
             if note is not None:
                 notes.append(note)
         app = load_app_config(
-            o.config, rate_hz=rate_hz, steps=o.steps if o.walking else None,
+            o.config,
+            rate_hz=rate_hz,
+            steps=o.steps if o.walking else None,
             terminal_constraints=o.terminal_constraints,
             bus=BusOverride(interface) if interface else None,
         )
@@ -210,9 +228,14 @@ class Session:
             from amber_hil.cli.plant import build
             from amber_hil.loop.plant_runner import plant_argv
 
-            check_rate_fits_substep(app.rate_hz, plant_substep_s(o.plant_file),
-                                    "--rate" if o.rate_hz is not None else "[can] rate_hz")
-            build(build_parser().parse_args(["plant", *plant_argv(o, interface, "check", app.rate_hz, Path("unused.json"))]))
+            check_rate_fits_substep(
+                app.rate_hz, plant_substep_s(o.plant_file), "--rate" if o.rate_hz is not None else "[can] rate_hz"
+            )
+            build(
+                build_parser().parse_args(
+                    ["plant", *plant_argv(o, interface, "check", app.rate_hz, Path("unused.json"))]
+                )
+            )
             if o.mode == "realtime":
                 explicit = "stale_budget_cycles" in app.loop.model_fields_set
                 cycles, note = sim_realtime_stale_budget(app.loop.stale_budget_cycles, app.rate_hz, interface, explicit)
@@ -221,7 +244,8 @@ class Session:
                     notes.append(note)
                 explicit = "rpdo_timeout_ms" in app.file.can.model_fields_set
                 timeout_ms, note = sim_realtime_rpdo_timeout(
-                    app.can.rpdo_timeout_ms, app.loop.stale_budget_cycles / app.rate_hz, interface, explicit)
+                    app.can.rpdo_timeout_ms, app.loop.stale_budget_cycles / app.rate_hz, interface, explicit
+                )
                 if note is not None:
                     app = dataclasses.replace(app, can=dataclasses.replace(app.can, rpdo_timeout_ms=timeout_ms))
                     notes.append(note)
@@ -230,8 +254,10 @@ class Session:
             check_output_path("--rrd", RUNS_DIR / "x.rrd")
             removed = prune_runs(RUNS_DIR, o.keep_runs - 1)  # with this run, keep_runs remain
             if removed:
-                _say(f"{RUNS_DIR}/: removed the {len(removed)} oldest run(s) to keep the last {o.keep_runs} "
-                     f"(--keep-runs): {', '.join(p.name for p in removed)}")
+                _say(
+                    f"{RUNS_DIR}/: removed the {len(removed)} oldest run(s) to keep the last {o.keep_runs} "
+                    f"(--keep-runs): {', '.join(p.name for p in removed)}"
+                )
             self.options = dataclasses.replace(o, rrd=default_rrd(o))
         else:
             from amber_hil.telemetry.segments import check_folder
@@ -250,14 +276,22 @@ class Session:
         try:
             while thread.is_alive():
                 thread.join(0.2)
-                progress.update(RunProgress(loop.steps_completed, o.steps_requested, loop.clock.time_s,
-                                            None if o.walking else o.static_duration_s,
-                                            time.perf_counter() - wall0, loop.modes.mode.value))
+                progress.update(
+                    RunProgress(
+                        loop.steps_completed,
+                        o.steps_requested,
+                        loop.clock.time_s,
+                        None if o.walking else o.static_duration_s,
+                        time.perf_counter() - wall0,
+                        loop.modes.mode.value,
+                    )
+                )
         finally:
             progress.close()
 
     def _signals(self, loop):
         """SIGINT/SIGTERM become a stop request for the whole run (start-up included); returns a restorer."""
+
         def on_signal(signum, frame):  # noqa: ARG001
             loop.stop_reason = signal.Signals(signum).name
             self.stop_request.set()
@@ -275,4 +309,3 @@ class Session:
 
 def run_session(options: RunOptions) -> int:
     return Session(options).run()
-

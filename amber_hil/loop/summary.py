@@ -21,9 +21,26 @@ from amber_hil.loop.timing import LatencyHistogram, LoopTiming
 STOPPED_BY = ("completed", "fall", "fault", "estop", "signal", "duration", "operator")
 
 REQUIRED_KEYS = (
-    "controller", "bus", "mode", "rate_hz", "steps_requested", "steps_completed", "sim_time_s",
-    "wall_time_s", "fell", "fall_reason", "stopped_by", "faults", "qp", "loop", "zmp_margin_min_m",
-    "torque_max_nm", "torque_limit_nm", "can", "disturbances", "rrd",
+    "controller",
+    "bus",
+    "mode",
+    "rate_hz",
+    "steps_requested",
+    "steps_completed",
+    "sim_time_s",
+    "wall_time_s",
+    "fell",
+    "fall_reason",
+    "stopped_by",
+    "faults",
+    "qp",
+    "loop",
+    "zmp_margin_min_m",
+    "torque_max_nm",
+    "torque_limit_nm",
+    "can",
+    "disturbances",
+    "rrd",
 )
 QP_KEYS = ("solves", "failures", "fallbacks", "solve_us_p50", "solve_us_p99")
 LOOP_KEYS = ("cycle_us_p50", "cycle_us_p99", "overruns", "late_feedback")
@@ -197,8 +214,9 @@ def _quick_stop_text(s: dict[str, Any]) -> str:
         return "NOT confirmed (the bus failed)" if "quick_stop_confirmed" in s else "-"
     bad = [f"{j} {state.split()[-1]}" for j, state in drives.items() if not state.startswith("confirmed")]
     nmt = s.get("nmt_stop_sent") or {}
-    return f"NOT confirmed by {', '.join(bad)}" + ("; NMT stop sent to node(s) " + ", ".join(
-        str(v) for v in sorted(set(nmt.values()))) if nmt else "")
+    return f"NOT confirmed by {', '.join(bad)}" + (
+        "; NMT stop sent to node(s) " + ", ".join(str(v) for v in sorted(set(nmt.values()))) if nmt else ""
+    )
 
 
 def _setup_text(s: dict[str, Any]) -> str:
@@ -208,8 +226,10 @@ def _setup_text(s: dict[str, Any]) -> str:
         return "-"
     if "refused" in setup:
         return "REFUSED (see faults)"
-    return (f"{len(setup['drives'])} drive(s), {setup['sdo_transfers']} SDO transfers read back, "
-            f"{setup['wall_s'] * 1e3:.0f} ms")
+    return (
+        f"{len(setup['drives'])} drive(s), {setup['sdo_transfers']} SDO transfers read back, "
+        f"{setup['wall_s'] * 1e3:.0f} ms"
+    )
 
 
 def format_table(s: dict[str, Any]) -> str:
@@ -224,14 +244,19 @@ def format_table(s: dict[str, Any]) -> str:
         ("result", f"{'OK' if s['ok'] else 'FAILED'} ({_stopped_text(s['stopped_by'])})"),
         ("controller / bus / mode", f"{s['controller']} / {s['bus']} / {s['mode']} at {_fmt(s['rate_hz'])} Hz"),
         ("steps", f"{s['steps_completed']} of {s['steps_requested']}"),
-        ("sim time / wall time", f"{_seconds(s['sim_time_s'])} / {_seconds(s['wall_time_s'])}"
-                                 + ("" if rtf is None else f" (real-time factor {rtf:.2f})")),
+        (
+            "sim time / wall time",
+            f"{_seconds(s['sim_time_s'])} / {_seconds(s['wall_time_s'])}"
+            + ("" if rtf is None else f" (real-time factor {rtf:.2f})"),
+        ),
         ("fell", fell),
         ("quick stop", _quick_stop_text(s)),
         ("drive set-up", _setup_text(s)),
         ("faults", "; ".join(f"{f['time']:.3f} s {f['source']}: {f['reason']}" for f in s["faults"]) or "none"),
-        ("qp solves / failures / fallbacks",
-         f"{_fmt(qp['solves'])} / {_fmt(qp['failures'])} / {_fmt(qp['fallbacks'])}"),
+        (
+            "qp solves / failures / fallbacks",
+            f"{_fmt(qp['solves'])} / {_fmt(qp['failures'])} / {_fmt(qp['fallbacks'])}",
+        ),
         ("qp solve p50 / p99", f"{_us(qp['solve_us_p50'])} / {_us(qp['solve_us_p99'])}"),
         ("cycle p50 / p99", f"{_us(lp['cycle_us_p50'])} / {_us(lp['cycle_us_p99'])}"),
         ("overruns / late feedback", f"{_fmt(lp['overruns'])} / {_fmt(lp['late_feedback'])}"),

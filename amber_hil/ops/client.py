@@ -81,9 +81,11 @@ class OpsClient:
         if where is None:
             return f"nothing is listening at {self.endpoint} (no connection within {self.timeout_s:g} s)"
         if self.secure:
-            return (f"{self.endpoint} refused the TLS session: the robot's certificate must be signed by your CA "
-                    f"and name {where[0]!r}, and the robot must accept your certificate (signed by its CA, "
-                    "a client certificate, not expired)")
+            return (
+                f"{self.endpoint} refused the TLS session: the robot's certificate must be signed by your CA "
+                f"and name {where[0]!r}, and the robot must accept your certificate (signed by its CA, "
+                "a client certificate, not expired)"
+            )
         return f"something listens at {self.endpoint} but opened no Zenoh session with us (a tls/ endpoint?)"
 
     def close(self) -> None:
@@ -112,8 +114,12 @@ class OpsClient:
                 return json.loads(reply.ok.payload.to_bytes())
             except json.JSONDecodeError as exc:
                 raise OpsConnectionError(f"{key}: reply is not JSON ({exc})") from None
-        hint = ("; a secured robot answers only the certificate common names its [ops] operators (and, "
-                "for status, observers) list" if self.secure else "")
+        hint = (
+            "; a secured robot answers only the certificate common names its [ops] operators (and, "
+            "for status, observers) list"
+            if self.secure
+            else ""
+        )
         # Zenoh ends a query at once when nothing it may reach serves the key (no such robot, or the
         # robot's access control hides it), and after the timeout when a server is too slow.
         waited = time.monotonic() - sent
@@ -136,6 +142,7 @@ class OpsClient:
 
     def subscribe_state(self, callback: Callable[[dict], None]) -> None:
         """Call callback(decoded state dict) for each state sample (on a Zenoh thread)."""
+
         def on_sample(sample: zenoh.Sample) -> None:
             callback(decode_state(sample.payload.to_bytes()))
 

@@ -39,8 +39,13 @@ def _gait_range(name: str) -> ParameterRange:
     info = GaitParams.model_fields[name]
     bounds = {k: getattr(m, k) for m in info.metadata for k in ("ge", "le") if getattr(m, k, None) is not None}
     extra = info.json_schema_extra if isinstance(info.json_schema_extra, dict) else {}
-    return ParameterRange(bounds["ge"], bounds["le"], str(extra.get("unit", "")), integer=info.annotation is int,
-                          doc=(info.description or "").rstrip("."))
+    return ParameterRange(
+        bounds["ge"],
+        bounds["le"],
+        str(extra.get("unit", "")),
+        integer=info.annotation is int,
+        doc=(info.description or "").rstrip("."),
+    )
 
 
 # Gait parameters the operator may change; the loop applies them while the robot stands before a walk
@@ -104,9 +109,7 @@ def parse_command(payload: bytes, ranges: Mapping[str, ParameterRange] = GAIT_PA
             raise CommandError(f"command {name!r} takes no parameters, got {params!r}")
         return name, {}
     if not isinstance(params, dict) or not params:
-        raise CommandError(
-            f"command 'set' needs a non-empty 'params' object; the parameters are {', '.join(ranges)}"
-        )
+        raise CommandError(f"command 'set' needs a non-empty 'params' object; the parameters are {', '.join(ranges)}")
     return name, check_parameters(params, ranges)
 
 

@@ -81,8 +81,12 @@ def _one(n: int, rate: float, certs: tuple[Path, Path, Path, Path, str] | None) 
     thread = threading.Thread(target=loop, daemon=True)
     thread.start()
     try:
-        done = subprocess.run([sys.executable, "-c", _CLIENT, endpoint.replace("127.0.0.1", host), str(n), *files],
-                              capture_output=True, text=True, timeout=600)
+        done = subprocess.run(
+            [sys.executable, "-c", _CLIENT, endpoint.replace("127.0.0.1", host), str(n), *files],
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
         time.sleep(0.1)
     finally:
         stop.set()
@@ -105,8 +109,10 @@ def _one(n: int, rate: float, certs: tuple[Path, Path, Path, Path, str] | None) 
 def _certs(folder: Path) -> tuple[Path, Path, Path, Path, str]:
     robots, operators = sorted(folder.glob("robot-*.crt")), sorted(folder.glob("operator-*.crt"))
     if len(robots) != 1 or not operators or not (folder / "ca.crt").is_file():
-        raise SystemExit(f"--certs {folder}: expected ca.crt, one robot-*.crt and an operator-*.crt "
-                         "(deploy/make-certs.sh --out DIR --robot bench --san localhost --operator bench)")
+        raise SystemExit(
+            f"--certs {folder}: expected ca.crt, one robot-*.crt and an operator-*.crt "
+            "(deploy/make-certs.sh --out DIR --robot bench --san localhost --operator bench)"
+        )
     op = operators[0]
     return folder / "ca.crt", robots[0], robots[0].with_suffix(".key"), op, op.stem.removeprefix("operator-")
 
@@ -132,8 +138,10 @@ def main(argv: list[str] | None = None) -> int:
                 return 1
             for k, v in got.items():
                 merged[name][k] += v
-    print(f"e-stop over Zenoh, {args.n} x {rounds} samples per variant, stand-in loop at {args.rate:g} Hz, "
-          "loopback, two processes")
+    print(
+        f"e-stop over Zenoh, {args.n} x {rounds} samples per variant, stand-in loop at {args.rate:g} Hz, "
+        "loopback, two processes"
+    )
     for name, m in merged.items():
         print(f"{name}:{'  (' + str(len(m['lost'])) + ' coalesced)' if m['lost'] else ''}")
         print(f"  send -> server callback : {_pct(m['callback'])}")

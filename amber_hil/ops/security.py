@@ -108,12 +108,12 @@ def check_listen(endpoint: str, security: OpsSection) -> None:
     if proto == SECURE_PROTOCOL:
         raise OpsSecurityError(
             f"{endpoint}: a tls/ endpoint needs the robot file's [ops] ca_certificate, certificate, private_key "
-            "and operators (deploy/make-certs.sh; docs/ops.md \"Security\")"
+            'and operators (deploy/make-certs.sh; docs/ops.md "Security")'
         )
     if not is_loopback(endpoint):
         raise OpsSecurityError(
             f"{endpoint} is reachable from the network and the robot file has no [ops] security: anyone there "
-            "could drive the robot; configure [ops] and listen on tls/HOST:PORT (docs/ops.md \"Security\"), "
+            'could drive the robot; configure [ops] and listen on tls/HOST:PORT (docs/ops.md "Security"), '
             "or use a loopback endpoint such as tcp/127.0.0.1:7447"
         )
 
@@ -135,18 +135,39 @@ def access_control(keys: Mapping[str, str], operators: tuple[str, ...], observer
     that the robot does not serve: a client cannot declare a queryable or publish (impersonate the
     robot to another operator), and the robot forwards nobody's queries."""
     rules = [
-        {"id": "command", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
-         "key_exprs": [keys["cmd"]]},
-        {"id": "read", "permission": "allow", "flows": ["ingress"], "messages": ["query", "declare_subscriber"],
-         "key_exprs": [keys["status"], keys["state"]]},
-        {"id": "answer commands", "permission": "allow", "flows": ["egress"],
-         "messages": ["reply", "declare_queryable"], "key_exprs": [keys["cmd"]]},
-        {"id": "answer reads", "permission": "allow", "flows": ["egress"],
-         "messages": ["reply", "declare_queryable", "put"], "key_exprs": [keys["status"], keys["state"]]},
+        {
+            "id": "command",
+            "permission": "allow",
+            "flows": ["ingress"],
+            "messages": ["query"],
+            "key_exprs": [keys["cmd"]],
+        },
+        {
+            "id": "read",
+            "permission": "allow",
+            "flows": ["ingress"],
+            "messages": ["query", "declare_subscriber"],
+            "key_exprs": [keys["status"], keys["state"]],
+        },
+        {
+            "id": "answer commands",
+            "permission": "allow",
+            "flows": ["egress"],
+            "messages": ["reply", "declare_queryable"],
+            "key_exprs": [keys["cmd"]],
+        },
+        {
+            "id": "answer reads",
+            "permission": "allow",
+            "flows": ["egress"],
+            "messages": ["reply", "declare_queryable", "put"],
+            "key_exprs": [keys["status"], keys["state"]],
+        },
     ]
     subjects = [{"id": "operators", "cert_common_names": list(operators)}]
-    policies = [{"id": "operators", "rules": ["command", "read", "answer commands", "answer reads"],
-                 "subjects": ["operators"]}]
+    policies = [
+        {"id": "operators", "rules": ["command", "read", "answer commands", "answer reads"], "subjects": ["operators"]}
+    ]
     if observers:
         subjects.append({"id": "observers", "cert_common_names": list(observers)})
         policies.append({"id": "observers", "rules": ["read", "answer reads"], "subjects": ["observers"]})
@@ -156,26 +177,36 @@ def access_control(keys: Mapping[str, str], operators: tuple[str, ...], observer
 def secure_robot_config(config: zenoh.Config, security: OpsSection, keys: Mapping[str, str]) -> None:
     """Add mutual TLS and access control to the robot's session config (security.secure)."""
     config.insert_json5("transport/link/protocols", json.dumps([SECURE_PROTOCOL]))
-    config.insert_json5("transport/link/tls", json.dumps({
-        "root_ca_certificate": str(security.ca_certificate),
-        "listen_certificate": str(security.certificate),
-        "listen_private_key": str(security.private_key),
-        "enable_mtls": True,  # a client without a certificate signed by the CA gets no session
-        "close_link_on_expiration": True,  # an operator's session ends when their certificate expires
-    }))
+    config.insert_json5(
+        "transport/link/tls",
+        json.dumps(
+            {
+                "root_ca_certificate": str(security.ca_certificate),
+                "listen_certificate": str(security.certificate),
+                "listen_private_key": str(security.private_key),
+                "enable_mtls": True,  # a client without a certificate signed by the CA gets no session
+                "close_link_on_expiration": True,  # an operator's session ends when their certificate expires
+            }
+        ),
+    )
     config.insert_json5("access_control", json.dumps(access_control(keys, security.operators, security.observers)))
 
 
 # ------------------------------------------------------------------------------ the operator side
 def secure_operator_config(config: zenoh.Config, operator: OperatorSection) -> None:
     """Add the operator's certificate (presented to the robot) and the CA (to check the robot's)."""
-    config.insert_json5("transport/link/tls", json.dumps({
-        "root_ca_certificate": str(operator.ca_certificate),
-        "connect_certificate": str(operator.certificate),
-        "connect_private_key": str(operator.private_key),
-        "enable_mtls": True,  # without it the client does not present its certificate
-        "verify_name_on_connect": True,  # the robot's certificate must name the host connected to
-    }))
+    config.insert_json5(
+        "transport/link/tls",
+        json.dumps(
+            {
+                "root_ca_certificate": str(operator.ca_certificate),
+                "connect_certificate": str(operator.certificate),
+                "connect_private_key": str(operator.private_key),
+                "enable_mtls": True,  # without it the client does not present its certificate
+                "verify_name_on_connect": True,  # the robot's certificate must name the host connected to
+            }
+        ),
+    )
 
 
 def check_connect(endpoint: str, operator: OperatorSection | None) -> None:
@@ -184,7 +215,7 @@ def check_connect(endpoint: str, operator: OperatorSection | None) -> None:
     if proto == SECURE_PROTOCOL and operator is None:
         raise OpsSecurityError(
             f"{endpoint}: a tls/ endpoint needs your certificate: give --operator FILE (an [operator] table with "
-            "ca_certificate, certificate, private_key; docs/ops.md \"Security\")"
+            'ca_certificate, certificate, private_key; docs/ops.md "Security")'
         )
     if proto != SECURE_PROTOCOL and not is_loopback(endpoint):
         raise OpsSecurityError(

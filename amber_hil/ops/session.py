@@ -42,9 +42,7 @@ def check_endpoint(endpoint: str) -> str:
     m = _NETWORK_ENDPOINT.match(endpoint)
     if endpoint.split("/", 1)[0] != "unixsock-stream":
         if m is None or not 0 < int(m.group(3)) < 65536:
-            raise OpsConfigError(
-                f"endpoint {endpoint!r} needs HOST:PORT with a port 1..65535, e.g. tcp/127.0.0.1:7447"
-            )
+            raise OpsConfigError(f"endpoint {endpoint!r} needs HOST:PORT with a port 1..65535, e.g. tcp/127.0.0.1:7447")
     return endpoint
 
 

@@ -21,6 +21,15 @@ from amber_hil.robot.model_terms import (
 )
 
 __all__ = [
-    "SIDES", "ConfigError", "JointLimits", "RobotDescription", "SoleGeometry", "build_robot",
-    "ModelTerms", "compute_terms", "constrained_dynamics", "contact_jacobian", "impact_map",
+    "SIDES",
+    "ConfigError",
+    "JointLimits",
+    "RobotDescription",
+    "SoleGeometry",
+    "build_robot",
+    "ModelTerms",
+    "compute_terms",
+    "constrained_dynamics",
+    "contact_jacobian",
+    "impact_map",
 ]

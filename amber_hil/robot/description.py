@@ -128,11 +128,13 @@ def build_robot(
     joints = tuple(joints)
     model_joints = tuple(model.names[i] for i in range(1 + N_BASE, model.njoints))
     if joints != model_joints:
-        raise ConfigError(("robot", "joints"), list(joints),
-                          f"must be listed in the URDF's model order {list(model_joints)}")
+        raise ConfigError(
+            ("robot", "joints"), list(joints), f"must be listed in the URDF's model order {list(model_joints)}"
+        )
     if model.nq != N_BASE + len(joints) or model.nv != model.nq:
-        raise ConfigError(("robot", "urdf"), str(urdf),
-                          f"expected nq = nv = 9 (planar base + 6 joints), got {model.nq}")
+        raise ConfigError(
+            ("robot", "urdf"), str(urdf), f"expected nq = nv = 9 (planar base + 6 joints), got {model.nq}"
+        )
 
     kinds = [name.split("_", 1)[1] for name in joints]
     position = np.array([position_rad[k] for k in kinds], dtype=float)
@@ -176,8 +178,9 @@ def build_robot(
     )
 
 
-def _sole_geometry(model: pin.Model, sole: Mapping[str, int], toe: Mapping[str, int], heel: Mapping[str, int],
-                   urdf: str) -> SoleGeometry:
+def _sole_geometry(
+    model: pin.Model, sole: Mapping[str, int], toe: Mapping[str, int], heel: Mapping[str, int], urdf: str
+) -> SoleGeometry:
     """Toe, heel and ankle height from the frames' placements on the ankle joint; both feet must agree."""
     found = []
     for side in SIDES:
@@ -189,8 +192,9 @@ def _sole_geometry(model: pin.Model, sole: Mapping[str, int], toe: Mapping[str, 
             raise ConfigError(("robot", "urdf"), urdf, f"the {side} sole is not flat (toe, heel, sole at one height)")
         geometry = SoleGeometry(toe_m=float(t[0] - s[0]), heel_m=float(s[0] - h[0]), ankle_height_m=float(-s[2]))
         if not (geometry.toe_m > 0 and geometry.heel_m >= 0 and geometry.ankle_height_m >= 0):
-            raise ConfigError(("robot", "urdf"), urdf,
-                              f"the {side} toe must be ahead of the sole point, the heel behind")
+            raise ConfigError(
+                ("robot", "urdf"), urdf, f"the {side} toe must be ahead of the sole point, the heel behind"
+            )
         found.append(geometry)
     if found[0] != found[1]:
         raise ConfigError(("robot", "urdf"), urdf, f"the two soles differ: {found[0]} vs {found[1]}")

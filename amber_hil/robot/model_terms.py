@@ -9,8 +9,8 @@ Sagittal rows of a LOCAL_WORLD_ALIGNED 6-D frame quantity are [0, 2, 4]: x, z, p
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 import pinocchio as pin
@@ -36,7 +36,7 @@ class ModelTerms:
     com_drift: np.ndarray  # (2,) J̇_com q̇
 
     @classmethod
-    def empty(cls, robot: RobotDescription) -> "ModelTerms":
+    def empty(cls, robot: RobotDescription) -> ModelTerms:
         nv = robot.nv
         return cls(
             D=np.zeros((nv, nv)),

@@ -33,25 +33,41 @@ NodeId = Field(ge=NODE_ID_MIN, le=NODE_ID_MAX, description="CANopen node id, 1..
 class Channel(Section):
     """[[can.channels]]: one CAN bus."""
 
-    name: str = Field(min_length=1, max_length=64, pattern=r"^\S+$",
-                      description="The bus's name (SocketCAN interface on the robot, e.g. can0).")
+    name: str = Field(
+        min_length=1,
+        max_length=64,
+        pattern=r"^\S+$",
+        description="The bus's name (SocketCAN interface on the robot, e.g. can0).",
+    )
     interface: Literal["socketcan", "virtual", "udp_multicast"] = Field(description="python-can interface.")
     fd: bool = Field(False, description="CAN FD (true) or classic CAN (false).")
     bitrate: Literal[BITRATES] = Field(description="Nominal (arbitration) bit rate, bit/s.")  # type: ignore[valid-type]
     dbitrate: Literal[DATA_BITRATES] | None = Field(  # type: ignore[valid-type]
-        None, description="CAN FD data-phase bit rate, bit/s (only with fd = true, at least bitrate).")
+        None, description="CAN FD data-phase bit rate, bit/s (only with fd = true, at least bitrate)."
+    )
 
     @model_validator(mode="after")
     def _data_phase(self) -> Channel:
         if self.fd and self.dbitrate is None:
-            raise_problems("Channel", [(("dbitrate",), None, f"fd = true needs dbitrate, one of "
-                                        f"{', '.join(map(str, DATA_BITRATES))}")])
+            raise_problems(
+                "Channel",
+                [(("dbitrate",), None, f"fd = true needs dbitrate, one of {', '.join(map(str, DATA_BITRATES))}")],
+            )
         if not self.fd and self.dbitrate is not None:
-            raise_problems("Channel", [(("dbitrate",), self.dbitrate,
-                                        "only for CAN FD: remove dbitrate or set fd = true")])
+            raise_problems(
+                "Channel", [(("dbitrate",), self.dbitrate, "only for CAN FD: remove dbitrate or set fd = true")]
+            )
         if self.dbitrate is not None and self.dbitrate < self.bitrate:
-            raise_problems("Channel", [(("dbitrate",), self.dbitrate,
-                                        f"must be at least bitrate = {self.bitrate} (the data phase is never slower)")])
+            raise_problems(
+                "Channel",
+                [
+                    (
+                        ("dbitrate",),
+                        self.dbitrate,
+                        f"must be at least bitrate = {self.bitrate} (the data phase is never slower)",
+                    )
+                ],
+            )
         return self
 
 
@@ -59,15 +75,24 @@ class CanBus(Section):
     """[can]: the loop rate and the buses."""
 
     rate_hz: float = Field(gt=0, le=10_000, description="Control loop and SYNC rate, Hz.")
-    max_load_pct: float = Field(70.0, gt=0, le=100,
-                                description="Refuse a layout whose worst-case load exceeds this, percent per channel.")
+    max_load_pct: float = Field(
+        70.0, gt=0, le=100, description="Refuse a layout whose worst-case load exceeds this, percent per channel."
+    )
     channels: tuple[Channel, ...] = Field(min_length=1, description="The CAN buses ([[can.channels]]).")
-    heartbeat_ms: int = Field(100, ge=0, le=0xFFFF,
-                              description="0x1017 producer heartbeat time written to every CiA 402 drive at start, "
-                                          "ms; 0: none (docs/drives.md).")
-    rpdo_timeout_ms: int = Field(20, ge=0, le=0xFFFF,
-                                 description="0x1400:05 RPDO event timer written to every CiA 402 drive at start: no "
-                                             "command for this long and the drive quick-stops, ms; 0: not monitored.")
+    heartbeat_ms: int = Field(
+        100,
+        ge=0,
+        le=0xFFFF,
+        description="0x1017 producer heartbeat time written to every CiA 402 drive at start, "
+        "ms; 0: none (docs/drives.md).",
+    )
+    rpdo_timeout_ms: int = Field(
+        20,
+        ge=0,
+        le=0xFFFF,
+        description="0x1400:05 RPDO event timer written to every CiA 402 drive at start: no "
+        "command for this long and the drive quick-stops, ms; 0: not monitored.",
+    )
 
     @model_validator(mode="after")
     def _unique_names(self) -> CanBus:
@@ -101,14 +126,18 @@ class Drive(Section):
     direction: Literal[1, -1] = Field(1, description="+1 or -1: the sign from drive to joint angle.")
     offset_rad: float = Field(0.0, ge=-math.pi, le=math.pi, description="Joint angle at encoder zero, rad.")
     counts_per_rad: float | None = Field(None, gt=0, le=1e9, description="Encoder counts per joint radian (CiA 402).")
-    rated_torque_nm: float | None = Field(None, gt=0, le=1000,
-                                          description="Joint-side rated torque, N*m; 0x6071/0x6077/0x60B2 are per "
-                                                      "mille of it (CiA 402).")
+    rated_torque_nm: float | None = Field(
+        None,
+        gt=0,
+        le=1000,
+        description="Joint-side rated torque, N*m; 0x6071/0x6077/0x60B2 are per mille of it (CiA 402).",
+    )
     kp: float = Field(gt=0, le=1e5, description="The drive's position-loop gain K_p, N*m/rad.")
     kd: float = Field(ge=0, le=1e3, description="The drive's velocity gain K_d, N*m*s/rad.")
     reply_id: int = Field(0, ge=0, le=0x7FF, description="MIT only: the 11-bit id the motor answers on.")
-    p_min: float = Field(MIT_RANGE_DEFAULTS["p"][0],
-                         description="MIT only: firmware position range low, rad (motor side).")
+    p_min: float = Field(
+        MIT_RANGE_DEFAULTS["p"][0], description="MIT only: firmware position range low, rad (motor side)."
+    )
     p_max: float = Field(MIT_RANGE_DEFAULTS["p"][1], description="MIT only: firmware position range high, rad.")
     v_min: float = Field(MIT_RANGE_DEFAULTS["v"][0], description="MIT only: firmware velocity range low, rad/s.")
     v_max: float = Field(MIT_RANGE_DEFAULTS["v"][1], description="MIT only: firmware velocity range high, rad/s.")
@@ -123,13 +152,18 @@ class Drive(Section):
     def _protocol_fields(self) -> Drive:
         problems = []
         if self.protocol == "cia402":
-            problems += [((k,), getattr(self, k), "MIT only; a cia402 drive does not take it")
-                         for k in MIT_FIELDS if k in self.model_fields_set]
-            problems += [((k,), None, "required for a cia402 drive")
-                         for k in CIA402_FIELDS if getattr(self, k) is None]
+            problems += [
+                ((k,), getattr(self, k), "MIT only; a cia402 drive does not take it")
+                for k in MIT_FIELDS
+                if k in self.model_fields_set
+            ]
+            problems += [((k,), None, "required for a cia402 drive") for k in CIA402_FIELDS if getattr(self, k) is None]
         else:
-            problems += [((k,), getattr(self, k), "CiA 402 only; an MIT motor does not take it")
-                         for k in CIA402_FIELDS if k in self.model_fields_set]
+            problems += [
+                ((k,), getattr(self, k), "CiA 402 only; an MIT motor does not take it")
+                for k in CIA402_FIELDS
+                if k in self.model_fields_set
+            ]
             for n in MIT_RANGE_DEFAULTS:
                 lo, hi = getattr(self, f"{n}_min"), getattr(self, f"{n}_max")
                 if not lo < hi:

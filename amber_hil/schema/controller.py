@@ -29,47 +29,59 @@ class QpParams(Section):
     """[controller]: the instantaneous rows (10, 11), the bridge (22) and the QP solver of the walking controllers."""
 
     solver: Literal["osqp", "daqp"] = Field("daqp", description="QP backend.")
-    regularisation_torque: float = Field(1.0e-4, gt=0, le=1.0,
-                                         description="Weight on u^T u: keeps the Hessian positive definite in DS.")
+    regularisation_torque: float = Field(
+        1.0e-4, gt=0, le=1.0, description="Weight on u^T u: keeps the Hessian positive definite in DS."
+    )
     regularisation_force: float = Field(1.0e-6, gt=0, le=1.0, description="Weight on each foot's (Fx, Fz, tau_y).")
-    mpc_weight: float = Field(1.0, gt=0, le=1e6,
-                              description="Scale of the MPC cost (21) against the CLF cost (14) in (22).")
-    min_normal_force: float = Field(5.0, ge=0, le=1000,
-                                    description="F_min of a stance foot, N.", json_schema_extra=_unit("N"))
+    mpc_weight: float = Field(
+        1.0, gt=0, le=1e6, description="Scale of the MPC cost (21) against the CLF cost (14) in (22)."
+    )
+    min_normal_force: float = Field(
+        5.0, ge=0, le=1000, description="F_min of a stance foot, N.", json_schema_extra=_unit("N")
+    )
     friction_mu: float = Field(0.6, gt=0, le=2.0, description="Friction coefficient of |Fx| <= mu Fz.")
-    zmp_margin: float = Field(0.01, ge=0, le=0.05,
-                              description="The foot ZMP rows keep the CoP this far inside heel and toe, m.")
-    zmp_slack_weight: float = Field(1.0e6, gt=0, le=1e12,
-                                    description="Weight of the ZMP slack of the fallback problem.")
-    plan_torque_fraction: float = Field(0.9, gt=0, le=1.0,
-                                        description="The plan's ZMP region: the sole within this share of "
-                                                    "u_max/(M g) of the ankle.")
-    fallback_budget: int = Field(20, ge=0, le=10_000,
-                                 description="Ticks the last good solution may be reused before a fault.")
-    post_impact_com_velocity_zeroing: bool = Field(True,
-                                                   description="The planner ignores the impact's COM velocity jump "
-                                                               "(paper §IV).")
-    impact_window_s: float = Field(0.1, ge=0, le=1.0,
-                                   description="How long after a touchdown the planner ignores the jump, s.")
-    touchdown_depth: float = Field(0.001, ge=0, le=0.05,
-                                   description="The swing z polynomial ends this far below the ground, m.")
-    swing_x_fraction: float = Field(0.85, gt=0, le=1.0,
-                                    description="The swing x reaches its target at this fraction of T_SS.")
-    hover_height: float = Field(0.002, ge=0, le=0.05,
-                                description="A support foot the touchdown impulse lifted is held this high, m.")
-    trailing_foot_unloaded: bool = Field(False,
-                                         description="Plan DS on the front sole only (false: rear heel to "
-                                                     "front toe, eq. 18).")
-    transfer_window_s: float = Field(0.5, ge=0, le=5.0,
-                                     description="End of SS in which the plan's ZMP must already be on both soles, s.")
+    zmp_margin: float = Field(
+        0.01, ge=0, le=0.05, description="The foot ZMP rows keep the CoP this far inside heel and toe, m."
+    )
+    zmp_slack_weight: float = Field(
+        1.0e6, gt=0, le=1e12, description="Weight of the ZMP slack of the fallback problem."
+    )
+    plan_torque_fraction: float = Field(
+        0.9, gt=0, le=1.0, description="The plan's ZMP region: the sole within this share of u_max/(M g) of the ankle."
+    )
+    fallback_budget: int = Field(
+        20, ge=0, le=10_000, description="Ticks the last good solution may be reused before a fault."
+    )
+    post_impact_com_velocity_zeroing: bool = Field(
+        True, description="The planner ignores the impact's COM velocity jump (paper §IV)."
+    )
+    impact_window_s: float = Field(
+        0.1, ge=0, le=1.0, description="How long after a touchdown the planner ignores the jump, s."
+    )
+    touchdown_depth: float = Field(
+        0.001, ge=0, le=0.05, description="The swing z polynomial ends this far below the ground, m."
+    )
+    swing_x_fraction: float = Field(
+        0.85, gt=0, le=1.0, description="The swing x reaches its target at this fraction of T_SS."
+    )
+    hover_height: float = Field(
+        0.002, ge=0, le=0.05, description="A support foot the touchdown impulse lifted is held this high, m."
+    )
+    trailing_foot_unloaded: bool = Field(
+        False, description="Plan DS on the front sole only (false: rear heel to front toe, eq. 18)."
+    )
+    transfer_window_s: float = Field(
+        0.5, ge=0, le=5.0, description="End of SS in which the plan's ZMP must already be on both soles, s."
+    )
 
 
 class ClfParams(Section):
     """[clf]: the RES-CLF of eqs. (9, 12) and its relaxation weight."""
 
     epsilon: float = Field(0.1, gt=0, le=10, description="Convergence parameter epsilon, s.")
-    q_position: float = Field(1.0, gt=0, le=1e6,
-                              description="Q = diag(q_position I, q_velocity I) of the CARE: position part.")
+    q_position: float = Field(
+        1.0, gt=0, le=1e6, description="Q = diag(q_position I, q_velocity I) of the CARE: position part."
+    )
     q_velocity: float = Field(1.0, gt=0, le=1e6, description="Q of the CARE: velocity part.")
     rate_scale: float = Field(1.0, gt=0, le=100, description="gamma = rate_scale * c3 / epsilon in (12).")
     relaxation_weight: float = Field(1.0e4, gt=0, le=1e12, description="p of p delta^2 (14).")
@@ -80,16 +92,20 @@ class GaitParams(Section):
 
     t_ss: float = Field(2.0, ge=0.5, le=4.0, description="Single-support duration, s.", json_schema_extra=_unit("s"))
     t_ds: float = Field(1.0, ge=0.2, le=3.0, description="Double-support duration, s.", json_schema_extra=_unit("s"))
-    step_length: float = Field(0.10, ge=0.0, le=0.2,
-                               description="Forward length of one step, m.", json_schema_extra=_unit("m"))
-    stride_height: float = Field(0.05, ge=0.0, le=0.1,
-                                 description="Swing-foot clearance, m.", json_schema_extra=_unit("m"))
-    n_steps: int = Field(10, ge=0, le=1000, description="Steps to walk; the walk then stands in DS.",
-                         json_schema_extra=_unit("steps"))
+    step_length: float = Field(
+        0.10, ge=0.0, le=0.2, description="Forward length of one step, m.", json_schema_extra=_unit("m")
+    )
+    stride_height: float = Field(
+        0.05, ge=0.0, le=0.1, description="Swing-foot clearance, m.", json_schema_extra=_unit("m")
+    )
+    n_steps: int = Field(
+        10, ge=0, le=1000, description="Steps to walk; the walk then stands in DS.", json_schema_extra=_unit("steps")
+    )
     t_start_ds: float = Field(1.0, gt=0, le=10.0, description="Double support in the squat before the first step, s.")
     first_swing: Literal["left", "right"] = Field("left", description="The leg that swings first.")
-    zmp_margin: float = Field(0.01, ge=0, le=0.05,
-                              description="ZMP bounds kept this far inside the soles' heel/toe edges, m.")
+    zmp_margin: float = Field(
+        0.01, ge=0, le=0.05, description="ZMP bounds kept this far inside the soles' heel/toe edges, m."
+    )
 
 
 class MpcParams(Section):
@@ -108,15 +124,16 @@ class MpcParams(Section):
     w_input: float = Field(1e-3, gt=0, le=1e6, description="omega_1 on U^T U, (m/s)^-2.")
     w_zmp: float = Field(1.0, ge=0, le=1e6, description="omega_2 on |X_z - X_z^goal|^2, m^-2.")
     w_capture: float = Field(100.0, ge=0, le=1e9, description="Weight on the scaled terminal capture residual, m^-2.")
-    discretisation: Literal["zoh", "euler"] = Field("zoh",
-                                                    description="Exact zero-order hold or the paper's forward "
-                                                                "Euler (5).")
-    terminal_constraints: bool = Field(False,
-                                       description="Terminal equalities (17-18): the pendulum at rest "
-                                                   "over the last goal.")
+    discretisation: Literal["zoh", "euler"] = Field(
+        "zoh", description="Exact zero-order hold or the paper's forward Euler (5)."
+    )
+    terminal_constraints: bool = Field(
+        False, description="Terminal equalities (17-18): the pendulum at rest over the last goal."
+    )
     terminal_goal: Literal["rest"] = Field("rest", description="The terminal rule.")
-    bridge_lead: float | None = Field(1.0e-3, gt=0, le=1.0,
-                                      description="tau of the bridge ZMP x_z(t + tau), s, at most dt; unset: dt.")
+    bridge_lead: float | None = Field(
+        1.0e-3, gt=0, le=1.0, description="tau of the bridge ZMP x_z(t + tau), s, at most dt; unset: dt."
+    )
 
     @model_validator(mode="after")
     def _lead_within_sample(self) -> MpcParams:
@@ -139,7 +156,8 @@ class SetpointConfig(Section):
     """[setpoints]: how the QP's u* reaches the drives' position loops (docs/design.md §3)."""
 
     mode: Literal["setpoints", "feedforward"] = Field(
-        "setpoints", description="setpoints: u* encoded in (q_d, qdot_d); feedforward: u* as torque offset.")
+        "setpoints", description="setpoints: u* encoded in (q_d, qdot_d); feedforward: u* as torque offset."
+    )
 
 
 def _per_joint(value: object) -> object:
@@ -150,13 +168,24 @@ def _per_joint(value: object) -> object:
 
 
 def _joint_limit(unit: str, description: str):
-    schema = {"anyOf": [{"type": "number", "exclusiveMinimum": 0},
-                        {"type": "array", "items": {"type": "number", "exclusiveMinimum": 0},
-                         "minItems": N_JOINTS, "maxItems": N_JOINTS}],
-              "description": f"{description}, {unit}: one number for every joint or a list of six (model order)."}
-    return Annotated[tuple[Annotated[float, Field(gt=0)], ...],
-                     BeforeValidator(_per_joint), WithJsonSchema(schema),
-                     Field(min_length=N_JOINTS, max_length=N_JOINTS, description=schema["description"])]
+    schema = {
+        "anyOf": [
+            {"type": "number", "exclusiveMinimum": 0},
+            {
+                "type": "array",
+                "items": {"type": "number", "exclusiveMinimum": 0},
+                "minItems": N_JOINTS,
+                "maxItems": N_JOINTS,
+            },
+        ],
+        "description": f"{description}, {unit}: one number for every joint or a list of six (model order).",
+    }
+    return Annotated[
+        tuple[Annotated[float, Field(gt=0)], ...],
+        BeforeValidator(_per_joint),
+        WithJsonSchema(schema),
+        Field(min_length=N_JOINTS, max_length=N_JOINTS, description=schema["description"]),
+    ]
 
 
 class SmoothingConfig(Section):

@@ -24,11 +24,15 @@ def raise_problems(title: str, problems: Sequence[Problem]) -> None:
     """Raise every problem at once as one ValidationError (nothing if the list is empty)."""
     if not problems:
         return
-    raise ValidationError.from_exception_data(title, [
-        InitErrorDetails(type=PydanticCustomError("cross_field", "{problem}", {"problem": message}),
-                         loc=tuple(loc), input=value)
-        for loc, value, message in problems
-    ])
+    raise ValidationError.from_exception_data(
+        title,
+        [
+            InitErrorDetails(
+                type=PydanticCustomError("cross_field", "{problem}", {"problem": message}), loc=tuple(loc), input=value
+            )
+            for loc, value, message in problems
+        ],
+    )
 
 
 def at(prefix: tuple[str | int, ...], build: Callable[[], T]) -> T:
@@ -36,12 +40,17 @@ def at(prefix: tuple[str | int, ...], build: Callable[[], T]) -> T:
     try:
         return build()
     except ValidationError as exc:
-        raise ValidationError.from_exception_data(exc.title, [
-            InitErrorDetails(
-                type=PydanticCustomError(e["type"], "{problem}", {**e.get("ctx", {}), "problem": e["msg"]}),
-                loc=(*prefix, *e["loc"]), input=e["input"])
-            for e in exc.errors(include_url=False)
-        ]) from None
+        raise ValidationError.from_exception_data(
+            exc.title,
+            [
+                InitErrorDetails(
+                    type=PydanticCustomError(e["type"], "{problem}", {**e.get("ctx", {}), "problem": e["msg"]}),
+                    loc=(*prefix, *e["loc"]),
+                    input=e["input"],
+                )
+                for e in exc.errors(include_url=False)
+            ],
+        ) from None
 
 
 # ------------------------------------------------------------------ the one error format
@@ -141,8 +150,9 @@ def _child(node: dict, part: str | int, schema: dict) -> dict | None:
 
 
 def _is_table(node: dict | None, schema: dict) -> bool:
-    return node is not None and any("properties" in o or isinstance(o.get("additionalProperties"), dict)
-                                    for o in _options(node, schema))
+    return node is not None and any(
+        "properties" in o or isinstance(o.get("additionalProperties"), dict) for o in _options(node, schema)
+    )
 
 
 def _where(loc: Location, doc: Any, schema: dict) -> tuple[str, str, dict | None]:
@@ -162,8 +172,15 @@ def _where(loc: Location, doc: Any, schema: dict) -> tuple[str, str, dict | None
             array_index = None
             split = i + 1
         node = child
-    if table and split == len(loc) and array_index is None and loc and loc[-1] == table[-1] \
-            and node is not None and _is_table(_child(node, 0, schema), schema):
+    if (
+        table
+        and split == len(loc)
+        and array_index is None
+        and loc
+        and loc[-1] == table[-1]
+        and node is not None
+        and _is_table(_child(node, 0, schema), schema)
+    ):
         return f"[[{'.'.join(table)}]]", "", node  # the array of tables as a whole
     if array_index is not None:
         index, entry = array_index
@@ -240,9 +257,11 @@ def _kind(node: dict, schema: dict) -> str:
         lo, hi = node.get("minimum"), node.get("maximum")
         if kind == "integer" and lo is not None and hi is not None:
             return f"{noun} from {_num(lo)} to {_num(hi)}"
-        bounds = [f"{op} {_num(node[key])}" for key, op in (("minimum", ">="), ("exclusiveMinimum", ">"),
-                                                       ("maximum", "<="), ("exclusiveMaximum", "<"))
-                  if key in node]
+        bounds = [
+            f"{op} {_num(node[key])}"
+            for key, op in (("minimum", ">="), ("exclusiveMinimum", ">"), ("maximum", "<="), ("exclusiveMaximum", "<"))
+            if key in node
+        ]
         return noun + (" " + " and ".join(bounds) if bounds else "")
     if kind == "string":
         return "a non-empty string" if node.get("minLength") else "a string"

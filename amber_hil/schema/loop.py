@@ -15,29 +15,36 @@ from amber_hil.schema.section import Section
 class LoopSettings(Section):
     """[loop]: feedback deadlines, fault budgets, fall and limit checks, timings and the thread's real-time set-up."""
 
-    feedback_fraction: float = Field(0.5, ge=0.05, le=0.95,
-                                     description="Realtime: feedback must be in by this fraction of the "
-                                                 "period after SYNC.")
-    lockstep_timeout_s: float = Field(0.5, gt=0, le=60,
-                                      description="Lockstep: wall seconds to wait for the plant's replies, s.")
-    stale_budget_cycles: int = Field(5, ge=1, le=10_000,
-                                     description="A drive or the IMU without fresh feedback this many "
-                                                 "ticks in a row is a FAULT.")
-    fall_pitch_rad: float = Field(0.6, gt=0, lt=math.pi / 2,
-                                  description="Fall: estimated torso pitch beyond +-this, rad.")
-    fall_height_drop_m: float = Field(0.15, gt=0, lt=1,
-                                      description="Fall: estimated hip height this far below the start squat, m.")
-    joint_limit_margin_rad: float = Field(0.05, ge=0, le=0.5,
-                                          description="A measured joint angle this far outside [limits] is "
-                                                      "a breach, rad.")
-    torque_limit_factor: float = Field(1.10, ge=1.0, le=2.0,
-                                       description="A torque above this times [limits] torque_nm is a breach.")
+    feedback_fraction: float = Field(
+        0.5, ge=0.05, le=0.95, description="Realtime: feedback must be in by this fraction of the period after SYNC."
+    )
+    lockstep_timeout_s: float = Field(
+        0.5, gt=0, le=60, description="Lockstep: wall seconds to wait for the plant's replies, s."
+    )
+    stale_budget_cycles: int = Field(
+        5, ge=1, le=10_000, description="A drive or the IMU without fresh feedback this many ticks in a row is a FAULT."
+    )
+    fall_pitch_rad: float = Field(
+        0.6, gt=0, lt=math.pi / 2, description="Fall: estimated torso pitch beyond +-this, rad."
+    )
+    fall_height_drop_m: float = Field(
+        0.15, gt=0, lt=1, description="Fall: estimated hip height this far below the start squat, m."
+    )
+    joint_limit_margin_rad: float = Field(
+        0.05, ge=0, le=0.5, description="A measured joint angle this far outside [limits] is a breach, rad."
+    )
+    torque_limit_factor: float = Field(
+        1.10, ge=1.0, le=2.0, description="A torque above this times [limits] torque_nm is a breach."
+    )
     stand_s: float = Field(0.3, ge=0, le=60, description="Hold the squat this long after enabling before the walk, s.")
-    settle_s: float = Field(0.5, ge=0, le=60,
-                            description="Stand this long after the gait's final double support before disabling, s.")
-    enable_timeout_s: float = Field(1.0, gt=0, le=60,
-                                    description="Every drive must reach operation enabled within this, s.")
-    fifo_priority: int = Field(80, ge=0, le=99,
-                               description="SCHED_FIFO priority of the loop thread in realtime mode, 1..99; 0: off.")
+    settle_s: float = Field(
+        0.5, ge=0, le=60, description="Stand this long after the gait's final double support before disabling, s."
+    )
+    enable_timeout_s: float = Field(
+        1.0, gt=0, le=60, description="Every drive must reach operation enabled within this, s."
+    )
+    fifo_priority: int = Field(
+        80, ge=0, le=99, description="SCHED_FIFO priority of the loop thread in realtime mode, 1..99; 0: off."
+    )
     lock_memory: bool = Field(True, description="mlockall the process in realtime mode.")
     cpu: int = Field(-1, ge=-1, le=1023, description="Pin the loop thread to this CPU; -1: leave the affinity alone.")

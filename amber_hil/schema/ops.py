@@ -53,23 +53,32 @@ class OpsSection(Section):
 
     @model_validator(mode="after")
     def _complete(self) -> OpsSection:
-        files = {"ca_certificate": self.ca_certificate, "certificate": self.certificate,
-                 "private_key": self.private_key}
+        files = {
+            "ca_certificate": self.ca_certificate,
+            "certificate": self.certificate,
+            "private_key": self.private_key,
+        }
         given = [k for k, v in files.items() if v is not None]
         if given and len(given) < 3:
             missing = [k for k in files if k not in given]
             raise ValueError(f"names {', '.join(given)} but not {', '.join(missing)}: give all three or none")
         if not given and (self.operators or self.observers):
-            raise ValueError("lists operators/observers but no certificates: give ca_certificate, certificate "
-                             "and private_key (deploy/make-certs.sh makes them)")
+            raise ValueError(
+                "lists operators/observers but no certificates: give ca_certificate, certificate "
+                "and private_key (deploy/make-certs.sh makes them)"
+            )
         if given and not self.operators:
-            raise ValueError("has certificates but no operators: list the common names allowed to command, "
-                             'e.g. operators = ["alice"]')
+            raise ValueError(
+                "has certificates but no operators: list the common names allowed to command, "
+                'e.g. operators = ["alice"]'
+            )
         names = [*self.operators, *self.observers]
         twice = sorted({n for n in names if names.count(n) > 1})
         if twice:
-            raise ValueError(f"lists {', '.join(map(repr, twice))} more than once (operators may also read; "
-                             "an operator is never an observer too)")
+            raise ValueError(
+                f"lists {', '.join(map(repr, twice))} more than once (operators may also read; "
+                "an operator is never an observer too)"
+            )
         return self
 
     @property

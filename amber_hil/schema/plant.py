@@ -18,7 +18,6 @@ from pydantic import Field, model_validator
 
 from amber_hil.schema.errors import raise_problems
 from amber_hil.schema.plant_drives import PlantDrives
-from amber_hil.schema.plant_drives import PlantDrives
 from amber_hil.schema.section import Section
 
 Positive = Annotated[float, Field(gt=0.0)]
@@ -71,8 +70,17 @@ class Contact(Section):
     def _check(self) -> Contact:
         dmin, dmax, width, mid, power = self.solimp
         if not (0.0 < dmin <= dmax < 1.0 and width > 0.0 and 0.0 < mid < 1.0 and power >= 1.0):
-            raise_problems("Contact", [(("solimp",), self.solimp, "must be (dmin, dmax, width, midpoint, power) "
-                                        "with 0 < dmin <= dmax < 1, width > 0, 0 < midpoint < 1, power >= 1")])
+            raise_problems(
+                "Contact",
+                [
+                    (
+                        ("solimp",),
+                        self.solimp,
+                        "must be (dmin, dmax, width, midpoint, power) "
+                        "with 0 < dmin <= dmax < 1, width > 0, 0 < midpoint < 1, power >= 1",
+                    )
+                ],
+            )
         return self
 
 
@@ -139,8 +147,9 @@ class Events(Section):
     @model_validator(mode="after")
     def _check(self) -> Events:
         if not self.load_off_n < self.load_on_n:
-            raise_problems("Events", [(("load_off_n",), self.load_off_n,
-                                       f"must be below load_on_n ({self.load_on_n})")])
+            raise_problems(
+                "Events", [(("load_off_n",), self.load_off_n, f"must be below load_on_n ({self.load_on_n})")]
+            )
         return self
 
 

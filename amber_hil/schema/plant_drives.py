@@ -45,8 +45,13 @@ class DriveDeviation(Section):
 # below are the realistic drive's.
 PROFILE_VALUES: dict[str, dict[str, Any]] = {
     "realistic": {},
-    "ideal": {"position_loop_hz": 0.0, "current_time_constant_s": 0.0, "velocity_source": "plant",
-              "velocity_filter_hz": 0.0, "torque_noise_nm": 0.0},
+    "ideal": {
+        "position_loop_hz": 0.0,
+        "current_time_constant_s": 0.0,
+        "velocity_source": "plant",
+        "velocity_filter_hz": 0.0,
+        "torque_noise_nm": 0.0,
+    },
 }
 # The profile a [drives] table starts from when it names none: the ideal drive, because today's
 # controller does not walk on the realistic one (docs/drives.md, "Walk outcome").
@@ -136,13 +141,17 @@ class PlantDrives(Section):
 
     @model_validator(mode="after")
     def _consistent(self) -> PlantDrives:
-        for where, modes in (("supported_modes", self.supported_modes),
-                             *((f"joints.{j}.supported_modes", d.supported_modes) for j, d in self.joints.items())):
+        for where, modes in (
+            ("supported_modes", self.supported_modes),
+            *((f"joints.{j}.supported_modes", d.supported_modes) for j, d in self.joints.items()),
+        ):
             if modes is not None and (not modes or any(m not in KNOWN_MODES for m in modes)):
                 raise ValueError(f"{where} = {list(modes)}: each must be one of {list(KNOWN_MODES)} (0x6060 codes)")
         if self.factory_kp > self.kp_max or self.factory_kd > self.kd_max:
-            raise ValueError(f"factory_kp/kd = {self.factory_kp}/{self.factory_kd} exceed kp_max/kd_max = "
-                             f"{self.kp_max}/{self.kd_max}")
+            raise ValueError(
+                f"factory_kp/kd = {self.factory_kp}/{self.factory_kd} exceed kp_max/kd_max = "
+                f"{self.kp_max}/{self.kd_max}"
+            )
         return self
 
     def for_joint(self, joint: str) -> ResolvedDrive:
@@ -150,9 +159,11 @@ class PlantDrives(Section):
         d = self.joints.get(joint) or DriveDeviation()
         pick = lambda own, base: base if own is None else own  # noqa: E731
         return ResolvedDrive(
-            kp_max=pick(d.kp_max, self.kp_max), kd_max=pick(d.kd_max, self.kd_max),
+            kp_max=pick(d.kp_max, self.kp_max),
+            kd_max=pick(d.kd_max, self.kd_max),
             supported_modes=pick(d.supported_modes, self.supported_modes),
-            factory_kp=pick(d.factory_kp, self.factory_kp), factory_kd=pick(d.factory_kd, self.factory_kd),
+            factory_kp=pick(d.factory_kp, self.factory_kp),
+            factory_kd=pick(d.factory_kd, self.factory_kd),
         )
 
     @classmethod

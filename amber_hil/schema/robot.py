@@ -26,26 +26,39 @@ Interval = tuple[JointAngle, JointAngle]
 class RobotTable(Section):
     """[robot]: the robot's name, its URDF and the model order of its six actuated joints."""
 
-    name: str = Field("amber3", min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$",
-                      description="Robot name: the ops key prefix and the recording's name.")
-    urdf: str = Field("amber3.urdf", min_length=1,
-                      description="URDF file, relative to the packaged amber3.toml unless absolute.")
-    joints: tuple[str, ...] = Field(JOINT_NAMES, min_length=6, max_length=6,
-                                    description="The six actuated joints in the URDF's model order (q[3:9]).")
+    name: str = Field(
+        "amber3",
+        min_length=1,
+        max_length=64,
+        pattern=r"^[A-Za-z0-9_.-]+$",
+        description="Robot name: the ops key prefix and the recording's name.",
+    )
+    urdf: str = Field(
+        "amber3.urdf", min_length=1, description="URDF file, relative to the packaged amber3.toml unless absolute."
+    )
+    joints: tuple[str, ...] = Field(
+        JOINT_NAMES,
+        min_length=6,
+        max_length=6,
+        description="The six actuated joints in the URDF's model order (q[3:9]).",
+    )
 
     @model_validator(mode="after")
     def _each_joint_once(self) -> RobotTable:
         if sorted(self.joints) != sorted(JOINT_NAMES):
-            raise_problems("RobotTable", [(("joints",), list(self.joints),
-                                           f"must name each of {', '.join(JOINT_NAMES)} exactly once")])
+            raise_problems(
+                "RobotTable",
+                [(("joints",), list(self.joints), f"must name each of {', '.join(JOINT_NAMES)} exactly once")],
+            )
         return self
 
 
 class Limits(Section):
     """[limits]: every joint's software limits: the QP, the setpoint clamp, the loop's check and the plant's drives."""
 
-    torque_nm: float = Field(gt=0, le=1000,
-                             description="Joint torque bound, N*m (no larger than any drive's rated_torque_nm).")
+    torque_nm: float = Field(
+        gt=0, le=1000, description="Joint torque bound, N*m (no larger than any drive's rated_torque_nm)."
+    )
     velocity_rad_s: float = Field(gt=0, le=100, description="Joint speed bound, rad/s.")
     hip_rad: Interval = Field(description="Hip angle range [lower, upper], rad.")
     knee_rad: Interval = Field(description="Knee angle range [lower, upper], rad.")
@@ -54,8 +67,9 @@ class Limits(Section):
     @model_validator(mode="after")
     def _ordered(self) -> Limits:
         ranges = {k: self.position_rad(k) for k in JOINT_KINDS}
-        raise_problems("Limits", [((f"{k}_rad",), r, "lower must be < upper")
-                                  for k, r in ranges.items() if not r[0] < r[1]])
+        raise_problems(
+            "Limits", [((f"{k}_rad",), r, "lower must be < upper") for k, r in ranges.items() if not r[0] < r[1]]
+        )
         return self
 
     def position_rad(self, kind: str) -> tuple[float, float]:

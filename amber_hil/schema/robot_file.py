@@ -34,12 +34,14 @@ class RobotFile(Section):
     clf: ClfParams = Field(default_factory=ClfParams, description="[clf]: the RES-CLF.")
     gait: GaitParams = Field(default_factory=GaitParams, description="[gait]: the walk.")
     mpc: MpcParams = Field(default_factory=MpcParams, description="[mpc]: the LIP-MPC.")
-    setpoints: SetpointConfig = Field(default_factory=SetpointConfig,
-                                      description="[setpoints]: torque to drive setpoints.")
+    setpoints: SetpointConfig = Field(
+        default_factory=SetpointConfig, description="[setpoints]: torque to drive setpoints."
+    )
     smoothing: SmoothingConfig = Field(default_factory=SmoothingConfig, description="[smoothing]: the Ruckig filter.")
     loop: LoopSettings = Field(default_factory=LoopSettings, description="[loop]: budgets and real-time set-up.")
-    ops: OpsSection = Field(default_factory=OpsSection,
-                            description="[ops]: the operator channel's certificates and who may command.")
+    ops: OpsSection = Field(
+        default_factory=OpsSection, description="[ops]: the operator channel's certificates and who may command."
+    )
 
     @model_validator(mode="after")
     def _across_tables(self) -> RobotFile:
@@ -60,8 +62,9 @@ class RobotFile(Section):
         seen: set[str] = set()
         for i, d in enumerate(self.drives):
             if d.joint not in self.robot.joints:
-                problems.append((("drives", i, "joint"), d.joint,
-                                 f"not a [robot] joint; one of {', '.join(self.robot.joints)}"))
+                problems.append(
+                    (("drives", i, "joint"), d.joint, f"not a [robot] joint; one of {', '.join(self.robot.joints)}")
+                )
             elif d.joint in seen:
                 problems.append((("drives", i, "joint"), d.joint, "listed twice; one drive per joint"))
             seen.add(d.joint)
@@ -73,8 +76,9 @@ class RobotFile(Section):
     def _channels_exist(self) -> list[Problem]:
         names = [c.name for c in self.can.channels]
         declared = f"not declared in [[can.channels]]; declared: {', '.join(names)}"
-        problems: list[Problem] = [(("drives", i, "channel"), d.channel, declared)
-                                   for i, d in enumerate(self.drives) if d.channel not in names]
+        problems: list[Problem] = [
+            (("drives", i, "channel"), d.channel, declared) for i, d in enumerate(self.drives) if d.channel not in names
+        ]
         if self.imu is not None and self.imu.channel not in names:
             problems.append((("imu", "channel"), self.imu.channel, declared))
         return problems
@@ -100,8 +104,13 @@ class RobotFile(Section):
         rating = weakest.torque_rating_nm
         if self.limits.torque_nm <= rating:
             return []
-        return [(("limits", "torque_nm"), self.limits.torque_nm,
-                 f"must be <= {rating:g} N*m, the smallest drive rating ([[drives]] {weakest.joint})")]
+        return [
+            (
+                ("limits", "torque_nm"),
+                self.limits.torque_nm,
+                f"must be <= {rating:g} N*m, the smallest drive rating ([[drives]] {weakest.joint})",
+            )
+        ]
 
     def _pose_within_limits(self) -> list[Problem]:
         problems: list[Problem] = []
@@ -109,6 +118,11 @@ class RobotFile(Section):
             lo, hi = self.limits.position_rad(kind)
             angle = self.initial_pose.angle_rad(kind)
             if not lo <= angle <= hi:
-                problems.append((("initial_pose", f"{kind}_deg"), getattr(self.initial_pose, f"{kind}_deg"),
-                                 f"outside [limits] {kind}_rad = [{lo:g}, {hi:g}] rad"))
+                problems.append(
+                    (
+                        ("initial_pose", f"{kind}_deg"),
+                        getattr(self.initial_pose, f"{kind}_deg"),
+                        f"outside [limits] {kind}_rad = [{lo:g}, {hi:g}] rad",
+                    )
+                )
         return problems

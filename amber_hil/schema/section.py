@@ -15,8 +15,14 @@ from pydantic import BaseModel, ConfigDict, model_validator
 class Section(BaseModel):
     """One table of a robot or plant file. A field that may be infinite says so with its own type."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True, strict=True,
-                              validate_default=True, use_attribute_docstrings=True)
+    model_config = ConfigDict(
+        extra="forbid",
+        allow_inf_nan=False,
+        frozen=True,
+        strict=True,
+        validate_default=True,
+        use_attribute_docstrings=True,
+    )
 
     @model_validator(mode="before")
     @classmethod

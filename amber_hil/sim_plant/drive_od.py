@@ -36,10 +36,12 @@ ABORT_VALUE_TOO_LOW = 0x06090032
 ABORT_DEVICE_STATE = 0x08000022
 MAX_MAPPED = 8
 # What the emulated firmware's PDO engine can map, by direction (the four objects of each codec side).
-RPDO_OBJECTS = {f.index: f for f in (cia402.CONTROLWORD, cia402.TARGET_POSITION, cia402.VELOCITY_OFFSET,
-                                     cia402.TORQUE_OFFSET)}
-TPDO_OBJECTS = {f.index: f for f in (cia402.STATUSWORD, cia402.POSITION_ACTUAL, cia402.VELOCITY_ACTUAL,
-                                     cia402.TORQUE_ACTUAL)}
+RPDO_OBJECTS = {
+    f.index: f for f in (cia402.CONTROLWORD, cia402.TARGET_POSITION, cia402.VELOCITY_OFFSET, cia402.TORQUE_OFFSET)
+}
+TPDO_OBJECTS = {
+    f.index: f for f in (cia402.STATUSWORD, cia402.POSITION_ACTUAL, cia402.VELOCITY_ACTUAL, cia402.TORQUE_ACTUAL)
+}
 RPDO_TRANSMISSION = (*range(0, 241), 254, 255)  # 0-240 synchronous (act at the next SYNC), 254/255 at once
 TPDO_TRANSMISSION = tuple(range(1, 241))  # every n-th SYNC; this firmware has no event-driven TPDOs
 
@@ -67,9 +69,16 @@ class DriveObjects:
     `on_write(index, sub)` is told after every accepted write.
     """
 
-    def __init__(self, node_id: int, fd: bool, bank: PlantDrives, drive: ResolvedDrive,
-                 nmt_state: Callable[[], int], live: Callable[[int], int | None],
-                 on_write: Callable[[int, int], None]) -> None:
+    def __init__(
+        self,
+        node_id: int,
+        fd: bool,
+        bank: PlantDrives,
+        drive: ResolvedDrive,
+        nmt_state: Callable[[], int],
+        live: Callable[[int], int | None],
+        on_write: Callable[[int, int], None],
+    ) -> None:
         self.node_id = node_id
         self.fd = fd
         self.object_dictionary = _eds(node_id)
@@ -78,20 +87,25 @@ class DriveObjects:
         gear = obj.gear_fraction(bank.gear_ratio)
         self._factory: dict[tuple[int, int], int | float] = {}
         for entry in self.object_dictionary.values():
-            for var in ([entry] if isinstance(entry, ODVariable) else entry.values()):
+            for var in [entry] if isinstance(entry, ODVariable) else entry.values():
                 if var.default is not None:
                     self._factory[(var.index, var.subindex)] = var.default
-        self._factory.update({
-            (obj.PRODUCER_HEARTBEAT, 0): bank.heartbeat_ms,
-            (obj.MOTOR_RATED_TORQUE, 0): round(bank.rated_torque_nm * 1000.0),
-            (obj.ENCODER_RESOLUTION, 1): bank.encoder_counts_per_rev, (obj.ENCODER_RESOLUTION, 2): 1,
-            (obj.GEAR_RATIO, 1): gear.numerator, (obj.GEAR_RATIO, 2): gear.denominator,
-            (obj.MAX_TORQUE, 0): min(round(bank.peak_torque_nm * 1000.0 / bank.rated_torque_nm), 0xFFFF),
-            (obj.POSITION_GAINS, 1): drive.factory_kp, (obj.POSITION_GAINS, 2): drive.factory_kd,
-            (obj.SUPPORTED_MODES, 0): obj.supported_modes_word(drive.supported_modes),
-            (0x605A, 0): bank.quick_stop_option,
-            **{(obj.RPDO_COMM + k, obj.PDO_EVENT_TIMER): bank.rpdo_timeout_ms for k in range(obj.N_PDO)},
-        })
+        self._factory.update(
+            {
+                (obj.PRODUCER_HEARTBEAT, 0): bank.heartbeat_ms,
+                (obj.MOTOR_RATED_TORQUE, 0): round(bank.rated_torque_nm * 1000.0),
+                (obj.ENCODER_RESOLUTION, 1): bank.encoder_counts_per_rev,
+                (obj.ENCODER_RESOLUTION, 2): 1,
+                (obj.GEAR_RATIO, 1): gear.numerator,
+                (obj.GEAR_RATIO, 2): gear.denominator,
+                (obj.MAX_TORQUE, 0): min(round(bank.peak_torque_nm * 1000.0 / bank.rated_torque_nm), 0xFFFF),
+                (obj.POSITION_GAINS, 1): drive.factory_kp,
+                (obj.POSITION_GAINS, 2): drive.factory_kd,
+                (obj.SUPPORTED_MODES, 0): obj.supported_modes_word(drive.supported_modes),
+                (0x605A, 0): bank.quick_stop_option,
+                **{(obj.RPDO_COMM + k, obj.PDO_EVENT_TIMER): bank.rpdo_timeout_ms for k in range(obj.N_PDO)},
+            }
+        )
         self.values = dict(self._factory)
         self.sdo = SdoServer(0x600 + node_id, 0x580 + node_id, self)
         self.writes = 0  # accepted SDO writes since power-on
@@ -121,8 +135,14 @@ class DriveObjects:
             if cob & obj.COB_INVALID or n == 0:
                 continue
             fields = tuple(known[self.values[(mapping + k, j)] >> 16] for j in range(1, n + 1))
-            out.append(PdoConfig(cob & 0x7FF, self.values[(comm + k, obj.PDO_TRANSMISSION)],
-                                 self.values[(comm + k, obj.PDO_EVENT_TIMER)], fields))
+            out.append(
+                PdoConfig(
+                    cob & 0x7FF,
+                    self.values[(comm + k, obj.PDO_TRANSMISSION)],
+                    self.values[(comm + k, obj.PDO_EVENT_TIMER)],
+                    fields,
+                )
+            )
         return tuple(out)
 
     # ------------------------------------------------------------------ the SDO server's side

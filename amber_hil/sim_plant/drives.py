@@ -63,10 +63,18 @@ EVENTS_KEPT = 200
 
 _STATUSWORD = {state: cia402.encode_statusword(state) for state in State if state is not State.UNKNOWN}
 # Where a mapped object's value sits in the (statusword, position, velocity, torque) sample of a TPDO.
-_QUANTITY = {cia402.STATUSWORD.index: 0, cia402.POSITION_ACTUAL.index: 1, cia402.VELOCITY_ACTUAL.index: 2,
-             cia402.TORQUE_ACTUAL.index: 3}
-_RX_SLOT = {cia402.CONTROLWORD.index: "word", cia402.TARGET_POSITION.index: "position",
-            cia402.VELOCITY_OFFSET.index: "velocity", cia402.TORQUE_OFFSET.index: "torque"}
+_QUANTITY = {
+    cia402.STATUSWORD.index: 0,
+    cia402.POSITION_ACTUAL.index: 1,
+    cia402.VELOCITY_ACTUAL.index: 2,
+    cia402.TORQUE_ACTUAL.index: 3,
+}
+_RX_SLOT = {
+    cia402.CONTROLWORD.index: "word",
+    cia402.TARGET_POSITION.index: "position",
+    cia402.VELOCITY_OFFSET.index: "velocity",
+    cia402.TORQUE_OFFSET.index: "torque",
+}
 _NO_COMMAND = (0.0, 0.0, 0.0, 0.0, 0.0)
 
 
@@ -92,8 +100,9 @@ class _Tpdo:
         self.buf = bytearray(st.size)
         self.pack_into = st.pack_into
         self.order = tuple(_QUANTITY[f.index] for f in cfg.fields)
-        self.message = can.Message(arbitration_id=cfg.cob_id, data=self.buf, is_extended_id=False, is_fd=fd,
-                                   bitrate_switch=fd)
+        self.message = can.Message(
+            arbitration_id=cfg.cob_id, data=self.buf, is_extended_id=False, is_fd=fd, bitrate_switch=fd
+        )
         self.every = cfg.transmission
 
 
@@ -113,8 +122,15 @@ class _Rpdo:
 class Cia402Drive:
     """One emulated CiA 402 drive. Joint `index` in model order; SI on the joint side."""
 
-    def __init__(self, index: int, cfg: DriveConfig, fd: bool, settings: PlantDrives,
-                 position_limits: tuple[float, float], velocity_limit: float) -> None:
+    def __init__(
+        self,
+        index: int,
+        cfg: DriveConfig,
+        fd: bool,
+        settings: PlantDrives,
+        position_limits: tuple[float, float],
+        velocity_limit: float,
+    ) -> None:
         self.index = index
         self.cfg = cfg
         self.channel = cfg.channel
@@ -124,14 +140,16 @@ class Cia402Drive:
         hw = settings.for_joint(cfg.joint)
         # The wire carries the drive's own encoder increments and per mille of its own rated torque.
         self.counts_per_rad = obj.counts_per_rad(settings.encoder_counts_per_rev, 1, *_gear(settings.gear_ratio))
-        self.scaling = cia402.Cia402Scaling(cfg.direction, cfg.offset_rad, self.counts_per_rad,
-                                            settings.rated_torque_nm)
+        self.scaling = cia402.Cia402Scaling(
+            cfg.direction, cfg.offset_rad, self.counts_per_rad, settings.rated_torque_nm
+        )
         self.position_limits = position_limits
         self.velocity_limit = velocity_limit
         self.objects = DriveObjects(cfg.node_id, fd, settings, hw, lambda: int(self.nmt), self._live, self._written)
         self._rx = cia402.PdoValues()
-        self._heartbeat = can.Message(arbitration_id=cia402.HEARTBEAT_BASE + cfg.node_id, data=bytearray(1),
-                                      is_extended_id=False, is_fd=False)
+        self._heartbeat = can.Message(
+            arbitration_id=cia402.HEARTBEAT_BASE + cfg.node_id, data=bytearray(1), is_extended_id=False, is_fd=False
+        )
         self.emcy_log: list[tuple[float, int, int, str]] = []
         self.gains_written = False  # 0x60FB written since power-on / reset node
         self.changed = True  # the servo's command must be refreshed
@@ -253,12 +271,16 @@ class Cia402Drive:
         if st is State.OPERATION_ENABLED:
             for r in self.rpdos.values():
                 if r.timeout_s > 0 and t - r.last_t > r.timeout_s + 1e-12:
-                    self._lost_communication(t, q, f"no RPDO for {t - r.last_t:.4f} s (event timer "
-                                             f"{r.timeout_s * 1e3:g} ms)")
+                    self._lost_communication(
+                        t, q, f"no RPDO for {t - r.last_t:.4f} s (event timer {r.timeout_s * 1e3:g} ms)"
+                    )
                     self.watchdog_trips += 1
                     break
-        elif (st is State.QUICK_STOP_ACTIVE and self.sm.quick_stop_option <= 4
-                and t - self.quick_stop_since >= self.settings.quick_stop_time_s):
+        elif (
+            st is State.QUICK_STOP_ACTIVE
+            and self.sm.quick_stop_option <= 4
+            and t - self.quick_stop_since >= self.settings.quick_stop_time_s
+        ):
             self.sm.event(Event.QUICK_STOP_DONE)  # option 1-4: the stop ramp is over, disable
             self.changed = True
 
@@ -344,8 +366,9 @@ class MitDrive:
             self.last_cmd_t = t
         self.changed = True
         s = self.scaling
-        return self.frames.reply(s.position_to_motor(q) - self.zero, s.velocity_to_motor(v), s.torque_to_motor(torque),
-                                 self.ranges)
+        return self.frames.reply(
+            s.position_to_motor(q) - self.zero, s.velocity_to_motor(v), s.torque_to_motor(torque), self.ranges
+        )
 
     def check_watchdog(self, t: float) -> None:
         if self.enabled and self.cmd is not _NO_COMMAND and t - self.last_cmd_t > self.watchdog_s:
@@ -374,30 +397,43 @@ class ImuNode:
 class DriveBank:
     """All emulated nodes of the robot: routes frames in, runs the servos every physics step, frames out."""
 
-    def __init__(self, robot: RobotDescription, can_config: CanConfig, settings: PlantDrives | None = None,
-                 seed: int = 0) -> None:
+    def __init__(
+        self, robot: RobotDescription, can_config: CanConfig, settings: PlantDrives | None = None, seed: int = 0
+    ) -> None:
         self.settings = settings or PlantDrives()
         st = self.settings
         unknown = sorted(set(st.joints) - set(robot.joint_names))
         if unknown:
-            raise DriveConfigError(f"plant drives: joints {unknown} are not joints of the robot "
-                                   f"({', '.join(robot.joint_names)})")
+            raise DriveConfigError(
+                f"plant drives: joints {unknown} are not joints of the robot ({', '.join(robot.joint_names)})"
+            )
         self.rng = np.random.default_rng(seed)
         fd = {c.name: c.fd for c in can_config.channels}
         lim = robot.limits
         self.drives: list[Cia402Drive | MitDrive] = []
         for i, d in enumerate(can_config.drives):
             if d.joint != robot.joint_names[i]:
-                raise DriveConfigError(f"drive {i} is for joint {d.joint!r}, expected {robot.joint_names[i]!r} "
-                                       "(model order)")
+                raise DriveConfigError(
+                    f"drive {i} is for joint {d.joint!r}, expected {robot.joint_names[i]!r} (model order)"
+                )
             if d.protocol == "mit":
                 self.drives.append(MitDrive(i, d, fd[d.channel], st))
             else:
-                self.drives.append(Cia402Drive(i, d, fd[d.channel], st,
-                                               (float(lim.position_rad[i, 0]), float(lim.position_rad[i, 1])),
-                                               float(lim.velocity_rad_s[i])))
-        self.imu = None if can_config.imu is None else ImuNode(can_config.imu.channel, can_config.imu.node_id,
-                                                               fd[can_config.imu.channel])
+                self.drives.append(
+                    Cia402Drive(
+                        i,
+                        d,
+                        fd[d.channel],
+                        st,
+                        (float(lim.position_rad[i, 0]), float(lim.position_rad[i, 1])),
+                        float(lim.velocity_rad_s[i]),
+                    )
+                )
+        self.imu = (
+            None
+            if can_config.imu is None
+            else ImuNode(can_config.imu.channel, can_config.imu.node_id, fd[can_config.imu.channel])
+        )
         self.channels = tuple(c.name for c in can_config.channels)
         self.cia = [d for d in self.drives if isinstance(d, Cia402Drive)]
         self.mit = [d for d in self.drives if isinstance(d, MitDrive)]
@@ -408,16 +444,19 @@ class DriveBank:
             c for c in self.channels if any(d.channel == c for d in self.cia) or (self.imu and self.imu.channel == c)
         )
         n = len(self.drives)
-        cpr = [d.cfg.direction * (d.counts_per_rad if isinstance(d, Cia402Drive) else st.mit_counts_per_rad)
-               for d in self.drives]
+        cpr = [
+            d.cfg.direction * (d.counts_per_rad if isinstance(d, Cia402Drive) else st.mit_counts_per_rad)
+            for d in self.drives
+        ]
         self.servo = ServoBank(st, cpr, [float(d.cfg.offset_rad) for d in self.drives])
         self._pos_lo = (lim.position_rad[:, 0] - st.position_margin_rad).tolist()
         self._pos_hi = (lim.position_rad[:, 1] + st.position_margin_rad).tolist()
         self._vel_max = (lim.velocity_rad_s * st.velocity_fault_factor).tolist()
         self._sat_since: list[float | None] = [None] * n
         # Per CiA 402 drive: (drive, joint index, position limits with margin, velocity fault limit).
-        self._limits = tuple((d, d.index, self._pos_lo[d.index], self._pos_hi[d.index], self._vel_max[d.index])
-                             for d in self.cia)
+        self._limits = tuple(
+            (d, d.index, self._pos_lo[d.index], self._pos_hi[d.index], self._vel_max[d.index]) for d in self.cia
+        )
         self._tau = [0.0] * n
         self._qlist = [0.0] * n
         self._vlist = [0.0] * n
@@ -430,8 +469,20 @@ class DriveBank:
         self._sync_count = 0
         self.emcy_log: list[dict] = []
         self.events: list[dict] = []
-        self.counters = {"unknown_id": 0, "bad_length": 0, "echo": 0, "rx": 0, "tx": 0, "tx_lost": 0, "rx_lost": 0,
-                         "syncs": 0, "nmt": 0, "sdo": 0, "watchdog_quick_stops": 0, "faults": 0}
+        self.counters = {
+            "unknown_id": 0,
+            "bad_length": 0,
+            "echo": 0,
+            "rx": 0,
+            "tx": 0,
+            "tx_lost": 0,
+            "rx_lost": 0,
+            "syncs": 0,
+            "nmt": 0,
+            "sdo": 0,
+            "watchdog_quick_stops": 0,
+            "faults": 0,
+        }
         self._emcy_sent = [0] * n
         self._peak_current = [0.0] * n
         self._sat_events = [0] * n
@@ -460,9 +511,14 @@ class DriveBank:
             if d.nmt == NmtState.OPERATIONAL:
                 for cob in d.rpdos:
                     routes[(d.channel, cob)] = ("rpdo", d)
-            for c in (*(cfg.cob_id for cfg in d.objects.pdos(rx=False)), cia402.TPDO1_BASE + d.node_id,
-                      cia402.TPDO2_BASE + d.node_id, d.objects.sdo.tx_cobid, cia402.EMCY_BASE + d.node_id,
-                      cia402.HEARTBEAT_BASE + d.node_id):
+            for c in (
+                *(cfg.cob_id for cfg in d.objects.pdos(rx=False)),
+                cia402.TPDO1_BASE + d.node_id,
+                cia402.TPDO2_BASE + d.node_id,
+                d.objects.sdo.tx_cobid,
+                cia402.EMCY_BASE + d.node_id,
+                cia402.HEARTBEAT_BASE + d.node_id,
+            ):
                 own.add((d.channel, c))
         for d in self.mit:
             routes[(d.channel, d.node_id)] = ("mit", d)
@@ -581,8 +637,10 @@ class DriveBank:
                     frames.append((d.channel, p.message))
         if self.imu is not None and (channel is None or self.imu.channel == channel):
             pn, rn = st.imu_pitch_noise_rad, st.imu_rate_noise_rad_s
-            self._imu_samples[now] = (self._pitch + (self.rng.normal(0.0, pn) if pn else 0.0),
-                                      self._rate + (self.rng.normal(0.0, rn) if rn else 0.0))
+            self._imu_samples[now] = (
+                self._pitch + (self.rng.normal(0.0, pn) if pn else 0.0),
+                self._rate + (self.rng.normal(0.0, rn) if rn else 0.0),
+            )
             frames.append((self.imu.channel, self.imu.sync(*self._imu_samples[then])))
         self._emit(frames, out)
 
@@ -603,16 +661,25 @@ class DriveBank:
             d.check_watchdog(t)
         self.counters["watchdog_quick_stops"] = sum(d.watchdog_trips for d in self.cia)
         for d in self.cia:
-            for te, code, register, why in d.emcy_log[self._emcy_sent[d.index]:]:
+            for te, code, register, why in d.emcy_log[self._emcy_sent[d.index] :]:
                 self.emcy_log.append({"t": te, "joint": d.cfg.joint, "node_id": d.node_id, "code": code, "reason": why})
                 self._event(te, d, "emcy", f"0x{code:04X} {why}")
-                frames.append((d.channel, can.Message(arbitration_id=cia402.EMCY_BASE + d.node_id,
-                                                      data=cia402.encode_emcy(code, register), is_extended_id=False)))
+                frames.append(
+                    (
+                        d.channel,
+                        can.Message(
+                            arbitration_id=cia402.EMCY_BASE + d.node_id,
+                            data=cia402.encode_emcy(code, register),
+                            is_extended_id=False,
+                        ),
+                    )
+                )
             self._emcy_sent[d.index] = len(d.emcy_log)
         self._emit(frames, out, sdo_kept=True)
 
-    def _emit(self, frames: list[tuple[str, can.Message]], out: list[tuple[str, can.Message]],
-              sdo_kept: bool = False) -> None:
+    def _emit(
+        self, frames: list[tuple[str, can.Message]], out: list[tuple[str, can.Message]], sdo_kept: bool = False
+    ) -> None:
         loss = self.settings.tx_loss
         for item in frames:
             # SDO answers are never dropped: the set-up is not a target of the link's disturbances.
@@ -640,7 +707,15 @@ class DriveBank:
                 r, sign = d.ranges, d.cfg.direction
                 lo, hi = (r.t_min, r.t_max) if sign > 0 else (-r.t_max, -r.t_min)
             sv.on[i], sv.qd[i], sv.vd[i], sv.toff[i], sv.kp[i], sv.kd[i], sv.lo[i], sv.hi[i] = (
-                on, qd, vd, toff, kp, kd, lo, hi)
+                on,
+                qd,
+                vd,
+                toff,
+                kp,
+                kd,
+                lo,
+                hi,
+            )
             d.changed = False
 
     def joint_torque(self, t: float, q: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
@@ -672,8 +747,9 @@ class DriveBank:
             self._check_limits(d, i, t, qi, vi, q_lo, q_hi, v_max)
         out[:] = tau
 
-    def _check_limits(self, d: Cia402Drive, i: int, t: float, qi: float, vi: float, q_lo: float, q_hi: float,
-                      v_max: float) -> None:
+    def _check_limits(
+        self, d: Cia402Drive, i: int, t: float, qi: float, vi: float, q_lo: float, q_hi: float, v_max: float
+    ) -> None:
         """A powered drive outside a limit or clamped: fault at once, or after `torque_fault_time_s` clamped."""
         sv = self.servo
         if qi < q_lo or qi > q_hi:
@@ -690,8 +766,12 @@ class DriveBank:
                 return
             if t - since <= self.settings.torque_fault_time_s:
                 return
-            d.fault(t, cia402.EMCY_OVER_CURRENT, EMCY_REGISTER_CURRENT,
-                    f"torque clamped at {sv.hi[i]:.1f} N*m for more than {self.settings.torque_fault_time_s} s")
+            d.fault(
+                t,
+                cia402.EMCY_OVER_CURRENT,
+                EMCY_REGISTER_CURRENT,
+                f"torque clamped at {sv.hi[i]:.1f} N*m for more than {self.settings.torque_fault_time_s} s",
+            )
         self._sat_since[i] = None
         self.counters["faults"] += 1
 
@@ -703,10 +783,12 @@ class DriveBank:
     def _configuration(self, d: Cia402Drive) -> str:
         kp, kd = d.gains()
         mode = d.objects.get(obj.MODES_DISPLAY)
-        return (f"NMT start with Kp {kp:g}, Kd {kd:g} ({'written by the master' if d.gains_written else 'factory'}), "
-                f"mode {mode}{'' if mode == obj.CSP else ' (not CSP: holds where enabled)'}, max torque "
-                f"{d.torque_limit():g} N*m, RPDOs {[hex(c) for c in d.rpdos]}, TPDOs "
-                f"{[hex(p.message.arbitration_id) for p in d.tpdos]}")
+        return (
+            f"NMT start with Kp {kp:g}, Kd {kd:g} ({'written by the master' if d.gains_written else 'factory'}), "
+            f"mode {mode}{'' if mode == obj.CSP else ' (not CSP: holds where enabled)'}, max torque "
+            f"{d.torque_limit():g} N*m, RPDOs {[hex(c) for c in d.rpdos]}, TPDOs "
+            f"{[hex(p.message.arbitration_id) for p in d.tpdos]}"
+        )
 
     def report(self) -> dict[str, dict]:
         """Per joint: what the drive ran on and what it did (for the plant's summary)."""
@@ -714,27 +796,42 @@ class DriveBank:
         out = {}
         for d in self.drives:
             i = d.index
-            row = {"state": d.state.name if isinstance(d, Cia402Drive) else d.state,
-                   "peak_current_nm": round(self._peak_current[i], 4),
-                   "saturated_s": sv.saturated_ticks[i] * (sv.period or 0.0) if sv.period else None,
-                   "saturation_events": self._sat_events[i]}
+            row = {
+                "state": d.state.name if isinstance(d, Cia402Drive) else d.state,
+                "peak_current_nm": round(self._peak_current[i], 4),
+                "saturated_s": sv.saturated_ticks[i] * (sv.period or 0.0) if sv.period else None,
+                "saturation_events": self._sat_events[i],
+            }
             if isinstance(d, Cia402Drive):
                 kp, kd = d.gains()
-                row.update(nmt=NmtState(d.nmt).name, kp=kp, kd=kd,
-                           gains="master (SDO)" if d.gains_written else "factory",
-                           mode=int(d.objects.get(obj.MODES_DISPLAY)), max_torque_nm=d.torque_limit(),
-                           sdo_writes=d.objects.writes, sdo_aborts=d.objects.aborts, deadline_trips=d.watchdog_trips)
+                row.update(
+                    nmt=NmtState(d.nmt).name,
+                    kp=kp,
+                    kd=kd,
+                    gains="master (SDO)" if d.gains_written else "factory",
+                    mode=int(d.objects.get(obj.MODES_DISPLAY)),
+                    max_torque_nm=d.torque_limit(),
+                    sdo_writes=d.objects.writes,
+                    sdo_aborts=d.objects.aborts,
+                    deadline_trips=d.watchdog_trips,
+                )
             out[d.cfg.joint] = row
         return out
 
     def model(self) -> dict:
         """The drive model the servos run (for the summary: what 'the drives' were in this run)."""
         st = self.settings
-        return {"profile": st.profile, "position_loop_hz": st.position_loop_hz,
-                "current_time_constant_s": st.current_time_constant_s, "peak_torque_nm": st.peak_torque_nm,
-                "encoder_counts_per_rad": abs(self.servo.cpr[0]) if self.drives else None,
-                "velocity_source": st.velocity_source, "velocity_filter_hz": st.velocity_filter_hz,
-                "torque_noise_nm": st.torque_noise_nm, "feedback_delay_cycles": st.feedback_delay_cycles}
+        return {
+            "profile": st.profile,
+            "position_loop_hz": st.position_loop_hz,
+            "current_time_constant_s": st.current_time_constant_s,
+            "peak_torque_nm": st.peak_torque_nm,
+            "encoder_counts_per_rad": abs(self.servo.cpr[0]) if self.drives else None,
+            "velocity_source": st.velocity_source,
+            "velocity_filter_hz": st.velocity_filter_hz,
+            "torque_noise_nm": st.torque_noise_nm,
+            "feedback_delay_cycles": st.feedback_delay_cycles,
+        }
 
     def drive_states(self) -> dict[str, str]:
         return {d.cfg.joint: (d.state.name if isinstance(d, Cia402Drive) else d.state) for d in self.drives}
@@ -750,5 +847,11 @@ def _gear(ratio: float) -> tuple[int, int]:
 
 def _copy(msg: can.Message) -> can.Message:
     """A frame that owns its data (the codecs refill their preallocated messages in place)."""
-    return can.Message(arbitration_id=msg.arbitration_id, data=bytes(msg.data), is_extended_id=msg.is_extended_id,
-                       is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch, timestamp=msg.timestamp)
+    return can.Message(
+        arbitration_id=msg.arbitration_id,
+        data=bytes(msg.data),
+        is_extended_id=msg.is_extended_id,
+        is_fd=msg.is_fd,
+        bitrate_switch=msg.bitrate_switch,
+        timestamp=msg.timestamp,
+    )

@@ -74,8 +74,9 @@ class EventLog:
 class EventMonitor:
     """Contact states and the fall check, updated from each step's sensor values (see the module docstring)."""
 
-    def __init__(self, layout: SensorLayout, events: Events, falls: Falls, ground_height: Callable[[float], float],
-                 log: EventLog) -> None:
+    def __init__(
+        self, layout: SensorLayout, events: Events, falls: Falls, ground_height: Callable[[float], float], log: EventLog
+    ) -> None:
         self._on, self._off, self._slip = events.load_on_n, events.load_off_n, events.slip_speed_m_s
         self._falls = falls
         self._ground = ground_height
@@ -83,8 +84,15 @@ class EventMonitor:
         L = layout
         # Per foot: (heel force, toe force, heel x, heel z, toe x, heel vx, toe vx) offsets.
         self._foot = tuple(
-            (L.touch[2 * i], L.touch[2 * i + 1], L.edge_pos[2 * i], L.edge_pos[2 * i] + 2, L.edge_pos[2 * i + 1],
-             L.edge_vel[2 * i], L.edge_vel[2 * i + 1])
+            (
+                L.touch[2 * i],
+                L.touch[2 * i + 1],
+                L.edge_pos[2 * i],
+                L.edge_pos[2 * i] + 2,
+                L.edge_pos[2 * i + 1],
+                L.edge_vel[2 * i],
+                L.edge_vel[2 * i + 1],
+            )
             for i in range(2)
         )
         self._knees = tuple(L.knee_pos)
@@ -134,8 +142,13 @@ class EventMonitor:
             support = heel + 2 * toe
             side = SIDES[i]
             if loaded and not was:
-                log.add(t, "touchdown", side, f"on {_SUPPORT_NAMES[support] if support else 'both edges lightly'}, "
-                        f"sole x {0.5 * (s[ihx] + s[itx]):.4f} m, heel z {s[ihz]:+.4f} m, Fz {f:.1f} N")
+                log.add(
+                    t,
+                    "touchdown",
+                    side,
+                    f"on {_SUPPORT_NAMES[support] if support else 'both edges lightly'}, "
+                    f"sole x {0.5 * (s[ihx] + s[itx]):.4f} m, heel z {s[ihz]:+.4f} m, Fz {f:.1f} N",
+                )
             elif was and not loaded:
                 log.add(t, "liftoff", side, f"Fz {f:.2f} N")
             if loaded and support != self._support[i] and support and (was or self._support[i]):
@@ -152,8 +165,9 @@ class EventMonitor:
         if self.fall is None:
             self._check_fall(t, s)
 
-    def _slipped(self, t: float, side: str, k: int, heel: bool, toe: bool, vh: float, vt: float, fh: float,
-                 ft: float) -> None:
+    def _slipped(
+        self, t: float, side: str, k: int, heel: bool, toe: bool, vh: float, vt: float, fh: float, ft: float
+    ) -> None:
         """Count the slipping contact points of one foot; log the onset of each."""
         log = self._log
         for j, slipping, v, f, name in ((k, heel, vh, fh, "heel"), (k + 1, toe, vt, ft, "toe")):

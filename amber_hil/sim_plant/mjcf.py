@@ -58,11 +58,13 @@ def _check_planar(model: pin.Model) -> None:
     for j in range(1, model.njoints):
         placement = model.jointPlacements[j]
         if not np.allclose(placement.rotation, np.eye(3)) or abs(placement.translation[1]) > 1e-12:
-            raise ModelBuildError(f"joint {model.names[j]!r}: a planar model has no rotated or out-of-plane "
-                                  "joint placements")
+            raise ModelBuildError(
+                f"joint {model.names[j]!r}: a planar model has no rotated or out-of-plane joint placements"
+            )
         if j > N_BASE and model.joints[j].shortname() != "JointModelRY":
-            raise ModelBuildError(f"joint {model.names[j]!r} must be revolute about y, "
-                                  f"got {model.joints[j].shortname()}")
+            raise ModelBuildError(
+                f"joint {model.names[j]!r} must be revolute about y, got {model.joints[j].shortname()}"
+            )
     for j in (1, 2):
         if model.inertias[j].mass != 0.0:
             raise ModelBuildError("the planar base's x and z links must be massless (the torso carries the mass)")
@@ -90,8 +92,13 @@ def _inertial(body: ET.Element, inertia: pin.Inertia, link, mass_scale: float, i
     mass = inertia.mass * link.mass_scale * mass_scale
     rot = np.asarray(inertia.inertia) * link.mass_scale * link.inertia_scale * mass_scale * inertia_scale
     com = np.asarray(inertia.lever) + np.array([link.com_offset_m[0], 0.0, link.com_offset_m[1]])
-    ET.SubElement(body, "inertial", pos=_f(*com), mass=repr(float(mass)),
-                  fullinertia=_f(rot[0, 0], rot[1, 1], rot[2, 2], rot[0, 1], rot[0, 2], rot[1, 2]))
+    ET.SubElement(
+        body,
+        "inertial",
+        pos=_f(*com),
+        mass=repr(float(mass)),
+        fullinertia=_f(rot[0, 0], rot[1, 1], rot[2, 2], rot[0, 1], rot[0, 2], rot[1, 2]),
+    )
 
 
 def build_mjcf(robot: RobotDescription, plant: PlantFile) -> str:
@@ -102,24 +109,41 @@ def build_mjcf(robot: RobotDescription, plant: PlantFile) -> str:
     mounted = _fixed_frames(model)
     unknown_links = sorted(set(plant.links) - set(links.values()))
     if unknown_links:
-        raise ModelBuildError(f"plant file [links]: unknown link(s) {unknown_links}; the URDF's links are "
-                              f"{sorted(links.values())}")
+        raise ModelBuildError(
+            f"plant file [links]: unknown link(s) {unknown_links}; the URDF's links are {sorted(links.values())}"
+        )
     unknown_joints = sorted(set(plant.joints) - set(robot.joint_names))
     if unknown_joints:
-        raise ModelBuildError(f"plant file [joints]: unknown joint(s) {unknown_joints}; the actuated joints are "
-                              f"{list(robot.joint_names)}")
+        raise ModelBuildError(
+            f"plant file [joints]: unknown joint(s) {unknown_joints}; the actuated joints are {list(robot.joint_names)}"
+        )
     c = plant.contact
     root = ET.Element("mujoco", model=f"{robot.name} as built ({plant.name})")
     ET.SubElement(root, "compiler", angle="radian", autolimits="true", inertiafromgeom="false")
     ph = plant.physics
-    ET.SubElement(root, "option", timestep=repr(ph.timestep_s), integrator=ph.integrator, cone=c.cone,
-                  impratio=repr(c.impratio), iterations=str(ph.solver_iterations), tolerance=repr(ph.solver_tolerance),
-                  gravity=_f(*model.gravity.linear))
+    ET.SubElement(
+        root,
+        "option",
+        timestep=repr(ph.timestep_s),
+        integrator=ph.integrator,
+        cone=c.cone,
+        impratio=repr(c.impratio),
+        iterations=str(ph.solver_iterations),
+        tolerance=repr(ph.solver_tolerance),
+        gravity=_f(*model.gravity.linear),
+    )
     default = ET.SubElement(root, "default")
     # One friction and softness for every pair (MuJoCo mixes the two geoms' values; equal values mix to themselves).
-    ET.SubElement(default, "geom", friction=_f(plant.ground.friction, 0.0, 0.0), condim="3",
-                  solref=_f(c.timeconst_s, c.dampratio), solimp=_f(*c.solimp),
-                  contype=str(_ROBOT_CONTYPE), conaffinity=str(_ROBOT_CONAFFINITY))
+    ET.SubElement(
+        default,
+        "geom",
+        friction=_f(plant.ground.friction, 0.0, 0.0),
+        condim="3",
+        solref=_f(c.timeconst_s, c.dampratio),
+        solimp=_f(*c.solimp),
+        contype=str(_ROBOT_CONTYPE),
+        conaffinity=str(_ROBOT_CONAFFINITY),
+    )
     world = ET.SubElement(root, "worldbody")
     _floor(world, plant)
 
@@ -133,8 +157,13 @@ def build_mjcf(robot: RobotDescription, plant: PlantFile) -> str:
     default_link = Link()
     for j in range(N_BASE, model.njoints):
         name = links[j]
-        body = torso if j == N_BASE else ET.SubElement(
-            parent_body[model.parents[j]], "body", name=name, pos=_f(*model.jointPlacements[j].translation))
+        body = (
+            torso
+            if j == N_BASE
+            else ET.SubElement(
+                parent_body[model.parents[j]], "body", name=name, pos=_f(*model.jointPlacements[j].translation)
+            )
+        )
         parent_body[j] = body
         _inertial(body, model.inertias[j], plant.links.get(name, default_link), mass_scale, inertia_scale)
         if j > N_BASE:
@@ -142,13 +171,24 @@ def build_mjcf(robot: RobotDescription, plant: PlantFile) -> str:
         children = [k for k in range(j + 1, model.njoints) if model.parents[k] == j]
         if j == N_BASE:
             top = 2.0 * np.asarray(model.inertias[j].lever)  # a torso symmetric about its COM
-            ET.SubElement(body, "geom", name=f"{name}_capsule", type="capsule", fromto=_f(0, 0, 0, *top),
-                          size=repr(plant.collision.torso_radius_m))
+            ET.SubElement(
+                body,
+                "geom",
+                name=f"{name}_capsule",
+                type="capsule",
+                fromto=_f(0, 0, 0, *top),
+                size=repr(plant.collision.torso_radius_m),
+            )
         for k in children:
             if k > N_BASE and j > N_BASE:
-                ET.SubElement(body, "geom", name=f"{name}_capsule", type="capsule",
-                              fromto=_f(0, 0, 0, *model.jointPlacements[k].translation),
-                              size=repr(plant.collision.limb_radius_m))
+                ET.SubElement(
+                    body,
+                    "geom",
+                    name=f"{name}_capsule",
+                    type="capsule",
+                    fromto=_f(0, 0, 0, *model.jointPlacements[k].translation),
+                    size=repr(plant.collision.limb_radius_m),
+                )
         for frame in mounted.get(j, []):
             ET.SubElement(body, "site", name=frame.name, pos=_f(*frame.placement.translation), size="0.005")
         if j in (model.frames[robot.sole_frame[s]].parentJoint for s in SIDES):
@@ -177,8 +217,15 @@ def _floor(world: ET.Element, plant: PlantFile) -> None:
     low, high = (level, level + step.height_m) if step.height_m > 0 else (level + step.height_m, level)
     ET.SubElement(world, "geom", name="floor", type="plane", size="0 0 1", pos=_f(0, 0, low), **kw)
     x0 = step.x_m + half_len if step.height_m > 0 else step.x_m - half_len
-    ET.SubElement(world, "geom", name="ledge", type="box", pos=_f(x0, 0, high - 0.5 * thickness),
-                  size=_f(half_len, 1.0, 0.5 * thickness), **kw)
+    ET.SubElement(
+        world,
+        "geom",
+        name="ledge",
+        type="box",
+        pos=_f(x0, 0, high - 0.5 * thickness),
+        size=_f(half_len, 1.0, 0.5 * thickness),
+        **kw,
+    )
 
 
 def _actuated_joint(body: ET.Element, robot: RobotDescription, j: int, plant: PlantFile) -> None:
@@ -188,9 +235,18 @@ def _actuated_joint(body: ET.Element, robot: RobotDescription, j: int, plant: Pl
     v = model.idx_vs[j]
     lo, hi = float(model.lowerPositionLimit[model.idx_qs[j]]), float(model.upperPositionLimit[model.idx_qs[j]])
     m = spec.hard_stop_margin_rad
-    ET.SubElement(body, "joint", name=name, type="hinge", axis="0 1 0", limited="true", range=_f(lo - m, hi + m),
-                  armature=repr(float(model.armature[v]) * spec.armature_scale),
-                  damping=repr(spec.viscous_nms_per_rad), frictionloss=repr(spec.coulomb_nm))
+    ET.SubElement(
+        body,
+        "joint",
+        name=name,
+        type="hinge",
+        axis="0 1 0",
+        limited="true",
+        range=_f(lo - m, hi + m),
+        armature=repr(float(model.armature[v]) * spec.armature_scale),
+        damping=repr(spec.viscous_nms_per_rad),
+        frictionloss=repr(spec.coulomb_nm),
+    )
 
 
 def _foot_contacts(body: ET.Element, robot: RobotDescription, j: int, plant: PlantFile) -> None:
@@ -241,6 +297,12 @@ def sensor_layout(model) -> SensorLayout:
 
     edges = [f"{s}_{e}" for s in SIDES for e in _EDGES]
     return SensorLayout(
-        touch=tuple(adr(f"{n}_force") for n in edges), edge_pos=tuple(adr(f"{n}_pos") for n in edges),
-        edge_vel=tuple(adr(f"{n}_vel") for n in edges), knee_pos=tuple(adr(f"{s}_knee_pos") for s in SIDES),
-        hip_pos=adr("hip_pos"), imu_pos=adr("imu_pos"), pitch=adr("pitch"), size=int(model.nsensordata))
+        touch=tuple(adr(f"{n}_force") for n in edges),
+        edge_pos=tuple(adr(f"{n}_pos") for n in edges),
+        edge_vel=tuple(adr(f"{n}_vel") for n in edges),
+        knee_pos=tuple(adr(f"{s}_knee_pos") for s in SIDES),
+        hip_pos=adr("hip_pos"),
+        imu_pos=adr("imu_pos"),
+        pitch=adr("pitch"),
+        size=int(model.nsensordata),
+    )

@@ -213,8 +213,9 @@ class MujocoPlant:
         d.qpos[:] = self._qpos
         mujoco.mj_kinematics(self.model, d)
         r = self.plant.contact.sphere_radius_m
-        return min(float(d.geom_xpos[g][2]) - r - self.ground_height(float(d.geom_xpos[g][0]))
-                   for g in self._foot_geoms)
+        return min(
+            float(d.geom_xpos[g][2]) - r - self.ground_height(float(d.geom_xpos[g][0])) for g in self._foot_geoms
+        )
 
     def describe(self) -> dict[str, Any]:
         """The plant this is and the disturbances it runs with (for a run's summary)."""
@@ -237,8 +238,10 @@ class MujocoPlant:
     def substeps(self, duration_s: float) -> int:
         n = round(duration_s / self.timestep_s)
         if n < 0 or abs(n * self.timestep_s - duration_s) > 1e-9 * max(1.0, duration_s):
-            raise PlantError(f"duration {duration_s!r} s is not a whole number of the plant's "
-                             f"{self.timestep_s * 1e3:g} ms physics steps ([physics] timestep_s)")
+            raise PlantError(
+                f"duration {duration_s!r} s is not a whole number of the plant's "
+                f"{self.timestep_s * 1e3:g} ms physics steps ([physics] timestep_s)"
+            )
         return n
 
     def step(self, tau: np.ndarray, duration_s: float) -> list[PlantEvent]:

@@ -27,10 +27,12 @@ encoders and IMU show the fallen robot, so the master sees it as it would on the
 summary says when and why it fell, with the plant's events (touchdowns, rotations, slips, support).
 Frames with unknown IDs or wrong lengths are counted, never fatal; a failed send is counted.
 
-Public API: `BusSpec(interface, channels={}, port=None, namespace="")`, `open_buses(spec, can_config) -> dict[str, Bus]`,
+Public API: `BusSpec(interface, channels={}, port=None, namespace="")`,
+`open_buses(spec, can_config) -> dict[str, Bus]`,
 `PlantProcess(robot, can_config, buses, mode="lockstep", plant=None, drive_config=None, seed=0,
 rate_hz=None, q0=None, duration_s=None)` (`plant`: a `schema.plant.PlantFile`, default the
-default profile; `drive_config`: default its [drives] table; `q0`: default the plant file's start) with `.run(stop_event=None) -> dict` (blocking),
+default profile; `drive_config`: default its [drives] table; `q0`: default the plant file's start)
+with `.run(stop_event=None) -> dict` (blocking),
 `.start()` / `.stop(timeout=5.0) -> dict` (as a thread), `.summary() -> dict`, `.plant`, `.bank`,
 `.t`, `.cycles`, `.cycles_served`, `.done` (threading.Event set when the loop has ended), `.error`.
 """
@@ -40,15 +42,16 @@ from __future__ import annotations
 import dataclasses
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 import can
 import numpy as np
 
-from amber_hil.robot.description import RobotDescription
 from amber_hil.drivers import bus as bus_io
 from amber_hil.drivers.config import CanConfig
+from amber_hil.robot.description import RobotDescription
 from amber_hil.schema.plant import PlantFile
 from amber_hil.schema.plant_drives import PlantDrives
 from amber_hil.sim_plant.drives import DriveBank
@@ -105,7 +108,9 @@ def open_buses(spec: BusSpec, can_config: CanConfig) -> dict[str, can.BusABC]:
                 buses[ch.name] = bus_io.open_bus(dataclasses.replace(ch, name=alias), spec.interface, spec.namespace)
     except (OSError, can.CanError, ValueError, ImportError) as exc:
         bus_io.close_buses(buses)
-        raise PlantProcessError(f"cannot open {spec.interface} bus for channels {dict(spec.channels) or 'as configured'}: {exc}") from None
+        raise PlantProcessError(
+            f"cannot open {spec.interface} bus for channels {dict(spec.channels) or 'as configured'}: {exc}"
+        ) from None
     return buses
 
 
@@ -362,12 +367,16 @@ class PlantProcess:
             "held_wall_s": self.held_wall_s,
             "fell": p.fallen,
             "fall": None if p.fall is None else {"reason": p.fall.reason, "t": p.fall.t},
-            "state": {"t": p.t, "x_m": float(p.q[0]), "z_m": float(p.q[1]), "pitch_rad": p.torso_pitch,
-                      "joints_rad": [float(x) for x in p.q[3:]], "feet_loaded": [bool(c) for c in p.contact]},
+            "state": {
+                "t": p.t,
+                "x_m": float(p.q[0]),
+                "z_m": float(p.q[1]),
+                "pitch_rad": p.torso_pitch,
+                "joints_rad": [float(x) for x in p.q[3:]],
+                "feet_loaded": [bool(c) for c in p.contact],
+            },
             "events": dict(p.counters),
-            "event_log": [
-                {"t": e.t, "kind": e.kind, "side": e.side, "detail": e.detail} for e in p.events[:200]
-            ],
+            "event_log": [{"t": e.t, "kind": e.kind, "side": e.side, "detail": e.detail} for e in p.events[:200]],
             "support": {"phase": p.support.phase, "phases": p.describe()["support_phases"]},
             "can": {**b.counters, "tx_errors": self.tx_errors},
             "drive_states": b.drive_states(),

@@ -37,13 +37,16 @@ def _path(spec: str | Path) -> Path:
     if "/" not in text and not text.endswith(".toml"):
         path = PROFILES_DIR / f"{text}.toml"
         if not path.is_file():
-            raise PlantFileError(f"--plant {text}: no such profile; packaged profiles: {', '.join(profile_names())} "
-                                 f"(or give a .toml file path)")
+            raise PlantFileError(
+                f"--plant {text}: no such profile; packaged profiles: {', '.join(profile_names())} "
+                f"(or give a .toml file path)"
+            )
         return path
     path = Path(spec)
     if not path.is_file():
-        raise PlantFileError(f"--plant {path}: no such file (give a plant .toml file or one of "
-                             f"{', '.join(profile_names())})")
+        raise PlantFileError(
+            f"--plant {path}: no such file (give a plant .toml file or one of {', '.join(profile_names())})"
+        )
     return path
 
 
@@ -61,8 +64,9 @@ def _resolved(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
     if base is None:
         return raw
     if not isinstance(base, str) or "/" in base or base.endswith(".toml"):
-        raise PlantFileError(f"plant file {path}: base must name a packaged profile ({', '.join(profile_names())}), "
-                             f"got {base!r}")
+        raise PlantFileError(
+            f"plant file {path}: base must name a packaged profile ({', '.join(profile_names())}), got {base!r}"
+        )
     base_path = _path(base)
     if base_path in seen or base_path == path:
         raise PlantFileError(f"plant file {path}: base {base!r} leads back to itself")

@@ -151,9 +151,21 @@ class ServoBank:
     def _advance_ideal(self, t: float, q: list[float], v: list[float], out: list[float]) -> None:
         """One tick at t per drive: the law on the quantised encoder and the exact velocity, no lag."""
         counts, sat, sat_ticks = self.counts, self.saturated, self.saturated_ticks
-        for i, (cpr, off, on, kp, kd, qd, vd, toff, lo, hi) in enumerate(zip(
-                self.cpr, self.off, self.on, self.kp, self.kd, self.qd, self.vd, self.toff, self.lo, self.hi,
-                strict=True)):
+        for i, (cpr, off, on, kp, kd, qd, vd, toff, lo, hi) in enumerate(
+            zip(
+                self.cpr,
+                self.off,
+                self.on,
+                self.kp,
+                self.kd,
+                self.qd,
+                self.vd,
+                self.toff,
+                self.lo,
+                self.hi,
+                strict=True,
+            )
+        ):
             c = round((q[i] - off) * cpr)
             counts[i] = c
             if on:
@@ -174,4 +186,3 @@ class ServoBank:
         self.ticks += 1
         self._q = list(q)
         self.t = t
-

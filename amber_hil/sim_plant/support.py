@@ -46,8 +46,9 @@ class SupportRig:
         self._z_anchor0 = z + self.weight_n / s.rope_stiffness_n_m
         self._slack_since = None
         self.phase_log.clear()
-        self._enter(0.0, "hanging", f"hip at z {z:.3f} m, lowering from t = {s.lower_at_s:g} s "
-                    f"at {s.lower_speed_m_s:g} m/s")
+        self._enter(
+            0.0, "hanging", f"hip at z {z:.3f} m, lowering from t = {s.lower_at_s:g} s at {s.lower_speed_m_s:g} m/s"
+        )
 
     def release_now(self) -> None:
         self.phase = "released"
@@ -74,8 +75,12 @@ class SupportRig:
             if self._slack_since is None:
                 self._slack_since = t
             elif t - self._slack_since >= s.release_hold_s:
-                self._enter(t, "released", f"rope below {s.release_load_fraction:.0%} of the weight for "
-                            f"{s.release_hold_s:g} s, hip at z {z:.3f} m")
+                self._enter(
+                    t,
+                    "released",
+                    f"rope below {s.release_load_fraction:.0%} of the weight for "
+                    f"{s.release_hold_s:g} s, hip at z {z:.3f} m",
+                )
                 out[0] = out[1] = out[2] = 0.0
                 self.tension_n = 0.0
                 return

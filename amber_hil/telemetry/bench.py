@@ -28,8 +28,9 @@ from amber_hil.config import load_robot  # noqa: E402
 from amber_hil.telemetry.recorder import TelemetryRecorder, TelemetrySinks  # noqa: E402
 
 
-def _stand_in_loop(rec: TelemetryRecorder, q0: np.ndarray, rate: float,
-                   seconds: float) -> tuple[np.ndarray, np.ndarray]:
+def _stand_in_loop(
+    rec: TelemetryRecorder, q0: np.ndarray, rate: float, seconds: float
+) -> tuple[np.ndarray, np.ndarray]:
     snap = rec.new_snapshot()
     n = int(rate * seconds)
     late = np.zeros(n)
@@ -61,8 +62,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--rate", type=float, default=1000.0)
-    parser.add_argument("--switch-interval", type=float, default=None,
-                        help="sys.setswitchinterval, s (default: Python's 0.005)")
+    parser.add_argument(
+        "--switch-interval", type=float, default=None, help="sys.setswitchinterval, s (default: Python's 0.005)"
+    )
     args = parser.parse_args(argv)
     if args.switch_interval is not None:
         sys.setswitchinterval(args.switch_interval)
@@ -83,18 +85,26 @@ def main(argv: list[str] | None = None) -> int:
         stats = rec.close()
         cpu_busy = time.process_time() - c0
         size = sum(f.stat().st_size for f in stats.segments)
-    print(f"telemetry bench: {args.seconds:g} s at {args.rate:g} Hz, "
-          f"switch interval {sys.getswitchinterval() * 1e3:g} ms, {os.cpu_count()} CPUs")
+    print(
+        f"telemetry bench: {args.seconds:g} s at {args.rate:g} Hz, "
+        f"switch interval {sys.getswitchinterval() * 1e3:g} ms, {os.cpu_count()} CPUs"
+    )
     print(f"  record() cost            : {_pct(record_busy)}")
     print(f"  tick lateness, no drain  : {_pct(late_idle)}")
     print(f"  tick lateness, draining  : {_pct(late_busy)}")
-    print(f"  telemetry CPU (process time, draining minus not): {(cpu_busy - cpu_idle) / args.seconds * 1e3:.0f} ms "
-          "per second of ticks")
-    print(f"  block log time ({stats.blocks} blocks of <= {rec.config.block_rows} rows): "
-          f"p50 {stats.block_log_ms(50):.1f} ms  p99 {stats.block_log_ms(99):.1f} ms")
-    print(f"  rows logged {stats.rows_logged}, dropped {stats.rows_dropped}, world frames {stats.world_frames}, "
-          f"{len(stats.segments)} segments (close + reopen p50 {np.median(stats.rotate_s) * 1e3:.1f} ms), "
-          f"recording {size / 1e6:.1f} MB, error {stats.error}")
+    print(
+        f"  telemetry CPU (process time, draining minus not): {(cpu_busy - cpu_idle) / args.seconds * 1e3:.0f} ms "
+        "per second of ticks"
+    )
+    print(
+        f"  block log time ({stats.blocks} blocks of <= {rec.config.block_rows} rows): "
+        f"p50 {stats.block_log_ms(50):.1f} ms  p99 {stats.block_log_ms(99):.1f} ms"
+    )
+    print(
+        f"  rows logged {stats.rows_logged}, dropped {stats.rows_dropped}, world frames {stats.world_frames}, "
+        f"{len(stats.segments)} segments (close + reopen p50 {np.median(stats.rotate_s) * 1e3:.1f} ms), "
+        f"recording {size / 1e6:.1f} MB, error {stats.error}"
+    )
     return 0
 
 

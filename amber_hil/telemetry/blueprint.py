@@ -30,8 +30,9 @@ def default_blueprint(joint_names: Sequence[str], torso_path: str) -> rrb.Bluepr
     robot = rrb.Spatial3DView(
         name="AMBER 3 (estimate)",
         origin="/world",
-        eye_controls=rrb.EyeControls3D(position=EYE_OFFSET, look_target=LOOK_AT, eye_up=(0.0, 0.0, 1.0),
-                                       tracking_entity="/" + torso_path),
+        eye_controls=rrb.EyeControls3D(
+            position=EYE_OFFSET, look_target=LOOK_AT, eye_up=(0.0, 0.0, 1.0), tracking_entity="/" + torso_path
+        ),
         line_grid=rrb.LineGrid3D(visible=True, spacing=0.1),
     )
     left = rrb.Vertical(

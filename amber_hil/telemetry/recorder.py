@@ -54,8 +54,15 @@ DROPPED_PATH = "telemetry/dropped_rows"
 
 # Series colours by series name: measurement blue, reference orange, bounds red.
 _BLUE, _ORANGE, _RED = [31, 119, 180], [255, 127, 14], [214, 39, 40]
-_SERIES_COLOURS = {"actual": _BLUE, "measured": _BLUE, "desired": _ORANGE, "planned": _ORANGE,
-                   "lower": _RED, "upper": _RED, "period": _RED}
+_SERIES_COLOURS = {
+    "actual": _BLUE,
+    "measured": _BLUE,
+    "desired": _ORANGE,
+    "planned": _ORANGE,
+    "lower": _RED,
+    "upper": _RED,
+    "period": _RED,
+}
 
 
 class TelemetryError(ValueError):
@@ -97,17 +104,21 @@ class TelemetryConfig:
 
     def __post_init__(self) -> None:
         positive = {
-            "capacity": self.capacity, "block_rows": self.block_rows, "max_latency_s": self.max_latency_s,
-            "poll_s": self.poll_s, "segment_s": self.segment_s, "world_rate_hz": self.world_rate_hz,
-            "plan_rate_hz": self.plan_rate_hz, "horizon": self.horizon, "scalar_every": self.scalar_every,
+            "capacity": self.capacity,
+            "block_rows": self.block_rows,
+            "max_latency_s": self.max_latency_s,
+            "poll_s": self.poll_s,
+            "segment_s": self.segment_s,
+            "world_rate_hz": self.world_rate_hz,
+            "plan_rate_hz": self.plan_rate_hz,
+            "horizon": self.horizon,
+            "scalar_every": self.scalar_every,
         }
         for name, value in positive.items():
             if not value > 0:
                 raise TelemetryError(f"telemetry {name} must be > 0, got {value}")
         if self.block_rows > self.capacity:
-            raise TelemetryError(
-                f"telemetry block_rows ({self.block_rows}) must not exceed capacity ({self.capacity})"
-            )
+            raise TelemetryError(f"telemetry block_rows ({self.block_rows}) must not exceed capacity ({self.capacity})")
 
 
 @dataclass
@@ -168,7 +179,8 @@ class TelemetryRecorder:
         self.ground = np.array([[-1.0, 0.0], [50.0, 0.0]]) if ground is None else np.asarray(ground, float)
         if self.ground.ndim != 2 or self.ground.shape[1] != 2 or len(self.ground) < 2:
             raise TelemetryError(
-                f"ground profile must be an (n >= 2, 2) array of (x, z) points, got {self.ground.shape}")
+                f"ground profile must be an (n >= 2, 2) array of (x, z) points, got {self.ground.shape}"
+            )
         if period_s is not None and not period_s > 0:
             raise TelemetryError(f"telemetry period_s must be > 0, got {period_s}")
         self.period_s = period_s
@@ -228,8 +240,9 @@ class TelemetryRecorder:
             self._log_static(live)
             self._live = live
         if self.sinks.rrd is not None:
-            self._file = SegmentedRecording(self.sinks.rrd, self.application_id, self.recording_id,
-                                            self.config.segment_s, self._log_static)
+            self._file = SegmentedRecording(
+                self.sinks.rrd, self.application_id, self.recording_id, self.config.segment_s, self._log_static
+            )
             self._file.open()
         self._thread = threading.Thread(target=self._run, name="telemetry", daemon=True)
         self._thread.start()
@@ -351,8 +364,9 @@ class TelemetryRecorder:
         dropped = self.buffer.dropped
         self._send_scalars(DROPPED_PATH, self._index(t[-1:], tick[-1:]), np.array([dropped]))
         if dropped > self._last_dropped:
-            self.event(t[-1], f"telemetry ring full: {dropped - self._last_dropped} rows dropped (total {dropped})",
-                       "WARN")
+            self.event(
+                t[-1], f"telemetry ring full: {dropped - self._last_dropped} rows dropped (total {dropped})", "WARN"
+            )
             self._last_dropped = dropped
         self._log_transitions(block)
         self._log_world(block)
@@ -363,8 +377,7 @@ class TelemetryRecorder:
         index = self._index(t, tick)
         limits = self.robot.limits.torque_nm
         for i, joint in enumerate(self.robot.joint_names):
-            self._send_scalars(TORQUE_LIMIT_PATH.format(joint=joint), index,
-                               np.array([[-limits[i], limits[i]]] * 2))
+            self._send_scalars(TORQUE_LIMIT_PATH.format(joint=joint), index, np.array([[-limits[i], limits[i]]] * 2))
         if self.period_s is not None:
             self._send_scalars(PERIOD_PATH, index, np.full(2, self.period_s * 1e6))
 
@@ -461,8 +474,12 @@ class TelemetryRecorder:
                 out.append((s.path, (rr.SeriesLines(names=list(s.names), colors=colours),)))
         drive_states = states.drive_configuration(self.drive_state_names)
         for joint in self.robot.joint_names:
-            out.append((TORQUE_LIMIT_PATH.format(joint=joint),
-                        (rr.SeriesLines(names=["lower limit", "upper limit"], colors=[_RED, _RED]),)))
+            out.append(
+                (
+                    TORQUE_LIMIT_PATH.format(joint=joint),
+                    (rr.SeriesLines(names=["lower limit", "upper limit"], colors=[_RED, _RED]),),
+                )
+            )
             out.append((DRIVE_STATE_PATH.format(joint=joint), (drive_states,)))
         in_world = rr.CoordinateFrame(WORLD_FRAME)
         ground = rr.LineStrips3D([_xyz(self.ground[:, 0], self.ground[:, 1])], colors=[[60, 160, 60]], radii=0.004)

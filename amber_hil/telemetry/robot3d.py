@@ -58,8 +58,11 @@ class RobotPose:
         for jid in range(1, m.njoints):
             name = m.names[jid]
             urdf_joint = self.tree.get_joint_by_name(name)
-            if urdf_joint is None or m.nqs[jid] != 1 or urdf_joint.joint_type not in ("revolute", "continuous",
-                                                                                      "prismatic"):
+            if (
+                urdf_joint is None
+                or m.nqs[jid] != 1
+                or urdf_joint.joint_type not in ("revolute", "continuous", "prismatic")
+            ):
                 raise RobotModelError(f"URDF {self.urdf_path} has no one-dof joint {name!r} of the model")
             joints.append(MovingJoint(urdf_joint, int(m.idx_qs[jid]), f"{self.root_path}/joints/{name}"))
         self.joints: tuple[MovingJoint, ...] = tuple(joints)

@@ -35,7 +35,8 @@ def check_folder(folder: Path | str) -> None:
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
         raise RecordingFolderError(
-            f"--rrd {folder}: is a file; the recording is a folder of segments, give a folder name")
+            f"--rrd {folder}: is a file; the recording is a folder of segments, give a folder name"
+        )
     if folder.is_dir():
         old = segment_files(folder) + sorted(folder.glob(f"[0-9]*.rrd{PART_SUFFIX}"))
         if old:
@@ -47,8 +48,14 @@ def check_folder(folder: Path | str) -> None:
 class SegmentedRecording:
     """Closed .rrd segments in one folder; `stream` is the open segment's RecordingStream."""
 
-    def __init__(self, folder: Path | str, application_id: str, recording_id: str, segment_s: float,
-                 on_open: Callable[[rr.RecordingStream], None]) -> None:
+    def __init__(
+        self,
+        folder: Path | str,
+        application_id: str,
+        recording_id: str,
+        segment_s: float,
+        on_open: Callable[[rr.RecordingStream], None],
+    ) -> None:
         self.folder = Path(folder)
         self.application_id = application_id
         self.recording_id = recording_id

@@ -29,13 +29,24 @@ CIA402_STATE_NAMES: Mapping[int, str] = {
 
 GREEN, AMBER, RED, GREY, BLUE, DARK = 0x43A047FF, 0xFFA000FF, 0xE53935FF, 0x9E9E9EFF, 0x1E88E5FF, 0x616161FF
 _DRIVE_COLOURS = {
-    "unknown": DARK, "not_ready_to_switch_on": GREY, "switch_on_disabled": GREY, "ready_to_switch_on": BLUE,
-    "switched_on": BLUE, "operation_enabled": GREEN, "quick_stop_active": AMBER, "fault_reaction_active": RED,
+    "unknown": DARK,
+    "not_ready_to_switch_on": GREY,
+    "switch_on_disabled": GREY,
+    "ready_to_switch_on": BLUE,
+    "switched_on": BLUE,
+    "operation_enabled": GREEN,
+    "quick_stop_active": AMBER,
+    "fault_reaction_active": RED,
     "fault": RED,
 }
 _MODE_COLOURS = {
-    "INIT": GREY, "ENABLING": BLUE, "STANDING": 0x00897BFF, "WALKING": GREEN, "STOPPING": AMBER,
-    "DISABLED": DARK, "FAULT": RED,
+    "INIT": GREY,
+    "ENABLING": BLUE,
+    "STANDING": 0x00897BFF,
+    "WALKING": GREEN,
+    "STOPPING": AMBER,
+    "DISABLED": DARK,
+    "FAULT": RED,
 }
 
 

@@ -261,8 +261,7 @@ def ensure_kernel(refresh: bool = False) -> Kernel:
         res = _run(["depmod", "-a", "-b", str(root), release])
         if res.returncode != 0:
             raise SetupError(f"depmod for {release} failed:\n{res.stderr[-2000:]}")
-        meta = {"package": package, "version": version, "release": release,
-                "vmlinuz": f"root/boot/{images[0].name}"}
+        meta = {"package": package, "version": version, "release": release, "vmlinuz": f"root/boot/{images[0].name}"}
         (work / "kernel.json").write_text(json.dumps(meta, indent=1))
         shutil.rmtree(dest, ignore_errors=True)
         work.rename(dest)
@@ -302,11 +301,11 @@ for link in {links}; do
     ip link set up "$link" || finish {EXIT_GUEST_SETUP}
 done
 ip -details link show type vcan
-export {' '.join(env)}
+export {" ".join(env)}
 export PATH={q(str(python.parent))}:"$PATH"
 cd {q(str(cwd))} || finish {EXIT_GUEST_SETUP}
 read -r t0 _ </proc/uptime
-{q(str(python))} -m pytest -p no:cacheprovider {' '.join(q(a) for a in pytest_args)} >"$OUT/pytest.log" 2>&1
+{q(str(python))} -m pytest -p no:cacheprovider {" ".join(q(a) for a in pytest_args)} >"$OUT/pytest.log" 2>&1
 rc=$?
 read -r t1 _ </proc/uptime
 echo "$t0 $t1" >"$OUT/pytest_window"
@@ -318,8 +317,15 @@ def _tail(path: Path, chars: int = 4000) -> str:
     return path.read_text(errors="replace")[-chars:] if path.exists() else f"({path.name} missing)"
 
 
-def run(pytest_args: list[str], cwd: Path = REPO, out: Path | None = None, timeout_s: float = 1500.0,
-        memory: str = "2G", cpus: int = 2, timing_path: Path | None = None) -> int:
+def run(
+    pytest_args: list[str],
+    cwd: Path = REPO,
+    out: Path | None = None,
+    timeout_s: float = 1500.0,
+    memory: str = "2G",
+    cpus: int = 2,
+    timing_path: Path | None = None,
+) -> int:
     kernel = install()
     python = venv_dir() / "bin" / "python"
     out = Path(out) if out else Path(tempfile.mkdtemp(prefix="amber-hil-vcan-vm-"))
@@ -328,15 +334,36 @@ def run(pytest_args: list[str], cwd: Path = REPO, out: Path | None = None, timeo
         (out / stale).unlink(missing_ok=True)
     script = out / "guest.sh"
     script.write_text(guest_script(out, cwd, python, pytest_args))
-    cmd = [str(vng_path()), "--run", str(kernel.vmlinuz), "--disable-kvm", "--force-9p",
-           "--memory", memory, "--cpus", str(cpus), "--rwdir", str(out), "--cwd", str(cwd),
-           "--exec", f"sh {shlex.quote(str(script))}"]
+    cmd = [
+        str(vng_path()),
+        "--run",
+        str(kernel.vmlinuz),
+        "--disable-kvm",
+        "--force-9p",
+        "--memory",
+        memory,
+        "--cpus",
+        str(cpus),
+        "--rwdir",
+        str(out),
+        "--cwd",
+        str(cwd),
+        "--exec",
+        f"sh {shlex.quote(str(script))}",
+    ]
     env = {**os.environ, "PATH": f"{vng_path().parent}{os.pathsep}{os.environ.get('PATH', '')}"}
     print(f"vcan-vm: booting {kernel.release} (TCG) to run pytest {' '.join(pytest_args)}", file=sys.stderr)
     start = time.monotonic()
     with open(out / "vng.log", "w") as vng_log:
-        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=vng_log, stderr=subprocess.STDOUT,
-                                env=env, cwd=cwd, start_new_session=True)
+        proc = subprocess.Popen(
+            cmd,
+            stdin=subprocess.DEVNULL,
+            stdout=vng_log,
+            stderr=subprocess.STDOUT,
+            env=env,
+            cwd=cwd,
+            start_new_session=True,
+        )
         try:
             proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
@@ -364,8 +391,10 @@ def run(pytest_args: list[str], cwd: Path = REPO, out: Path | None = None, timeo
     print(f"vcan-vm: {json.dumps(timing)} (guest files in {out})")
     if not (out / "status").exists():
         why = f"timed out after {timeout_s:.0f} s" if wall_s >= timeout_s else f"vng exited {proc.returncode}"
-        print(f"vcan-vm: the VM gave no result ({why})\n"
-              f"--- guest.log ---\n{_tail(out / 'guest.log')}\n--- vng.log ---\n{_tail(out / 'vng.log')}")
+        print(
+            f"vcan-vm: the VM gave no result ({why})\n"
+            f"--- guest.log ---\n{_tail(out / 'guest.log')}\n--- vng.log ---\n{_tail(out / 'vng.log')}"
+        )
         return EXIT_NO_RESULT
     status = int((out / "status").read_text())
     if status == EXIT_GUEST_SETUP:
@@ -378,8 +407,11 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("probe", help="does this host have vcan? exit 0 yes, 1 no")
     p_install = sub.add_parser("install", help="install the VM's needs (idempotent)")
-    p_install.add_argument("--refresh-kernel", action="store_true",
-                           help="fetch the kernel the meta package names now, even if one is cached")
+    p_install.add_argument(
+        "--refresh-kernel",
+        action="store_true",
+        help="fetch the kernel the meta package names now, even if one is cached",
+    )
     p_run = sub.add_parser("run", help="boot the VM and run `pytest ARGS` inside")
     p_run.add_argument("--cwd", type=Path, default=REPO, help="guest working directory (default: the repo)")
     p_run.add_argument("--out", type=Path, help="folder shared with the guest (default: a new temp folder)")
@@ -400,8 +432,15 @@ def main(argv: list[str] | None = None) -> int:
             print(f"vcan-vm: ready: {kernel.package} {kernel.version} ({kernel.release}) at {kernel.vmlinuz}")
             return 0
         pytest_args = args.pytest_args[1:] if args.pytest_args[:1] == ["--"] else args.pytest_args
-        return run(pytest_args, cwd=args.cwd.resolve(), out=args.out, timeout_s=args.timeout,
-                   memory=args.memory, cpus=args.cpus, timing_path=args.timing)
+        return run(
+            pytest_args,
+            cwd=args.cwd.resolve(),
+            out=args.out,
+            timeout_s=args.timeout,
+            memory=args.memory,
+            cpus=args.cpus,
+            timing_path=args.timing,
+        )
     except SetupError as exc:
         print(f"vcan-vm: {exc}", file=sys.stderr)
         return EXIT_HOST_SETUP

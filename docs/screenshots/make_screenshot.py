@@ -62,8 +62,9 @@ def _wait_port(port: int, timeout_s: float) -> None:
 def _record(steps: int, folder: Path) -> None:
     cli = Path(sys.executable).with_name("amber-hil")
     env = dict(os.environ, RERUN_ANALYTICS="0")
-    subprocess.run([str(cli), "sim", "--steps", str(steps), "--rrd", str(folder)], check=True, env=env,
-                   stdout=subprocess.DEVNULL)
+    subprocess.run(
+        [str(cli), "sim", "--steps", str(steps), "--rrd", str(folder)], check=True, env=env, stdout=subprocess.DEVNULL
+    )
 
 
 def _capture(devtools_port: int, out: Path) -> None:
@@ -128,8 +129,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--recording", type=Path, default=None, help="a recording folder (default: record a new walk)")
     p.add_argument("--steps", type=int, default=2, help="steps of the walk recorded when no --recording is given")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"PNG to write (default {DEFAULT_OUT})")
-    p.add_argument("--wait", type=float, default=1200.0,
-                   help="at most this many seconds for the viewer to load and draw (default 1200)")
+    p.add_argument(
+        "--wait",
+        type=float,
+        default=1200.0,
+        help="at most this many seconds for the viewer to load and draw (default 1200)",
+    )
     args = p.parse_args(argv)
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
     if chromium is None:
@@ -147,13 +152,20 @@ def main(argv: list[str] | None = None) -> int:
         # One compacted file: the web viewer on software GL ingests a few large chunks far faster than
         # the thousands of small ones of a segmented recording.
         merged = Path(tmp) / "merged.rrd"
-        subprocess.run([rerun_cli(), "rrd", "optimize", *files, "-o", str(merged)], check=True,
-                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ, RERUN_ANALYTICS="0"))
+        subprocess.run(
+            [rerun_cli(), "rrd", "optimize", *files, "-o", str(merged)],
+            check=True,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            env=dict(os.environ, RERUN_ANALYTICS="0"),
+        )
         web, grpc, files_port, devtools = _free_port(), _free_port(), _free_port(), _free_port()
         env = dict(os.environ, RERUN_ANALYTICS="0")
         # The viewer page from Rerun's own web server; the recording over plain HTTP, fetched whole.
-        server = _start([rerun_cli(), "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web),
-                         "--port", str(grpc)], env=env)
+        server = _start(
+            [rerun_cli(), "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web), "--port", str(grpc)],
+            env=env,
+        )
         http = _start([sys.executable, "-c", _FILE_SERVER, str(files_port), tmp])
         browser = None
         try:
@@ -162,14 +174,25 @@ def main(argv: list[str] | None = None) -> int:
             recording_url = f"http://127.0.0.1:{files_port}/merged.rrd"
             url = f"http://127.0.0.1:{web}?url=" + urllib.parse.quote(recording_url, safe="")
             browser = _start(
-                [chromium, "--headless=new", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-                 "--ignore-gpu-blocklist", f"--window-size={WINDOW[0]},{WINDOW[1]}",
-                 # Headless pages are throttled like background tabs: the viewer ingests data in its frame
-                 # loop, so without these it loads a few chunks a second.
-                 "--disable-background-timer-throttling", "--disable-renderer-backgrounding",
-                 "--disable-backgrounding-occluded-windows",
-                 f"--remote-debugging-port={devtools}", "--remote-allow-origins=*",
-                 f"--user-data-dir={Path(tmp) / 'chromium'}", url])
+                [
+                    chromium,
+                    "--headless=new",
+                    "--no-sandbox",
+                    "--use-angle=swiftshader",
+                    "--enable-unsafe-swiftshader",
+                    "--ignore-gpu-blocklist",
+                    f"--window-size={WINDOW[0]},{WINDOW[1]}",
+                    # Headless pages are throttled like background tabs: the viewer ingests data in its frame
+                    # loop, so without these it loads a few chunks a second.
+                    "--disable-background-timer-throttling",
+                    "--disable-renderer-backgrounding",
+                    "--disable-backgrounding-occluded-windows",
+                    f"--remote-debugging-port={devtools}",
+                    "--remote-allow-origins=*",
+                    f"--user-data-dir={Path(tmp) / 'chromium'}",
+                    url,
+                ]
+            )
             _wait_port(devtools, 60)
             args.out.parent.mkdir(parents=True, exist_ok=True)
             _wait_until_drawn(devtools, args.out, args.wait)

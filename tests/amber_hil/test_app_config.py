@@ -49,8 +49,10 @@ def test_one_bad_field_gives_one_error_naming_the_file_and_field(tmp_path, text,
 def test_overrides_are_typed_updates_validated_like_the_file():
     with pytest.raises(AppConfigError) as exc:
         load_app_config(steps=5000)
-    assert exc.value.lines == ["command line: [gait] n_steps = 5000: must be an integer from 0 to 1000; steps to walk; "
-                               "the walk then stands in DS"]
+    assert exc.value.lines == [
+        "command line: [gait] n_steps = 5000: must be an integer from 0 to 1000; steps to walk; "
+        "the walk then stands in DS"
+    ]
     with pytest.raises(AppConfigError, match=r"command line: \[can\] rate_hz = 0.0: must be a finite number > 0"):
         load_app_config(rate_hz=0)
     c = load_app_config(rate_hz=500)
@@ -67,8 +69,10 @@ def test_a_zmp_margin_the_urdf_sole_cannot_hold_is_refused():
     small = dataclasses.replace(app, robot=dataclasses.replace(app.robot, sole=SoleGeometry(0.01, 0.005, 0.05)))
     with pytest.raises(AppConfigError) as exc:
         small.controller_config()
-    assert exc.value.lines == ["amber3.toml: [gait] zmp_margin = 0.01: leaves no single-support region: must be "
-                               "< 0.0075 m (half the sole's length, from the URDF)"]
+    assert exc.value.lines == [
+        "amber3.toml: [gait] zmp_margin = 0.01: leaves no single-support region: must be "
+        "< 0.0075 m (half the sole's length, from the URDF)"
+    ]
     assert app.controller_config().gait.zmp_margin == 0.01
 
 

@@ -23,7 +23,9 @@ def free_port() -> int:
 def ctl(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-c", "import sys; from amber_hil.cli import main; sys.exit(main())", "ctl", *args],
-        capture_output=True, text=True, timeout=60,
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
 
 

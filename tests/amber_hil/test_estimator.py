@@ -5,10 +5,10 @@ import pinocchio as pin
 import pytest
 from scipy.optimize import least_squares
 
-from amber_hil.estimator import EstimatorError, StateEstimator, stance_flags
 from amber_hil.config import load_robot
-from amber_hil.robot.model_terms import frame_pitch
 from amber_hil.controller.types import RobotState
+from amber_hil.estimator import EstimatorError, StateEstimator, stance_flags
+from amber_hil.robot.model_terms import frame_pitch
 
 ROBOT = load_robot()
 LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
@@ -82,8 +82,8 @@ def test_single_stance_recovers_q_and_v(side):
         q, v = stance_state(rng, side, anchor)
         est.stance = (side == "left", side == "right")  # this foot stays in stance: no re-anchoring
         out = measure(est, 0.001 * k, q, v, (side,))
-        assert np.allclose(out.q, q, atol=1e-9, rtol=0), (out.q - q)
-        assert np.allclose(out.v, v, atol=1e-9, rtol=0), (out.v - v)
+        assert np.allclose(out.q, q, atol=1e-9, rtol=0), out.q - q
+        assert np.allclose(out.v, v, atol=1e-9, rtol=0), out.v - v
         assert out.t == pytest.approx(0.001 * k)
         assert out.contact.tolist() == [side == "left", side == "right"]
         assert est.stance_pitch_residual < 1e-9

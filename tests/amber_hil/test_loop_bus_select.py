@@ -2,8 +2,14 @@
 
 import pytest
 
-from amber_hil.loop.bus_select import (BusSelectError, bound_udp_ports, can_interfaces, multicast_loops_back, select_bus,
-                                       sim_namespace)
+from amber_hil.loop.bus_select import (
+    BusSelectError,
+    bound_udp_ports,
+    can_interfaces,
+    multicast_loops_back,
+    select_bus,
+    sim_namespace,
+)
 
 CH = ("can0", "can1")
 
@@ -58,7 +64,8 @@ def test_bound_udp_ports_reads_proc_net(tmp_path):
     (tmp_path / "udp").write_text(
         "  sl  local_address rem_address   st tx_queue rx_queue tr tm->when retrnsmt   uid  timeout inode\n"
         "   1: 00000000:A8AC 00000000:0000 07 00000000:00000000 00:00000000 00000000     0        0 1 2 0\n"
-        "   2: 0100007F:0035 00000000:0000 07 00000000:00000000 00:00000000 00000000     0        0 1 2 0\n")
+        "   2: 0100007F:0035 00000000:0000 07 00000000:00000000 00:00000000 00000000     0        0 1 2 0\n"
+    )
     assert bound_udp_ports(tmp_path) == {0xA8AC, 53}  # udp6 missing: skipped
 
 

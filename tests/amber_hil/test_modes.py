@@ -35,7 +35,12 @@ def test_second_fault_keeps_the_first_reason():
 
 @pytest.mark.parametrize(
     "source, target",
-    [(Mode.INIT, Mode.WALKING), (Mode.DISABLED, Mode.STANDING), (Mode.FAULT, Mode.DISABLED), (Mode.WALKING, Mode.ENABLING)],
+    [
+        (Mode.INIT, Mode.WALKING),
+        (Mode.DISABLED, Mode.STANDING),
+        (Mode.FAULT, Mode.DISABLED),
+        (Mode.WALKING, Mode.ENABLING),
+    ],
 )
 def test_transitions_outside_the_table_are_refused_and_change_nothing(source, target):
     m = ModeMachine()

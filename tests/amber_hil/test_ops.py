@@ -36,14 +36,18 @@ def server():
 
 def run_client(endpoint: str, body: str, timeout: float = 60.0) -> list:
     """Run an OpsClient in another Python process; `body` uses `client` and appends to `out`."""
-    script = textwrap.dedent(
-        f"""
+    script = (
+        textwrap.dedent(
+            f"""
         import json, sys, time
         from amber_hil.ops.client import OpsClient
         out = []
         with OpsClient({endpoint!r}, {ROBOT!r}, timeout_s=5.0) as client:
         """
-    ) + textwrap.indent(textwrap.dedent(body), "    ") + "\nprint(json.dumps(out))\n"
+        )
+        + textwrap.indent(textwrap.dedent(body), "    ")
+        + "\nprint(json.dumps(out))\n"
+    )
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=timeout)
     assert done.returncode == 0, done.stderr
     return json.loads(done.stdout.strip().splitlines()[-1])
@@ -69,7 +73,10 @@ def drain(srv: OpsServer) -> list:
         (b'{"cmd": "start", "params": {"t_ss": 1}}', "'start' takes no parameters"),
         (b'{"cmd": "set"}', "needs a non-empty 'params'"),
         (b'{"cmd": "set", "params": {"speed": 1}}', "unknown parameter 'speed'.*step_length"),
-        (b'{"cmd": "set", "params": {"step_length": 0.5}}', "step_length = 0.5 is out of range; allowed: a number from 0 to 0.2 m"),
+        (
+            b'{"cmd": "set", "params": {"step_length": 0.5}}',
+            "step_length = 0.5 is out of range; allowed: a number from 0 to 0.2 m",
+        ),
         (b'{"cmd": "set", "params": {"t_ss": 0.1}}', "t_ss = 0.1 is out of range; allowed: a number from 0.5 to 4 s"),
         (b'{"cmd": "set", "params": {"t_ds": "1"}}', "t_ds = '1' is not a number"),
         (b'{"cmd": "set", "params": {"stride_height": true}}', "stride_height = True is not a number"),

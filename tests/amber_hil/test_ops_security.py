@@ -105,8 +105,13 @@ class Certs:
     other: Path  # another CA with its own "alice"
 
     def security(self, **changes) -> OpsSection:
-        fields = dict(ca_certificate=self.lab / "ca.crt", certificate=self.lab / f"robot-{ROBOT}.crt",
-                      private_key=self.lab / f"robot-{ROBOT}.key", operators=("alice",), observers=("olga",))
+        fields = dict(
+            ca_certificate=self.lab / "ca.crt",
+            certificate=self.lab / f"robot-{ROBOT}.crt",
+            private_key=self.lab / f"robot-{ROBOT}.key",
+            operators=("alice",),
+            observers=("olga",),
+        )
         return OpsSection(**{**fields, **changes})
 
 
@@ -119,19 +124,42 @@ def make_certs(out: Path, *args: str) -> None:
 def certs(tmp_path_factory, network) -> Certs:
     base = tmp_path_factory.mktemp("certs")
     lab, other = base / "lab", base / "other"
-    make_certs(lab, "--robot", ROBOT, "--san", f"localhost,127.0.0.1,127.0.0.2,{network.robot_host}",
-               "--operator", "alice", "--operator", "olga")
+    make_certs(
+        lab,
+        "--robot",
+        ROBOT,
+        "--san",
+        f"localhost,127.0.0.1,127.0.0.2,{network.robot_host}",
+        "--operator",
+        "alice",
+        "--operator",
+        "olga",
+    )
     make_certs(lab, "--operator", "mallory")  # later, with the same CA: a lab certificate nobody listed
     make_certs(lab, "--robot", "misnamed", "--san", "robot.lab")  # names a host the tests never connect to
-    make_certs(other, "--ca-name", "another lab", "--operator", "alice", "--robot", ROBOT, "--san",
-               f"localhost,127.0.0.1,{network.robot_host}")
+    make_certs(
+        other,
+        "--ca-name",
+        "another lab",
+        "--operator",
+        "alice",
+        "--robot",
+        ROBOT,
+        "--san",
+        f"localhost,127.0.0.1,{network.robot_host}",
+    )
     return Certs(lab, other)
 
 
 def operator_file(tmp: Path, folder: Path, name: str, cert: str | None = None, **extra: str) -> Path:
     cert = cert or f"operator-{name}"
-    lines = ["[operator]", f'ca_certificate = "{folder / "ca.crt"}"', f'certificate = "{folder / (cert + ".crt")}"',
-             f'private_key = "{folder / (cert + ".key")}"', *(f'{k} = "{v}"' for k, v in extra.items())]
+    lines = [
+        "[operator]",
+        f'ca_certificate = "{folder / "ca.crt"}"',
+        f'certificate = "{folder / (cert + ".crt")}"',
+        f'private_key = "{folder / (cert + ".key")}"',
+        *(f'{k} = "{v}"' for k, v in extra.items()),
+    ]
     path = tmp / f"{name}-{folder.name}-{cert}.toml"
     path.write_text("\n".join(lines) + "\n")
     return path
@@ -139,8 +167,9 @@ def operator_file(tmp: Path, folder: Path, name: str, cert: str | None = None, *
 
 @pytest.fixture
 def robot(certs, network):
-    srv = OpsServer(ROBOT, f"tls/{network.robot_host}:{free_port(network.robot_host)}",
-                    security=certs.security()).start()
+    srv = OpsServer(
+        ROBOT, f"tls/{network.robot_host}:{free_port(network.robot_host)}", security=certs.security()
+    ).start()
     srv.set_status({"mode": "STANDING"})
     msg = new_state()
     msg["t"] = 1.5
@@ -265,7 +294,8 @@ def expired_operator(certs: Certs, tmp: Path, name: str) -> Path:
     d.mkdir()
     (d / "index.txt").write_text("")
     (d / "serial").write_text("1000\n")
-    (d / "ca.cnf").write_text(textwrap.dedent(f"""
+    (d / "ca.cnf").write_text(
+        textwrap.dedent(f"""
         [ca]
         default_ca = lab
         [lab]
@@ -284,12 +314,27 @@ def expired_operator(certs: Certs, tmp: Path, name: str) -> Path:
         basicConstraints = critical, CA:FALSE
         keyUsage = critical, digitalSignature
         extendedKeyUsage = clientAuth
-        """))
+        """)
+    )
     key, csr, crt = d / f"operator-{name}.key", d / "req.csr", d / f"operator-{name}.crt"
-    for args in (["genpkey", "-algorithm", "EC", "-pkeyopt", "ec_paramgen_curve:P-256", "-out", str(key)],
-                 ["req", "-new", "-key", str(key), "-subj", f"/CN={name}", "-out", str(csr)],
-                 ["ca", "-batch", "-config", str(d / "ca.cnf"), "-in", str(csr), "-out", str(crt),
-                  "-startdate", "20200101000000Z", "-enddate", "20200102000000Z"]):
+    for args in (
+        ["genpkey", "-algorithm", "EC", "-pkeyopt", "ec_paramgen_curve:P-256", "-out", str(key)],
+        ["req", "-new", "-key", str(key), "-subj", f"/CN={name}", "-out", str(csr)],
+        [
+            "ca",
+            "-batch",
+            "-config",
+            str(d / "ca.cnf"),
+            "-in",
+            str(csr),
+            "-out",
+            str(crt),
+            "-startdate",
+            "20200101000000Z",
+            "-enddate",
+            "20200102000000Z",
+        ],
+    ):
         done = run(["openssl", *args])
         assert done.returncode == 0, done.stderr
     key.chmod(0o600)
@@ -299,12 +344,18 @@ def expired_operator(certs: Certs, tmp: Path, name: str) -> Path:
 
 def test_an_expired_operator_certificate_gets_no_session(certs, tmp_path):
     folder = expired_operator(certs, tmp_path, "alice")
-    assert "notAfter=Jan  2 00:00:00 2020 GMT" in run(["openssl", "x509", "-enddate", "-noout", "-in",
-                                                       str(folder / "operator-alice.crt")]).stdout
+    assert (
+        "notAfter=Jan  2 00:00:00 2020 GMT"
+        in run(["openssl", "x509", "-enddate", "-noout", "-in", str(folder / "operator-alice.crt")]).stdout
+    )
     with OpsServer(ROBOT, f"tls/127.0.0.1:{free_port()}", security=certs.security()) as srv:
         with pytest.raises(OpsConnectionError, match="refused the TLS session"):
-            OpsClient(srv.endpoint.replace("127.0.0.1", "localhost"), ROBOT, timeout_s=3.0,
-                      operator=load_operator_file(operator_file(tmp_path, folder, "alice")))
+            OpsClient(
+                srv.endpoint.replace("127.0.0.1", "localhost"),
+                ROBOT,
+                timeout_s=3.0,
+                operator=load_operator_file(operator_file(tmp_path, folder, "alice")),
+            )
         assert srv.poll_command() is None
 
 
@@ -312,10 +363,12 @@ def test_the_operator_refuses_a_robot_it_cannot_verify(certs, tmp_path):
     """The operator's side of mutual TLS: a fake robot (another CA's certificate; it would accept the
     operator) and the lab's own robot certificate on a host it does not name both get no command."""
     alice = load_operator_file(operator_file(tmp_path, certs.lab, "alice"))
-    fake = certs.security(certificate=certs.other / f"robot-{ROBOT}.crt",
-                          private_key=certs.other / f"robot-{ROBOT}.key")  # trusts the lab CA for clients
-    misnamed = certs.security(certificate=certs.lab / "robot-misnamed.crt",
-                              private_key=certs.lab / "robot-misnamed.key")
+    fake = certs.security(
+        certificate=certs.other / f"robot-{ROBOT}.crt", private_key=certs.other / f"robot-{ROBOT}.key"
+    )  # trusts the lab CA for clients
+    misnamed = certs.security(
+        certificate=certs.lab / "robot-misnamed.crt", private_key=certs.lab / "robot-misnamed.key"
+    )
     for security in (fake, misnamed):
         with OpsServer(ROBOT, f"tls/127.0.0.1:{free_port()}", security=security) as srv:
             with pytest.raises(OpsConnectionError, match="refused the TLS session"):
@@ -355,8 +408,10 @@ def test_no_operator_can_impersonate_the_robot_to_another(secure, certs, tmp_pat
         if secure:
             secure_operator_config(config, alice)
         rogue = zenoh.open(config)
-        fakes = [rogue.declare_queryable(srv.keys[k], lambda q: q.reply(q.key_expr, b'{"robot": "fake"}'))
-                 for k in ("cmd", "status")]
+        fakes = [
+            rogue.declare_queryable(srv.keys[k], lambda q: q.reply(q.key_expr, b'{"robot": "fake"}'))
+            for k in ("cmd", "status")
+        ]
         rogue_pub = rogue.declare_publisher(srv.keys["state"])
         time.sleep(0.5)  # declarations propagate (or would)
         try:
@@ -367,9 +422,16 @@ def test_no_operator_can_impersonate_the_robot_to_another(secure, certs, tmp_pat
                 for _ in range(20):
                     rogue_pub.put(b"fake state")
                     time.sleep(0.01)
-                answers = [json.loads(r.ok.payload.to_bytes())["robot"] for r in client._session.get(
-                    srv.keys["status"], target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
-                    timeout=5.0) if r.ok is not None]
+                answers = [
+                    json.loads(r.ok.payload.to_bytes())["robot"]
+                    for r in client._session.get(
+                        srv.keys["status"],
+                        target=zenoh.QueryTarget.ALL,
+                        consolidation=zenoh.ConsolidationMode.NONE,
+                        timeout=5.0,
+                    )
+                    if r.ok is not None
+                ]
                 time.sleep(0.2)
         finally:
             for f in fakes:
@@ -405,15 +467,27 @@ print(json.dumps({"opened": True, "answers": answers}))
 
 def test_a_client_without_a_certificate_or_without_tls_gets_nothing(robot, certs, network):
     # A hand-made Zenoh client that trusts the robot's CA but has no certificate of its own.
-    done = run([*network.prefix, sys.executable, "-c", NO_CERTIFICATE, robot.endpoint, str(certs.lab / "ca.crt"),
-                f"amber/{ROBOT}"], timeout=120)
+    done = run(
+        [
+            *network.prefix,
+            sys.executable,
+            "-c",
+            NO_CERTIFICATE,
+            robot.endpoint,
+            str(certs.lab / "ca.crt"),
+            f"amber/{ROBOT}",
+        ],
+        timeout=120,
+    )
     assert done.returncode == 0, done.stderr
     out = json.loads(done.stdout.strip().splitlines()[-1])
     assert out["opened"] is False or out["answers"] == [], out
     # Plain tcp to the robot's tls port: no Zenoh session either.
     plain = robot.endpoint.replace("tls/", "tcp/")
-    done = run([*network.prefix, sys.executable, "-c", NO_CERTIFICATE, plain, str(certs.lab / "ca.crt"),
-                f"amber/{ROBOT}"], timeout=120)
+    done = run(
+        [*network.prefix, sys.executable, "-c", NO_CERTIFICATE, plain, str(certs.lab / "ca.crt"), f"amber/{ROBOT}"],
+        timeout=120,
+    )
     assert done.returncode == 0, done.stderr
     out = json.loads(done.stdout.strip().splitlines()[-1])
     assert out["opened"] is False or out["answers"] == [], out
@@ -424,8 +498,11 @@ def test_ctl_with_the_operator_file_drives_the_robot_and_others_are_refused(robo
     alice = operator_file(tmp_path, certs.lab, "alice", endpoint=robot.endpoint, robot=ROBOT)
 
     def ctl(path: Path, *args: str) -> subprocess.CompletedProcess:
-        return run([*network.prefix, *CLI, "ctl", "--operator", str(path), "--timeout", "5", *args], timeout=120,
-                   env=dict(os.environ, XDG_CONFIG_HOME=str(tmp_path)))
+        return run(
+            [*network.prefix, *CLI, "ctl", "--operator", str(path), "--timeout", "5", *args],
+            timeout=120,
+            env=dict(os.environ, XDG_CONFIG_HOME=str(tmp_path)),
+        )
 
     for action in (["status"], ["set", "t_ss=1.2"], ["start"], ["stop"], ["estop"]):
         done = ctl(alice, *action)
@@ -460,8 +537,10 @@ def _robot_file(tmp_path: Path, body: str) -> Path:
 
 def _ops_table(certs: Certs, key: Path | None = None) -> str:
     key = key or certs.lab / f"robot-{ROBOT}.key"
-    return (f'[ops]\nca_certificate = "{certs.lab / "ca.crt"}"\ncertificate = "{certs.lab / f"robot-{ROBOT}.crt"}"\n'
-            f'private_key = "{key}"\noperators = ["alice"]\n')
+    return (
+        f'[ops]\nca_certificate = "{certs.lab / "ca.crt"}"\ncertificate = "{certs.lab / f"robot-{ROBOT}.crt"}"\n'
+        f'private_key = "{key}"\noperators = ["alice"]\n'
+    )
 
 
 def _refused(argv: list[str], capsys) -> str:
@@ -483,8 +562,20 @@ def test_a_network_endpoint_without_security_is_refused_exit_2(host, tmp_path, m
 
 def test_run_refuses_the_same_way(tmp_path, capsys):
     cfg = _robot_file(tmp_path, "")
-    err = _refused(["run", "--config", str(cfg), "--controller", "hold", "--rrd", str(tmp_path / "r.rrd"),
-                    "--ops", "tcp/0.0.0.0:7448"], capsys)
+    err = _refused(
+        [
+            "run",
+            "--config",
+            str(cfg),
+            "--controller",
+            "hold",
+            "--rrd",
+            str(tmp_path / "r.rrd"),
+            "--ops",
+            "tcp/0.0.0.0:7448",
+        ],
+        capsys,
+    )
     assert "no [ops] security" in err and not (tmp_path / "r.rrd").exists()
 
 
@@ -494,8 +585,7 @@ def test_loopback_without_security_stays_allowed_for_development():
 
 
 @pytest.mark.parametrize("mode", [0o640, 0o604, 0o660, 0o644])
-def test_a_private_key_readable_by_others_is_refused_naming_path_and_mode(mode, certs, tmp_path, monkeypatch,
-                                                                          capsys):
+def test_a_private_key_readable_by_others_is_refused_naming_path_and_mode(mode, certs, tmp_path, monkeypatch, capsys):
     key = tmp_path / "robot.key"
     key.write_bytes((certs.lab / f"robot-{ROBOT}.key").read_bytes())
     key.chmod(mode)
@@ -508,8 +598,10 @@ def test_a_private_key_readable_by_others_is_refused_naming_path_and_mode(mode, 
     op_key.write_bytes((certs.lab / "operator-alice.key").read_bytes())
     op_key.chmod(mode)
     path = tmp_path / "op.toml"
-    path.write_text(f'[operator]\nca_certificate = "{certs.lab / "ca.crt"}"\n'
-                    f'certificate = "{certs.lab / "operator-alice.crt"}"\nprivate_key = "{op_key}"\n')
+    path.write_text(
+        f'[operator]\nca_certificate = "{certs.lab / "ca.crt"}"\n'
+        f'certificate = "{certs.lab / "operator-alice.crt"}"\nprivate_key = "{op_key}"\n'
+    )
     assert main(["ctl", "--operator", str(path), "--endpoint", "tls/127.0.0.1:7448", "status"]) == 2
     assert f"private key {op_key} has mode {mode:04o}" in capsys.readouterr().err
 
@@ -517,17 +609,24 @@ def test_a_private_key_readable_by_others_is_refused_naming_path_and_mode(mode, 
 @pytest.mark.parametrize(
     "table, words",
     [
-        ('[ops]\ncertificate = "/etc/amber-hil/ops/robot.crt"\n',
-         ["robot.toml: [ops]", "names certificate but not ca_certificate, private_key: give all three or none"]),
+        (
+            '[ops]\ncertificate = "/etc/amber-hil/ops/robot.crt"\n',
+            ["robot.toml: [ops]", "names certificate but not ca_certificate, private_key: give all three or none"],
+        ),
         ('[ops]\noperators = ["alice"]\n', ["[ops]", "lists operators/observers but no certificates"]),
         ('[ops]\nca_certificate = "ca.crt"\n', ['[ops] ca_certificate = "ca.crt": must be an absolute path']),
         ('[ops]\npasword = "x"\n', ["[ops] pasword: unknown field; allowed: ca_certificate, certificate"]),
         ('[ops]\noperators = ["alice", " bob"]\n', ['[ops] operators[1] = " bob": not a certificate common name']),
         ('[ops]\noperators = "alice"\n', ['[ops] operators = "alice": must be a list']),
-        ('[ops]\nca_certificate = "/a"\ncertificate = "/b"\nprivate_key = "/c"\noperators = ["a"]\n'
-         'observers = ["a"]\n', ["lists 'a' more than once"]),
-        ('[ops]\nca_certificate = "/a"\ncertificate = "/b"\nprivate_key = "/c"\n',
-         ["has certificates but no operators"]),
+        (
+            '[ops]\nca_certificate = "/a"\ncertificate = "/b"\nprivate_key = "/c"\noperators = ["a"]\n'
+            'observers = ["a"]\n',
+            ["lists 'a' more than once"],
+        ),
+        (
+            '[ops]\nca_certificate = "/a"\ncertificate = "/b"\nprivate_key = "/c"\n',
+            ["has certificates but no operators"],
+        ),
     ],
 )
 def test_a_wrong_ops_table_is_refused_with_or_without_ops(table, words, tmp_path, monkeypatch, capsys):
@@ -626,15 +725,40 @@ def test_deploy_certificates_secure_a_realtime_sim_end_to_end(certs, network, tm
     summary = tmp_path / "s.json"
     env = dict(os.environ, RERUN_ANALYTICS="0", XDG_CONFIG_HOME=str(tmp_path))
     sim = subprocess.Popen(
-        [*CLI, "sim", "--bus", "udp_multicast", "--mode", "realtime", "--rate", "100", "--controller", "hold",
-         "--duration", "120", "--config", str(cfg), "--ops", endpoint, "--summary", str(summary),
-         "--rrd", str(tmp_path / "r.rrd")],
-        cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        [
+            *CLI,
+            "sim",
+            "--bus",
+            "udp_multicast",
+            "--mode",
+            "realtime",
+            "--rate",
+            "100",
+            "--controller",
+            "hold",
+            "--duration",
+            "120",
+            "--config",
+            str(cfg),
+            "--ops",
+            endpoint,
+            "--summary",
+            str(summary),
+            "--rrd",
+            str(tmp_path / "r.rrd"),
+        ],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
     def ctl(name: str, *args: str) -> subprocess.CompletedProcess:
         path = operator_file(tmp_path, certs.lab, name, endpoint=endpoint, robot="amber3")
-        return run([*network.prefix, *CLI, "ctl", "--operator", str(path), "--timeout", "5", *args], env=env,
-                   timeout=120)
+        return run(
+            [*network.prefix, *CLI, "ctl", "--operator", str(path), "--timeout", "5", *args], env=env, timeout=120
+        )
 
     try:
         end = time.monotonic() + 120

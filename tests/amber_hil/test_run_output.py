@@ -14,16 +14,29 @@ from amber_hil.loop.summary import RunSummary, format_table
 
 
 def _summary() -> dict:
-    s = RunSummary(controller="unified", bus="udp_multicast", mode="lockstep", rate_hz=1000.0, steps_requested=10,
-                   torque_limit_nm=30.0)
+    s = RunSummary(
+        controller="unified",
+        bus="udp_multicast",
+        mode="lockstep",
+        rate_hz=1000.0,
+        steps_requested=10,
+        torque_limit_nm=30.0,
+    )
     s.steps_completed, s.sim_time_s, s.wall_time_s, s.stopped_by = 10, 24.7, 65.2, "completed"
     for us in (310.0, 420.0, 1800.0):
         s.qp_time.record(us)
         s.qp_solves += 1
     s.record_zmp_margin(0.0412)
     s.record_torque(22.6)
-    s.can = {"frames_tx": 123456, "frames_rx": 120000, "unknown": 0, "bad_length": 0, "lost": 3,
-             "load_pct": {"can0": 48.48, "can1": 42.82}, "channels": {"can0": {"frames_tx": 1}}}
+    s.can = {
+        "frames_tx": 123456,
+        "frames_rx": 120000,
+        "unknown": 0,
+        "bad_length": 0,
+        "lost": 3,
+        "load_pct": {"can0": 48.48, "can1": 42.82},
+        "channels": {"can0": {"frames_tx": 1}},
+    }
     s.rrd = "runs/20261215-101010-unified-42"
     return s.as_dict()
 
@@ -43,8 +56,9 @@ def test_the_final_table_has_aligned_columns_human_units_and_no_python_notation(
 
 
 def test_a_run_without_a_qp_shows_dashes_not_none():
-    s = RunSummary(controller="hold", bus="virtual", mode="lockstep", rate_hz=200.0, steps_requested=0,
-                   torque_limit_nm=30.0).as_dict()
+    s = RunSummary(
+        controller="hold", bus="virtual", mode="lockstep", rate_hz=200.0, steps_requested=0, torque_limit_nm=30.0
+    ).as_dict()
     s["can"] = {k: None for k in ("frames_tx", "frames_rx", "unknown", "bad_length", "lost", "load_pct")}
     table = format_table(s)
     assert re.search(r"qp solve p50 / p99 +- / -", table) and "None" not in table and "{" not in table
@@ -54,8 +68,16 @@ def test_off_a_terminal_progress_is_one_plain_line_every_ten_seconds():
     out = io.StringIO()
     progress = Progress(live=False, stream=out, every_s=10.0)
     for wall in range(0, 36):
-        progress.update(RunProgress(steps_done=wall // 4, steps_total=10, sim_s=wall * 0.4, sim_total_s=None,
-                                    wall_s=float(wall), mode="WALKING" if wall > 3 else "STANDING"))
+        progress.update(
+            RunProgress(
+                steps_done=wall // 4,
+                steps_total=10,
+                sim_s=wall * 0.4,
+                sim_total_s=None,
+                wall_s=float(wall),
+                mode="WALKING" if wall > 3 else "STANDING",
+            )
+        )
     progress.close()
     lines = out.getvalue().splitlines()
     assert len(lines) == 3 == progress.lines

@@ -1,13 +1,12 @@
 """The `sim` / `run` argument surface: every flag, each bad value named."""
 
-import argparse
 from pathlib import Path
 
 import pytest
 
 from amber_hil.cli import build_parser, main
 from amber_hil.cli.sim import options_from_args
-from amber_hil.loop.options import GroundStep, OptionError, Push
+from amber_hil.loop.options import GroundStep, Push
 from amber_hil.loop.settings import LoopSettings, rt_settings
 
 
@@ -27,13 +26,50 @@ def test_every_flag_is_parsed(tmp_path):
     cfg = tmp_path / "robot.toml"
     cfg.write_text("")
     o = parse(
-        "--bus", "virtual", "--steps", "4", "--duration", "30", "--controller", "sequential",
-        "--terminal-constraints", "--mode", "realtime", "--rate", "250", "--config", str(cfg), "--seed", "3",
-        "--push", "2.5,-8", "--mass-scale", "1.2", "--frame-loss", "0.01", "--sensor-noise", "2",
-        "--ground-step", "0.35,0.02", "--delay", "2", "--rrd", str(tmp_path / "a.rrd"), "--spawn",
-        "--candump", str(tmp_path / "c.log"), "--summary", str(tmp_path / "s.json"),
+        "--bus",
+        "virtual",
+        "--steps",
+        "4",
+        "--duration",
+        "30",
+        "--controller",
+        "sequential",
+        "--terminal-constraints",
+        "--mode",
+        "realtime",
+        "--rate",
+        "250",
+        "--config",
+        str(cfg),
+        "--seed",
+        "3",
+        "--push",
+        "2.5,-8",
+        "--mass-scale",
+        "1.2",
+        "--frame-loss",
+        "0.01",
+        "--sensor-noise",
+        "2",
+        "--ground-step",
+        "0.35,0.02",
+        "--delay",
+        "2",
+        "--rrd",
+        str(tmp_path / "a.rrd"),
+        "--spawn",
+        "--candump",
+        str(tmp_path / "c.log"),
+        "--summary",
+        str(tmp_path / "s.json"),
     )
-    assert (o.bus, o.steps, o.duration_s, o.controller, o.terminal_constraints) == ("virtual", 4, 30.0, "sequential", True)
+    assert (o.bus, o.steps, o.duration_s, o.controller, o.terminal_constraints) == (
+        "virtual",
+        4,
+        30.0,
+        "sequential",
+        True,
+    )
     assert (o.mode, o.rate_hz, o.config, o.seed, o.spawn) == ("realtime", 250.0, cfg, 3, True)
     d = o.disturbances
     assert d.push == Push(2.5, -8.0) and d.ground_step == GroundStep(0.35, 0.02)
@@ -68,8 +104,13 @@ def test_bad_flag_values_are_argparse_errors_naming_the_flag(argv, flag, capsys)
 
 @pytest.mark.parametrize(
     "argv, word",
-    [(["--steps", "-1"], "--steps"), (["--rate", "5"], "--rate"), (["--duration", "0"], "--duration"),
-     (["--config", "/nonexistent/robot.toml"], "--config"), (["--connect", "10.0.0.2"], "--connect")],
+    [
+        (["--steps", "-1"], "--steps"),
+        (["--rate", "5"], "--rate"),
+        (["--duration", "0"], "--duration"),
+        (["--config", "/nonexistent/robot.toml"], "--config"),
+        (["--connect", "10.0.0.2"], "--connect"),
+    ],
 )
 def test_bad_values_caught_after_parsing_exit_2_with_one_line(argv, word, capsys):
     assert main(["sim", *argv]) == 2
@@ -147,8 +188,11 @@ def test_loop_table_is_validated_field_by_field():
 )
 def test_sim_refuses_before_anything_starts(argv, words, tmp_path, monkeypatch, capsys):
     """One line, exit 2, no banner, no plant, no recording: not even the default runs/ folder."""
-    files = {"GAIT": "[gait]\nbogus_key = 1\n", "SOLVER": '[controller]\nsolver = "gurobi"\n',
-             "IFACE": '[[can.channels]]\nname = "can0"\ninterface = "foo"\n'}
+    files = {
+        "GAIT": "[gait]\nbogus_key = 1\n",
+        "SOLVER": '[controller]\nsolver = "gurobi"\n',
+        "IFACE": '[[can.channels]]\nname = "can0"\ninterface = "foo"\n',
+    }
     for key, text in files.items():
         (tmp_path / f"{key}.toml").write_text(text)
     argv = [str(tmp_path / f"{a}.toml") if a in files else a for a in argv]

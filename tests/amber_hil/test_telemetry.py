@@ -53,8 +53,12 @@ DRAWN_LINKS = ("torso", "left_thigh", "left_shank", "left_foot", "right_thigh", 
 def documented_paths(robot) -> set[str]:
     """Entity paths in the docs table, with {joint}, {q_joint}, {link} and {channel} expanded."""
     channels = [c.name for c in load_robot_file().can.channels]
-    expand = {"joint": robot.joint_names, "q_joint": BASE_JOINTS + robot.joint_names, "link": DRAWN_LINKS,
-              "channel": channels}
+    expand = {
+        "joint": robot.joint_names,
+        "q_joint": BASE_JOINTS + robot.joint_names,
+        "link": DRAWN_LINKS,
+        "channel": channels,
+    }
     section = DOC.read_text().split("\n## Entity paths\n", 1)[1].split("\n## ", 1)[0]
     paths = set()
     for line in section.splitlines():
@@ -97,9 +101,13 @@ def fill(snap: Snapshot, k: int, q0: np.ndarray) -> None:
 def recording(robot, tmp_path_factory):
     """2.5 s of ticks in five bursts, so the telemetry thread closes several .rrd segments."""
     path = tmp_path_factory.mktemp("telemetry") / "run"
-    rec = TelemetryRecorder(robot, TelemetrySinks(rrd=path), TelemetryConfig(block_rows=700, segment_s=0.05,
-                                                                             max_latency_s=0.02),
-                            mode_names=MODES, period_s=1e-3)
+    rec = TelemetryRecorder(
+        robot,
+        TelemetrySinks(rrd=path),
+        TelemetryConfig(block_rows=700, segment_s=0.05, max_latency_s=0.02),
+        mode_names=MODES,
+        period_s=1e-3,
+    )
     snap = rec.new_snapshot()
     q0 = robot.squat_configuration()
     rec.start()
@@ -181,8 +189,9 @@ def test_the_robot_is_posed_in_3d_by_the_recorded_joint_angles(robot, recording)
     knee = entity_columns(path, "world/amber3/joints/left_knee")
     assert knee["tick"] == list(range(N_ROWS))
     angle = q0[4] + 0.01 * np.sin(1.5)
-    assert knee["Transform3D:quaternion"][1500][0] == pytest.approx([0.0, np.sin(angle / 2), 0.0, np.cos(angle / 2)],
-                                                                    abs=1e-6)
+    assert knee["Transform3D:quaternion"][1500][0] == pytest.approx(
+        [0.0, np.sin(angle / 2), 0.0, np.cos(angle / 2)], abs=1e-6
+    )
     # Every row names its frames (the viewer needs them with the motion) and holds the joint's origin.
     assert knee["Transform3D:parent_frame"][0] == ["left_thigh"]
     assert knee["Transform3D:child_frame"][-1] == ["left_shank"]
@@ -237,8 +246,9 @@ def test_a_folder_that_holds_a_recording_is_refused(recording, tmp_path):
 
 def test_scalar_decimation_keeps_every_nth_tick_and_all_transitions(robot, tmp_path):
     path = tmp_path / "decimated"
-    rec = TelemetryRecorder(robot, TelemetrySinks(rrd=path), TelemetryConfig(block_rows=333, scalar_every=10),
-                            mode_names=MODES)
+    rec = TelemetryRecorder(
+        robot, TelemetrySinks(rrd=path), TelemetryConfig(block_rows=333, scalar_every=10), mode_names=MODES
+    )
     snap = rec.new_snapshot()
     q0 = robot.squat_configuration()
     rec.start()
@@ -302,7 +312,9 @@ def test_connect_sink_streams_to_a_remote_viewer_server(robot, tmp_path):
     saved = tmp_path / "viewer.rrd"
     server = subprocess.Popen(
         [rerun_cli(), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port), "--save", str(saved)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ, RERUN_ANALYTICS="0"),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=dict(os.environ, RERUN_ANALYTICS="0"),
     )
     try:
         deadline = time.monotonic() + 20

@@ -34,8 +34,7 @@ def clarabel_solve(P, q, A, l, u):
     settings.tol_gap_abs = 1e-10
     settings.tol_gap_rel = 1e-10
     settings.tol_feas = 1e-10
-    solver = clarabel.DefaultSolver(sp.triu(P, format="csc"), np.asarray(q, dtype=float), Ac, rhs,
-                                    cones, settings)
+    solver = clarabel.DefaultSolver(sp.triu(P, format="csc"), np.asarray(q, dtype=float), Ac, rhs, cones, settings)
     sol = solver.solve()
     return np.array(sol.x), str(sol.status)
 

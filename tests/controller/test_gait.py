@@ -18,6 +18,7 @@ SOLE_HEEL_M, SOLE_TOE_M = SOLE.heel_m, SOLE.toe_m
 def GaitSchedule(params, **kw):  # noqa: N802 (the schedule on the robot's sole)
     return _GaitSchedule(params, heel=SOLE_HEEL_M, toe=SOLE_TOE_M, **kw)
 
+
 N, DT = 30, 0.1
 
 
@@ -118,8 +119,8 @@ def test_steady_single_support_domain_lengths_match_paper_formula(t_in):
     assert h.lengths[1] == round(p.t_ds / DT)
     assert h.lengths[2] == N - h.lengths[0] - h.lengths[1] == math.ceil(t_in / DT)
     assert np.all(h.support[: h.lengths[0]] == SS)
-    assert np.all(h.support[h.lengths[0]: h.lengths[0] + h.lengths[1]] == DS)
-    assert np.all(h.support[h.lengths[0] + h.lengths[1]:] == SS)
+    assert np.all(h.support[h.lengths[0] : h.lengths[0] + h.lengths[1]] == DS)
+    assert np.all(h.support[h.lengths[0] + h.lengths[1] :] == SS)
     # the third domain's stance sole is the next stance: shifted by one step length
     assert h.a[-1] - h.a[0] == pytest.approx(p.step_length)
 

@@ -20,6 +20,8 @@ SOLE = ROBOT.sole
 
 def MpcParams(**kw):  # noqa: N802 (the LIP alone: capture weight 1e4, bridge at the first sample)
     return _MpcParams(**{"w_capture": 1e4, "bridge_lead": None, **kw})
+
+
 SQUAT_COM_X = None
 
 
@@ -55,7 +57,7 @@ def test_prediction_matrices_equal_step_by_step_simulation(method):
 
 def test_zoh_is_the_exact_continuous_lip_solution():
     p = MpcParams(z0=Z0)
-    w2 = p.omega ** 2
+    w2 = p.omega**2
     Ac = np.array([[0.0, 1.0, 0.0], [w2, 0.0, -w2], [0.0, 0.0, 0.0]])
     Bc = np.array([0.0, 0.0, 1.0])
     M = np.zeros((4, 4))
@@ -80,7 +82,7 @@ def test_zoh_is_the_exact_continuous_lip_solution():
 def test_euler_is_eq5_and_visibly_coarser_than_zoh():
     p = MpcParams(z0=Z0)
     Ad, Bd = lip_discrete(p.omega, p.dt, "euler")
-    w2T = p.omega ** 2 * p.dt
+    w2T = p.omega**2 * p.dt
     np.testing.assert_array_equal(Ad, [[1, p.dt, 0], [w2T, 1, -w2T], [0, 0, 1]])
     np.testing.assert_array_equal(Bd, [0, 0, p.dt])
     ez, ee = LipMpc(p), LipMpc(MpcParams(z0=Z0, discretisation="euler"))
@@ -97,7 +99,7 @@ def blocks_cost(mpc, x0, goal, U):
     p = mpc.params
     Xz = mpc.A_zmp @ x0 + mpc.B_zmp @ U
     xi_scaled = mpc.a_xi @ x0 + mpc.c_xi @ U - goal[-1] / mpc.unstable_gain
-    return p.w_input * U @ U + p.w_zmp * np.sum((Xz - goal) ** 2) + p.w_capture * xi_scaled ** 2
+    return p.w_input * U @ U + p.w_zmp * np.sum((Xz - goal) ** 2) + p.w_capture * xi_scaled**2
 
 
 def test_qp_blocks_encode_eq19_cost_bounds_terminal_rows_and_bridge():
@@ -113,8 +115,9 @@ def test_qp_blocks_encode_eq19_cost_bounds_terminal_rows_and_bridge():
     # ½UᵀHU + fᵀU equals eq. 19's cost (+ capture term) up to a constant
     q1 = 0.5 * U1 @ b.H @ U1 + b.f @ U1
     q2 = 0.5 * U2 @ b.H @ U2 + b.f @ U2
-    assert q1 - q2 == pytest.approx(blocks_cost(mpc, x0, h.zmp_goal, U1) - blocks_cost(mpc, x0, h.zmp_goal, U2),
-                                    rel=1e-9)
+    assert q1 - q2 == pytest.approx(
+        blocks_cost(mpc, x0, h.zmp_goal, U1) - blocks_cost(mpc, x0, h.zmp_goal, U2), rel=1e-9
+    )
     np.testing.assert_allclose(b.H, b.H.T)
     assert np.linalg.eigvalsh(b.H).min() >= 2 * p.w_input * (1 - 1e-9)
     # zmp rows ⇔ a ≤ X_z ≤ b
@@ -127,8 +130,9 @@ def test_qp_blocks_encode_eq19_cost_bounds_terminal_rows_and_bridge():
     res = b.T @ U1 - b.t_rhs
     w = mpc.omega
     lam = mpc.unstable_gain
-    np.testing.assert_allclose(res, [((xcN - h.zmp_goal[-1]) + vcN / w) / lam, (xcN - h.zmp_goal[-1]) - vcN / w],
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        res, [((xcN - h.zmp_goal[-1]) + vcN / w) / lam, (xcN - h.zmp_goal[-1]) - vcN / w], atol=1e-12
+    )
     # bridge: the first predicted ZMP sample
     assert b.bridge_row @ U1 + b.bridge_const[0] == pytest.approx(Xz[0], abs=1e-14)
 
@@ -161,8 +165,7 @@ def lip_walk(n_steps=6, tick=0.01, push=None, solver="osqp", **mpc_kw):
     h = g.new_horizon(mpc.n, mpc.params.dt)
     Ad, Bd = lip_discrete(mpc.omega, tick, "zoh")
     x = np.array([x_com0, 0.0, x_com0])
-    rec = dict(unsolved=0, plan_violation=0.0, zmp_violation=0.0, bound_active=0, max_dcm_gap=0.0,
-               max_capture_gap=0.0)
+    rec = dict(unsolved=0, plan_violation=0.0, zmp_violation=0.0, bound_active=0, max_dcm_gap=0.0, max_capture_gap=0.0)
     T = g.t_end + 4.0
     for i in range(int(round(T / tick))):
         t = i * tick
@@ -173,8 +176,7 @@ def lip_walk(n_steps=6, tick=0.01, push=None, solver="osqp", **mpc_kw):
         if not sol.solved:
             rec["unsolved"] += 1
             break
-        rec["plan_violation"] = max(rec["plan_violation"], float(np.max(h.a - sol.X_z)),
-                                    float(np.max(sol.X_z - h.b)))
+        rec["plan_violation"] = max(rec["plan_violation"], float(np.max(h.a - sol.X_z)), float(np.max(sol.X_z - h.b)))
         rec["max_capture_gap"] = max(rec["max_capture_gap"], abs(sol.capture_gap))
         rec["bound_active"] += int(np.any(np.minimum(sol.X_z - h.a, h.b - sol.X_z) < 1e-4))
         a, b = g.zmp_bounds(t)
@@ -262,7 +264,7 @@ def test_warm_started_repeated_solves_match_clarabel(solver, terminal, reference
             np.testing.assert_allclose(sol.U, U_ref, atol=5e-5)
             np.testing.assert_allclose(sol.X_z, mpc.A_zmp @ x + mpc.B_zmp @ U_ref, atol=5e-5)
         assert sol.zmp_bridge == pytest.approx(sol.X_z[0])
-        assert sol.com_acceleration == pytest.approx(mpc.omega ** 2 * (x[0] - sol.X_z[0]))
+        assert sol.com_acceleration == pytest.approx(mpc.omega**2 * (x[0] - sol.X_z[0]))
         x = Ad @ x + Bd * sol.U[0]
         assert mpc.predict_zmp(0.001) == pytest.approx(x[2], abs=1e-12)
     # warm starts: re-solving a barely changed problem costs no more than the first, cold solve

@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 
-from amber_hil.robot import ModelTerms, compute_terms, constrained_dynamics
 from amber_hil.config import load_robot
 from amber_hil.controller.outputs import (
     N_UBAR,
@@ -12,6 +11,7 @@ from amber_hil.controller.outputs import (
     SwingTrajectory,
     WalkingOutputs,
 )
+from amber_hil.robot import ModelTerms, compute_terms, constrained_dynamics
 
 ROBOT = load_robot()
 RNG = np.random.default_rng(3)
@@ -95,8 +95,10 @@ def test_swing_polynomial_boundaries_and_peak():
     # derivatives are consistent with the positions
     h = 1e-5
     for t in (0.3, 1.1, 1.5, 1.7):
-        swing.evaluate(t + h); p1, v1 = swing.pos.copy(), swing.vel.copy()
-        swing.evaluate(t - h); p0, v0 = swing.pos.copy(), swing.vel.copy()
+        swing.evaluate(t + h)
+        p1, v1 = swing.pos.copy(), swing.vel.copy()
+        swing.evaluate(t - h)
+        p0, v0 = swing.pos.copy(), swing.vel.copy()
         swing.evaluate(t)
         np.testing.assert_allclose(swing.vel, (p1 - p0) / (2 * h), atol=1e-7)
         np.testing.assert_allclose(swing.acc, (v1 - v0) / (2 * h), atol=1e-5)

@@ -21,8 +21,14 @@ def small_qp(rng):
     P[0, 5] = P[5, 0] = 0.0  # kept as an explicit structural entry below
     mask = np.abs(P) > 0
     mask[0, 5] = mask[5, 0] = True
-    P = sp.csc_matrix((P.T[mask.T], np.nonzero(mask.T)[1],  # column-major data, explicit zero kept
-                       np.concatenate([[0], np.cumsum(mask.sum(axis=0))])), shape=(n, n))
+    P = sp.csc_matrix(
+        (
+            P.T[mask.T],
+            np.nonzero(mask.T)[1],  # column-major data, explicit zero kept
+            np.concatenate([[0], np.cumsum(mask.sum(axis=0))]),
+        ),
+        shape=(n, n),
+    )
     q = rng.normal(size=n)
     Aeq = rng.normal(size=(2, n))
     Ain = rng.normal(size=(4, n))

@@ -1,7 +1,7 @@
 """The sequential baseline: MPC-QP first, its COM acceleration a target of a CLF-QP with x_c an output."""
 
-
 import numpy as np
+import plant_harness  # noqa: E402  (beside this file)
 import pytest
 
 from amber_hil.config import load_robot
@@ -10,8 +10,6 @@ from amber_hil.controller.config import ControllerConfig
 from amber_hil.controller.outputs import N_UBAR
 from amber_hil.controller.sequential import SequentialController
 from amber_hil.controller.unified import UnifiedController
-
-import plant_harness  # noqa: E402  (beside this file)
 
 ROBOT = load_robot()
 

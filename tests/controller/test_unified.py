@@ -60,8 +60,8 @@ def test_forces_satisfy_zmp_friction_normal_and_torque_limits(solved):
     ctrl, _, out = solved
     qp = ctrl.config.qp
     assert np.all(np.abs(out.torque) <= ROBOT.limits.torque_nm + 1e-6)
-    for k, side in enumerate(("left", "right")):
-        fx, fz, ty = out.contact_force[3 * k:3 * k + 3]
+    for k, _side in enumerate(("left", "right")):
+        fx, fz, ty = out.contact_force[3 * k : 3 * k + 3]
         if not ctrl._support[k]:
             assert abs(fx) < 1e-4 and abs(fz) < 1e-4 and abs(ty) < 1e-4  # bounded to zero (ADMM tolerance)
             continue
@@ -79,7 +79,7 @@ def test_holonomic_rows_mean_the_qp_forces_are_the_plants(solved):
     compute_terms(ROBOT, data, state.q, state.v, terms)
     qdd, F = constrained_dynamics(ROBOT, data, state.q, state.v, out.torque, terms, contacts)
     np.testing.assert_allclose(qdd, out.acceleration, atol=2e-3)
-    F_qp = np.concatenate([out.contact_force[3 * ("left", "right").index(s):][:3] for s in contacts])
+    F_qp = np.concatenate([out.contact_force[3 * ("left", "right").index(s) :][:3] for s in contacts])
     np.testing.assert_allclose(F, F_qp, atol=0.05)
     for s in contacts:
         acc = terms.sole_jacobian[s] @ out.acceleration + terms.sole_drift[s]

@@ -3,8 +3,6 @@ device-side codecs (the same ones the simulated plant uses). An ideal drive: pos
 
 from __future__ import annotations
 
-import can
-
 from amber_hil.drivers import cia402, imu, mit
 from amber_hil.drivers.bus import open_buses
 from amber_hil.drivers.cia402 import Event, State
@@ -22,8 +20,15 @@ class Responder:
             if d.protocol == "cia402":
                 sm = cia402.Cia402StateMachine()
                 sm.event(Event.INIT_DONE)
-                entry.update(frames=cia402.Cia402Frames(d.node_id, fd), sm=sm, rx=cia402.PdoValues(),
-                             got=0, pos=(start_counts or {}).get(i, 1000 * (i + 1)), vel=0, tq=0)
+                entry.update(
+                    frames=cia402.Cia402Frames(d.node_id, fd),
+                    sm=sm,
+                    rx=cia402.PdoValues(),
+                    got=0,
+                    pos=(start_counts or {}).get(i, 1000 * (i + 1)),
+                    vel=0,
+                    tq=0,
+                )
             else:
                 entry.update(frames=mit.MitFrames(d.node_id, d.reply_id), mode=False, p=0.1 * (i + 1), v=0.0, t=0.0)
             self.drives.append(entry)

@@ -9,11 +9,11 @@ import can
 import numpy as np
 import pytest
 
+from amber_hil.config import can_config, read_robot_document, validate_robot_file
 from amber_hil.drivers import cia402
 from amber_hil.drivers.actuator_bus import ActuatorBus
 from amber_hil.drivers.bus import open_buses, udp_multicast_address
 from amber_hil.drivers.cia402 import State
-from amber_hil.config import can_config, read_robot_document, validate_robot_file
 
 RAW = read_robot_document().doc
 JOINTS = tuple(RAW["robot"]["joints"])
@@ -22,6 +22,8 @@ JOINTS = tuple(RAW["robot"]["joints"])
 def parse_can_config(doc, check_budget=True):
     """The CAN layout of a robot-file document (the packaged one, changed by a test)."""
     return can_config(validate_robot_file(doc, lambda loc: "robot.toml"), check_budget=check_budget)
+
+
 _ns = itertools.count()
 COUNTS = 39113.9188
 
@@ -41,6 +43,7 @@ def make(fd=True, mit_right_ankle=False):
     cfg = parse_can_config(raw)
     ns = f"t{next(_ns)}-{time.monotonic_ns()}-"
     from device_responder import Responder
+
     dev = Responder(cfg, ns)
     buses = open_buses(cfg, "virtual", ns)
     master = ActuatorBus(cfg, buses)
@@ -137,7 +140,9 @@ def test_unknown_and_bad_length_counted_never_raised(rig):
         cycle(master, dev)
     dev.send("can0", can.Message(arbitration_id=0x555, data=b"\x01\x02", is_extended_id=False))
     dev.send("can0", can.Message(arbitration_id=0x1ABCDE, data=b"\x01", is_extended_id=True))
-    dev.send("can0", can.Message(arbitration_id=0x181, data=b"\x00" * 5, is_fd=True, is_extended_id=False))  # TPDO1 of node 1, 5 B
+    dev.send(
+        "can0", can.Message(arbitration_id=0x181, data=b"\x00" * 5, is_fd=True, is_extended_id=False)
+    )  # TPDO1 of node 1, 5 B
     dev.send("can1", can.Message(arbitration_id=0x704, data=b"\x05\x00", is_extended_id=False))  # heartbeat, 2 B
     dev.send("can1", can.Message(arbitration_id=0x190, data=b"", is_extended_id=False))  # IMU id on can1: unknown
     dev.send("can0", can.Message(is_error_frame=True))
@@ -154,7 +159,10 @@ def test_emcy_heartbeat_fault_and_reset(rig):
     for _ in range(4):
         cycle(master, dev)
     assert master.all_enabled
-    dev.send("can0", can.Message(arbitration_id=0x082, data=cia402.encode_emcy(0x8611, 0x81), is_fd=True, is_extended_id=False))
+    dev.send(
+        "can0",
+        can.Message(arbitration_id=0x082, data=cia402.encode_emcy(0x8611, 0x81), is_fd=True, is_extended_id=False),
+    )
     dev.send("can0", can.Message(arbitration_id=0x702, data=b"\x05", is_fd=True, is_extended_id=False))
     dev.fault(1)
     fb = cycle(master, dev)
@@ -219,7 +227,7 @@ def test_threaded_device_many_cycles(rig):
     try:
         master.enable()
         stale = 0
-        for k in range(200):
+        for _k in range(200):
             master.send_sync()
             fb = master.collect(time.monotonic() + 0.05)
             stale += int(not fb.all_fresh)

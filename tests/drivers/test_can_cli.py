@@ -19,8 +19,9 @@ def test_six_classic_drives_at_1khz_refused(capsys):
 
 
 def test_three_fd_drives_at_1khz_fit(capsys):
-    rc = main(["can", "budget", "--drives", "3", "--rate", "1000", "--fd", "--bitrate", "1000000",
-               "--dbitrate", "5000000"])
+    rc = main(
+        ["can", "budget", "--drives", "3", "--rate", "1000", "--fd", "--bitrate", "1000000", "--dbitrate", "5000000"]
+    )
     out = capsys.readouterr().out
     assert rc == 0
     assert "TPDO1            x3  12 B FD  34 nominal + 153 data bits" in out
@@ -36,7 +37,9 @@ def test_configured_robot_fits(capsys):
 def test_bad_flags_are_one_clear_error(capsys):
     assert main(["can", "budget", "--drives", "3", "--rate", "1000", "--bitrate", "999"]) == 2
     assert "--bitrate 999: not a standard CAN bit rate; allowed 10000," in capsys.readouterr().err
-    assert main(["can", "budget", "--drives", "3", "--rate", "1000", "--bitrate", "1000000", "--dbitrate", "5000000"]) == 2
+    assert (
+        main(["can", "budget", "--drives", "3", "--rate", "1000", "--bitrate", "1000000", "--dbitrate", "5000000"]) == 2
+    )
     assert "--dbitrate is for CAN FD: add --fd" in capsys.readouterr().err
     assert main(["can", "budget", "--drives", "3"]) == 2
     assert "need --rate, --bitrate" in capsys.readouterr().err
@@ -68,15 +71,25 @@ LAYOUT = ["--drives", "3", "--rate", "1000", "--bitrate", "1000000"]
         (["--drives", "3", "--rate", "-1", "--bitrate", "1000000"], "--rate must be > 0 Hz, got -1"),
         (["--drives", "3", "--rate", "0", "--bitrate", "1000000"], "--rate must be > 0 Hz, got 0"),
         (["--drives", "3", "--rate", "nan", "--bitrate", "1000000"], "--rate must be > 0 Hz, got nan"),
-        (LAYOUT + ["--fd"], "--fd needs --dbitrate (the data-phase bit rate), one of 500000, 1000000, 2000000, "
-                            "4000000, 5000000, 8000000"),
+        (
+            LAYOUT + ["--fd"],
+            "--fd needs --dbitrate (the data-phase bit rate), one of 500000, 1000000, 2000000, "
+            "4000000, 5000000, 8000000",
+        ),
         (LAYOUT + ["--fd", "--dbitrate", "3"], "--dbitrate 3: allowed 500000, 1000000,"),
-        (["--drives", "3", "--rate", "1000", "--bitrate", "1000000", "--fd", "--dbitrate", "500000"],
-         "--dbitrate 500000 is below --bitrate 1000000"),
-        (["--drives", "200", "--rate", "1000", "--bitrate", "1000000"],
-         "--drives 200: need 1..126; at most 126 drives fit node ids 1..127 with the IMU (node 127; --no-imu frees it)"),
-        (["--drives", "128", "--rate", "1000", "--bitrate", "1000000", "--no-imu"],
-         "--drives 128: need 1..127; at most 127 drives fit node ids 1..127"),
+        (
+            ["--drives", "3", "--rate", "1000", "--bitrate", "1000000", "--fd", "--dbitrate", "500000"],
+            "--dbitrate 500000 is below --bitrate 1000000",
+        ),
+        (
+            ["--drives", "200", "--rate", "1000", "--bitrate", "1000000"],
+            "--drives 200: need 1..126; at most 126 drives fit node ids 1..127 with the IMU "
+            "(node 127; --no-imu frees it)",
+        ),
+        (
+            ["--drives", "128", "--rate", "1000", "--bitrate", "1000000", "--no-imu"],
+            "--drives 128: need 1..127; at most 127 drives fit node ids 1..127",
+        ),
         (["--drives", "0", "--rate", "1000", "--bitrate", "1000000"], "--drives 0: need 1..126"),
         (LAYOUT + ["--max-load", "-5"], "--max-load must be a percentage > 0 and <= 100, got -5"),
         (["--max-load", "0"], "--max-load must be a percentage > 0 and <= 100, got 0"),
@@ -103,8 +116,10 @@ def test_the_largest_flag_layouts_are_accepted(capsys):
     "toml, message",
     [
         ("[limits]\ntorque_nm = -3\n", "robot.toml: [limits] torque_nm = -3: must be a finite number > 0"),
-        ("[initial_pose]\nknee_deg = 'bent'\n",
-         'robot.toml: [initial_pose] knee_deg = "bent": must be a finite number'),
+        (
+            "[initial_pose]\nknee_deg = 'bent'\n",
+            'robot.toml: [initial_pose] knee_deg = "bent": must be a finite number',
+        ),
         ("[nonsense]\nx = 1\n", "robot.toml: [nonsense]: unknown table"),
     ],
 )
@@ -154,7 +169,8 @@ def test_decode_into_a_closed_pipe_stops_quietly(tmp_path):
             lg(can.Message(arbitration_id=0x702, data=b"\x7f", is_extended_id=False, channel="can0", timestamp=k))
     proc = subprocess.Popen(
         [sys.executable, "-m", "amber_hil.cli", "can", "decode", str(path)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
     )
     assert proc.stdout.readline().startswith(b"0.000000 can0 0x702 HEARTBEAT")
     proc.stdout.close()  # the reader goes away, as `| head -1` does

@@ -50,6 +50,7 @@ def test_over_budget_layout_refused_with_what_would_fit():
         for c in r["can"]["channels"]:
             c["fd"] = False
             c.pop("dbitrate")
+
     r = raw()
     classic(r)
     with pytest.raises(AppConfigError) as exc:

@@ -5,8 +5,8 @@ import re
 import can
 import pytest
 
-from amber_hil.drivers import cia402, imu
 from amber_hil.config import can_config, load_robot_file
+from amber_hil.drivers import cia402, imu
 from amber_hil.drivers.logs import ACCEPTED_FORMATS, LogFormatError, decode_log, spell_controlword, spell_statusword
 
 CFG = can_config(load_robot_file())
@@ -20,12 +20,24 @@ def frames():
     (rp,) = d1.rpdo_messages(cia402.PdoValues(0x0F, 0, 0, 0))
     out = [
         can.Message(arbitration_id=0x080, data=b"", is_extended_id=False, is_fd=True, channel="can0"),
-        can.Message(arbitration_id=tp.arbitration_id, data=bytes(tp.data), is_extended_id=False, is_fd=True,
-                    bitrate_switch=True, channel="can0"),
-        can.Message(arbitration_id=rp.arbitration_id, data=bytes(rp.data), is_extended_id=False, is_fd=True,
-                    channel="can0"),
-        can.Message(arbitration_id=0x190, data=bytes(imu.ImuFrames(16, True).encode(0.25, 0.0).data),
-                    is_extended_id=False, is_fd=True, channel="can0"),
+        can.Message(
+            arbitration_id=tp.arbitration_id,
+            data=bytes(tp.data),
+            is_extended_id=False,
+            is_fd=True,
+            bitrate_switch=True,
+            channel="can0",
+        ),
+        can.Message(
+            arbitration_id=rp.arbitration_id, data=bytes(rp.data), is_extended_id=False, is_fd=True, channel="can0"
+        ),
+        can.Message(
+            arbitration_id=0x190,
+            data=bytes(imu.ImuFrames(16, True).encode(0.25, 0.0).data),
+            is_extended_id=False,
+            is_fd=True,
+            channel="can0",
+        ),
         can.Message(arbitration_id=0x000, data=cia402.encode_nmt(1, 0), is_extended_id=False, channel="can1"),
         can.Message(arbitration_id=0x704, data=b"\x05", is_extended_id=False, channel="can1"),
         can.Message(arbitration_id=0x555, data=b"\xaa", is_extended_id=False, channel="can1"),
@@ -81,8 +93,11 @@ def _random_bytes() -> bytes:
         ("notes.log", b"hello world\nsecond line\n", r"line 1 'hello world' is not a candump line"),
         ("notes.asc", b"hello world\nsecond line\n", r"24 bytes and no CAN frame in them"),
         ("empty.log", b"", r"an empty file"),
-        ("late.log", b"(1.0) can0 702#7F\n\n(2.0) can0 12G#00\n",
-         r"line 3 '\(2.0\) can0 12G#00' is not a candump line after 1 good frame\(s\)"),
+        (
+            "late.log",
+            b"(1.0) can0 702#7F\n\n(2.0) can0 12G#00\n",
+            r"line 3 '\(2.0\) can0 12G#00' is not a candump line after 1 good frame\(s\)",
+        ),
         ("robot.toml", b"[can]\n", r"a file name ending '.toml', which names no log format"),
     ],
 )
@@ -106,6 +121,7 @@ def test_a_directory_is_not_a_can_log(tmp_path):
 
 
 # --- what `--candump PATH` writes (amber_hil.loop.candump), read back by every tool -------------------------
+
 
 def _write_with_candump(path, max_bytes=0, repeat=1):
     from amber_hil.loop.candump import CandumpWriter
@@ -168,12 +184,15 @@ def test_mf4_is_written_with_asammdf_or_refused_with_what_to_install(tmp_path):
         assert len(list(decode_log(path, CFG))) == 8
 
 
-@pytest.mark.parametrize("name, max_mb, message", [
-    ("run.csv", None, r"suffix '.csv' names no CAN log format we write; use one of .log \(candump -L text\)"),
-    ("run", None, r"suffix '\(none\)'"),
-    ("run.log", 0.0, r"--candump-max-mb must be > 0"),
-    ("run.mf4", 5.0, r"python-can rotates only .log, .asc, .blf logs|asammdf"),
-])
+@pytest.mark.parametrize(
+    "name, max_mb, message",
+    [
+        ("run.csv", None, r"suffix '.csv' names no CAN log format we write; use one of .log \(candump -L text\)"),
+        ("run", None, r"suffix '\(none\)'"),
+        ("run.log", 0.0, r"--candump-max-mb must be > 0"),
+        ("run.mf4", 5.0, r"python-can rotates only .log, .asc, .blf logs|asammdf"),
+    ],
+)
 def test_candump_paths_python_can_cannot_write_are_refused(tmp_path, name, max_mb, message):
     from amber_hil.loop.candump import CandumpError, check_candump
 

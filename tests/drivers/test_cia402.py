@@ -1,9 +1,8 @@
 """CiA 402 codec: PDO round trips (both layouts, both sides), scaling, NMT/EMCY/heartbeat, state machine."""
 
-import math
-
 import pytest
-from hypothesis import given, strategies as st
+from hypothesis import given
+from hypothesis import strategies as st
 
 from amber_hil.drivers import cia402
 from amber_hil.drivers.cia402 import Command, Event, State
@@ -43,7 +42,7 @@ def test_layout_ids_and_bytes_are_the_documented_ones():
     cc = cia402.Cia402Frames(5, False)
     assert cc.tpdo_ids == (0x185, 0x285) and cc.rpdo_ids == (0x205, 0x305) and cc.rpdo_sizes == (6, 6)
     (m,) = fd.rpdo_messages(cia402.PdoValues(0x000F, 0x01020304, -2, -1000))
-    assert bytes(m.data) == bytes.fromhex("0f00" "04030201" "feffffff" "18fc")
+    assert bytes(m.data) == bytes.fromhex("0f0004030201feffffff18fc")
 
 
 scalings = st.builds(
@@ -88,23 +87,39 @@ EXPECTED = {
     0: [(None, Event.POWER_ON, State.NOT_READY_TO_SWITCH_ON)],
     1: [(State.NOT_READY_TO_SWITCH_ON, Event.INIT_DONE, State.SWITCH_ON_DISABLED)],
     2: [(State.SWITCH_ON_DISABLED, Command.SHUTDOWN, State.READY_TO_SWITCH_ON)],
-    3: [(State.READY_TO_SWITCH_ON, Command.SWITCH_ON, State.SWITCHED_ON),
-        (State.READY_TO_SWITCH_ON, Command.ENABLE_OPERATION, State.SWITCHED_ON)],
+    3: [
+        (State.READY_TO_SWITCH_ON, Command.SWITCH_ON, State.SWITCHED_ON),
+        (State.READY_TO_SWITCH_ON, Command.ENABLE_OPERATION, State.SWITCHED_ON),
+    ],
     4: [(State.SWITCHED_ON, Command.ENABLE_OPERATION, State.OPERATION_ENABLED)],
     5: [(State.OPERATION_ENABLED, Command.SWITCH_ON, State.SWITCHED_ON)],
     6: [(State.SWITCHED_ON, Command.SHUTDOWN, State.READY_TO_SWITCH_ON)],
-    7: [(State.READY_TO_SWITCH_ON, Command.QUICK_STOP, State.SWITCH_ON_DISABLED),
-        (State.READY_TO_SWITCH_ON, Command.DISABLE_VOLTAGE, State.SWITCH_ON_DISABLED)],
+    7: [
+        (State.READY_TO_SWITCH_ON, Command.QUICK_STOP, State.SWITCH_ON_DISABLED),
+        (State.READY_TO_SWITCH_ON, Command.DISABLE_VOLTAGE, State.SWITCH_ON_DISABLED),
+    ],
     8: [(State.OPERATION_ENABLED, Command.SHUTDOWN, State.READY_TO_SWITCH_ON)],
     9: [(State.OPERATION_ENABLED, Command.DISABLE_VOLTAGE, State.SWITCH_ON_DISABLED)],
-    10: [(State.SWITCHED_ON, Command.DISABLE_VOLTAGE, State.SWITCH_ON_DISABLED),
-         (State.SWITCHED_ON, Command.QUICK_STOP, State.SWITCH_ON_DISABLED)],
+    10: [
+        (State.SWITCHED_ON, Command.DISABLE_VOLTAGE, State.SWITCH_ON_DISABLED),
+        (State.SWITCHED_ON, Command.QUICK_STOP, State.SWITCH_ON_DISABLED),
+    ],
     11: [(State.OPERATION_ENABLED, Command.QUICK_STOP, State.QUICK_STOP_ACTIVE)],
-    12: [(State.QUICK_STOP_ACTIVE, Event.QUICK_STOP_DONE, State.SWITCH_ON_DISABLED),
-         (State.QUICK_STOP_ACTIVE, Command.DISABLE_VOLTAGE, State.SWITCH_ON_DISABLED)],
-    13: [(s, Event.FAULT, State.FAULT_REACTION_ACTIVE) for s in (
-        State.NOT_READY_TO_SWITCH_ON, State.SWITCH_ON_DISABLED, State.READY_TO_SWITCH_ON,
-        State.SWITCHED_ON, State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE)],
+    12: [
+        (State.QUICK_STOP_ACTIVE, Event.QUICK_STOP_DONE, State.SWITCH_ON_DISABLED),
+        (State.QUICK_STOP_ACTIVE, Command.DISABLE_VOLTAGE, State.SWITCH_ON_DISABLED),
+    ],
+    13: [
+        (s, Event.FAULT, State.FAULT_REACTION_ACTIVE)
+        for s in (
+            State.NOT_READY_TO_SWITCH_ON,
+            State.SWITCH_ON_DISABLED,
+            State.READY_TO_SWITCH_ON,
+            State.SWITCHED_ON,
+            State.OPERATION_ENABLED,
+            State.QUICK_STOP_ACTIVE,
+        )
+    ],
     14: [(State.FAULT_REACTION_ACTIVE, Event.FAULT_REACTION_DONE, State.FAULT)],
     15: [(State.FAULT, Command.FAULT_RESET, State.SWITCH_ON_DISABLED)],
     16: [(State.QUICK_STOP_ACTIVE, Command.ENABLE_OPERATION, State.OPERATION_ENABLED)],
@@ -142,9 +157,15 @@ def test_invalid_command_in_a_state_changes_nothing():
 @pytest.mark.parametrize(
     "cw,prev,cmd",
     [
-        (0x06, 0, Command.SHUTDOWN), (0x07, 0, Command.SWITCH_ON), (0x0F, 0, Command.ENABLE_OPERATION),
-        (0x00, 0, Command.DISABLE_VOLTAGE), (0x02, 0, Command.QUICK_STOP), (0x0B, 0, Command.QUICK_STOP),
-        (0x80, 0x00, Command.FAULT_RESET), (0x80, 0x80, None), (0x8F, 0x0F, Command.FAULT_RESET),
+        (0x06, 0, Command.SHUTDOWN),
+        (0x07, 0, Command.SWITCH_ON),
+        (0x0F, 0, Command.ENABLE_OPERATION),
+        (0x00, 0, Command.DISABLE_VOLTAGE),
+        (0x02, 0, Command.QUICK_STOP),
+        (0x0B, 0, Command.QUICK_STOP),
+        (0x80, 0x00, Command.FAULT_RESET),
+        (0x80, 0x80, None),
+        (0x8F, 0x0F, Command.FAULT_RESET),
         (0x0D, 0, Command.DISABLE_VOLTAGE),
     ],
 )

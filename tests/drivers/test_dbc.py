@@ -7,10 +7,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from amber_hil.config import can_config, read_robot_document, validate_robot_file
 from amber_hil.drivers import cia402, imu, mit
 from amber_hil.drivers.dbc import DbcError, dbc_text
-
-from amber_hil.config import can_config, read_robot_document, validate_robot_file
 
 RAW = read_robot_document().doc
 JOINTS = tuple(RAW["robot"]["joints"])
@@ -29,9 +28,18 @@ def config(fd=True, mit_ankle=True):
             c["fd"] = False
             c.pop("dbitrate")
     if mit_ankle:
-        raw["drives"][5].update(protocol="mit", reply_id=0x7F0, kp=50.0, kd=1.0, p_min=-4.0, p_max=4.0, direction=-1,
-                                t_min=-30.0, t_max=30.0,
-                                offset_rad=0.1)
+        raw["drives"][5].update(
+            protocol="mit",
+            reply_id=0x7F0,
+            kp=50.0,
+            kd=1.0,
+            p_min=-4.0,
+            p_max=4.0,
+            direction=-1,
+            t_min=-30.0,
+            t_max=30.0,
+            offset_rad=0.1,
+        )
         del raw["drives"][5]["counts_per_rad"], raw["drives"][5]["rated_torque_nm"]
     return parse_can_config(raw)
 
@@ -132,7 +140,8 @@ def test_kcd_and_sym_written_by_cantools_decode_like_the_dbc(fmt):
     assert got == pytest.approx(want, rel=1e-12)
     rep = mit.MitFrames(cfg.drives[5].node_id, cfg.drives[5].reply_id).reply(0.5, 1.0, 2.0, cfg.drives[5].mit_ranges)
     assert db.decode_message(rep.arbitration_id, bytes(rep.data)) == pytest.approx(
-        DBS[True].decode_message(rep.arbitration_id, bytes(rep.data)), rel=1e-12)
+        DBS[True].decode_message(rep.arbitration_id, bytes(rep.data)), rel=1e-12
+    )
 
 
 def test_the_dbc_marks_the_fd_bus_and_its_frames():

@@ -68,6 +68,7 @@ class LocalDrive:
         self.network.connect(interface="virtual", channel=channel, receive_own_messages=False)
         self.node = self.network.create_node(node_id, str(obj.CIA402_EDS))
         if follows_mode:
+
             def on_write(index, subindex, od, data):  # noqa: ARG001 (canopen's callback signature)
                 if index == obj.MODES_OF_OPERATION:
                     self.node.data_store.setdefault(obj.MODES_DISPLAY, {})[0] = bytes(data)
@@ -105,8 +106,9 @@ def test_a_standard_sdo_server_is_configured_and_every_value_reads_back(one_driv
     report = configure_drives(buses, one, (params,), timeout_s=1.0)
     row = report.drives["left_hip"]
     assert row["error"] is None
-    assert row["sdo_transfers"] == sum(s.write + s.verify + 3 * (s.check is obj.Check.RESOLUTION)
-                                       for s in obj.setup_steps(params))
+    assert row["sdo_transfers"] == sum(
+        s.write + s.verify + 3 * (s.check is obj.Check.RESOLUTION) for s in obj.setup_steps(params)
+    )
     store = d.node.data_store
     assert struct.unpack("<f", store[obj.POSITION_GAINS][1])[0] == 200.0
     assert store[obj.MODES_OF_OPERATION][0] == bytes([8])
@@ -119,21 +121,29 @@ def test_a_drive_that_does_not_switch_to_csp_is_refused(one_drive):
     drive(follows_mode=False)
     with pytest.raises(DriveSetupError) as e:
         configure_drives(buses, one, (params,), timeout_s=1.0)
-    assert str(e.value) == ("drive left_hip (node 1): 0x6061 modes of operation display reads 0 (no mode), "
-                            "expected 8 (cyclic synchronous position)")
+    assert str(e.value) == (
+        "drive left_hip (node 1): 0x6061 modes of operation display reads 0 (no mode), "
+        "expected 8 (cyclic synchronous position)"
+    )
 
 
 def test_a_robot_file_that_disagrees_with_the_drive_is_refused_naming_both_values(one_drive):
     buses, one, params, drive = one_drive
     drive()
     wrong = dataclasses.replace(params, rated_torque_nm=25.0)
-    with pytest.raises(DriveSetupError, match=r"drive left_hip \(node 1\): 0x6076 motor rated torque \(mN\*m\) "
-                                              r"reads 30000, robot file says 25000 \(\[\[drives\]\] left_hip "
-                                              r"rated_torque_nm = 25.0\)"):
+    with pytest.raises(
+        DriveSetupError,
+        match=r"drive left_hip \(node 1\): 0x6076 motor rated torque \(mN\*m\) "
+        r"reads 30000, robot file says 25000 \(\[\[drives\]\] left_hip "
+        r"rated_torque_nm = 25.0\)",
+    ):
         configure_drives(buses, one, (wrong,), timeout_s=1.0)
     wrong = dataclasses.replace(params, counts_per_rad=40000.0)
-    with pytest.raises(DriveSetupError, match=r"0x608F/0x6091 encoder resolution reads 8192 increments per 1 motor "
-                                              r"rev x gear 30:1 = 39113.9188 counts/rad, robot file says 40000.0"):
+    with pytest.raises(
+        DriveSetupError,
+        match=r"0x608F/0x6091 encoder resolution reads 8192 increments per 1 motor "
+        r"rev x gear 30:1 = 39113.9188 counts/rad, robot file says 40000.0",
+    ):
         configure_drives(buses, one, (wrong,), timeout_s=1.0)
 
 
@@ -149,8 +159,21 @@ def _sim(tmp_path, capsys, drives: str) -> tuple[int, str]:
 
     plant_file = tmp_path / "plant.toml"
     plant_file.write_text('base = "ideal"\n' + drives)
-    code = main(["sim", "--bus", "virtual", "--steps", "1", "--plant", str(plant_file),
-                 "--rrd", str(tmp_path / "r.rrd"), "--summary", str(tmp_path / "s.json")])
+    code = main(
+        [
+            "sim",
+            "--bus",
+            "virtual",
+            "--steps",
+            "1",
+            "--plant",
+            str(plant_file),
+            "--rrd",
+            str(tmp_path / "r.rrd"),
+            "--summary",
+            str(tmp_path / "s.json"),
+        ]
+    )
     return code, capsys.readouterr().out
 
 
@@ -159,8 +182,10 @@ def test_sim_refuses_to_start_when_a_drive_reads_back_another_gain(tmp_path, cap
     # The left knee's firmware clamps K_p at 150 N*m/rad; the robot file asks for 200.
     code, out = _sim(tmp_path, capsys, "[drives.joints.left_knee]\nkp_max = 150.0\n")
     assert code == 1
-    assert ("start refused: drive left_knee (node 2): 0x60FB:01 position loop Kp reads 150.0, robot file says "
-            "200.0 ([[drives]] left_knee kp = 200.0)") in out
+    assert (
+        "start refused: drive left_knee (node 2): 0x60FB:01 position loop Kp reads 150.0, robot file says "
+        "200.0 ([[drives]] left_knee kp = 200.0)"
+    ) in out
     assert "REFUSED" in out and "not needed: NMT start never sent" in out
     import json
 
@@ -174,5 +199,7 @@ def test_sim_refuses_a_drive_without_csp(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("RERUN_ANALYTICS", "0")
     code, out = _sim(tmp_path, capsys, "[drives.joints.right_hip]\nsupported_modes = [1, 3]\n")
     assert code == 1
-    assert ("drive right_hip (node 4): 0x6502 supported drive modes reads 0x00000005 (1 profile position, "
-            "3 profile velocity): no cyclic synchronous position (8)") in out
+    assert (
+        "drive right_hip (node 4): 0x6502 supported drive modes reads 0x00000005 (1 profile position, "
+        "3 profile velocity): no cyclic synchronous position (8)"
+    ) in out

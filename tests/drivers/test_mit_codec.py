@@ -3,7 +3,8 @@
 import math
 
 import pytest
-from hypothesis import assume, given, strategies as st
+from hypothesis import given
+from hypothesis import strategies as st
 
 from amber_hil.drivers import mit
 
@@ -11,8 +12,12 @@ R = mit.MitRanges()
 finite = dict(allow_nan=False, allow_infinity=False)
 
 
-@given(x=st.floats(-100, 100, **finite), bits=st.sampled_from((12, 16)),
-       lo=st.floats(-50, 0, **finite), span=st.floats(0.5, 100, **finite))
+@given(
+    x=st.floats(-100, 100, **finite),
+    bits=st.sampled_from((12, 16)),
+    lo=st.floats(-50, 0, **finite),
+    span=st.floats(0.5, 100, **finite),
+)
 def test_float_to_uint_truncates_like_the_firmware(x, bits, lo, span):
     hi = lo + span
     u = mit.float_to_uint(x, lo, hi, bits)
@@ -47,25 +52,38 @@ def test_documented_bit_layout():
 
 ranges = st.builds(
     mit.MitRanges,
-    p_min=st.floats(-50, -1, **finite), p_max=st.floats(1, 50, **finite),
-    v_min=st.floats(-100, -1, **finite), v_max=st.floats(1, 100, **finite),
-    kp_max=st.floats(1, 1000, **finite), kd_max=st.floats(0.1, 20, **finite),
-    t_min=st.floats(-100, -1, **finite), t_max=st.floats(1, 100, **finite),
+    p_min=st.floats(-50, -1, **finite),
+    p_max=st.floats(1, 50, **finite),
+    v_min=st.floats(-100, -1, **finite),
+    v_max=st.floats(1, 100, **finite),
+    kp_max=st.floats(1, 1000, **finite),
+    kd_max=st.floats(0.1, 20, **finite),
+    t_min=st.floats(-100, -1, **finite),
+    t_max=st.floats(1, 100, **finite),
 )
 unit = st.floats(0, 1, **finite)
 
 
 @given(r=ranges, a=unit, b=unit, c=unit, d=unit, e=unit)
 def test_command_round_trip_within_one_quantum(r, a, b, c, d, e):
-    vals = (r.p_min + a * (r.p_max - r.p_min), r.v_min + b * (r.v_max - r.v_min),
-            r.kp_min + c * (r.kp_max - r.kp_min), r.kd_min + d * (r.kd_max - r.kd_min),
-            r.t_min + e * (r.t_max - r.t_min))
+    vals = (
+        r.p_min + a * (r.p_max - r.p_min),
+        r.v_min + b * (r.v_max - r.v_min),
+        r.kp_min + c * (r.kp_max - r.kp_min),
+        r.kd_min + d * (r.kd_max - r.kd_min),
+        r.t_min + e * (r.t_max - r.t_min),
+    )
     frames = mit.MitFrames(3, 0)
     msg = frames.command(*vals, r)
     assert msg.arbitration_id == 3 and len(msg.data) == 8
     got = mit.unpack_command(bytes(msg.data), r)
-    spans = ((r.p_max - r.p_min, 16), (r.v_max - r.v_min, 12), (r.kp_max - r.kp_min, 12),
-             (r.kd_max - r.kd_min, 12), (r.t_max - r.t_min, 12))
+    spans = (
+        (r.p_max - r.p_min, 16),
+        (r.v_max - r.v_min, 12),
+        (r.kp_max - r.kp_min, 12),
+        (r.kd_max - r.kd_min, 12),
+        (r.t_max - r.t_min, 12),
+    )
     for want, have, (span, bits) in zip(vals, got, spans):
         q = span / ((1 << bits) - 1)
         assert -1e-9 <= want - have < q + 1e-9
@@ -79,7 +97,9 @@ def test_reply_round_trip_device_to_master(r, mid, a, b, c):
     assert msg.arbitration_id == 0 and len(msg.data) == 6
     got_id, *got = mit.unpack_reply(bytes(msg.data), r)
     assert got_id == mid
-    for want, have, (span, bits) in zip(vals, got, ((r.p_max - r.p_min, 16), (r.v_max - r.v_min, 12), (r.t_max - r.t_min, 12))):
+    for want, have, (span, bits) in zip(
+        vals, got, ((r.p_max - r.p_min, 16), (r.v_max - r.v_min, 12), (r.t_max - r.t_min, 12))
+    ):
         assert -1e-9 <= want - have < span / ((1 << bits) - 1) + 1e-9
 
 

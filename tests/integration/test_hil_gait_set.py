@@ -53,8 +53,9 @@ def _sole_gap_m(q: np.ndarray) -> float:
 
 def test_a_set_before_start_is_applied_and_a_set_mid_walk_is_held():
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    options = validate(RunOptions(bus="virtual", controller="unified", steps=10, mode="lockstep",
-                                  ops_endpoint=endpoint))
+    options = validate(
+        RunOptions(bus="virtual", controller="unified", steps=10, mode="lockstep", ops_endpoint=endpoint)
+    )
     captured = {}
 
     def wait_for_operator(parts):
@@ -80,8 +81,9 @@ def test_a_set_before_start_is_applied_and_a_set_mid_walk_is_held():
         _wait_status(client, lambda s: s.get("waiting_for_start"), 60, "STANDING, waiting for start")
         reply = client.command("set", n_steps=1, step_length=0.05)
         assert reply.ok, reply.error
-        applied = _wait_status(client, lambda s: any(e["status"] == "applied" for e in s.get("gait_sets", [])),
-                               30, "the set to be applied")
+        applied = _wait_status(
+            client, lambda s: any(e["status"] == "applied" for e in s.get("gait_sets", [])), 30, "the set to be applied"
+        )
         assert applied["mode"] == "STANDING" and applied["steps_requested"] == 1
         assert client.command("start").ok
         _wait_status(client, lambda s: s.get("mode") == "WALKING", 30, "WALKING")

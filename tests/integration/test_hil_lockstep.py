@@ -7,13 +7,11 @@ drives, not just requested by the loop.
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
+from amber_hil.drivers import cia402
 from amber_hil.loop.options import RunOptions, validate
 from amber_hil.loop.session import Session
-from amber_hil.drivers import cia402
-
 
 
 @pytest.fixture(autouse=True)
@@ -24,8 +22,9 @@ def _in_tmp(tmp_path, monkeypatch):
 
 
 def run(controller="hold", duration=None, steps=10, on_plant=None, on_parts=None, **kw):
-    options = validate(RunOptions(bus="virtual", controller=controller, duration_s=duration, steps=steps,
-                                  mode="lockstep", **kw))
+    options = validate(
+        RunOptions(bus="virtual", controller=controller, duration_s=duration, steps=steps, mode="lockstep", **kw)
+    )
     session = Session(options, on_plant=on_plant, on_parts=on_parts)
     code = session.run()
     return code, session.summary_dict
@@ -189,6 +188,7 @@ def test_a_stop_request_stops_the_same_safe_way():
 def _deaf_and_silent_drive(joint_index: int, after_s: float):
     """The QA's unconfirmed case: a drive that stops reporting AND ignores the controlword (stays
     OPERATION_ENABLED): only the NMT stop can end it."""
+
     def hook(plant):
         _silence_drive(joint_index, after_s)(plant)
         drive = plant.process.bank.cia[joint_index]
@@ -229,6 +229,7 @@ def test_a_pushed_over_robot_is_stopped_as_a_fall_soon_after_the_plant_fell():
 
 def test_can_counters_are_the_same_on_virtual_and_udp_multicast():
     """The loop's own multicast echo is counted as echo, not as received or unknown frames."""
+
     def hold_on(bus):
         session = Session(validate(RunOptions(bus=bus, controller="hold", duration_s=0.3, mode="lockstep")))
         assert session.run() == 0

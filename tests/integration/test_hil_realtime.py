@@ -1,7 +1,8 @@
 """Realtime runs across processes: `amber-hil sim` (loop + plant process on udp_multicast) stopped by
 an e-stop sent over Zenoh from a third process (`amber-hil ctl`), and by SIGINT; `amber-hil run` on
 a robot file whose channels are served by a separately started plant (the loop without a plant of
-its own, as on the robot). Low rate (200 Hz, with a 0.5 s stale budget: other jobs share the 2 cores): this 2-core shared machine cannot carry a 1 kHz
+its own, as on the robot). Low rate (200 Hz, with a 0.5 s stale budget: other jobs share the 2 cores):
+this 2-core shared machine cannot carry a 1 kHz
 realtime exchange over udp_multicast (docs/design.md §7).
 """
 
@@ -45,8 +46,13 @@ def wait_for(predicate, timeout_s: float, what: str) -> None:
 
 
 def status(endpoint: str) -> dict | None:
-    r = subprocess.run([*CLI, "ctl", "--endpoint", endpoint, "--timeout", "2", "status"], capture_output=True,
-                       text=True, env=env(), timeout=60)
+    r = subprocess.run(
+        [*CLI, "ctl", "--endpoint", endpoint, "--timeout", "2", "status"],
+        capture_output=True,
+        text=True,
+        env=env(),
+        timeout=60,
+    )
     if r.returncode != 0:
         return None
     try:
@@ -66,11 +72,36 @@ def test_estop_over_zenoh_stops_a_realtime_sim(tmp_path, loop_config):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     summary = tmp_path / "s.json"
     sim = subprocess.Popen(
-        [*CLI, "sim", "--bus", "udp_multicast", "--mode", "realtime", "--rate", "200", "--controller", "hold",
-         "--duration", "120", "--config", str(loop_config), "--ops", endpoint, "--summary", str(summary),
-         "--rrd", str(tmp_path / "r.rrd")],
-        cwd=tmp_path, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        [
+            *CLI,
+            "sim",
+            "--bus",
+            "udp_multicast",
+            "--mode",
+            "realtime",
+            "--rate",
+            "200",
+            "--controller",
+            "hold",
+            "--duration",
+            "120",
+            "--config",
+            str(loop_config),
+            "--ops",
+            endpoint,
+            "--summary",
+            str(summary),
+            "--rrd",
+            str(tmp_path / "r.rrd"),
+        ],
+        cwd=tmp_path,
+        env=env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
+
         def standing():
             st = status(endpoint)
             return st is not None and st["status"].get("mode") == "STANDING"
@@ -81,8 +112,9 @@ def test_estop_over_zenoh_stops_a_realtime_sim(tmp_path, loop_config):
             sim.kill()
             raise AssertionError("the sim did not stand: " + sim.communicate()[1][-3000:]) from None
         time.sleep(1.0)
-        r = subprocess.run([*CLI, "ctl", "--endpoint", endpoint, "estop"], capture_output=True, text=True,
-                           env=env(), timeout=60)
+        r = subprocess.run(
+            [*CLI, "ctl", "--endpoint", endpoint, "estop"], capture_output=True, text=True, env=env(), timeout=60
+        )
         if r.returncode != 0:
             sim.kill()
             raise AssertionError(f"estop not taken: {r.stdout}{r.stderr}; the sim said: {sim.communicate()[1][-3000:]}")
@@ -101,9 +133,32 @@ def test_estop_over_zenoh_stops_a_realtime_sim(tmp_path, loop_config):
 def test_sigint_stops_a_realtime_sim_the_safe_way(tmp_path, loop_config):
     summary = tmp_path / "s.json"
     sim = subprocess.Popen(
-        [*CLI, "sim", "--bus", "udp_multicast", "--mode", "realtime", "--rate", "200", "--controller", "hold",
-         "--duration", "120", "--config", str(loop_config), "--summary", str(summary), "--rrd", str(tmp_path / "r.rrd")],
-        cwd=tmp_path, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        [
+            *CLI,
+            "sim",
+            "--bus",
+            "udp_multicast",
+            "--mode",
+            "realtime",
+            "--rate",
+            "200",
+            "--controller",
+            "hold",
+            "--duration",
+            "120",
+            "--config",
+            str(loop_config),
+            "--summary",
+            str(summary),
+            "--rrd",
+            str(tmp_path / "r.rrd"),
+        ],
+        cwd=tmp_path,
+        env=env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         line = ""
         while "plant process" not in line:  # the plant is up: the loop is running
@@ -129,8 +184,14 @@ def test_run_drives_a_robot_on_its_own_channels(tmp_path):
     names = {c["name"]: f"{tag}{c['name']}" for c in raw["can"]["channels"]}
     lines = ["[can]", "rate_hz = 200", "max_load_pct = 70.0"]
     for c in raw["can"]["channels"]:
-        lines += ["[[can.channels]]", f'name = "{names[c["name"]]}"', 'interface = "udp_multicast"', "fd = true",
-                  f"bitrate = {c['bitrate']}", f"dbitrate = {c['dbitrate']}"]
+        lines += [
+            "[[can.channels]]",
+            f'name = "{names[c["name"]]}"',
+            'interface = "udp_multicast"',
+            "fd = true",
+            f"bitrate = {c['bitrate']}",
+            f"dbitrate = {c['dbitrate']}",
+        ]
     lines += ["[imu]", f'channel = "{names[raw["imu"]["channel"]]}"', f"node_id = {raw['imu']['node_id']}"]
     for d in raw["drives"]:
         lines.append("[[drives]]")
@@ -141,15 +202,49 @@ def test_run_drives_a_robot_on_its_own_channels(tmp_path):
     robot.write_text("\n".join(lines) + "\n" + LOOP_TABLE)
     # The stand-in robot advances one period per SYNC (lockstep), so it cannot collapse during the
     # seconds `run` takes to start; `run` itself keeps the realtime period, as on the robot.
-    plant = subprocess.Popen([*CLI, "plant", "--bus", "udp_multicast", "--mode", "lockstep", "--config", str(robot),
-                              "--summary", str(tmp_path / "plant.json")],
-                             cwd=tmp_path, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    plant = subprocess.Popen(
+        [
+            *CLI,
+            "plant",
+            "--bus",
+            "udp_multicast",
+            "--mode",
+            "lockstep",
+            "--config",
+            str(robot),
+            "--summary",
+            str(tmp_path / "plant.json"),
+        ],
+        cwd=tmp_path,
+        env=env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         line = plant.stderr.readline()
         assert line.startswith("amber-hil plant:"), line
-        r = subprocess.run([*CLI, "run", "--config", str(robot), "--controller", "hold", "--duration", "3",
-                            "--summary", str(tmp_path / "run.json"), "--rrd", str(tmp_path / "run.rrd")],
-                           cwd=tmp_path, env=env(), capture_output=True, text=True, timeout=300)
+        r = subprocess.run(
+            [
+                *CLI,
+                "run",
+                "--config",
+                str(robot),
+                "--controller",
+                "hold",
+                "--duration",
+                "3",
+                "--summary",
+                str(tmp_path / "run.json"),
+                "--rrd",
+                str(tmp_path / "run.rrd"),
+            ],
+            cwd=tmp_path,
+            env=env(),
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
     finally:
         plant.send_signal(signal.SIGTERM)
         plant.communicate(timeout=60)
@@ -165,9 +260,29 @@ def test_realtime_hold_with_the_default_robot_file_completes(tmp_path):
     """No [loop] relaxations: sim chooses a rate and a stale budget a simulated bus on this host can
     carry, and says so in its start-up line (the robot file's 1 kHz / 5 cycles stay for socketcan)."""
     summary = tmp_path / "s.json"
-    r = subprocess.run([*CLI, "sim", "--bus", "udp_multicast", "--mode", "realtime", "--controller", "hold",
-                        "--duration", "1", "--summary", str(summary), "--rrd", str(tmp_path / "r.rrd")],
-                       capture_output=True, text=True, env=env(), timeout=180, cwd=tmp_path)
+    r = subprocess.run(
+        [
+            *CLI,
+            "sim",
+            "--bus",
+            "udp_multicast",
+            "--mode",
+            "realtime",
+            "--controller",
+            "hold",
+            "--duration",
+            "1",
+            "--summary",
+            str(summary),
+            "--rrd",
+            str(tmp_path / "r.rrd"),
+        ],
+        capture_output=True,
+        text=True,
+        env=env(),
+        timeout=180,
+        cwd=tmp_path,
+    )
     banner = r.stderr.splitlines()[0]
     assert "realtime at 200 Hz" in banner and "not the robot file's 1000 Hz" in banner, banner
     assert "stale-feedback budget 10 cycles (50 ms)" in banner, banner

@@ -39,9 +39,14 @@ def env(tmp_path):
 def test_a_two_step_recording_holds_the_blueprint_and_the_3d_robot(tmp_path, env):
     rrd, log = tmp_path / "walk", tmp_path / "walk.blf"
     summary = tmp_path / "s.json"
-    r = subprocess.run([*CLI, "sim", "--steps", "2", "--rrd", str(rrd), "--candump", str(log),
-                        "--summary", str(summary)],
-                       capture_output=True, text=True, env=env, cwd=tmp_path, timeout=900)
+    r = subprocess.run(
+        [*CLI, "sim", "--steps", "2", "--rrd", str(rrd), "--candump", str(log), "--summary", str(summary)],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+        timeout=900,
+    )
     # Exit 1 is a fall or fault of the walk (checked by the walk tests; seen here under heavy machine
     # load): the recording is what this test is about, and it must be whole either way.
     assert r.returncode in (0, 1) and "result" in r.stdout, r.stdout + r.stderr
@@ -76,8 +81,14 @@ def _stderr_lines(proc: subprocess.Popen, into: list[str]) -> None:
 @pytest.mark.slow
 def test_kill_9_mid_walk_leaves_closed_segments_that_verify_and_no_plant_files(tmp_path, env):
     rrd = tmp_path / "killed"
-    proc = subprocess.Popen([*CLI, "sim", "--steps", "10", "--rrd", str(rrd)], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
+    proc = subprocess.Popen(
+        [*CLI, "sim", "--steps", "10", "--rrd", str(rrd)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+    )
     lines: list[str] = []
     reader = threading.Thread(target=_stderr_lines, args=(proc, lines), daemon=True)
     reader.start()
@@ -98,8 +109,9 @@ def test_kill_9_mid_walk_leaves_closed_segments_that_verify_and_no_plant_files(t
             proc.kill()
             proc.wait(30)
     reader.join(10)
-    plant_pid = next(int(line.split("plant process pid ")[1].split(":")[0])
-                     for line in lines if "plant process pid" in line)
+    plant_pid = next(
+        int(line.split("plant process pid ")[1].split(":")[0]) for line in lines if "plant process pid" in line
+    )
     for _ in range(300):  # the plant follows its parent (PR_SET_PDEATHSIG), and removes nothing: it made nothing
         if not Path(f"/proc/{plant_pid}").exists():
             break

@@ -53,8 +53,13 @@ def test_the_main_job_walks_ten_steps_between_two_processes(tmp_path):
 
     summary, rrd = tmp_path / "summary.json", tmp_path / "walk.rrd"
     cli = [sys.executable, "-c", "import sys; from amber_hil.cli import main; sys.exit(main(sys.argv[1:]))"]
-    r = subprocess.run([*cli, "sim", "--steps", "10", "--summary", str(summary), "--rrd", str(rrd)],
-                       capture_output=True, text=True, timeout=900, env=dict(os.environ, RERUN_ANALYTICS="0"))
+    r = subprocess.run(
+        [*cli, "sim", "--steps", "10", "--summary", str(summary), "--rrd", str(rrd)],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        env=dict(os.environ, RERUN_ANALYTICS="0"),
+    )
     assert summary.exists(), r.stdout + r.stderr
     s = json.loads(summary.read_text())
     why = {k: s.get(k) for k in ("faults", "fall_reason", "stopped_by", "loop", "can", "modes")}

@@ -21,8 +21,15 @@ def _in_tmp(tmp_path, monkeypatch):
 
 
 def _hold(duration_s: float, disturbances: Disturbances | None = None):
-    options = validate(RunOptions(bus="virtual", controller="hold", duration_s=duration_s, mode="lockstep",
-                                  disturbances=disturbances or Disturbances()))
+    options = validate(
+        RunOptions(
+            bus="virtual",
+            controller="hold",
+            duration_s=duration_s,
+            mode="lockstep",
+            disturbances=disturbances or Disturbances(),
+        )
+    )
     session = Session(options)
     code = session.run()
     return code, session.summary_dict

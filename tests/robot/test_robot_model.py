@@ -93,9 +93,7 @@ def test_com_jacobian_and_drift_against_finite_differences(seed):
     _, tm = terms_at(q - h * v, v)
     np.testing.assert_allclose(t0.com_jacobian @ v, (tp.com - tm.com) / (2 * h), atol=1e-6)
     np.testing.assert_allclose(t0.com_velocity, t0.com_jacobian @ v, atol=1e-12)
-    np.testing.assert_allclose(
-        t0.com_drift, (tp.com_jacobian @ v - tm.com_jacobian @ v) / (2 * h), atol=1e-5
-    )
+    np.testing.assert_allclose(t0.com_drift, (tp.com_jacobian @ v - tm.com_jacobian @ v) / (2 * h), atol=1e-5)
 
 
 @pytest.mark.parametrize("contacts", [("left",), ("right",), ("left", "right")])
@@ -156,9 +154,14 @@ def test_sole_geometry_is_read_from_the_urdf_frames():
 
 
 def test_a_urdf_that_does_not_fit_the_file_names_the_field(tmp_path):
-    values = dict(name="amber3", urdf="amber3.urdf", torque_nm=30.0, velocity_rad_s=6.0,
-                  position_rad={k: (-1.0, 1.0) for k in ("hip", "knee", "ankle")},
-                  initial_pose_rad={k: 0.0 for k in ("hip", "knee", "ankle")})
+    values = dict(
+        name="amber3",
+        urdf="amber3.urdf",
+        torque_nm=30.0,
+        velocity_rad_s=6.0,
+        position_rad={k: (-1.0, 1.0) for k in ("hip", "knee", "ankle")},
+        initial_pose_rad={k: 0.0 for k in ("hip", "knee", "ankle")},
+    )
     joints = ["left_hip", "left_knee", "left_ankle", "right_hip", "right_knee", "right_ankle"]
     with pytest.raises(ConfigError, match=r"\[robot\] joints = .*must be listed in the URDF's model order") as exc:
         build_robot(joints=list(reversed(joints)), **values)

@@ -45,8 +45,10 @@ def test_smoothing_limit_is_one_number_or_six(doc):
     assert SmoothingConfig(max_jerk=[1, 2, 3, 4, 5, 6]).max_jerk == (1.0, 2.0, 3.0, 4.0, 5.0, 6.0)
     doc["smoothing"] = {"max_velocity": [1, 2]}
     lines = problems(doc)
-    assert len(lines) == 1 and lines[0].startswith("robot.toml: [smoothing] max_velocity = [1, 2]: must be a finite "
-                                                   "number > 0 or a list of 6, each a finite number > 0")
+    assert len(lines) == 1 and lines[0].startswith(
+        "robot.toml: [smoothing] max_velocity = [1, 2]: must be a finite "
+        "number > 0 or a list of 6, each a finite number > 0"
+    )
     doc["smoothing"] = {"max_jerk": 0}
     assert len(problems(doc)) == 1  # one line, not one per joint
 

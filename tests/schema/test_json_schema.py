@@ -35,19 +35,28 @@ def test_the_shipped_robot_files_validate(schema, path):
     jsonschema.Draft202012Validator(schema).validate(doc)
 
 
-@pytest.mark.parametrize("text, where", [
-    ("[limits]\ntorque_nm = 1e9\n", ["limits", "torque_nm"]),
-    ("[gait]\nstep_length = 5.0\n", ["gait", "step_length"]),
-    ("[[drives]]\njoint = 'left_hip'\nchannel = 'can0'\nnode_id = 1\nkp = 1.0\nkd = 0.0\ndirecton = -1\n",
-     ["drives", 0]),
-    ("[limts]\ntorque_nm = 20.0\n", []),
-])
+@pytest.mark.parametrize(
+    "text, where",
+    [
+        ("[limits]\ntorque_nm = 1e9\n", ["limits", "torque_nm"]),
+        ("[gait]\nstep_length = 5.0\n", ["gait", "step_length"]),
+        (
+            "[[drives]]\njoint = 'left_hip'\nchannel = 'can0'\nnode_id = 1\nkp = 1.0\nkd = 0.0\ndirecton = -1\n",
+            ["drives", 0],
+        ),
+        ("[limts]\ntorque_nm = 20.0\n", []),
+    ],
+)
 def test_a_bad_file_does_not(schema, text, where):
     errors = list(jsonschema.Draft202012Validator(schema).iter_errors(tomllib.loads(text)))
     assert errors and list(errors[0].absolute_path) == where
 
 
 def test_every_field_has_a_description(schema):
-    missing = [f"{name}.{key}" for name, d in schema["$defs"].items() for key, p in d.get("properties", {}).items()
-               if not p.get("description")]
+    missing = [
+        f"{name}.{key}"
+        for name, d in schema["$defs"].items()
+        for key, p in d.get("properties", {}).items()
+        if not p.get("description")
+    ]
     assert missing == []

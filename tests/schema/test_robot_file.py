@@ -19,10 +19,25 @@ def test_the_packaged_file_is_valid_and_frozen(doc):
         f.limits.torque_nm = 1e9  # type: ignore[misc]
 
 
-@pytest.mark.parametrize("path", [
-    ("robot",), ("limits",), ("initial_pose",), ("can",), ("can", "channels", 0), ("imu",), ("drives", 3),
-    ("controller",), ("clf",), ("gait",), ("mpc",), ("setpoints",), ("smoothing",), ("loop",),
-])
+@pytest.mark.parametrize(
+    "path",
+    [
+        ("robot",),
+        ("limits",),
+        ("initial_pose",),
+        ("can",),
+        ("can", "channels", 0),
+        ("imu",),
+        ("drives", 3),
+        ("controller",),
+        ("clf",),
+        ("gait",),
+        ("mpc",),
+        ("setpoints",),
+        ("smoothing",),
+        ("loop",),
+    ],
+)
 def test_an_unknown_key_is_refused_in_every_table(doc, path):
     table = doc
     for part in path:
@@ -36,8 +51,10 @@ def test_an_unknown_key_is_refused_in_every_table(doc, path):
 
 def test_unknown_table_is_refused_naming_the_tables():
     lines = problems({**load_robot_file().model_dump(), "limts": {"torque_nm": 20.0}})
-    assert lines == ["robot.toml: [limts]: unknown table; allowed: [robot], [limits], [initial_pose], [can], [imu], "
-                     "[drives], [controller], [clf], [gait], [mpc], [setpoints], [smoothing], [loop], [ops]"]
+    assert lines == [
+        "robot.toml: [limts]: unknown table; allowed: [robot], [limits], [initial_pose], [can], [imu], "
+        "[drives], [controller], [clf], [gait], [mpc], [setpoints], [smoothing], [loop], [ops]"
+    ]
 
 
 def test_the_simulated_robot_is_not_a_robot_file_table():
@@ -84,17 +101,21 @@ def test_non_finite_numbers_are_refused_everywhere():
     assert accepted == []
 
 
-@pytest.mark.parametrize("table, key, value, words", [
-    ("limits", "torque_nm", "inf", "[limits] torque_nm = inf: must be a finite number > 0 and <= 1000"),
-    ("limits", "torque_nm", "1e9", "[limits] torque_nm = 1e9: must be a finite number > 0 and <= 1000"),
-    ("gait", "step_length", "5.0", "[gait] step_length = 5.0: must be a finite number >= 0 and <= 0.2"),
-    ("gait", "t_ss", "1e9", "[gait] t_ss = 1e9: must be a finite number >= 0.5 and <= 4"),
-    ("loop", "stale_budget_cycles", "0", "[loop] stale_budget_cycles = 0: must be an integer from 1 to 10000"),
-    ("setpoints", "mode", "'both'", '[setpoints] mode = "both": must be one of "setpoints", "feedforward"'),
-    ("can", "rate_hz", "'fast'", '[can] rate_hz = "fast": must be a finite number > 0 and <= 10000'),
-])
-def test_each_lie_is_refused_by_config_check_naming_file_table_field_and_value(tmp_path, capsys, table, key, value,
-                                                                               words):
+@pytest.mark.parametrize(
+    "table, key, value, words",
+    [
+        ("limits", "torque_nm", "inf", "[limits] torque_nm = inf: must be a finite number > 0 and <= 1000"),
+        ("limits", "torque_nm", "1e9", "[limits] torque_nm = 1e9: must be a finite number > 0 and <= 1000"),
+        ("gait", "step_length", "5.0", "[gait] step_length = 5.0: must be a finite number >= 0 and <= 0.2"),
+        ("gait", "t_ss", "1e9", "[gait] t_ss = 1e9: must be a finite number >= 0.5 and <= 4"),
+        ("loop", "stale_budget_cycles", "0", "[loop] stale_budget_cycles = 0: must be an integer from 1 to 10000"),
+        ("setpoints", "mode", "'both'", '[setpoints] mode = "both": must be one of "setpoints", "feedforward"'),
+        ("can", "rate_hz", "'fast'", '[can] rate_hz = "fast": must be a finite number > 0 and <= 10000'),
+    ],
+)
+def test_each_lie_is_refused_by_config_check_naming_file_table_field_and_value(
+    tmp_path, capsys, table, key, value, words
+):
     path = write(tmp_path, f"[{table}]\n{key} = {value}\n")
     assert main(["config", "check", str(path)]) == 2
     out = capsys.readouterr()
@@ -107,7 +128,8 @@ def test_a_misspelt_drive_key_is_refused_naming_the_entry(tmp_path, capsys):
         f"[[drives]]\njoint = '{j}'\nchannel = 'can{i // 3}'\nnode_id = {i + 1}\n"
         f"{'directon' if j == 'right_hip' else 'direction'} = {-1 if i >= 3 else 1}\n"
         "counts_per_rad = 39113.8961\nrated_torque_nm = 30.0\nkp = 200.0\nkd = 5.0\n"
-        for i, j in enumerate(["left_hip", "left_knee", "left_ankle", "right_hip", "right_knee", "right_ankle"]))
+        for i, j in enumerate(["left_hip", "left_knee", "left_ankle", "right_hip", "right_knee", "right_ankle"])
+    )
     path = write(tmp_path, entries)
     assert main(["config", "check", str(path)]) == 2
     err = capsys.readouterr().err
@@ -121,14 +143,19 @@ def test_every_problem_of_a_file_at_once(tmp_path):
     lines = exc.value.lines
     assert str(exc.value).startswith("4 problems:\n")
     assert {line.split(" = ")[0].split(":")[1].strip() for line in lines} == {
-        "[limits] torque_nm", "[gait] step_length", "[gait] t_ss", "[bogus]"}
+        "[limits] torque_nm",
+        "[gait] step_length",
+        "[gait] t_ss",
+        "[bogus]",
+    }
     assert all(line.startswith(f"{path}: ") for line in lines)
 
 
 def test_limits_no_larger_than_the_weakest_drive(doc):
     doc["drives"][4]["rated_torque_nm"] = 25.0
-    assert problems(doc) == ["robot.toml: [limits] torque_nm = 30.0: must be <= 25 N*m, the smallest drive rating "
-                             "([[drives]] right_knee)"]
+    assert problems(doc) == [
+        "robot.toml: [limits] torque_nm = 30.0: must be <= 25 N*m, the smallest drive rating ([[drives]] right_knee)"
+    ]
     doc["limits"]["torque_nm"] = 25.0
     assert problems(doc) == []
 
@@ -141,20 +168,27 @@ def test_cross_table_rules_name_the_offending_entry(doc):
     lines = problems(doc)
     assert 'robot.toml: [[drives]] #2 (left_hip) joint = "left_hip": listed twice; one drive per joint' in lines
     assert "robot.toml: [[drives]]: no drive for left_knee; one drive per joint" in lines
-    assert ('robot.toml: [[drives]] #3 (left_ankle) channel = "can7": not declared in [[can.channels]]; '
-            "declared: can0, can1") in lines
-    assert ("robot.toml: [[drives]] #6 (right_ankle) node_id = 4: already used by drive right_hip on channel can1; "
-            "node ids are unique per channel") in lines
+    assert (
+        'robot.toml: [[drives]] #3 (left_ankle) channel = "can7": not declared in [[can.channels]]; '
+        "declared: can0, can1"
+    ) in lines
+    assert (
+        "robot.toml: [[drives]] #6 (right_ankle) node_id = 4: already used by drive right_hip on channel can1; "
+        "node ids are unique per channel"
+    ) in lines
     assert len(lines) == 4, lines
 
 
 def test_imu_node_and_channel_checked_against_the_drives(doc):
     doc["imu"]["node_id"] = 2
-    assert problems(doc) == ["robot.toml: [[drives]] #2 (left_knee) node_id = 2: already used by the [imu] on channel "
-                             "can0; node ids are unique per channel"]
+    assert problems(doc) == [
+        "robot.toml: [[drives]] #2 (left_knee) node_id = 2: already used by the [imu] on channel "
+        "can0; node ids are unique per channel"
+    ]
     doc["imu"] = {"channel": "can9", "node_id": 16}
-    assert problems(doc) == ['robot.toml: [imu] channel = "can9": not declared in [[can.channels]]; '
-                             "declared: can0, can1"]
+    assert problems(doc) == [
+        'robot.toml: [imu] channel = "can9": not declared in [[can.channels]]; declared: can0, can1'
+    ]
 
 
 def test_initial_pose_inside_the_joint_limits_and_limits_ordered(doc):
@@ -168,8 +202,10 @@ def test_initial_pose_inside_the_joint_limits_and_limits_ordered(doc):
 
 def test_robot_joints_each_once(doc):
     doc["robot"]["joints"] = ["left_hip"] * 6
-    assert problems(doc) == ["robot.toml: [robot] joints = [" + ", ".join(['"left_hip"'] * 6) + "]: must name each "
-                             "of left_hip, left_knee, left_ankle, right_hip, right_knee, right_ankle exactly once"]
+    assert problems(doc) == [
+        "robot.toml: [robot] joints = [" + ", ".join(['"left_hip"'] * 6) + "]: must name each "
+        "of left_hip, left_knee, left_ankle, right_hip, right_knee, right_ankle exactly once"
+    ]
 
 
 def test_merging_names_the_file_a_problem_came_from(tmp_path):
@@ -177,17 +213,23 @@ def test_merging_names_the_file_a_problem_came_from(tmp_path):
     path = write(tmp_path, "[limits]\ntorque_nm = 40.0\n")
     with pytest.raises(AppConfigError) as exc:
         load_app_config(path)
-    assert exc.value.lines == [f"{path}: [limits] torque_nm = 40.0: must be <= 30 N*m, the smallest drive rating "
-                               "([[drives]] left_hip)"]
+    assert exc.value.lines == [
+        f"{path}: [limits] torque_nm = 40.0: must be <= 30 N*m, the smallest drive rating ([[drives]] left_hip)"
+    ]
     # a table given merges one level deep; an array of tables replaces the packaged one whole
-    path = write(tmp_path, "[limits]\ntorque_nm = 20.0\n[[can.channels]]\nname = 'bus'\ninterface = 'virtual'\n"
-                           "bitrate = 1000000\nfd = true\ndbitrate = 5000000\n")
+    path = write(
+        tmp_path,
+        "[limits]\ntorque_nm = 20.0\n[[can.channels]]\nname = 'bus'\ninterface = 'virtual'\n"
+        "bitrate = 1000000\nfd = true\ndbitrate = 5000000\n",
+    )
     with pytest.raises(AppConfigError) as exc:
         load_app_config(path)
     assert any('channel = "can0": not declared in [[can.channels]]; declared: bus' in line for line in exc.value.lines)
     assert len(exc.value.lines) == 7  # six drives and the IMU, written in the packaged file, on the user's buses
-    assert all(line.startswith(f"amber3.toml + {path}: [[drives]] #") or line.startswith(f"amber3.toml + {path}: [imu]")
-               for line in exc.value.lines)
+    assert all(
+        line.startswith(f"amber3.toml + {path}: [[drives]] #") or line.startswith(f"amber3.toml + {path}: [imu]")
+        for line in exc.value.lines
+    )
 
 
 def test_a_missing_or_broken_file_is_one_line(tmp_path):

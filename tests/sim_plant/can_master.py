@@ -48,8 +48,13 @@ class TestMaster:
         from amber_hil.drivers.drive_objects import drive_parameters
         from amber_hil.drivers.drive_setup import configure_drives
 
-        return configure_drives(self.buses, self.cfg, drive_parameters(self.cfg, self.robot.limits.torque_nm),
-                                timeout_s=timeout_s, on_frame=self._on_frame)
+        return configure_drives(
+            self.buses,
+            self.cfg,
+            drive_parameters(self.cfg, self.robot.limits.torque_nm),
+            timeout_s=timeout_s,
+            on_frame=self._on_frame,
+        )
 
     def _on_frame(self, name, msg):
         if 0x701 <= msg.arbitration_id <= 0x77F:
@@ -59,9 +64,14 @@ class TestMaster:
         """NMT start to every node; first the SDO set-up (`configure`), as the loop does."""
         if configure:
             self.configure()
-        for name, bus in self.buses.items():
-            bus.send(can.Message(arbitration_id=cia402.NMT_ID, data=cia402.encode_nmt(cia402.NmtCommand.START, 0),
-                                 is_extended_id=False))
+        for _name, bus in self.buses.items():
+            bus.send(
+                can.Message(
+                    arbitration_id=cia402.NMT_ID,
+                    data=cia402.encode_nmt(cia402.NmtCommand.START, 0),
+                    is_extended_id=False,
+                )
+            )
 
     def cycle(self, goal=State.OPERATION_ENABLED, target=None, timeout=20.0, served=None):
         """SYNC on every channel, collect the replies, then send RPDOs toward `goal` (target: model order).
@@ -72,7 +82,7 @@ class TestMaster:
         `served`: a callable true once the plant has sent this cycle's answers (lockstep): then the
         replies are drained exactly, whatever was lost, instead of waiting for all of them.
         """
-        for name, bus in self.buses.items():
+        for bus in self.buses.values():
             bus.send(can.Message(arbitration_id=cia402.SYNC_ID, data=b"", is_extended_id=False))
         got = 0
         end = time.monotonic() + timeout
@@ -96,7 +106,11 @@ class TestMaster:
                     self.states[i] = cia402.decode_statusword(self.fb[i].word)
                     self.position[i] = self.scaling[i].counts_to_position(self.fb[i].position)
                     got += 1
-                elif self.cfg.imu and name == self.cfg.imu.channel and msg.arbitration_id == imu_cob_id(self.cfg.imu.node_id):
+                elif (
+                    self.cfg.imu
+                    and name == self.cfg.imu.channel
+                    and msg.arbitration_id == imu_cob_id(self.cfg.imu.node_id)
+                ):
                     self.imu = unpack_imu(msg.data)
                     got += 1
                 elif 0x081 <= msg.arbitration_id <= 0x0FF:
@@ -137,5 +151,3 @@ class Rig:
         for b in itertools.chain(self.master_buses.values(), self.plant_buses.values()):
             b.shutdown()
         return summary
-
-

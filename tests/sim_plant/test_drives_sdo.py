@@ -161,8 +161,11 @@ def test_reset_node_restores_the_factory_values_and_the_master_must_configure_ag
     d = r.process.bank.drives[3]
     assert d.gains() == (200.0, 5.0) and d.heartbeat_s == pytest.approx(0.1)
     bus = r.master_buses["can1"]
-    bus.send(can.Message(arbitration_id=0, data=cia402.encode_nmt(cia402.NmtCommand.RESET_NODE, d.node_id),
-                         is_extended_id=False))
+    bus.send(
+        can.Message(
+            arbitration_id=0, data=cia402.encode_nmt(cia402.NmtCommand.RESET_NODE, d.node_id), is_extended_id=False
+        )
+    )
     r.master.cycle(target=None, served=lambda: r.process.cycles_served >= 2)
     assert d.gains() == (PlantDrives().factory_kp, PlantDrives().factory_kd) and not d.gains_written
     assert d.nmt == cia402.NmtState.PRE_OPERATIONAL

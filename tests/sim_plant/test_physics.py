@@ -86,10 +86,19 @@ def test_a_limp_robot_falls_and_ends_lying_on_the_ground(robot):
     assert plant.fallen and 0.0 < plant.fall.t < 2.0
     assert plant.t == pytest.approx(3.0)  # the simulation went on after the fall
     assert np.abs(plant.v).max() < 0.05  # it lies still ...
-    body = {plant.model.geom(n).id for n in ("torso_capsule", "left_thigh_capsule", "right_thigh_capsule",
-                                            "left_shank_capsule", "right_shank_capsule")}
+    body = {
+        plant.model.geom(n).id
+        for n in (
+            "torso_capsule",
+            "left_thigh_capsule",
+            "right_thigh_capsule",
+            "left_shank_capsule",
+            "right_shank_capsule",
+        )
+    }
     touching = {int(c.geom1) for c in plant.data.contact[: plant.data.ncon]} | {
-        int(c.geom2) for c in plant.data.contact[: plant.data.ncon]}
+        int(c.geom2) for c in plant.data.contact[: plant.data.ncon]
+    }
     assert body & touching  # ... on the floor with more than its soles
     assert abs(plant.torso_pitch) > 1.0  # the IMU shows it lying
     mujoco.mj_kinematics(plant.model, plant.data)  # and the floor holds it up: nothing sinks into it
@@ -189,24 +198,38 @@ def test_the_model_from_the_urdf_has_its_mass_and_pinocchios_com(robot):
 def test_the_realistic_plant_differs_from_the_model_as_its_file_says(robot):
     ideal, real = (MujocoPlant(robot, load_plant_file(n)) for n in ("ideal", "realistic"))
     spec = real.plant
-    expected = sum(robot.model.inertias[j].mass * (spec.links[name].mass_scale if name in spec.links else 1.0)
-                   for j, name in ((3, "torso"), (4, "left_thigh"), (5, "left_shank"), (6, "left_foot"),
-                                   (7, "right_thigh"), (8, "right_shank"), (9, "right_foot")))
+    expected = sum(
+        robot.model.inertias[j].mass * (spec.links[name].mass_scale if name in spec.links else 1.0)
+        for j, name in (
+            (3, "torso"),
+            (4, "left_thigh"),
+            (5, "left_shank"),
+            (6, "left_foot"),
+            (7, "right_thigh"),
+            (8, "right_shank"),
+            (9, "right_foot"),
+        )
+    )
     assert real.total_mass == pytest.approx(expected)
     assert 1.02 < real.total_mass / ideal.total_mass < 1.05
     knee = real.model.joint("left_knee")
     assert real.model.dof_armature[knee.dofadr[0]] == pytest.approx(1.1 * 0.4195543)
     assert real.model.dof_frictionloss[knee.dofadr[0]] == 0.5 and real.model.dof_damping[knee.dofadr[0]] == 0.2
     assert ideal.model.dof_frictionloss.max() == 0.0 and ideal.model.dof_damping.max() == 0.0
-    assert real.model.opt.timestep == 0.5e-3 and "angle=\"radian\"" in real.mjcf
+    assert real.model.opt.timestep == 0.5e-3 and 'angle="radian"' in real.mjcf
 
 
 def test_joint_friction_holds_a_joint_that_gravity_alone_would_turn(robot):
     """Coulomb friction is a torque the joint must exceed: a hanging foot with no drive torque at its ankle
     (its weight about the ankle: 1.151 kg x 9.81 x 0.038 m = 0.43 N*m) stays put with 1 N*m of friction."""
+
     def hanging_ankle(coulomb: float) -> float:
-        plant = plant_of(robot, "ideal", start={"mode": "support", "support": {"lower_at_s": 10.0}},
-                         joints={"left_ankle": {"coulomb_nm": coulomb}})
+        plant = plant_of(
+            robot,
+            "ideal",
+            start={"mode": "support", "support": {"lower_at_s": 10.0}},
+            joints={"left_ankle": {"coulomb_nm": coulomb}},
+        )
         hold = Hold(plant.q[3:].copy(), limp=(2,))
         start, moved = float(plant.q[5]), 0.0
         for _ in range(100):
@@ -241,8 +264,10 @@ def test_a_ground_step_is_a_ledge_the_sole_stands_on(robot):
 def test_pushes_change_the_momentum_by_their_impulses(robot):
     """In the air (no contact), a 10 N*s push for 20 ms and, overlapping it, -4 N*s for 10 ms add 6 N*s
     to the robot's horizontal momentum."""
-    pushes = [{"time_s": 0.01, "impulse_ns": 10.0, "duration_s": 0.02},
-              {"time_s": 0.015, "impulse_ns": -4.0, "duration_s": 0.01}]
+    pushes = [
+        {"time_s": 0.01, "impulse_ns": 10.0, "duration_s": 0.02},
+        {"time_s": 0.015, "impulse_ns": -4.0, "duration_s": 0.01},
+    ]
     plant = plant_of(robot, "ideal", push=pushes)
     q = robot.squat_configuration()
     q[1] += 1.0

@@ -26,6 +26,7 @@ from amber_hil.sim_plant.drives import EMCY_REFERENCE_LIMIT, DriveBank
 sys.path.insert(0, str(Path(__file__).parent))
 from can_master import Rig  # noqa: E402
 
+
 @pytest.fixture
 def rig(robot, can_config):
     made = []
@@ -91,8 +92,9 @@ def _run_lockstep(robot, can_config, seed, cycles=120):
     try:
         r.master.nmt_start()
         for k in range(cycles):
-            r.master.cycle(target=None if k < 8 else robot.initial_pose_rad,
-                           served=lambda k=k: r.process.cycles_served > k)
+            r.master.cycle(
+                target=None if k < 8 else robot.initial_pose_rad, served=lambda k=k: r.process.cycles_served > k
+            )
     finally:
         s = r.close()
     # Each channel is one FIFO; the interleaving of two channels at the master is thread timing.
@@ -151,8 +153,12 @@ def test_echoes_of_the_plants_own_frames_are_counted_apart_not_as_unknown(robot,
     # heartbeats, EMCYs and IMU frames, which are neither commands nor unknown traffic.
     bank = DriveBank(robot, can_config)
     node = can_config.drives[0].node_id
-    own = [cia402.TPDO1_BASE + node, cia402.HEARTBEAT_BASE + node, cia402.EMCY_BASE + node,
-           cia402.TPDO1_BASE + can_config.imu.node_id]
+    own = [
+        cia402.TPDO1_BASE + node,
+        cia402.HEARTBEAT_BASE + node,
+        cia402.EMCY_BASE + node,
+        cia402.TPDO1_BASE + can_config.imu.node_id,
+    ]
     for cob in own:
         assert bank.handle("can0", can.Message(arbitration_id=cob, data=bytes(8), is_extended_id=False), 0.0) == "echo"
     assert bank.handle("can0", can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False), 0.0) == "unknown"
@@ -172,7 +178,9 @@ def test_nmt_stop_while_enabled_quick_stops_and_reset_node_reboots(rig, robot):
     cycle(9)
     bank = r.process.bank
     assert bank.drives[3].state is State.QUICK_STOP_ACTIVE and bank.drives[3].nmt == cia402.NmtState.STOPPED
-    bus.send(can.Message(arbitration_id=0, data=cia402.encode_nmt(cia402.NmtCommand.RESET_NODE, 4), is_extended_id=False))
+    bus.send(
+        can.Message(arbitration_id=0, data=cia402.encode_nmt(cia402.NmtCommand.RESET_NODE, 4), is_extended_id=False)
+    )
     cycle(10)
     cycle(11)
     assert bank.drives[3].state is State.SWITCH_ON_DISABLED
@@ -184,8 +192,11 @@ def _enabled_bank(robot, can_config, **settings):
     bank = DriveBank(robot, can_config, PlantDrives.ideal(**settings))
     bank.preconfigure(drive_parameters(can_config, robot.limits.torque_nm))
     for c in can_config.channels:
-        bank.handle(c.name, can.Message(arbitration_id=0, data=cia402.encode_nmt(cia402.NmtCommand.START, 0),
-                                        is_extended_id=False), 0.0)
+        bank.handle(
+            c.name,
+            can.Message(arbitration_id=0, data=cia402.encode_nmt(cia402.NmtCommand.START, 0), is_extended_id=False),
+            0.0,
+        )
     for d in bank.cia:
         for word in (0x06, 0x07, 0x0F):
             d.sm.controlword(word)
@@ -240,13 +251,21 @@ def test_feedback_frames_are_the_codecs_bytes(robot, can_config, fd):
         bank.servo.current[:] = rng.uniform(-60.0, 60.0, 6).tolist()
         frames: list = []
         bank.feedback(0.0, frames)
-        got = [(c, m.arbitration_id, bytes(m.data)) for c, m in frames if m.arbitration_id != cia402.TPDO1_BASE + cfg.imu.node_id]
+        got = [
+            (c, m.arbitration_id, bytes(m.data))
+            for c, m in frames
+            if m.arbitration_id != cia402.TPDO1_BASE + cfg.imu.node_id
+        ]
         expected = []
         for d in bank.cia:
             codec = cia402.Cia402Frames(d.node_id, fd)
             s = cia402.Cia402Scaling.from_drive(d.cfg)
-            values = cia402.PdoValues(cia402.encode_statusword(d.state), s.position_to_counts(q[3 + d.index]),
-                                      s.velocity_to_counts(v[3 + d.index]), s.torque_to_permille(bank.servo.current[d.index]))
+            values = cia402.PdoValues(
+                cia402.encode_statusword(d.state),
+                s.position_to_counts(q[3 + d.index]),
+                s.velocity_to_counts(v[3 + d.index]),
+                s.torque_to_permille(bank.servo.current[d.index]),
+            )
             expected.extend((d.channel, m.arbitration_id, bytes(m.data)) for m in codec.tpdo_messages(values))
         assert len(got) == 6 * (1 if fd else 2)
         assert got == expected
@@ -285,7 +304,9 @@ def test_realtime_holds_still_until_the_first_sync_then_keeps_simulating_when_th
     finally:
         s = r.close()
     assert held_t == 0.0 and not held_fallen and np.array_equal(held_q, q0) and held_syncs == 0
-    assert syncs_quiet == len(can_config.channels)  # one SYNC per channel only, and still the robot fell and the plant's time went on
+    assert syncs_quiet == len(
+        can_config.channels
+    )  # one SYNC per channel only, and still the robot fell and the plant's time went on
     assert 0.0 < fall.t < t_quiet
     # Realtime follows the wall clock from the first SYNC: on a loaded machine it lags, it never leads.
     assert t_quiet <= wall_quiet + 1e-6
@@ -304,17 +325,43 @@ def test_cli_plant_exits_on_sigterm_with_a_summary(tmp_path, can_config):
     listener = open_bus(can_config.channel(drive.channel), "udp_multicast", namespace)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(
-        [sys.executable, "-c", "import sys; from amber_hil.cli import main; sys.exit(main(sys.argv[1:]))", "plant",
-         "--bus", "udp_multicast", "--namespace", namespace, "--mode", "realtime", "--rate", "100",
-         "--push", "0.1,5", "--sensor-noise", "1", "--summary", str(summary)],
-        stderr=subprocess.PIPE, stdout=subprocess.PIPE, env=env, text=True,
+        [
+            sys.executable,
+            "-c",
+            "import sys; from amber_hil.cli import main; sys.exit(main(sys.argv[1:]))",
+            "plant",
+            "--bus",
+            "udp_multicast",
+            "--namespace",
+            namespace,
+            "--mode",
+            "realtime",
+            "--rate",
+            "100",
+            "--push",
+            "0.1,5",
+            "--sensor-noise",
+            "1",
+            "--summary",
+            str(summary),
+        ],
+        stderr=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        env=env,
+        text=True,
     )
     try:
         line = proc.stderr.readline()
         assert "stop with Ctrl-C" in line, line
         # A realtime plant holds still until the first SYNC; one SYNC starts its clock.
-        listener.send(can.Message(arbitration_id=cia402.SYNC_ID, data=b"", is_extended_id=False,
-                                  is_fd=can_config.channel(drive.channel).fd))
+        listener.send(
+            can.Message(
+                arbitration_id=cia402.SYNC_ID,
+                data=b"",
+                is_extended_id=False,
+                is_fd=can_config.channel(drive.channel).fd,
+            )
+        )
         beats, end = 0, time.monotonic() + 20.0
         while beats < 11 and time.monotonic() < end:  # boot-up + 10 periodic: 1 s simulated, past the fall
             msg = listener.recv(timeout=0.1)
@@ -374,7 +421,10 @@ def test_an_mit_motor_answers_every_frame_and_runs_its_pd(robot):
     q, v, out = robot.squat_configuration(), np.zeros(9), np.zeros(6)
     bank.set_plant_state(q, v, 0.0, 0.0)
     node = cfg.drives[0].node_id
-    assert bank.handle("can0", can.Message(arbitration_id=node, data=mit.ENTER_MOTOR_MODE, is_extended_id=False), 0.0) == "mit"
+    assert (
+        bank.handle("can0", can.Message(arbitration_id=node, data=mit.ENTER_MOTOR_MODE, is_extended_id=False), 0.0)
+        == "mit"
+    )
     frames: list = []
     bank.housekeeping(0.0, frames)
     replies = [m for _, m in frames if m.arbitration_id == 0x7F0]

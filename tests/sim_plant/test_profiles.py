@@ -21,7 +21,8 @@ def test_the_packaged_profiles_are_realistic_and_ideal_and_the_default_is_realis
     ideal = load_plant_file("ideal")
     # ideal: the controller's model (the schema's defaults) apart from the contact softness it names
     assert ideal.model_dump(exclude={"name", "description", "contact"}) == PlantFile().model_dump(
-        exclude={"name", "description", "contact"})
+        exclude={"name", "description", "contact"}
+    )
     assert all(j.coulomb_nm == 0 and j.viscous_nms_per_rad == 0 for j in ideal.joints.values())
 
 
@@ -38,8 +39,9 @@ def test_every_difference_of_the_realistic_profile_is_small():
 
 def test_a_file_based_on_a_profile_changes_only_what_it_names(tmp_path):
     path = tmp_path / "slippery.toml"
-    path.write_text('base = "realistic"\nname = "slippery"\n[ground]\nfriction = 0.3\n'
-                    '[links.torso]\nmass_scale = 1.10\n')
+    path.write_text(
+        'base = "realistic"\nname = "slippery"\n[ground]\nfriction = 0.3\n[links.torso]\nmass_scale = 1.10\n'
+    )
     plant = load_plant_file(path)
     real = load_plant_file("realistic")
     assert plant.name == "slippery" and plant.ground.friction == 0.3
@@ -48,16 +50,19 @@ def test_a_file_based_on_a_profile_changes_only_what_it_names(tmp_path):
     assert plant.contact == real.contact
 
 
-@pytest.mark.parametrize("text, words", [
-    ("[ground]\nfriction = -1\n", ["[ground] friction = -1: must be a finite number > 0"]),
-    ("[ground]\nfricton = 0.5\n", ["[ground] fricton: unknown field; allowed: friction, level_m, step"]),
-    ("[contact]\nsolimp = [0.99, 0.9, 0.001, 0.5, 2]\n", ["[contact] solimp = [0.99, 0.9", "0 < dmin <= dmax < 1"]),
-    ("[events]\nload_on_n = 1\nload_off_n = 2\n", ["[events] load_off_n = 2.0: must be below load_on_n (1.0)"]),
-    ("[[push]]\ntime_s = 1\n", ["[[push]] #1 impulse_ns: missing"]),
-    ("[physics]\ntimestep_s = 2e-3\n", ["[physics] timestep_s = 0.002: must be a finite number > 0 and <= 0.001"]),
-    ('base = "nonexistent"\n', ["no such profile", "ideal, realistic"]),
-    ("[ground\n", ["not valid TOML"]),
-])
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        ("[ground]\nfriction = -1\n", ["[ground] friction = -1: must be a finite number > 0"]),
+        ("[ground]\nfricton = 0.5\n", ["[ground] fricton: unknown field; allowed: friction, level_m, step"]),
+        ("[contact]\nsolimp = [0.99, 0.9, 0.001, 0.5, 2]\n", ["[contact] solimp = [0.99, 0.9", "0 < dmin <= dmax < 1"]),
+        ("[events]\nload_on_n = 1\nload_off_n = 2\n", ["[events] load_off_n = 2.0: must be below load_on_n (1.0)"]),
+        ("[[push]]\ntime_s = 1\n", ["[[push]] #1 impulse_ns: missing"]),
+        ("[physics]\ntimestep_s = 2e-3\n", ["[physics] timestep_s = 0.002: must be a finite number > 0 and <= 0.001"]),
+        ('base = "nonexistent"\n', ["no such profile", "ideal, realistic"]),
+        ("[ground\n", ["not valid TOML"]),
+    ],
+)
 def test_a_wrong_plant_file_is_refused_in_one_line(tmp_path, text, words):
     path = tmp_path / "bad.toml"
     path.write_text(text)
@@ -111,9 +116,25 @@ def test_the_physical_flags_reach_the_plant_file_of_the_run():
     from amber_hil.cli.sim import options_from_args
     from amber_hil.loop.plant_runner import plant_argv
 
-    sim_args = build_parser().parse_args([
-        "sim", "--plant", "ideal", "--start", "support", "--push", "1.5,-3", "--mass-scale", "1.1",
-        "--ground-step", "0.3,0.01", "--friction", "0.4", "--joint-friction", "0.5,1"])
+    sim_args = build_parser().parse_args(
+        [
+            "sim",
+            "--plant",
+            "ideal",
+            "--start",
+            "support",
+            "--push",
+            "1.5,-3",
+            "--mass-scale",
+            "1.1",
+            "--ground-step",
+            "0.3,0.01",
+            "--friction",
+            "0.4",
+            "--joint-friction",
+            "0.5,1",
+        ]
+    )
     options = options_from_args(sim_args)
     argv = plant_argv(options, "virtual", "ns", 1000.0, Path("unused.json"))
     plant = build(build_parser().parse_args(["plant", *argv]))["plant"]
@@ -127,10 +148,25 @@ def test_the_physical_flags_reach_the_plant_file_of_the_run():
     assert real.name == "realistic" and real.joints["left_knee"].armature_scale == 1.10  # the rest is kept
 
 
-@pytest.mark.parametrize("path", [
-    (), ("physics",), ("ground",), ("ground", "step"), ("contact",), ("collision",), ("links", "torso"),
-    ("joints", "left_knee"), ("falls",), ("events",), ("start",), ("start", "support"), ("push", 0), ("drives",),
-])
+@pytest.mark.parametrize(
+    "path",
+    [
+        (),
+        ("physics",),
+        ("ground",),
+        ("ground", "step"),
+        ("contact",),
+        ("collision",),
+        ("links", "torso"),
+        ("joints", "left_knee"),
+        ("falls",),
+        ("events",),
+        ("start",),
+        ("start", "support"),
+        ("push", 0),
+        ("drives",),
+    ],
+)
 def test_an_unknown_key_is_refused_in_every_table_of_a_plant_file(tmp_path, path):
     raw = load_plant_file("realistic").model_dump(exclude_none=True)
     raw["ground"]["step"] = {"x_m": 1.0, "height_m": 0.01}

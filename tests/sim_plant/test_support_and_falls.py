@@ -72,11 +72,15 @@ def _holding_drives(robot):
 
     cfg = can_config(load_robot_file())
     bank = DriveBank(robot, cfg)
-    bank.preconfigure([dataclasses.replace(p, rpdo_timeout_ms=0)
-                       for p in drive_parameters(cfg, robot.limits.torque_nm)])
+    bank.preconfigure(
+        [dataclasses.replace(p, rpdo_timeout_ms=0) for p in drive_parameters(cfg, robot.limits.torque_nm)]
+    )
     for c in cfg.channels:
-        bank.handle(c.name, can.Message(arbitration_id=0, data=cia402.encode_nmt(cia402.NmtCommand.START, 0),
-                                        is_extended_id=False), 0.0)
+        bank.handle(
+            c.name,
+            can.Message(arbitration_id=0, data=cia402.encode_nmt(cia402.NmtCommand.START, 0), is_extended_id=False),
+            0.0,
+        )
     for d in bank.cia:
         for word in (0x06, 0x07, 0x0F):
             d.sm.controlword(word)

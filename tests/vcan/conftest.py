@@ -64,8 +64,15 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         if vcan_tests and not runners:
             # Only some vcan files were named on the command line: collect the runner ourselves.
             # Parented to this directory's collector, so the fixtures of this conftest are visible.
-            here = next((node for item in vcan_tests for node in item.listchain()
-                         if isinstance(node, pytest.Dir) and node.path == RUNNER_PATH.parent), None)
+            here = next(
+                (
+                    node
+                    for item in vcan_tests
+                    for node in item.listchain()
+                    if isinstance(node, pytest.Dir) and node.path == RUNNER_PATH.parent
+                ),
+                None,
+            )
             here = here or pytest.Dir.from_parent(vcan_tests[0].session, path=RUNNER_PATH.parent)
             module = pytest.Module.from_parent(here, path=RUNNER_PATH)
             items.extend(i for i in module.collect() if getattr(i, "originalname", None) == RUNNER_NAME)

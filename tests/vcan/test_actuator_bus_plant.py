@@ -55,8 +55,9 @@ class Rig:
         self.cfg = can_config(file)
         links = LINKS if interface == "socketcan" else {n: f"rig-{time.monotonic_ns()}-{n}" for n in LINKS}
         self.plant_buses = open_plant_buses(BusSpec(interface, links), self.cfg)
-        self.master_buses = {c.name: open_bus(dataclasses.replace(c, name=links[c.name]), interface)
-                             for c in self.cfg.channels}
+        self.master_buses = {
+            c.name: open_bus(dataclasses.replace(c, name=links[c.name]), interface) for c in self.cfg.channels
+        }
         self.plant = PlantProcess(self.robot, self.cfg, self.plant_buses, mode="lockstep", seed=3, **plant_kwargs)
         self.master = ActuatorBus(self.cfg, self.master_buses)
         self.squat = self.robot.squat_configuration()[3:].copy()

@@ -37,7 +37,11 @@ def bench_link():
 def test_can_setup_creates_an_fd_vcan_link_idempotently_and_deletes_it(vcan_links, bench_link):
     first = sh(DEPLOY / "can-setup.sh", "--vcan", bench_link)
     assert first.returncode == 0, first.stdout + first.stderr
-    assert (sysfs(bench_link, "type"), sysfs(bench_link, "mtu"), sysfs(bench_link, "tx_queue_len")) == ("280", "72", "128")
+    assert (sysfs(bench_link, "type"), sysfs(bench_link, "mtu"), sysfs(bench_link, "tx_queue_len")) == (
+        "280",
+        "72",
+        "128",
+    )
     assert int(sysfs(bench_link, "flags"), 16) & 0x1, "link not up"
     again = sh(DEPLOY / "can-setup.sh", "--vcan", bench_link)
     assert again.returncode == 0 and f"{bench_link}: unchanged" in again.stdout, again.stdout + again.stderr

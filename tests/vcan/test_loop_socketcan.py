@@ -14,9 +14,9 @@ from pathlib import Path
 import can
 import pytest
 
+from amber_hil.drivers import cia402
 from amber_hil.loop.options import RunOptions, validate
 from amber_hil.loop.session import Session
-from amber_hil.drivers import cia402
 
 pytestmark = pytest.mark.vcan
 
@@ -41,8 +41,17 @@ def test_hold_stands_over_socketcan_between_two_processes(robot_named_links, tmp
     config = tmp_path / "patient.toml"
     config.write_text(PATIENT_LOOP)
     candump = tmp_path / "frames.log"
-    options = validate(RunOptions(bus="socketcan", controller="hold", duration_s=0.3, mode="lockstep",
-                                  config=config, rrd=tmp_path / "hold.rrd", candump=candump))
+    options = validate(
+        RunOptions(
+            bus="socketcan",
+            controller="hold",
+            duration_s=0.3,
+            mode="lockstep",
+            config=config,
+            rrd=tmp_path / "hold.rrd",
+            candump=candump,
+        )
+    )
     session = Session(options)
     code = session.run()
     s = session.summary_dict

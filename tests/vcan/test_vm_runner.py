@@ -18,14 +18,29 @@ import pytest
 pytestmark = pytest.mark.vcan
 
 
-def test_vcan_group_in_vm(request: pytest.FixtureRequest, tmp_path, vm_forwarded_nodeids, vm_harness_path,
-                          record_vm_timing) -> None:
+def test_vcan_group_in_vm(
+    request: pytest.FixtureRequest, tmp_path, vm_forwarded_nodeids, vm_harness_path, record_vm_timing
+) -> None:
     nodeids = vm_forwarded_nodeids
     assert nodeids, "no vcan tests were selected to run in the VM"
     timing_path = tmp_path / "timing.json"
-    cmd = [sys.executable, str(vm_harness_path), "run", "--cwd", str(request.config.rootpath),
-           "--out", str(tmp_path / "guest"), "--timing", str(timing_path),
-           "--", "-m", "vcan", "-v", "--durations=10", *nodeids]
+    cmd = [
+        sys.executable,
+        str(vm_harness_path),
+        "run",
+        "--cwd",
+        str(request.config.rootpath),
+        "--out",
+        str(tmp_path / "guest"),
+        "--timing",
+        str(timing_path),
+        "--",
+        "-m",
+        "vcan",
+        "-v",
+        "--durations=10",
+        *nodeids,
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
     report = f"{proc.stdout}\n{proc.stderr}"
     print(report)
