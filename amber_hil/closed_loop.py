@@ -43,6 +43,7 @@ class WalkResult:
     ticks: int
     counters: dict[str, int]
     min_zmp_margin_m: float  # min over ticks of the plant CoP's distance inside its sole (m)
+    max_loaded_sole_tilt_rad: float  # max |pitch| of a sole carrying >= LOADED_SHARE of the weight
     max_abs_torque_nm: float
     torque_limit_nm: float
     plant_counters: dict[str, int]
@@ -78,6 +79,24 @@ def _steps_landed(events) -> int:
             if e.t - lifted.pop(e.side) >= STEP_AIR_TIME_S:
                 steps += 1
     return steps
+
+
+# A sole carrying at least this share of the total normal force counts as a support for the tilt measure:
+# a foot landing on its heel or peeling off on its toe carries little, a foot tipping over its edge a lot.
+LOADED_SHARE = 0.5
+
+
+def _loaded_sole_tilt(plant: MujocoPlant, sole_pose: dict[str, np.ndarray]) -> float:
+    """Largest |pitch| of a sole that carries at least LOADED_SHARE of the normal force (rad)."""
+    f = plant.contact_force
+    total = f[1] + f[4]
+    if total <= 1e-6:
+        return 0.0
+    tilt = 0.0
+    for i, side in enumerate(SIDES):
+        if f[3 * i + 1] >= LOADED_SHARE * total:
+            tilt = max(tilt, abs(float(sole_pose[side][2])))
+    return tilt
 
 
 def _sole_margin(plant: MujocoPlant) -> float:
@@ -140,6 +159,7 @@ def walk(
     n_ticks = int(round(t_end / dt))
     tick_times = np.zeros(n_ticks)
     min_margin = math.inf
+    max_tilt = 0.0
     max_torque = 0.0
     rec = {k: np.zeros(n_ticks) for k in ("t", "x_com", "zmp_qp", "cop_margin", "V", "delta")} if trace else {}
     if trace:
@@ -163,6 +183,7 @@ def walk(
         plant.step(result.torque, dt)
         margin = _sole_margin(plant)
         min_margin = min(min_margin, margin)
+        max_tilt = max(max_tilt, _loaded_sole_tilt(plant, ctrl.terms.sole_pose))
         if trace:
             rec["t"][k] = state.t
             rec["x_com"][k] = ctrl.terms.com[0]
@@ -196,6 +217,7 @@ def walk(
         ticks=ticks,
         counters=ctrl.counters.as_dict(),
         min_zmp_margin_m=min_margin,
+        max_loaded_sole_tilt_rad=max_tilt,
         max_abs_torque_nm=max_torque,
         torque_limit_nm=float(robot.limits.torque_nm.max()),
         plant_counters=dict(plant.counters),

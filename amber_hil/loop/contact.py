@@ -20,7 +20,9 @@ no base velocity estimate enters):
   what sees the trailing foot that a touchdown impulse lifts (plastic impact, docs/design.md §5: the
   trailing sole's normal impulse can pull) `settle_ticks` after the landing, and a swing foot
   lifting at the start of single support long before it is `lift_m` up. Right after a landing the
-  landing foot is the one still moving, so the rule waits;
+  landing foot is the one still moving, so the rule waits; nor does it apply while a sole pitches
+  faster than `roll_radps` (a heel landing rolling flat moves its sole point down against the other
+  sole with both feet on the ground);
 - a foot on the ground comes off also when its normal force is below `off_n` AND its sole is
   `lift_m` above the other sole (an unloaded foot still on the ground is being released, not lifted);
 - a foot in the air touches down when it is not rising and either its lowest point is back within
@@ -55,6 +57,7 @@ class ContactEstimator:
         settle_ticks: int = 2,
         rest_band_m: float = 3.0e-4,
         rest_mps: float = 0.005,
+        roll_radps: float = 0.05,
     ) -> None:
         self.robot = robot
         self.model = robot.model
@@ -73,6 +76,10 @@ class ContactEstimator:
         # quantisation leaves ~0.1 mm of error in the sole height (measured in the walk: a landed
         # foot estimated 0.08 mm up), which touch_m alone would miss. (A hovering foot is 2 mm up.)
         self.rest_band_m, self.rest_mps = rest_band_m, rest_mps
+        # roll_radps: a sole pitching faster than this is rolling (a heel landing settling flat, a toe
+        # peel-off); its sole point then moves against the other sole although both are on the ground.
+        self.roll_radps = roll_radps
+        self.sole_roll_rate = np.zeros(2)  # sole pitch rate, rad/s
         self.sole = tuple(robot.sole_frame[s] for s in SIDES)
         self.edges = tuple((robot.toe_frame[s], robot.heel_frame[s]) for s in SIDES)
         nv = robot.nv
@@ -107,6 +114,7 @@ class ContactEstimator:
             toe, heel = self.edges[i]
             self.low_height[i] = min(p[2], data.oMf[toe].translation[2], data.oMf[heel].translation[2])
             self.sole_rate[i] = self._J6[2] @ v
+            self.sole_roll_rate[i] = self._J6[4] @ v
         h = pin.nonLinearEffects(model, data, q, v)
         rhs = self._rhs
         if qdd is not None:
@@ -138,7 +146,8 @@ class ContactEstimator:
                 self.contact[i] = rising < self.separation_mps and (
                     height < self.touch_m or stopped_near or fz > self.on_n
                 )
-        if self._both_down >= self.settle_ticks and self.contact[0] and self.contact[1]:
+        rolling = max(abs(self.sole_roll_rate[0]), abs(self.sole_roll_rate[1])) > self.roll_radps
+        if self._both_down >= self.settle_ticks and self.contact[0] and self.contact[1] and not rolling:
             # Two flat soles on the ground do not move apart: the one rising relative to the other
             # has left it (the trailing foot after a touchdown impulse, a swing foot lifting). Not
             # right after a landing: then the landing foot is the one still moving.

@@ -151,3 +151,17 @@ def test_a_lifted_foot_far_from_the_ground_is_never_a_contact_whatever_the_torqu
     est = ContactEstimator(ROBOT)
     q = place_foot(Q0, "left", 0.03, 0.0)
     assert belief(est, (True, True), q, V0, TAU0) == (False, True)
+
+
+def test_a_landed_foot_rolling_flat_does_not_lift_the_trailing_foot():
+    """A foot that landed on its heel rolls flat: its sole point, ahead of the heel, goes down relative
+    to the trailing sole although both feet are on the ground (measured on the plant: ~0.7 rad/s for
+    ~70 ms). The soles-apart rule must not take that for the trailing foot leaving."""
+    est = ContactEstimator(ROBOT)
+    q = place_foot(Q0, "left", 0.0508 * np.sin(0.03), -0.03)  # heel down, toe up
+    rolling = leg_rates(q, "left", [0.0, -0.0508 * 0.7, 0.7])  # pitching flat about the heel
+    tau = hold_torque(q)
+    assert belief(est, (True, True), q, rolling, tau, ticks=5) == (True, True)
+    # The same relative sinking without the roll is a sole pressed down while the other one rises.
+    sinking = leg_rates(q, "left", [0.0, -0.0508 * 0.7, 0.0])
+    assert belief(est, (True, True), q, sinking, tau, ticks=5) == (True, False)
