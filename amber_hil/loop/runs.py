@@ -4,11 +4,13 @@ the newest N kept.
 Before a run that records into runs/ (no --rrd given) the oldest runs are removed so that, with the
 new one, `--keep-runs` (default 20) remain; the run says which it removed. Only entries named like a
 run are ever touched (a run's recording folder, or a single .rrd of an older version), so files of
-one's own in runs/ stay.
+one's own in runs/ stay. A run whose process is still alive (another `sim` recording in the same
+folder) is never removed, and a run another process removes at the same moment is no error.
 """
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 from datetime import datetime
@@ -39,13 +41,34 @@ def runs_in(folder: Path) -> list[Path]:
     return sorted(runs, key=lambda p: (p.name[:15], p.stat().st_mtime, len(p.name), p.name))
 
 
+def _in_progress(run: Path) -> bool:
+    """True when the run's process (the pid in its name) is alive and is not this process."""
+    pid = int(run.name.removesuffix(".rrd").split("-")[3])
+    if pid == os.getpid():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _gone_already(function, path, exc_info) -> None:
+    if not issubclass(exc_info[0], FileNotFoundError):
+        raise exc_info[1]
+
+
 def prune_runs(folder: Path, keep: int) -> list[Path]:
-    """Remove the oldest runs so that at most `keep` remain; returns what was removed, oldest first."""
+    """Remove the oldest runs so that at most `keep` remain; returns what was removed, oldest first.
+
+    Runs still being written by another live process are skipped (they count towards `keep`)."""
     runs = runs_in(folder)
-    doomed = runs[: max(len(runs) - keep, 0)]
+    doomed = [p for p in runs[: max(len(runs) - keep, 0)] if not _in_progress(p)]
     for p in doomed:
         if p.is_dir():
-            shutil.rmtree(p)
+            shutil.rmtree(p, onerror=_gone_already)
         else:
-            p.unlink()
+            p.unlink(missing_ok=True)
     return doomed

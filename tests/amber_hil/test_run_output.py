@@ -108,17 +108,40 @@ def test_progress_of_a_timed_run_counts_simulated_seconds():
     assert p.fraction == pytest.approx(0.3) and "1.5/5 s" in progress_line(p)
 
 
+# Above any kernel's pid_max (2**22): no process has these ids.
+DEAD_PID = 2**22 + 100
+
+
+def test_a_run_another_live_process_is_writing_is_never_removed(tmp_path):
+    import subprocess
+    import sys
+
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        live = tmp_path / f"20260101-120000-unified-{other.pid}"
+        dead = tmp_path / f"20260102-120000-unified-{DEAD_PID}"
+        for folder in (live, dead):
+            folder.mkdir()
+            (folder / "0000.rrd").write_bytes(b"x")
+        assert prune_runs(tmp_path, keep=0) == [dead]
+        assert live.is_dir()
+    finally:
+        other.kill()
+        other.wait()
+    assert prune_runs(tmp_path, keep=0) == [live]
+
+
 def test_runs_keeps_the_newest_n_and_says_which_it_removed(tmp_path):
-    names = sorted(f"202601{d:02d}-120000-unified-{d}" for d in range(1, 10))
+    names = sorted(f"202601{d:02d}-120000-unified-{DEAD_PID + d}" for d in range(1, 10))
     for i, name in enumerate(names):
         folder = tmp_path / name
         folder.mkdir()
         (folder / "0000.rrd").write_bytes(b"x")
         os.utime(folder, (1e9 + i, 1e9 + i))
-    (tmp_path / "20251231-235959-hold-7.rrd").write_bytes(b"old single-file recording")
+    (tmp_path / f"20251231-235959-hold-{DEAD_PID}.rrd").write_bytes(b"old single-file recording")
     (tmp_path / "my-notes.txt").write_text("mine")
     removed = prune_runs(tmp_path, keep=4)
-    assert [p.name for p in removed] == ["20251231-235959-hold-7.rrd"] + names[:5]
+    assert [p.name for p in removed] == [f"20251231-235959-hold-{DEAD_PID}.rrd"] + names[:5]
     assert [p.name for p in runs_in(tmp_path)] == names[5:]
     assert (tmp_path / "my-notes.txt").read_text() == "mine"
     assert prune_runs(tmp_path, keep=4) == []
