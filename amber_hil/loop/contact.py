@@ -15,10 +15,11 @@ sole is the reference the kinematics know best; else above the estimated ground)
 vertical velocity relative to the other sole (the base columns of the two sole Jacobians cancel, so
 no base velocity estimate enters):
 - two soles flat on the ground do not move apart: when both have been believed down for
-  `settle_ticks` updates and one
-  rises relative to the other faster than `separation_mps`, that one has left the ground. This is
+  `settle_s` and one
+  rises relative to the other faster than `separation_mps` with its lowest point more than
+  `separation_band_m` above the other's, that one has left the ground. This is
   what sees the trailing foot that a touchdown impulse lifts (plastic impact, docs/design.md §5: the
-  trailing sole's normal impulse can pull) `settle_ticks` after the landing, and a swing foot
+  trailing sole's normal impulse can pull) `settle_s` after the landing, and a swing foot
   lifting at the start of single support long before it is `lift_m` up. Right after a landing the
   landing foot is the one still moving, so the rule waits; nor does it apply while a sole pitches
   faster than `roll_radps` (a heel landing rolling flat moves its sole point down against the other
@@ -34,6 +35,8 @@ no base velocity estimate enters):
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pinocchio as pin
@@ -54,10 +57,12 @@ class ContactEstimator:
         lift_m: float = 0.002,
         touch_m: float = 2.0e-5,
         separation_mps: float = 0.008,
-        settle_ticks: int = 2,
-        rest_band_m: float = 3.0e-4,
+        settle_s: float = 0.03,
+        period_s: float = 1.0e-3,
+        rest_band_m: float = 1.0e-3,
         rest_mps: float = 0.005,
         roll_radps: float = 0.05,
+        separation_band_m: float = 1.0e-3,
     ) -> None:
         self.robot = robot
         self.model = robot.model
@@ -69,16 +74,22 @@ class ContactEstimator:
         # separation_mps: the trailing foot left at ≈ 0.017 m/s after a touchdown with the plant's
         # instantaneous impact map; two planted soles differ by µm/s.
         self.separation_mps = separation_mps
-        # settle_ticks: the landing foot is still stopping in the first tick after the plant's
-        # touchdown (measured: soles +24.6 mm/s apart 1 ms after it, +0.6 mm/s 2 ms after).
-        self.settle_ticks = settle_ticks
-        # rest_band_m, rest_mps: a sole that stopped this close to the ground is on it; encoder
-        # quantisation leaves ~0.1 mm of error in the sole height (measured in the walk: a landed
-        # foot estimated 0.08 mm up), which touch_m alone would miss. (A hovering foot is 2 mm up.)
+        # settle_s: a landing foot goes on sinking into the compliant floor and sole pads for about
+        # the contact's time constant (the realistic plant: ~20 ms; 2 ms after its touchdown the soles
+        # still moved apart at > 8 mm/s), so the soles-apart rule waits this long after a landing.
+        self.settle_ticks = max(1, math.ceil(settle_s / period_s - 1e-9))
+        # rest_band_m, rest_mps: a sole that stopped this close to the ground is on it. The floor and
+        # the sole pads are compliant: the stance sole, the height reference, sinks 0.1-0.4 mm under
+        # load while a foot that just landed carries little yet (measured on the realistic plant with
+        # 10 % less mass: a landed foot estimated 0.35-0.45 mm up for 100 ms), and encoder
+        # quantisation adds ~0.1 mm; touch_m alone would miss those landings. A hovering foot is 2 mm up.
         self.rest_band_m, self.rest_mps = rest_band_m, rest_mps
         # roll_radps: a sole pitching faster than this is rolling (a heel landing settling flat, a toe
         # peel-off); its sole point then moves against the other sole although both are on the ground.
         self.roll_radps = roll_radps
+        # separation_band_m: ... and only once its lowest point is this far above the other sole's:
+        # a foot sinking 0.1-0.4 mm into the compliant floor moves the other one "up" by as much.
+        self.separation_band_m = separation_band_m
         self.sole_roll_rate = np.zeros(2)  # sole pitch rate, rad/s
         self.sole = tuple(robot.sole_frame[s] for s in SIDES)
         self.edges = tuple((robot.toe_frame[s], robot.heel_frame[s]) for s in SIDES)
@@ -94,7 +105,7 @@ class ContactEstimator:
         self.sole_rate = np.zeros(2)  # sole points' vertical velocity, world (estimated base velocity)
         self.sole_x = np.zeros(2)
         self._was = np.ones(2, dtype=bool)
-        self._both_down = settle_ticks  # updates in a row with both soles believed down
+        self._both_down = self.settle_ticks  # updates in a row with both soles believed down
 
     def reset(self, contact: tuple[bool, bool] = (True, True)) -> None:
         """Start from the belief `contact` (left, right), as if it had held for a while."""
@@ -152,8 +163,10 @@ class ContactEstimator:
             # has left it (the trailing foot after a touchdown impulse, a swing foot lifting). Not
             # right after a landing: then the landing foot is the one still moving.
             rising = self.sole_rate[0] - self.sole_rate[1]
-            if abs(rising) > self.separation_mps:
-                self.contact[0 if rising > 0 else 1] = False
+            riser = 0 if rising > 0 else 1
+            above = self.low_height[riser] - self.low_height[1 - riser]
+            if abs(rising) > self.separation_mps and above > self.separation_band_m:
+                self.contact[riser] = False
         self._both_down = self._both_down + 1 if self.contact[0] and self.contact[1] else 0
         return self.contact
 

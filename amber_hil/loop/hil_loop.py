@@ -114,7 +114,7 @@ class HilLoop:
         self._nmt_started = False
         self.modes = ModeMachine()
         self.safety = SafetyMonitor(robot, settings)
-        self.contacts = ContactEstimator(robot)
+        self.contacts = ContactEstimator(robot, period_s=clock.period_s)
         n = robot.n_joints
         self.state = RobotState()
         self.result = ControlResult() if self.walking else None

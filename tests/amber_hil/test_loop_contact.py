@@ -80,29 +80,37 @@ def test_standing_on_both_feet_stays_double_support():
     assert est.force[1] > 100 and est.force[4] > 100  # the hold torques load both feet
 
 
-def test_the_trailing_foot_lifted_by_a_touchdown_is_seen_leaving_the_same_tick():
-    """After a touchdown the plant's plastic impact sends the trailing sole up at ~0.017 m/s while the
-    drives still report stance torques for that leg: the soles moving apart give it away."""
+def test_the_trailing_foot_lifted_by_a_touchdown_is_seen_leaving_once_clear_of_the_floor():
+    """A touchdown impulse can send the trailing sole up (~0.017 m/s on a stiff floor) while the drives
+    still report stance torques for that leg: the soles moving apart give it away as soon as its
+    lowest point is clear of what floor compliance explains (`separation_band_m`, 1 mm)."""
     est = ContactEstimator(ROBOT)
-    v = leg_rates(Q0, "right", [0.0, 0.017, 0.0])
-    assert belief(est, (True, True), Q0, v, TAU0) == (True, False)
-    assert est.force[4] > est.on_n  # the torque estimate alone would have kept it loaded
-    v = leg_rates(Q0, "left", [0.0, 0.017, 0.0])
-    assert belief(est, (True, True), Q0, v, TAU0) == (False, True)
+    for side, belief_up in (("right", (True, False)), ("left", (False, True))):
+        q = place_foot(Q0, side, 1.5e-3, 0.0)
+        v = leg_rates(q, side, [0.0, 0.017, 0.0])
+        assert belief(est, (True, True), q, v, TAU0) == belief_up
+        assert est.force[4 if side == "right" else 1] > est.on_n  # the torque estimate alone: loaded
+        # 0.5 mm up is what a sole sinking into the floor makes the other one look: still down
+        q = place_foot(Q0, side, 0.5e-3, 0.0)
+        assert belief(est, (True, True), q, leg_rates(q, side, [0.0, 0.017, 0.0]), TAU0) == (True, True)
 
 
 def test_the_landing_tick_keeps_the_trailing_foot():
-    """Right after a foot lands it is still moving down relative to the trailing sole: that is the
+    """For a while after a foot lands it is still moving down relative to the trailing sole: that is the
     landing, not the trailing foot leaving (whether the impact lifts it shows once both have settled)."""
     est = ContactEstimator(ROBOT)
     q = place_foot(Q0, "left", 1e-5, 0.0)
     landing = leg_rates(q, "left", [0.0, -0.023, 0.0])
     tau = hold_torque(q, ("right",))
     assert belief(est, (False, True), q, landing, tau) == (True, True)
-    est.update(q, landing, tau, np.zeros(ROBOT.nv))  # the first tick after the landing: still stopping
-    assert tuple(est.contact) == (True, True)
-    est.update(q, landing, tau, np.zeros(ROBOT.nv))  # settled, and still apart: the trailing foot left
+    assert est.settle_ticks == 30  # 30 ms at 1 kHz: the landing foot sinks into the compliant floor
+    for _ in range(est.settle_ticks - 1):  # still stopping
+        est.update(q, landing, tau, np.zeros(ROBOT.nv))
+        assert tuple(est.contact) == (True, True)
+    q_up = place_foot(q, "right", 1.5e-3, 0.0)  # settled, and the trailing foot rising clear: it left
+    est.update(q_up, leg_rates(q_up, "right", [0.0, 0.017, 0.0]), tau, np.zeros(ROBOT.nv))
     assert tuple(est.contact) == (True, False)
+    assert ContactEstimator(ROBOT, period_s=2e-3).settle_ticks == 15  # a time, whatever the rate
 
 
 def test_soles_that_barely_move_apart_stay_in_contact():
@@ -159,9 +167,10 @@ def test_a_landed_foot_rolling_flat_does_not_lift_the_trailing_foot():
     ~70 ms). The soles-apart rule must not take that for the trailing foot leaving."""
     est = ContactEstimator(ROBOT)
     q = place_foot(Q0, "left", 0.0508 * np.sin(0.03), -0.03)  # heel down, toe up
+    q = place_foot(q, "right", 1.5e-3, 0.0)  # and the trailing sole as far up as a kinematic error makes it
     rolling = leg_rates(q, "left", [0.0, -0.0508 * 0.7, 0.7])  # pitching flat about the heel
     tau = hold_torque(q)
     assert belief(est, (True, True), q, rolling, tau, ticks=5) == (True, True)
-    # The same relative sinking without the roll is a sole pressed down while the other one rises.
+    # The same relative motion without the roll is the trailing sole rising off the floor.
     sinking = leg_rates(q, "left", [0.0, -0.0508 * 0.7, 0.0])
     assert belief(est, (True, True), q, sinking, tau, ticks=5) == (True, False)
