@@ -176,7 +176,14 @@ def can_config(file: RobotFile, source: str = PACKAGED_NAME, check_budget: bool 
     from amber_hil.drivers.config import CanConfigError, build_can_config
 
     try:
-        return build_can_config(file.can, file.imu, file.drives, file.robot.joints, check_budget=check_budget)
+        return build_can_config(
+            file.can,
+            file.imu,
+            file.drives,
+            file.robot.joints,
+            check_budget=check_budget,
+            velocity_limit_rad_s=file.limits.velocity_rad_s,
+        )
     except CanConfigError as exc:
         raise AppConfigError([f"{source}: {exc}"]) from None
 

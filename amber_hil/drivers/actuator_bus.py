@@ -15,6 +15,18 @@ A cycle is `send_sync()` → `collect(deadline)` → `send_setpoints(...)`:
 
 No threads, no allocation per frame beyond python-can's own (messages and buffers are preallocated
 and refilled). A malformed or unknown frame never raises: it is counted per channel.
+
+Feedback is checked before it is used (docs/drives.md, "Frames the master checks"); a rejected frame
+leaves the drive's window open, so the genuine frame of the cycle still counts, and a drive that only
+sends rejected frames goes stale (the loop's stale budget ends the run):
+- statusword 0x6041 whose state bits (0-3, 5, 6) code no CiA 402 state: `bad_statusword`;
+- position actual 0x6064 further from the last accepted one than PLAUSIBLE_SPEED_FACTOR x the joint
+  speed bound ([limits] velocity_rad_s) allows over the time since (cycles x period, or the wall time
+  if longer), plus POSITION_SLACK_RAD: `position_jump`;
+- a second TPDO (or IMU frame, MIT reply) in one cycle: `duplicate`; the first one is kept.
+An NMT command or SYNC that this master did not send (not an echo of its own frame) is counted
+(`foreign_nmt`, `foreign_sync`) and sets `intrusion`, the reason the loop faults on. Every EMCY
+(drives and IMU) is counted (`emcy`), kept in `emcy_log` and in the feedback for the loop's fault.
 """
 
 from __future__ import annotations
@@ -29,24 +41,39 @@ import numpy as np
 
 from amber_hil.drivers import cia402, mit
 from amber_hil.drivers import imu as imu_codec
+from amber_hil.drivers.bus import echoes_own_frames
 from amber_hil.drivers.cia402 import State
 from amber_hil.drivers.config import CanConfig
 from amber_hil.drivers.feedback import JointFeedback
 
-_TPDO, _IMU, _MIT_REPLY, _EMCY, _HEARTBEAT, _ECHO = range(6)
+_TPDO, _IMU, _MIT_REPLY, _EMCY, _HEARTBEAT, _ECHO, _SYNC, _NMT = range(8)
 POLL_SLICE_S = 0.0002  # fallback polling of several buses that have no file descriptor (virtual)
 DRAIN_LIMIT = 4096  # frames per bus per drain: a flooded bus cannot hold the loop forever
+# Position plausibility: a joint does not move faster than this times its speed bound between two
+# samples (the plant's drives fault at 1.5x; a random or corrupted 0x6064 jumps by thousands of rad).
+PLAUSIBLE_SPEED_FACTOR = 3.0
+POSITION_SLACK_RAD = 0.005  # encoder noise and quantisation on top of the speed allowance
+ECHO_DUE_MAX = 4  # own SYNC/NMT frames awaited back on a transport that echoes (udp_multicast)
+EMCY_LOG_MAX = 64  # EMCYs kept with their payload for the summary (all are counted)
 
 
 @dataclass
 class ChannelCounters:
-    """Per channel, since start. `echo`: our own frames seen again (udp_multicast loops them back)."""
+    """Per channel, since start. `echo`: our own frames seen again (udp_multicast loops them back).
+    `duplicate`, `bad_statusword`, `position_jump`: feedback frames not used (module docstring);
+    `foreign_nmt`, `foreign_sync`: NMT / SYNC frames this master did not send; `emcy`: every EMCY."""
 
     frames_tx: int = 0
     frames_rx: int = 0
     unknown: int = 0
     bad_length: int = 0
     late: int = 0
+    duplicate: int = 0
+    bad_statusword: int = 0
+    position_jump: int = 0
+    foreign_nmt: int = 0
+    foreign_sync: int = 0
+    emcy: int = 0
     error_frames: int = 0
     echo: int = 0
     tx_errors: int = 0
@@ -66,6 +93,15 @@ class _Drive:
         "scaling",
         "rx",
         "tx",
+        "cand",
+        "part_slots",
+        "word_part",
+        "position_part",
+        "jump_counts_per_s",
+        "slack_counts",
+        "have_position",
+        "position_cycle",
+        "position_time",
         "full",
         "received",
         "window",
@@ -80,7 +116,7 @@ class _Drive:
         "mit_t",
     )
 
-    def __init__(self, index: int, cfg, channel: int, fd: bool, brs: bool) -> None:
+    def __init__(self, index: int, cfg, channel: int, fd: bool, brs: bool, velocity_limit: float | None) -> None:
         self.index = index
         self.cfg = cfg
         self.channel = channel
@@ -93,8 +129,22 @@ class _Drive:
             self.frames = mit.MitFrames(cfg.node_id, cfg.reply_id)
             self.scaling = mit.MitScaling.from_drive(cfg)
             self.full = 1
-        self.rx = cia402.PdoValues()
+        self.rx = cia402.PdoValues()  # the accepted feedback (only checked values land here)
         self.tx = cia402.PdoValues()
+        self.cand = cia402.PdoValues()  # a TPDO being checked
+        self.part_slots: tuple[tuple[str, ...], ...] = ()
+        self.word_part = self.position_part = -1
+        self.jump_counts_per_s = self.slack_counts = 0.0
+        if self.cia:
+            self.part_slots = self.frames.tpdo_slots
+            self.word_part = self.frames.tpdo_part_of(cia402.STATUSWORD)
+            self.position_part = self.frames.tpdo_part_of(cia402.POSITION_ACTUAL)
+            if velocity_limit is not None:
+                self.jump_counts_per_s = PLAUSIBLE_SPEED_FACTOR * velocity_limit * cfg.counts_per_rad
+                self.slack_counts = POSITION_SLACK_RAD * cfg.counts_per_rad
+        self.have_position = False
+        self.position_cycle = 0
+        self.position_time = 0.0
         self.received = 0
         self.window = False
         self.complete_at = float("nan")
@@ -128,8 +178,11 @@ class ActuatorBus:
         self._counters = tuple(self.counters[n] for n in self.channel_names)
         index = {n: k for k, n in enumerate(self.channel_names)}
         self.feedback = JointFeedback(len(cfg.drives))
+        self._period = 1.0 / cfg.rate_hz
         self._drives = tuple(
-            _Drive(i, d, index[d.channel], cfg.channel(d.channel).fd, cfg.channel(d.channel).brs)
+            _Drive(
+                i, d, index[d.channel], cfg.channel(d.channel).fd, cfg.channel(d.channel).brs, cfg.velocity_limit_rad_s
+            )
             for i, d in enumerate(cfg.drives)
         )
         self._tables: tuple[dict, ...] = tuple({} for _ in self.channel_names)
@@ -161,9 +214,15 @@ class ActuatorBus:
         self._sync = []
         self._nmt_buf = []
         for k, c in enumerate(cfg.channels):
+            # SYNC and NMT are this master's alone: whoever else sends them is counted (on a channel of
+            # MIT motors only, 0x000 may be their reply id, which then stays theirs).
+            table = self._tables[k]
             if self._has_sync[k]:
-                self._tables[k][cia402.SYNC_ID] = (_ECHO, None, 0)
-                self._tables[k][cia402.NMT_ID] = self._tables[k].get(cia402.NMT_ID, (_ECHO, None, 0))
+                table[cia402.SYNC_ID] = (_SYNC, None, 0)
+                table[cia402.NMT_ID] = (_NMT, None, 0)
+            else:
+                table.setdefault(cia402.SYNC_ID, (_SYNC, None, 0))
+                table.setdefault(cia402.NMT_ID, (_NMT, None, 0))
             self._sync.append(
                 can.Message(
                     arbitration_id=cia402.SYNC_ID,
@@ -189,8 +248,17 @@ class ActuatorBus:
                 self._fds = {b.fileno(): k for k, b in enumerate(self._buses)}
             except (NotImplementedError, AttributeError, OSError):
                 self._fds = None
-        self.imu_emcy_code = 0
         self.imu_nmt_state = -1
+        # Own SYNC / NMT frames still to come back on a transport that echoes them (udp_multicast).
+        self._echoes = tuple(echoes_own_frames(b) for b in self._buses)
+        self._sync_due = [0] * len(self._buses)
+        self._nmt_due = [0] * len(self._buses)
+        self.intrusion: str | None = None  # the first NMT / SYNC this master did not send, in words
+        self.emcy_log: list[dict] = []  # the first EMCY_LOG_MAX EMCYs: time, channel, node, code, register
+
+    @property
+    def imu_emcy_code(self) -> int:
+        return self.feedback.imu_emcy_code
 
     # ------------------------------------------------------------------ operator-level requests
     def nmt(self, command: int, node_id: int = 0) -> None:
@@ -198,7 +266,12 @@ class ActuatorBus:
         for k, (buf, msg) in enumerate(self._nmt_buf):
             if self._has_sync[k]:
                 buf[0], buf[1] = int(command), node_id
+                self._expect_own(self._nmt_due, k)
                 self._send(k, msg)
+
+    def _expect_own(self, due: list[int], k: int) -> None:
+        if self._echoes[k]:
+            due[k] = min(due[k] + 1, ECHO_DUE_MAX)
 
     def configure_drives(self, parameters, timeout_s: float | None = None):
         """The SDO set-up of every CiA 402 drive before NMT start (`drivers.drive_setup`): returns its
@@ -207,6 +280,9 @@ class ActuatorBus:
         from amber_hil.drivers.drive_setup import SDO_TIMEOUT_S, configure_drives
 
         index = {n: k for k, n in enumerate(self.channel_names)}
+        joints = {p.joint for p in parameters}
+        for name in {d.channel for d in self.cfg.drives if d.joint in joints}:
+            self._expect_own(self._nmt_due, index[name])  # the set-up's NMT enter pre-operational
         return configure_drives(
             dict(zip(self.channel_names, self._buses)),
             self.cfg,
@@ -256,6 +332,7 @@ class ActuatorBus:
             self._pending += 1
         for k, msg in enumerate(self._sync):
             if self._has_sync[k]:
+                self._expect_own(self._sync_due, k)
                 self._send(k, msg)
 
     def collect(self, deadline: float) -> JointFeedback:
@@ -433,14 +510,12 @@ class ActuatorBus:
         if kind is _TPDO:
             if n != d.frames.tpdo_sizes[part]:
                 c.bad_length += 1
-            elif not d.window or d.received & (1 << part):
+            elif not d.window:
                 c.late += 1
+            elif d.received & (1 << part):
+                c.duplicate += 1  # the cycle's first frame stays
             else:
-                d.frames.decode_tpdo(part, data, d.rx)
-                d.received |= 1 << part
-                if d.received == d.full:
-                    d.complete_at = self.clock()
-                    self._pending -= 1
+                self._take_tpdo(c, d, part, data)
         elif kind is _MIT_REPLY:
             if n != mit.REPLY_LEN:
                 c.bad_length += 1
@@ -448,8 +523,10 @@ class ActuatorBus:
             d = d.get(data[0])
             if d is None:
                 c.unknown += 1
-            elif not d.window or d.received:
+            elif not d.window:
                 c.late += 1
+            elif d.received:
+                c.duplicate += 1
             else:
                 _, d.mit_p, d.mit_v, d.mit_t = mit.unpack_reply(data, d.scaling.ranges)
                 d.received = 1
@@ -458,8 +535,10 @@ class ActuatorBus:
         elif kind is _IMU:
             if n != imu_codec.IMU_LEN:
                 c.bad_length += 1
-            elif not self._imu_window or self._imu_done:
+            elif not self._imu_window:
                 c.late += 1
+            elif self._imu_done:
+                c.duplicate += 1
             else:
                 fb = self.feedback
                 fb.imu_pitch, fb.imu_rate = imu_codec.unpack_imu(data)
@@ -470,14 +549,30 @@ class ActuatorBus:
             if n != 8:
                 c.bad_length += 1
                 return
+            c.emcy += 1
             code = data[0] | (data[1] << 8)
-            if d is None:
-                self.imu_emcy_code = code
-                return
+            now = self.clock()
             fb = self.feedback
-            fb.emcy_code[d.index] = code
-            fb.emcy_time[d.index] = self.clock()
-            fb.emcy_count[d.index] += 1
+            if d is None:
+                fb.imu_emcy_code = code
+                fb.imu_emcy_time = now
+                fb.imu_emcy_count += 1
+            else:
+                fb.emcy_code[d.index] = code
+                fb.emcy_time[d.index] = now
+                fb.emcy_count[d.index] += 1
+            if len(self.emcy_log) < EMCY_LOG_MAX:  # an EMCY ends the run: this is not the steady state
+                self.emcy_log.append(
+                    {
+                        "t": now,
+                        "channel": self.channel_names[k],
+                        "node_id": msg.arbitration_id - cia402.EMCY_BASE,
+                        "source": "imu" if d is None else d.cfg.joint,
+                        "code": code,
+                        "register": data[2],
+                        "vendor": bytes(data[3:8]).hex(),
+                    }
+                )
         elif kind is _HEARTBEAT:
             if n != 1:
                 c.bad_length += 1
@@ -485,11 +580,72 @@ class ActuatorBus:
                 self.imu_nmt_state = data[0]
             else:
                 self.feedback.nmt_state[d.index] = data[0]
+        elif kind is _SYNC:
+            if self._sync_due[k] > 0:
+                self._sync_due[k] -= 1
+                c.echo += 1
+            else:
+                c.foreign_sync += 1
+                if self.intrusion is None:
+                    self.intrusion = (
+                        f"a SYNC ({n} bytes) on {self.channel_names[k]} that this master did not send: "
+                        "a second master or a stranger is on the bus"
+                    )
+        elif kind is _NMT:
+            if self._nmt_due[k] > 0:
+                self._nmt_due[k] -= 1
+                c.echo += 1
+            else:
+                c.foreign_nmt += 1
+                if self.intrusion is None:
+                    self.intrusion = f"{_nmt_text(data)} on {self.channel_names[k]} that this master did not send"
         else:
             c.echo += 1
+
+    def _take_tpdo(self, c: ChannelCounters, d: _Drive, part: int, data) -> None:
+        """Check one TPDO of an open window (module docstring) and, if plausible, take it."""
+        cand = d.cand
+        d.frames.decode_tpdo(part, data, cand)
+        fb = self.feedback
+        if part == d.word_part and cia402.decode_statusword(cand.word) is State.UNKNOWN:
+            c.bad_statusword += 1
+            fb.rejected[d.index] += 1
+            return
+        now = self.clock()
+        if part == d.position_part:
+            if d.have_position and d.jump_counts_per_s > 0.0:
+                dt = (fb.cycle - d.position_cycle) * self._period
+                waited = now - d.position_time
+                allowed = d.jump_counts_per_s * (waited if waited > dt else dt) + d.slack_counts
+                if abs(cand.position - d.rx.position) > allowed:
+                    c.position_jump += 1
+                    fb.rejected[d.index] += 1
+                    return
+            d.have_position = True
+            d.position_cycle = fb.cycle
+            d.position_time = now
+        rx = d.rx
+        for slot in d.part_slots[part]:
+            setattr(rx, slot, getattr(cand, slot))
+        d.received |= 1 << part
+        if d.received == d.full:
+            d.complete_at = now
+            self._pending -= 1
 
     def report(self) -> str:
         """One line per channel of counters (for logs and the end-of-run summary)."""
         return "\n".join(
             f"{n}: " + " ".join(f"{k}={v}" for k, v in c.as_dict().items()) for n, c in self.counters.items()
         )
+
+
+def _nmt_text(data) -> str:
+    """An NMT frame in words (only built for the first foreign one)."""
+    if len(data) != 2:
+        return f"an NMT frame of {len(data)} bytes (not 2)"
+    command, node = data[0], data[1]
+    try:
+        name = cia402.NmtCommand(command).name.lower().replace("_", " ")
+    except ValueError:
+        name = "unknown command"
+    return f"an NMT {name} (0x{command:02X}) to {'every node' if node == 0 else f'node {node}'}"

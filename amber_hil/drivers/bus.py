@@ -69,3 +69,14 @@ def open_buses(cfg: CanConfig, interface: str | None = None, namespace: str = ""
 def close_buses(buses: Mapping[str, can.BusABC]) -> None:
     for bus in buses.values():
         bus.shutdown()
+
+
+def echoes_own_frames(bus: can.BusABC) -> bool:
+    """Whether the frames this bus sends come back to its own recv (python-can's udp_multicast does:
+    the group's loopback copy). A bus (or wrapper) may say so itself with `echoes_own_frames`."""
+    said = getattr(bus, "echoes_own_frames", None)
+    if isinstance(said, bool):
+        return said
+    from can.interfaces.udp_multicast import UdpMulticastBus
+
+    return isinstance(bus, UdpMulticastBus)

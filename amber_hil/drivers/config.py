@@ -65,6 +65,9 @@ class CanConfig:
     max_load_pct: float
     heartbeat_ms: int = 100  # 0x1017 written to every CiA 402 drive at start (drivers.drive_setup)
     rpdo_timeout_ms: int = 20  # 0x1400:05 RPDO event timer: the drive's watchdog on the master's commands
+    # [limits] velocity_rad_s: the joint speed bound; the master's plausibility check of position actual
+    # (drivers.actuator_bus). None: no such check (a layout read without the robot's limits).
+    velocity_limit_rad_s: float | None = None
 
     def channel(self, name: str) -> ChannelConfig:
         for c in self.channels:
@@ -149,6 +152,7 @@ def build_can_config(
     drives: Sequence[schema_can.Drive],
     joint_order: Sequence[str],
     check_budget: bool = True,
+    velocity_limit_rad_s: float | None = None,
 ) -> CanConfig:
     """The layout of validated tables; drives come out in `joint_order` (one per joint, as RobotFile checked).
 
@@ -174,6 +178,7 @@ def build_can_config(
         float(can.max_load_pct),
         int(can.heartbeat_ms),
         int(can.rpdo_timeout_ms),
+        None if velocity_limit_rad_s is None else float(velocity_limit_rad_s),
     )
     if check_budget:
         from amber_hil.drivers.budget import check_budget as _check

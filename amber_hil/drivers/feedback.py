@@ -24,6 +24,10 @@ class JointFeedback:
         "emcy_code",
         "emcy_time",
         "emcy_count",
+        "rejected",
+        "imu_emcy_code",
+        "imu_emcy_count",
+        "imu_emcy_time",
         "imu_pitch",
         "imu_rate",
         "imu_fresh",
@@ -45,6 +49,11 @@ class JointFeedback:
         self.emcy_code = np.zeros(n, dtype=np.uint16)  # last EMCY error code (0: none)
         self.emcy_time = np.full(n, np.nan)
         self.emcy_count = np.zeros(n, dtype=np.int64)
+        # Frames from the drive's node rejected as implausible (impossible statusword, position jump).
+        self.rejected = np.zeros(n, dtype=np.int64)
+        self.imu_emcy_code = 0  # last EMCY error code of the IMU node (0: none)
+        self.imu_emcy_count = 0
+        self.imu_emcy_time = float("nan")
         self.imu_pitch = 0.0
         self.imu_rate = 0.0
         self.imu_fresh = False

@@ -90,6 +90,12 @@ class RecordingBus:
             self._push(msg.timestamp or time.time(), self._channel, msg, True)
         return msg
 
+    @property
+    def echoes_own_frames(self) -> bool:
+        from amber_hil.drivers.bus import echoes_own_frames
+
+        return echoes_own_frames(self._bus)
+
     def __getattr__(self, name: str) -> Any:
         return getattr(self._bus, name)
 

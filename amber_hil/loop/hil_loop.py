@@ -128,6 +128,7 @@ class HilLoop:
         self.mode_since = 0.0
         self.walk_t0 = 0.0
         self._emcy_seen = np.zeros(n, dtype=np.int64)
+        self._imu_emcy_seen = 0
         self._changed = np.zeros(n, dtype=bool)
         self._zeros = np.zeros(n)
         self._imu_stale = 0
@@ -214,6 +215,7 @@ class HilLoop:
             s.extra["touchdowns_seen"] = self.touchdowns
         if self.converter is not None:
             s.extra["setpoint_clamps"] = dict(zip(self.robot.joint_names, self.converter.clamp_counts.tolist()))
+        s.extra["emcy"] = list(self.bus.emcy_log)
         s.extra["drive_states_at_end"] = {
             j: State(int(v)).name for j, v in zip(self.robot.joint_names, self.bus.feedback.state)
         }
@@ -277,15 +279,21 @@ class HilLoop:
 
     def _check_drives(self, fb: Any, t: float) -> None:
         names = self.robot.joint_names
+        intrusion = self.bus.intrusion
+        if intrusion is not None:
+            self._fault("bus", intrusion, "fault", t)
+            return
         if self._record_emcy(fb, t):
             return
         budget = self.settings.stale_budget_cycles
         stale = fb.stale_cycles
         if int(stale.max()) >= budget:
             i = int(np.argmax(stale))
+            rejected = int(fb.rejected[i])
             self._fault(
                 "feedback",
-                f"no feedback from drive {names[i]} for {int(stale[i])} cycles (budget {budget})",
+                f"no feedback from drive {names[i]} for {int(stale[i])} cycles (budget {budget})"
+                + (f"; {rejected} implausible frame(s) from its node rejected since start" if rejected else ""),
                 "fault",
                 t,
             )
@@ -328,11 +336,16 @@ class HilLoop:
                 )
 
     def _record_emcy(self, fb: Any, t: float) -> bool:
-        """Every drive with a new EMCY since the last look becomes a fault entry; True if there was one."""
+        """Every drive (and the IMU) with a new EMCY since the last look becomes a fault entry; True if
+        there was one."""
         changed = self._changed
         np.not_equal(fb.emcy_count, self._emcy_seen, out=changed)
+        imu = fb.imu_emcy_count != self._imu_emcy_seen
+        if imu:
+            self._imu_emcy_seen = fb.imu_emcy_count
+            self._fault("imu", f"EMCY 0x{fb.imu_emcy_code:04X} from the IMU node", "fault", t)
         if not changed.any():
-            return False
+            return imu
         names = self.robot.joint_names
         for i in np.flatnonzero(changed):
             self._fault(

@@ -49,13 +49,14 @@ def _can_summary(app: AppConfig, bus: Any, summary: RunSummary, plant: dict[str,
         # udp_multicast loops every frame back to its sender; the driver counts those in frames_rx and
         # separately as echo. rx here is what others sent, so one run counts the same on every transport.
         c["frames_rx"] -= c["echo"]
+    checked = ("duplicate", "bad_statusword", "position_jump", "foreign_nmt", "foreign_sync", "emcy")
     total = {
         k: sum(c[k] for c in counters.values())
-        for k in ("frames_tx", "frames_rx", "unknown", "bad_length", "late", "echo")
+        for k in ("frames_tx", "frames_rx", "unknown", "bad_length", "late", "echo", *checked)
     }
     loads = {load.channel.name: round(load.load_pct, 2) for load in layout_load(app.can)}
     out = {
-        **{k: total[k] for k in ("frames_tx", "frames_rx", "unknown", "bad_length", "echo")},
+        **{k: total[k] for k in ("frames_tx", "frames_rx", "unknown", "bad_length", "echo", *checked)},
         # Feedback windows (drive x cycle) that did not complete by their deadline: lost or late frames.
         "lost": summary.timing.stale_drive_samples,
         "late": total["late"],

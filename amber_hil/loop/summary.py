@@ -44,7 +44,21 @@ REQUIRED_KEYS = (
 )
 QP_KEYS = ("solves", "failures", "fallbacks", "solve_us_p50", "solve_us_p99")
 LOOP_KEYS = ("cycle_us_p50", "cycle_us_p99", "overruns", "late_feedback")
-CAN_KEYS = ("frames_tx", "frames_rx", "unknown", "bad_length", "lost", "load_pct")
+CAN_KEYS = (
+    "frames_tx",
+    "frames_rx",
+    "unknown",
+    "bad_length",
+    "lost",
+    "load_pct",
+    # the master's checks of what it received (drivers.actuator_bus): frames not used, intruders, EMCYs
+    "duplicate",
+    "bad_statusword",
+    "position_jump",
+    "foreign_nmt",
+    "foreign_sync",
+    "emcy",
+)
 
 
 @dataclass(frozen=True)
@@ -264,6 +278,13 @@ def format_table(s: dict[str, Any]) -> str:
         ("torque max / limit", f"{_fmt(s['torque_max_nm'])} / {_fmt(s['torque_limit_nm'])} N·m"),
         ("can frames tx / rx / lost", f"{_fmt(can['frames_tx'])} / {_fmt(can['frames_rx'])} / {_fmt(can['lost'])}"),
         ("can unknown / bad length", f"{_fmt(can['unknown'])} / {_fmt(can['bad_length'])}"),
+        ("can duplicate / late", f"{_fmt(can.get('duplicate'))} / {_fmt(can.get('late'))}"),
+        (
+            "can bad statusword / position jump",
+            f"{_fmt(can.get('bad_statusword'))} / {_fmt(can.get('position_jump'))}",
+        ),
+        ("can foreign nmt / sync", f"{_fmt(can.get('foreign_nmt'))} / {_fmt(can.get('foreign_sync'))}"),
+        ("can emcy", _fmt(can.get("emcy"))),
         ("can load (layout, worst case)", _percent_per_channel(can["load_pct"])),
         ("recording", _recording_text(s["rrd"])),
     ]

@@ -95,8 +95,9 @@ def test_full_cycles_enable_and_track(rig, fd):
     want = np.array([1000 * (i + 1) / COUNTS * (1 if i < 3 else -1) for i in range(6)])
     np.testing.assert_allclose(fb.position, want, atol=1e-12)
     assert fb.imu_pitch == pytest.approx(0.05) and fb.imu_rate == pytest.approx(-0.2)
-    # Now track setpoints: the ideal drives move to the target; feedback shows it next cycle.
-    target = np.linspace(-0.5, 0.5, 6)
+    # Now track setpoints: the ideal drives move to the target; feedback shows it next cycle. The step
+    # is one the joints' speed bound allows in a cycle (a larger one is rejected as implausible).
+    target = want + np.linspace(-0.01, 0.01, 6)
     cycle(master, dev, setpoints=target)
     fb = cycle(master, dev, setpoints=target)
     np.testing.assert_allclose(fb.position, target, atol=0.5 / COUNTS + 1e-12)
@@ -197,7 +198,8 @@ def test_mixed_cia402_and_mit_drive(rig):
     for _ in range(5):
         fb = cycle(master, dev)
     assert master.all_enabled and fb.all_fresh
-    target = np.full(6, 0.3)
+    target = fb.position + 0.01  # CiA 402 joints: a step their speed bound allows in one cycle
+    target[5] = 0.3  # the MIT motor's replies are not checked for position jumps
     cycle(master, dev, setpoints=target)
     fb = cycle(master, dev, setpoints=target)
     # MIT positions are quantised by float_to_uint truncation on the command and again on the reply
