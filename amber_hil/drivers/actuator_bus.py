@@ -24,8 +24,9 @@ sends rejected frames goes stale (the loop's stale budget ends the run):
   speed bound ([limits] velocity_rad_s) allows over the time since (cycles x period, or the wall time
   if longer), plus POSITION_SLACK_RAD: `position_jump`;
 - a second TPDO (or IMU frame, MIT reply) in one cycle: `duplicate`; the first one is kept.
-An NMT command or SYNC that this master did not send (not an echo of its own frame) is counted
-(`foreign_nmt`, `foreign_sync`) and sets `intrusion`, the reason the loop faults on. Every EMCY
+An NMT command, SYNC or drive command (RPDO, MIT command, SDO request) that this master did not send
+(not an echo of its own frame) is counted (`foreign_nmt`, `foreign_sync`, `foreign_command`) and
+sets `intrusion`, the reason the loop faults on. Every EMCY
 (drives and IMU) is counted (`emcy`), kept in `emcy_log` and in the feedback for the loop's fault.
 """
 
@@ -46,14 +47,17 @@ from amber_hil.drivers.cia402 import State
 from amber_hil.drivers.config import CanConfig
 from amber_hil.drivers.feedback import JointFeedback
 
-_TPDO, _IMU, _MIT_REPLY, _EMCY, _HEARTBEAT, _ECHO, _SYNC, _NMT = range(8)
+_TPDO, _IMU, _MIT_REPLY, _EMCY, _HEARTBEAT, _COMMAND, _SYNC, _NMT = range(8)
 POLL_SLICE_S = 0.0002  # fallback polling of several buses that have no file descriptor (virtual)
 DRAIN_LIMIT = 4096  # frames per bus per drain: a flooded bus cannot hold the loop forever
 # Position plausibility: a joint does not move faster than this times its speed bound between two
 # samples (the plant's drives fault at 1.5x; a random or corrupted 0x6064 jumps by thousands of rad).
 PLAUSIBLE_SPEED_FACTOR = 3.0
 POSITION_SLACK_RAD = 0.005  # encoder noise and quantisation on top of the speed allowance
-ECHO_DUE_MAX = 4  # own SYNC/NMT frames awaited back on a transport that echoes (udp_multicast)
+# Own frames awaited back on a transport that echoes (udp_multicast): SYNC / NMT, and the commands
+# (RPDOs, MIT frames: up to two per drive per cycle, a cycle's worth may still be in flight).
+ECHO_DUE_MAX = 4
+COMMAND_ECHO_DUE_MAX = 64
 EMCY_LOG_MAX = 64  # EMCYs kept with their payload for the summary (all are counted)
 
 
@@ -61,7 +65,11 @@ EMCY_LOG_MAX = 64  # EMCYs kept with their payload for the summary (all are coun
 class ChannelCounters:
     """Per channel, since start. `echo`: our own frames seen again (udp_multicast loops them back).
     `duplicate`, `bad_statusword`, `position_jump`: feedback frames not used (module docstring);
-    `foreign_nmt`, `foreign_sync`: NMT / SYNC frames this master did not send; `emcy`: every EMCY."""
+    `foreign_nmt`, `foreign_sync`, `foreign_command`: NMT, SYNC and drive commands (RPDO, MIT command,
+    SDO request) this master did not send; `emcy`: every EMCY;
+    `feedback`: frames taken (TPDOs, IMU, MIT replies), `heartbeat`: heartbeats. Every received frame
+    that is not an error frame is in exactly one of these counters and `unknown`, `bad_length`,
+    `late`, `echo`."""
 
     frames_tx: int = 0
     frames_rx: int = 0
@@ -73,7 +81,10 @@ class ChannelCounters:
     position_jump: int = 0
     foreign_nmt: int = 0
     foreign_sync: int = 0
+    foreign_command: int = 0
     emcy: int = 0
+    feedback: int = 0
+    heartbeat: int = 0
     error_frames: int = 0
     echo: int = 0
     tx_errors: int = 0
@@ -195,12 +206,18 @@ class ActuatorBus:
                     table[cob] = (_TPDO, d, part)
                 table[cia402.EMCY_BASE + d.cfg.node_id] = (_EMCY, d, 0)
                 table[cia402.HEARTBEAT_BASE + d.cfg.node_id] = (_HEARTBEAT, d, 0)
-                for cob in d.frames.rpdo_ids:
-                    table[cob] = (_ECHO, None, 0)
+                for part, cob in enumerate(d.frames.rpdo_ids):
+                    table[cob] = (_COMMAND, f"RPDO{part + 1} of {d.cfg.joint} (node {d.cfg.node_id})", 0)
+                # CiA 301 SDO request: after the set-up only another client would write this drive's objects.
+                table[cia402.SDO_RX_BASE + d.cfg.node_id] = (
+                    _COMMAND,
+                    f"SDO request to {d.cfg.joint} (node {d.cfg.node_id})",
+                    -1,
+                )
             else:
                 entry = table.setdefault(d.cfg.reply_id, (_MIT_REPLY, {}, 0))
                 entry[1][d.cfg.node_id] = d
-                table[d.cfg.node_id] = (_ECHO, None, 0)
+                table[d.cfg.node_id] = (_COMMAND, f"MIT command to {d.cfg.joint} (motor {d.cfg.node_id})", 0)
         self._imu = None
         self._imu_window = False
         self._imu_done = False
@@ -253,6 +270,7 @@ class ActuatorBus:
         self._echoes = tuple(echoes_own_frames(b) for b in self._buses)
         self._sync_due = [0] * len(self._buses)
         self._nmt_due = [0] * len(self._buses)
+        self._command_due = [0] * len(self._buses)
         self.intrusion: str | None = None  # the first NMT / SYNC this master did not send, in words
         self.emcy_log: list[dict] = []  # the first EMCY_LOG_MAX EMCYs: time, channel, node, code, register
 
@@ -269,9 +287,9 @@ class ActuatorBus:
                 self._expect_own(self._nmt_due, k)
                 self._send(k, msg)
 
-    def _expect_own(self, due: list[int], k: int) -> None:
+    def _expect_own(self, due: list[int], k: int, most: int = ECHO_DUE_MAX) -> None:
         if self._echoes[k]:
-            due[k] = min(due[k] + 1, ECHO_DUE_MAX)
+            due[k] = min(due[k] + 1, most)
 
     def configure_drives(self, parameters, timeout_s: float | None = None):
         """The SDO set-up of every CiA 402 drive before NMT start (`drivers.drive_setup`): returns its
@@ -363,8 +381,10 @@ class ActuatorBus:
                     tx.position, tx.velocity, tx.torque = d.rx.position, 0, 0
                 d.previous_cw = cw
                 for msg in d.frames.rpdo_messages(tx):
+                    self._expect_own(self._command_due, d.channel, COMMAND_ECHO_DUE_MAX)
                     self._send(d.channel, msg)
             else:
+                self._expect_own(self._command_due, d.channel, COMMAND_ECHO_DUE_MAX)
                 self._send(d.channel, self._mit_frame(d, position[i], velocity[i], torque_offset[i]))
                 self._open(d)
 
@@ -529,6 +549,7 @@ class ActuatorBus:
                 c.duplicate += 1
             else:
                 _, d.mit_p, d.mit_v, d.mit_t = mit.unpack_reply(data, d.scaling.ranges)
+                c.feedback += 1
                 d.received = 1
                 d.complete_at = self.clock()
                 self._pending -= 1
@@ -542,6 +563,7 @@ class ActuatorBus:
             else:
                 fb = self.feedback
                 fb.imu_pitch, fb.imu_rate = imu_codec.unpack_imu(data)
+                c.feedback += 1
                 fb.imu_stamp = self.clock()
                 self._imu_done = True
                 self._pending -= 1
@@ -576,7 +598,9 @@ class ActuatorBus:
         elif kind is _HEARTBEAT:
             if n != 1:
                 c.bad_length += 1
-            elif d is None:
+                return
+            c.heartbeat += 1
+            if d is None:
                 self.imu_nmt_state = data[0]
             else:
                 self.feedback.nmt_state[d.index] = data[0]
@@ -599,8 +623,16 @@ class ActuatorBus:
                 c.foreign_nmt += 1
                 if self.intrusion is None:
                     self.intrusion = f"{_nmt_text(data)} on {self.channel_names[k]} that this master did not send"
-        else:
+        elif self._command_due[k] > 0 and part >= 0:
+            self._command_due[k] -= 1
             c.echo += 1
+        else:
+            c.foreign_command += 1
+            if self.intrusion is None:
+                self.intrusion = (
+                    f"a {d} (COB-ID 0x{msg.arbitration_id:03X}) on {self.channel_names[k]} that this master "
+                    "did not send: another master or a stranger commands the drives"
+                )
 
     def _take_tpdo(self, c: ChannelCounters, d: _Drive, part: int, data) -> None:
         """Check one TPDO of an open window (module docstring) and, if plausible, take it."""
@@ -627,6 +659,7 @@ class ActuatorBus:
         rx = d.rx
         for slot in d.part_slots[part]:
             setattr(rx, slot, getattr(cand, slot))
+        c.feedback += 1
         d.received |= 1 << part
         if d.received == d.full:
             d.complete_at = now

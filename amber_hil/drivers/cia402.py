@@ -26,6 +26,8 @@ TPDO1_BASE = 0x180
 RPDO1_BASE = 0x200
 TPDO2_BASE = 0x280
 RPDO2_BASE = 0x300
+SDO_TX_BASE = 0x580  # server -> client (the drive answers)
+SDO_RX_BASE = 0x600  # client -> server (the master asks)
 HEARTBEAT_BASE = 0x700
 NODE_ID_MIN, NODE_ID_MAX = 1, 127
 

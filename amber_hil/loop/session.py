@@ -49,7 +49,15 @@ def _can_summary(app: AppConfig, bus: Any, summary: RunSummary, plant: dict[str,
         # udp_multicast loops every frame back to its sender; the driver counts those in frames_rx and
         # separately as echo. rx here is what others sent, so one run counts the same on every transport.
         c["frames_rx"] -= c["echo"]
-    checked = ("duplicate", "bad_statusword", "position_jump", "foreign_nmt", "foreign_sync", "emcy")
+    checked = (
+        "duplicate",
+        "bad_statusword",
+        "position_jump",
+        "foreign_nmt",
+        "foreign_sync",
+        "foreign_command",
+        "emcy",
+    )
     total = {
         k: sum(c[k] for c in counters.values())
         for k in ("frames_tx", "frames_rx", "unknown", "bad_length", "late", "echo", *checked)

@@ -57,6 +57,7 @@ CAN_KEYS = (
     "position_jump",
     "foreign_nmt",
     "foreign_sync",
+    "foreign_command",
     "emcy",
 )
 
@@ -283,7 +284,10 @@ def format_table(s: dict[str, Any]) -> str:
             "can bad statusword / position jump",
             f"{_fmt(can.get('bad_statusword'))} / {_fmt(can.get('position_jump'))}",
         ),
-        ("can foreign nmt / sync", f"{_fmt(can.get('foreign_nmt'))} / {_fmt(can.get('foreign_sync'))}"),
+        (
+            "can foreign nmt / sync / command",
+            f"{_fmt(can.get('foreign_nmt'))} / {_fmt(can.get('foreign_sync'))} / {_fmt(can.get('foreign_command'))}",
+        ),
         ("can emcy", _fmt(can.get("emcy"))),
         ("can load (layout, worst case)", _percent_per_channel(can["load_pct"])),
         ("recording", _recording_text(s["rrd"])),

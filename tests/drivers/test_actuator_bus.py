@@ -246,3 +246,175 @@ def test_udp_multicast_address_is_deterministic():
     assert udp_multicast_address("can0") != udp_multicast_address("can1")
     group, port = udp_multicast_address("can0")
     assert group.startswith("239.74.163.") and 43113 <= port < 44113
+
+
+# ---------------------------------------------------------------------------------- frames checked
+def _enabled(rig, **kw):
+    cfg, master, dev, buses = rig(**kw)
+    master.enable()
+    for _ in range(5):
+        cycle(master, dev)
+    assert master.all_enabled
+    return cfg, master, dev
+
+
+def _tpdo(dev, i, word=None, position=None):
+    """Drive i's TPDO(s) as the responder would send them, with a statusword / position changed."""
+    e = dev.drives[i]
+    values = cia402.PdoValues(
+        e["sm"].statusword() if word is None else word, e["pos"] if position is None else position, e["vel"], e["tq"]
+    )
+    return [copy.copy(m) for m in e["frames"].tpdo_messages(values)]
+
+
+def _cycle_with(master, dev, channel, frames, wait_s=0.005):
+    """One cycle in which `frames` reach the master before the drives' own answers."""
+    master.send_sync()
+    for m in frames:
+        dev.send(channel, m)
+    dev.service()
+    fb = master.collect(time.monotonic() + wait_s)
+    master.send_setpoints(fb.position.copy(), np.zeros(6), np.zeros(6))
+    dev.service()
+    return fb
+
+
+@pytest.mark.parametrize("word", [0x0001, 0x0041, 0x0013, 0x004F, 0xFFFF])
+def test_a_statusword_no_state_has_is_rejected_and_the_drive_s_own_frame_kept(rig, word):
+    _, master, dev = _enabled(rig)
+    assert cia402.decode_statusword(word) is State.UNKNOWN
+    fb = _cycle_with(master, dev, "can0", _tpdo(dev, 1, word=word))
+    c = master.counters["can0"]
+    assert c.bad_statusword == 1 and c.duplicate == 0
+    assert fb.all_fresh and fb.state[1] == State.OPERATION_ENABLED and fb.rejected[1] == 1
+    assert int(fb.statusword[1]) == dev.drives[1]["sm"].statusword()
+
+
+def test_a_position_jump_beyond_the_speed_bound_is_rejected(rig):
+    cfg, master, dev = _enabled(rig)
+    e = dev.drives[2]
+    # Three times the speed bound over one 1 ms cycle, plus 5 mrad: about 0.023 rad; 0.1 rad is a jump.
+    jump = round(0.1 * cfg.drives[2].counts_per_rad)
+    fb = _cycle_with(master, dev, "can0", _tpdo(dev, 2, position=e["pos"] + jump))
+    assert master.counters["can0"].position_jump == 1
+    assert fb.fresh[2] and fb.position[2] == pytest.approx(e["pos"] / COUNTS, abs=1e-12)
+    # A step the bound allows is taken (and the drive's own frame is then the duplicate).
+    step, before = round(0.004 * cfg.drives[2].counts_per_rad), e["pos"]
+    fb = _cycle_with(master, dev, "can0", _tpdo(dev, 2, position=before + step))
+    assert master.counters["can0"].duplicate == 1 and master.counters["can0"].position_jump == 1
+    assert fb.position[2] == pytest.approx((before + step) / COUNTS, abs=1e-12)
+
+
+def test_a_drive_that_only_sends_implausible_frames_goes_stale(rig):
+    cfg, master, dev = _enabled(rig)
+    dev.silent = {0}
+    e = dev.drives[0]
+    for k in range(3):
+        fb = _cycle_with(master, dev, "can0", _tpdo(dev, 0, position=e["pos"] + 10**6 * (k + 1)), wait_s=0.002)
+    assert not fb.fresh[0] and fb.stale_cycles[0] == 3 and fb.rejected[0] == 3
+    assert fb.position[0] == pytest.approx(e["pos"] / COUNTS, abs=1e-12)  # the last plausible value
+    # Setpoints of a drive not enabled never echo a rejected position back (the accepted one goes out).
+    assert master._drives[0].rx.position == e["pos"]
+
+
+def test_a_second_frame_of_the_same_node_in_one_cycle_is_counted_and_the_first_kept(rig):
+    _, master, dev = _enabled(rig, fd=False)
+    before = dev.drives[4]["pos"]
+    fb = _cycle_with(master, dev, "can1", _tpdo(dev, 4, position=before + 3))
+    c = master.counters["can1"]
+    assert c.duplicate == 2 and c.late == 0  # classic CAN: both of the drive's own TPDOs came second
+    assert fb.position[4] == pytest.approx(-(before + 3) / COUNTS, abs=1e-12)
+
+
+def test_an_nmt_or_sync_the_master_did_not_send_is_an_intrusion_with_a_reason(rig):
+    _, master, dev = _enabled(rig)
+    assert master.intrusion is None and master.counters["can0"].echo == 0
+    dev.send("can1", can.Message(arbitration_id=0x000, data=b"\x02\x00", is_fd=True, is_extended_id=False))
+    cycle(master, dev)
+    c = master.counters["can1"]
+    assert c.foreign_nmt == 1 and c.foreign_sync == 0
+    assert master.intrusion == "an NMT stop (0x02) to every node on can1 that this master did not send"
+    dev.send("can0", can.Message(arbitration_id=0x080, data=b"", is_fd=True, is_extended_id=False))
+    cycle(master, dev)
+    assert master.counters["can0"].foreign_sync == 1
+    assert master.intrusion.startswith("an NMT stop")  # the first intrusion is the reason
+
+
+def test_own_sync_and_nmt_echoed_by_udp_multicast_are_not_foreign():
+    cfg = parse_can_config(RAW)
+    ns = f"echo{time.monotonic_ns()}"
+    buses = open_buses(cfg, "udp_multicast", ns)
+    try:
+        master = ActuatorBus(cfg, buses)
+        master.enable()
+        for _ in range(20):
+            master.send_sync()
+            master.collect(time.monotonic() + 0.002)
+        master.drain()
+        time.sleep(0.05)
+        master.drain()
+        for name in master.channel_names:
+            c = master.counters[name]
+            assert c.foreign_nmt == c.foreign_sync == 0 and c.echo >= 21, c.as_dict()
+        assert master.intrusion is None
+        # The same frames from another socket are foreign.
+        stranger = open_buses(cfg, "udp_multicast", ns)
+        try:
+            stranger["can0"].send(can.Message(arbitration_id=0x080, data=b"", is_fd=True, is_extended_id=False))
+            time.sleep(0.05)
+            master.drain()
+        finally:
+            for b in stranger.values():
+                b.shutdown()
+        assert master.counters["can0"].foreign_sync == 1 and "SYNC" in master.intrusion
+    finally:
+        for b in buses.values():
+            b.shutdown()
+
+
+def test_every_emcy_is_counted_logged_and_the_imu_s_too(rig):
+    cfg, master, dev = _enabled(rig)
+    imu_node = cfg.imu.node_id
+    dev.send(
+        cfg.imu.channel,
+        can.Message(
+            arbitration_id=0x080 + imu_node,
+            data=cia402.encode_emcy(0x5000, 0x01, b"\xab"),
+            is_fd=True,
+            is_extended_id=False,
+        ),
+    )
+    dev.send(
+        "can0",
+        can.Message(arbitration_id=0x081, data=cia402.encode_emcy(0x8611, 0x20), is_fd=True, is_extended_id=False),
+    )
+    fb = cycle(master, dev)
+    assert fb.imu_emcy_count == 1 and fb.imu_emcy_code == 0x5000 and master.imu_emcy_code == 0x5000
+    assert fb.emcy_count[0] == 1 and fb.emcy_code[0] == 0x8611
+    assert sum(master.counters[n].emcy for n in master.channel_names) == 2
+    by_source = {e["source"]: e for e in master.emcy_log}
+    assert by_source["imu"]["code"] == 0x5000 and by_source["imu"]["vendor"] == "ab00000000"
+    assert by_source["left_hip"]["register"] == 0x20 and by_source["left_hip"]["node_id"] == 1
+
+
+def test_every_received_frame_is_in_exactly_one_counter(rig):
+    _, master, dev = _enabled(rig)
+    dev.send("can0", can.Message(arbitration_id=0x555, data=b"\x01", is_extended_id=False))
+    dev.send("can0", can.Message(arbitration_id=0x702, data=b"\x05", is_fd=True, is_extended_id=False))
+    _cycle_with(master, dev, "can0", _tpdo(dev, 1, word=0x0001) + _tpdo(dev, 2, position=0))
+    for name in master.channel_names:
+        c = master.counters[name].as_dict()
+        parts = ("unknown", "bad_length", "late", "duplicate", "bad_statusword", "position_jump")
+        parts += ("foreign_nmt", "foreign_sync", "foreign_command", "emcy", "feedback", "heartbeat", "echo")
+        assert c["frames_rx"] == sum(c[k] for k in parts), c
+
+
+def test_a_command_to_a_drive_the_master_did_not_send_is_an_intrusion(rig):
+    _, master, dev = _enabled(rig)
+    dev.send("can0", can.Message(arbitration_id=0x202, data=bytes(12), is_fd=True, is_extended_id=False))
+    dev.send("can0", can.Message(arbitration_id=0x601, data=bytes(8), is_fd=True, is_extended_id=False))
+    cycle(master, dev)
+    assert master.counters["can0"].foreign_command == 2
+    assert master.intrusion.startswith(
+        "a RPDO1 of left_knee (node 2) (COB-ID 0x202) on can0 that this master did not send"
+    )
