@@ -207,17 +207,17 @@ class ActuatorBus:
                 table[cia402.EMCY_BASE + d.cfg.node_id] = (_EMCY, d, 0)
                 table[cia402.HEARTBEAT_BASE + d.cfg.node_id] = (_HEARTBEAT, d, 0)
                 for part, cob in enumerate(d.frames.rpdo_ids):
-                    table[cob] = (_COMMAND, f"RPDO{part + 1} of {d.cfg.joint} (node {d.cfg.node_id})", 0)
+                    table[cob] = (_COMMAND, f"an RPDO{part + 1} of {d.cfg.joint} (node {d.cfg.node_id})", 0)
                 # CiA 301 SDO request: after the set-up only another client would write this drive's objects.
                 table[cia402.SDO_RX_BASE + d.cfg.node_id] = (
                     _COMMAND,
-                    f"SDO request to {d.cfg.joint} (node {d.cfg.node_id})",
+                    f"an SDO request to {d.cfg.joint} (node {d.cfg.node_id})",
                     -1,
                 )
             else:
                 entry = table.setdefault(d.cfg.reply_id, (_MIT_REPLY, {}, 0))
                 entry[1][d.cfg.node_id] = d
-                table[d.cfg.node_id] = (_COMMAND, f"MIT command to {d.cfg.joint} (motor {d.cfg.node_id})", 0)
+                table[d.cfg.node_id] = (_COMMAND, f"an MIT command to {d.cfg.joint} (motor {d.cfg.node_id})", 0)
         self._imu = None
         self._imu_window = False
         self._imu_done = False
@@ -630,7 +630,7 @@ class ActuatorBus:
             c.foreign_command += 1
             if self.intrusion is None:
                 self.intrusion = (
-                    f"a {d} (COB-ID 0x{msg.arbitration_id:03X}) on {self.channel_names[k]} that this master "
+                    f"{d} (COB-ID 0x{msg.arbitration_id:03X}) on {self.channel_names[k]} that this master "
                     "did not send: another master or a stranger commands the drives"
                 )
 

@@ -416,5 +416,5 @@ def test_a_command_to_a_drive_the_master_did_not_send_is_an_intrusion(rig):
     cycle(master, dev)
     assert master.counters["can0"].foreign_command == 2
     assert master.intrusion.startswith(
-        "a RPDO1 of left_knee (node 2) (COB-ID 0x202) on can0 that this master did not send"
+        "an RPDO1 of left_knee (node 2) (COB-ID 0x202) on can0 that this master did not send"
     )
