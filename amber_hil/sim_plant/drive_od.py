@@ -34,6 +34,9 @@ ABORT_LENGTH = 0x06070010
 ABORT_VALUE_RANGE = 0x06090030
 ABORT_VALUE_TOO_LOW = 0x06090032
 ABORT_DEVICE_STATE = 0x08000022
+ABORT_UNKNOWN_COMMAND = 0x05040001
+# The abort frame for a request with no transfer to name (index 0, sub 0).
+ABORT_FRAME_UNKNOWN_COMMAND = bytes((0x80, 0, 0, 0)) + ABORT_UNKNOWN_COMMAND.to_bytes(4, "little")
 MAX_MAPPED = 8
 # What the emulated firmware's PDO engine can map, by direction (the four objects of each codec side).
 RPDO_OBJECTS = {
@@ -110,6 +113,17 @@ class DriveObjects:
         self.sdo = SdoServer(0x600 + node_id, 0x580 + node_id, self)
         self.writes = 0  # accepted SDO writes since power-on
         self.aborts = 0  # refused SDO requests (answered with an abort)
+
+    def on_sdo_request(self, cob: int, data: bytes | bytearray, t: float) -> None:
+        """One SDO request (8 bytes) to the server. canopen's server answers protocol errors with an
+        abort, except a segment with no transfer started: its own abort then fails (it has no index to
+        name) and raises. The drive answers that one itself, as CiA 301 says: abort 0x05040001
+        ("command specifier not valid or unknown") on index 0, sub 0. Nothing escapes to the plant."""
+        try:
+            self.sdo.on_request(cob, data, t)
+        except Exception:  # noqa: BLE001 (a frame from the bus must never stop the plant)
+            self.aborts += 1
+            self.sdo.network.send_message(self.sdo.tx_cobid, ABORT_FRAME_UNKNOWN_COMMAND)
 
     # ------------------------------------------------------------------ NMT resets
     def reset_node(self) -> None:

@@ -575,7 +575,7 @@ class DriveBank:
                 self.counters["bad_length" if len(msg.data) != 8 else "unknown_id"] += 1
                 return "bad_length" if len(msg.data) != 8 else "unknown"
             self.counters["sdo"] += 1
-            drive.objects.sdo.on_request(cob, msg.data, t)
+            drive.objects.on_sdo_request(cob, msg.data, t)
             return "sdo"
         if self.settings.rx_loss and self.rng.random() < self.settings.rx_loss:
             self.counters["rx_lost"] += 1

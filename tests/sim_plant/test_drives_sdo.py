@@ -173,3 +173,25 @@ def test_reset_node_restores_the_factory_values_and_the_master_must_configure_ag
     assert report.drives[robot.joint_names[3]]["error"] is None and d.gains() == (200.0, 5.0)
     assert d.objects.get(obj.RPDO_MAP, 0) == 4  # the FD layout: one RPDO with all four objects ...
     assert d.objects.get(obj.RPDO_COMM + 1, obj.PDO_COB_ID) & obj.COB_INVALID  # ... and RPDO2 disabled
+
+
+def test_an_sdo_segment_without_a_transfer_is_answered_with_an_abort_not_an_exception(robot, can_config):
+    """canopen's server cannot abort a transfer it never started (found by the fuzz test): the drive
+    answers CiA 301's 'command specifier not valid' itself and keeps running."""
+    import can
+    import numpy as np
+
+    from amber_hil.sim_plant.drives import DriveBank
+
+    bank = DriveBank(robot, can_config)
+    bank.set_plant_state(robot.squat_configuration(), np.zeros(robot.nv), 0.0, 0.0)
+    node = can_config.drives[0].node_id
+    segment = bytes((0x00, 0xB8, 0x5D, 0xE4, 0xD4, 0xBA, 0xB5, 0xB9))  # download segment, none initiated
+    assert (
+        bank.handle("can0", can.Message(arbitration_id=0x600 + node, data=segment, is_extended_id=False), 0.0) == "sdo"
+    )
+    out: list = []
+    bank.housekeeping(0.0, out)
+    aborts = [m for _, m in out if m.arbitration_id == 0x580 + node]
+    assert [bytes(m.data) for m in aborts] == [bytes((0x80, 0, 0, 0, 0x01, 0x00, 0x04, 0x05))]
+    assert bank.cia[0].objects.aborts == 1
