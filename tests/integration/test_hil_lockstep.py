@@ -240,3 +240,38 @@ def test_can_counters_are_the_same_on_virtual_and_udp_multicast():
     assert virtual["echo"] == 0 and 0.99 * udp["frames_tx"] <= udp["echo"] <= udp["frames_tx"]
     for key in ("frames_tx", "frames_rx", "unknown", "bad_length"):
         assert udp[key] == virtual[key], key
+    # The loop's own SYNC, NMT and RPDOs coming back are echoes, never a stranger's frames.
+    for key in ("foreign_nmt", "foreign_sync", "foreign_command", "bad_statusword", "position_jump", "duplicate"):
+        assert udp[key] == virtual[key] == 0, key
+
+
+def test_an_nmt_stop_from_a_stranger_is_a_fault_that_names_it():
+    """The issue's case: one NMT stop from another node stopped every drive. The loop now faults on the
+    frame it did not send, with the reason, and ends in its safe stop (the stopped drives cannot
+    confirm it: they get the loop's own NMT stop, and the summary says so)."""
+    import can
+
+    def hook(plant):
+        proc = plant.process
+        original = proc.bank.feedback
+        sent = []
+
+        def feedback(t, out, channel=None):
+            original(t, out, channel)
+            if proc.t >= 0.5 and not sent:
+                sent.append(t)
+                stop = can.Message(arbitration_id=cia402.NMT_ID, data=b"\x02\x00", is_extended_id=False)
+                proc.bank.handle("can0", stop, t)  # the drives on can0 obey it, as real ones would
+                out.append(("can0", stop))  # and the master hears it on the same bus
+
+        proc.bank.feedback = feedback
+
+    code, s = run("hold", duration=3.0, on_plant=hook)
+    assert code != 0 and s["stopped_by"] == "fault"
+    first = s["faults"][0]
+    assert first["source"] == "bus"
+    assert first["reason"] == "an NMT stop (0x02) to every node on can0 that this master did not send"
+    assert first["time"] == pytest.approx(0.5, abs=0.01)
+    assert s["can"]["foreign_nmt"] == 1 and s["can"]["channels"]["can0"]["foreign_nmt"] == 1
+    # can1's drives were not stopped: they confirm the loop's quick stop.
+    assert {s["plant"]["drive_states"][j] for j in ("right_hip", "right_knee", "right_ankle")} == {"QUICK_STOP_ACTIVE"}
