@@ -4,19 +4,87 @@
 `ip link`, see deploy/), `virtual` (python-can's in-process bus, for unit tests), `udp_multicast`
 (across processes without kernel CAN). An interface override runs a configured robot on another
 transport (e.g. the plant and the loop over `udp_multicast`) without editing the robot file.
+
+`udp_multicast` is `HostUdpMulticastBus`: python-can's bus on a socket that keeps the frames on this
+host (python-can's own binds 0.0.0.0, joins the group on the default interface and sends with TTL 1,
+so a LAN host could read the simulated robot's bus and inject frames into it).
 """
 
 from __future__ import annotations
 
+import socket
+import struct
 import zlib
 from collections.abc import Mapping
 
 import can
+from can import BusABC, CanProtocol
+from can.interfaces.udp_multicast import UdpMulticastBus
+from can.interfaces.udp_multicast.bus import SO_TIMESTAMPNS, GeneralPurposeUdpMulticastBus
+from can.interfaces.udp_multicast.utils import is_msgpack_installed
 
 from amber_hil.drivers.config import INTERFACES, CanConfig, CanConfigError, ChannelConfig
 
 UDP_GROUP_PREFIX = "239.74.163."  # python-can's administrative-scope IPv4 group, last octet per channel
 UDP_PORT_BASE = 43113
+LOOPBACK = "127.0.0.1"
+# Linux <linux/in.h>: IP_MULTICAST_ALL (Python's socket module may not name it). Off: the socket gets
+# only the groups it joined itself, on the interface it joined them, not every group the host joined.
+IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)
+
+
+class _LoopbackMulticast(GeneralPurposeUdpMulticastBus):
+    """python-can's multicast socket handler with a socket that never leaves the host (IPv4 only):
+
+    - IP_MULTICAST_IF 127.0.0.1 and IP_MULTICAST_TTL 0: datagrams go out on lo only and are not
+      forwarded beyond the host (the local copy, IP_MULTICAST_LOOP 1, is how the processes talk);
+    - bound to (group, port), not 0.0.0.0: a unicast datagram sent to the port is never delivered;
+    - the group joined on 127.0.0.1 only, IP_MULTICAST_ALL 0: a datagram for the group arriving on
+      any other interface (a LAN host's injection) is not delivered to this socket.
+    """
+
+    def _create_socket(self, address_family: socket.AddressFamily) -> socket.socket:
+        if address_family != socket.AF_INET:
+            raise OSError(f"the host-only multicast bus is IPv4 only; {self.group} is not an IPv4 group")
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
+        try:
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, struct.pack("@I", 0))
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(LOOPBACK))
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+            sock.setsockopt(socket.IPPROTO_IP, IP_MULTICAST_ALL, 0)
+            # The plant and the loop (and each of their channels' buses) share the group and port.
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+            self.timestamp_nanosecond = True  # python-can's recv() reads the kernel's receive time
+            sock.bind((self.group, self.port))
+            mreq = socket.inet_aton(self.group) + socket.inet_aton(LOOPBACK)
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
+        except OSError:
+            sock.close()
+            raise
+        return sock
+
+
+class HostUdpMulticastBus(UdpMulticastBus):
+    """python-can's `UdpMulticastBus` (same wire format, same Bus interface) on a socket that keeps
+    every frame on this host (`_LoopbackMulticast`). Its own frames come back to it, as with
+    python-can's: `echoes_own_frames` tells the actuator bus to expect them."""
+
+    echoes_own_frames = True
+
+    def __init__(self, channel: str, port: int, fd: bool = True, **kwargs) -> None:
+        # UdpMulticastBus.__init__ would open python-can's own socket (0.0.0.0, TTL 1) first; the
+        # same set-up with the host-only socket instead, so no such socket ever exists.
+        is_msgpack_installed()
+        BusABC.__init__(self, channel, **kwargs)
+        self._multicast = _LoopbackMulticast(channel, port, 0)
+        self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
+
+    @property
+    def socket(self) -> socket.socket:
+        """The underlying socket (for tests and diagnostics: read its options back)."""
+        return self._multicast._socket
 
 
 def udp_multicast_address(channel_name: str, namespace: str = "") -> tuple[str, int]:
@@ -47,7 +115,7 @@ def open_bus(channel: ChannelConfig, interface: str | None = None, namespace: st
             protocol=can.CanProtocol.CAN_FD if channel.fd else can.CanProtocol.CAN_20,
         )
     group, port = udp_multicast_address(channel.name, namespace)
-    return can.Bus(interface="udp_multicast", channel=group, port=port, fd=channel.fd)
+    return HostUdpMulticastBus(channel=group, port=port, fd=channel.fd)
 
 
 def open_buses(cfg: CanConfig, interface: str | None = None, namespace: str = "") -> dict[str, can.BusABC]:
@@ -77,6 +145,4 @@ def echoes_own_frames(bus: can.BusABC) -> bool:
     said = getattr(bus, "echoes_own_frames", None)
     if isinstance(said, bool):
         return said
-    from can.interfaces.udp_multicast import UdpMulticastBus
-
     return isinstance(bus, UdpMulticastBus)

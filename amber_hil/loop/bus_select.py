@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import os
 import socket
-import struct
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -73,35 +73,30 @@ def af_can_available() -> str | None:
 def multicast_loops_back(
     group: str = MULTICAST_GROUP_PREFIX + "250", port: int = 43199, timeout_s: float = 0.3
 ) -> str | None:
-    """None if an IPv4 multicast datagram sent on this host comes back to a member socket, else why not."""
+    """None if a frame sent on the host-only multicast bus (`drivers.bus.HostUdpMulticastBus`, the
+    socket a udp_multicast run uses: loopback only) comes back to a member of the group, else why not."""
+    import can
+
+    from amber_hil.drivers.bus import HostUdpMulticastBus
+
     rx = tx = None
     try:
-        rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
-        rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        rx.bind(("", port))
-        rx.setsockopt(
-            socket.IPPROTO_IP,
-            socket.IP_ADD_MEMBERSHIP,
-            struct.pack("4s4s", socket.inet_aton(group), socket.inet_aton("0.0.0.0")),
-        )
-        rx.settimeout(timeout_s)
-        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
-        tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
-        tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 1)
+        rx = HostUdpMulticastBus(channel=group, port=port, fd=False)
+        tx = HostUdpMulticastBus(channel=group, port=port, fd=False)
         token = os.urandom(8)
-        tx.sendto(token, (group, port))
-        while True:
-            data, _ = rx.recvfrom(64)
-            if data == token:
+        tx.send(can.Message(arbitration_id=0x7FF, data=token, is_extended_id=False))
+        deadline = time.monotonic() + timeout_s
+        while (left := deadline - time.monotonic()) > 0:
+            msg = rx.recv(left)
+            if msg is not None and bytes(msg.data) == token:
                 return None
-    except TimeoutError:
-        return "a multicast datagram did not loop back (no multicast route: try `ip route add 239.0.0.0/8 dev lo`)"
-    except OSError as exc:
-        return f"multicast is not usable here ({exc})"
+        return "a multicast datagram on the loopback interface did not come back (IP multicast on lo disabled?)"
+    except (OSError, can.CanError) as exc:
+        return f"multicast on the loopback interface is not usable here ({exc})"
     finally:
-        for s in (rx, tx):
-            if s is not None:
-                s.close()
+        for b in (rx, tx):
+            if b is not None:
+                b.shutdown()
 
 
 def _channels(interface: str, names: Sequence[str], run_id: int, can_links: Sequence[str]) -> dict[str, str]:

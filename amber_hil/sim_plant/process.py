@@ -102,8 +102,8 @@ def open_buses(spec: BusSpec, can_config: CanConfig) -> dict[str, can.BusABC]:
                 buses[ch.name] = bus_io.open_bus(ch, spec.interface, spec.namespace)
             elif spec.interface == "udp_multicast":
                 group, _, port = alias.partition(":")
-                kwargs: dict[str, Any] = {"port": int(port)} if port else ({"port": spec.port} if spec.port else {})
-                buses[ch.name] = can.Bus(interface="udp_multicast", channel=group, fd=ch.fd, **kwargs)
+                port_number = int(port) if port else (spec.port or bus_io.UDP_PORT_BASE)
+                buses[ch.name] = bus_io.HostUdpMulticastBus(channel=group, port=port_number, fd=ch.fd)
             else:
                 buses[ch.name] = bus_io.open_bus(dataclasses.replace(ch, name=alias), spec.interface, spec.namespace)
     except (OSError, can.CanError, ValueError, ImportError) as exc:
