@@ -80,6 +80,7 @@ class HostUdpMulticastBus(UdpMulticastBus):
         BusABC.__init__(self, channel, **kwargs)
         self._multicast = _LoopbackMulticast(channel, port, 0)
         self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
+        self.channel_info = f"{channel}:{port} on lo"
 
     @property
     def socket(self) -> socket.socket:
