@@ -59,6 +59,9 @@ POSITION_SLACK_RAD = 0.005  # encoder noise and quantisation on top of the speed
 ECHO_DUE_MAX = 4
 COMMAND_ECHO_DUE_MAX = 64
 EMCY_LOG_MAX = 64  # EMCYs kept with their payload for the summary (all are counted)
+# Statusword bits 0-6 -> whether they code a CiA 402 state (bit 4, voltage enabled, is free): a table
+# lookup per frame instead of the pattern search.
+_STATE_CODED = tuple(cia402.decode_statusword(bits) is not State.UNKNOWN for bits in range(0x80))
 
 
 @dataclass
@@ -104,8 +107,6 @@ class _Drive:
         "scaling",
         "rx",
         "tx",
-        "cand",
-        "part_slots",
         "word_part",
         "position_part",
         "jump_counts_per_s",
@@ -142,12 +143,9 @@ class _Drive:
             self.full = 1
         self.rx = cia402.PdoValues()  # the accepted feedback (only checked values land here)
         self.tx = cia402.PdoValues()
-        self.cand = cia402.PdoValues()  # a TPDO being checked
-        self.part_slots: tuple[tuple[str, ...], ...] = ()
         self.word_part = self.position_part = -1
         self.jump_counts_per_s = self.slack_counts = 0.0
         if self.cia:
-            self.part_slots = self.frames.tpdo_slots
             self.word_part = self.frames.tpdo_part_of(cia402.STATUSWORD)
             self.position_part = self.frames.tpdo_part_of(cia402.POSITION_ACTUAL)
             if velocity_limit is not None:
@@ -635,30 +633,31 @@ class ActuatorBus:
                 )
 
     def _take_tpdo(self, c: ChannelCounters, d: _Drive, part: int, data) -> None:
-        """Check one TPDO of an open window (module docstring) and, if plausible, take it."""
-        cand = d.cand
-        d.frames.decode_tpdo(part, data, cand)
-        fb = self.feedback
-        if part == d.word_part and cia402.decode_statusword(cand.word) is State.UNKNOWN:
+        """Check one TPDO of an open window (module docstring) and, if plausible, take it. Decoded in
+        place; a rejected frame's statusword and position are put back (the only values used before
+        the window completes, which takes an accepted frame of the same part)."""
+        rx = d.rx
+        word, position = rx.word, rx.position
+        d.frames.decode_tpdo(part, data, rx)
+        if part == d.word_part and not _STATE_CODED[rx.word & 0x7F]:
             c.bad_statusword += 1
-            fb.rejected[d.index] += 1
+            self.feedback.rejected[d.index] += 1
+            rx.word, rx.position = word, position
             return
         now = self.clock()
         if part == d.position_part:
-            if d.have_position and d.jump_counts_per_s > 0.0:
-                dt = (fb.cycle - d.position_cycle) * self._period
+            cycle = self.feedback.cycle
+            if d.have_position:
+                dt = (cycle - d.position_cycle) * self._period
                 waited = now - d.position_time
-                allowed = d.jump_counts_per_s * (waited if waited > dt else dt) + d.slack_counts
-                if abs(cand.position - d.rx.position) > allowed:
+                if abs(rx.position - position) > d.jump_counts_per_s * (waited if waited > dt else dt) + d.slack_counts:
                     c.position_jump += 1
-                    fb.rejected[d.index] += 1
+                    self.feedback.rejected[d.index] += 1
+                    rx.word, rx.position = word, position
                     return
-            d.have_position = True
-            d.position_cycle = fb.cycle
+            d.have_position = d.jump_counts_per_s > 0.0  # no speed bound given: never checked
+            d.position_cycle = cycle
             d.position_time = now
-        rx = d.rx
-        for slot in d.part_slots[part]:
-            setattr(rx, slot, getattr(cand, slot))
         c.feedback += 1
         d.received |= 1 << part
         if d.received == d.full:

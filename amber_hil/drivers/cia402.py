@@ -261,8 +261,6 @@ class Cia402Frames:
         self.rpdo_sizes = self._tx_master.sizes
         self.n_tpdo = len(self.tpdo_ids)
         self.n_rpdo = len(self.rpdo_ids)
-        # Per TPDO part: the `PdoValues` slots it carries (word, position, velocity, torque).
-        self.tpdo_slots = self._tx_device._slots
 
     def tpdo_part_of(self, fld: PdoField) -> int:
         """Which TPDO part carries an object (-1: none)."""

@@ -253,7 +253,7 @@ def _enabled(rig, **kw):
     cfg, master, dev, buses = rig(**kw)
     master.enable()
     for _ in range(5):
-        cycle(master, dev)
+        _cycle_with(master, dev, "can0", [])
     assert master.all_enabled
     return cfg, master, dev
 
@@ -268,11 +268,13 @@ def _tpdo(dev, i, word=None, position=None):
 
 
 def _cycle_with(master, dev, channel, frames, wait_s=0.005):
-    """One cycle in which `frames` reach the master before the drives' own answers."""
+    """One cycle in which `frames` reach the master before the drives' own answers. Everything is
+    queued before the master looks (`drain`), so a busy machine cannot make a frame late."""
     master.send_sync()
     for m in frames:
         dev.send(channel, m)
     dev.service()
+    master.drain()
     fb = master.collect(time.monotonic() + wait_s)
     master.send_setpoints(fb.position.copy(), np.zeros(6), np.zeros(6))
     dev.service()
@@ -330,12 +332,12 @@ def test_an_nmt_or_sync_the_master_did_not_send_is_an_intrusion_with_a_reason(ri
     _, master, dev = _enabled(rig)
     assert master.intrusion is None and master.counters["can0"].echo == 0
     dev.send("can1", can.Message(arbitration_id=0x000, data=b"\x02\x00", is_fd=True, is_extended_id=False))
-    cycle(master, dev)
+    _cycle_with(master, dev, "can0", [])
     c = master.counters["can1"]
     assert c.foreign_nmt == 1 and c.foreign_sync == 0
     assert master.intrusion == "an NMT stop (0x02) to every node on can1 that this master did not send"
     dev.send("can0", can.Message(arbitration_id=0x080, data=b"", is_fd=True, is_extended_id=False))
-    cycle(master, dev)
+    _cycle_with(master, dev, "can0", [])
     assert master.counters["can0"].foreign_sync == 1
     assert master.intrusion.startswith("an NMT stop")  # the first intrusion is the reason
 
@@ -388,7 +390,7 @@ def test_every_emcy_is_counted_logged_and_the_imu_s_too(rig):
         "can0",
         can.Message(arbitration_id=0x081, data=cia402.encode_emcy(0x8611, 0x20), is_fd=True, is_extended_id=False),
     )
-    fb = cycle(master, dev)
+    fb = _cycle_with(master, dev, "can0", [])
     assert fb.imu_emcy_count == 1 and fb.imu_emcy_code == 0x5000 and master.imu_emcy_code == 0x5000
     assert fb.emcy_count[0] == 1 and fb.emcy_code[0] == 0x8611
     assert sum(master.counters[n].emcy for n in master.channel_names) == 2
@@ -413,7 +415,7 @@ def test_a_command_to_a_drive_the_master_did_not_send_is_an_intrusion(rig):
     _, master, dev = _enabled(rig)
     dev.send("can0", can.Message(arbitration_id=0x202, data=bytes(12), is_fd=True, is_extended_id=False))
     dev.send("can0", can.Message(arbitration_id=0x601, data=bytes(8), is_fd=True, is_extended_id=False))
-    cycle(master, dev)
+    _cycle_with(master, dev, "can0", [])
     assert master.counters["can0"].foreign_command == 2
     assert master.intrusion.startswith(
         "an RPDO1 of left_knee (node 2) (COB-ID 0x202) on can0 that this master did not send"
