@@ -11,7 +11,19 @@ PACKAGE = Path(__file__).resolve().parents[1] / "amber_hil"
 
 # package -> the project packages it must never import
 FORBIDDEN = {
-    "robot": {"drivers", "controller", "sim_plant", "loop", "telemetry", "ops", "cli", "bench", "config", "schema"},
+    "robot": {
+        "drivers",
+        "controller",
+        "sim_plant",
+        "loop",
+        "telemetry",
+        "ops",
+        "cli",
+        "bench",
+        "config",
+        "schema",
+        "analysis",
+    },
     # the schema is a leaf too: every layer reads its own tables' types from it
     "schema": {
         "robot",
@@ -26,10 +38,11 @@ FORBIDDEN = {
         "config",
         "estimator",
         "closed_loop",
+        "analysis",
     },
-    "controller": {"drivers", "sim_plant", "loop", "telemetry", "ops", "cli", "bench"},
-    "sim_plant": {"controller", "loop", "telemetry", "ops", "cli", "bench"},
-    "drivers": {"controller", "sim_plant", "loop", "telemetry", "ops", "cli", "bench"},
+    "controller": {"analysis", "drivers", "sim_plant", "loop", "telemetry", "ops", "cli", "bench"},
+    "sim_plant": {"analysis", "controller", "loop", "telemetry", "ops", "cli", "bench"},
+    "drivers": {"analysis", "controller", "sim_plant", "loop", "telemetry", "ops", "cli", "bench"},
 }
 
 

@@ -90,6 +90,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of noise and frame loss")
     p.add_argument("--duration", type=float, default=None, help="stop after this many simulated seconds")
     p.add_argument("--summary", type=Path, default=None, help="write the summary as JSON here")
+    p.add_argument(
+        "--trace",
+        type=Path,
+        default=None,
+        metavar="PATH.npz",
+        help="record the robot's truth every cycle (floor forces per foot, loaded feet, COM) and write it "
+        "here when the plant stops (`amber-hil plot` reads it)",
+    )
     d = p.add_argument_group("disturbances")
     d.add_argument(
         "--push",
@@ -273,6 +281,7 @@ def handle(args: argparse.Namespace) -> int:
             seed=args.seed,
             rate_hz=args.rate,
             duration_s=args.duration,
+            trace_path=args.trace,
         )
         on = ", ".join(f"{k}={b.channel_info}" for k, b in buses.items())
         print(

@@ -31,7 +31,12 @@ class PlantStartError(RuntimeError):
 
 
 def plant_argv(
-    options: RunOptions, interface: str, namespace: str, rate_hz: float, summary_path: Path | None = None
+    options: RunOptions,
+    interface: str,
+    namespace: str,
+    rate_hz: float,
+    summary_path: Path | None = None,
+    trace_path: Path | None = None,
 ) -> list[str]:
     d = options.disturbances
     argv = [
@@ -48,6 +53,8 @@ def plant_argv(
     ]
     if summary_path is not None:
         argv += ["--summary", str(summary_path)]
+    if trace_path is not None:
+        argv += ["--trace", str(trace_path)]
     if options.config is not None:
         argv += ["--config", str(options.config)]
     if options.plant_file is not None:
@@ -93,6 +100,7 @@ class PlantThread:
             drive_config=built["drives"],
             seed=args.seed,
             rate_hz=args.rate,
+            trace_path=args.trace,
         )
         self.description = "plant thread (in-process virtual bus)"
 
@@ -195,8 +203,10 @@ class PlantSubprocess:
         return summary
 
 
-def make_plant(options: RunOptions, interface: str, namespace: str, rate_hz: float):
-    """A plant for this run: a thread on the virtual bus, a subprocess otherwise."""
+def make_plant(options: RunOptions, interface: str, namespace: str, rate_hz: float, trace_path: Path | None = None):
+    """A plant for this run: a thread on the virtual bus, a subprocess otherwise. `trace_path`: where
+    the plant writes its truth per cycle (sim_plant.trace) when it stops."""
+    argv = plant_argv(options, interface, namespace, rate_hz, trace_path=trace_path)
     if interface == "virtual":  # the thread's summary comes back as a value: no file is written
-        return PlantThread(plant_argv(options, interface, namespace, rate_hz))
-    return PlantSubprocess(plant_argv(options, interface, namespace, rate_hz))
+        return PlantThread(argv)
+    return PlantSubprocess(argv)

@@ -30,6 +30,9 @@ from amber_hil.loop.runs import new_run_folder, prune_runs
 from amber_hil.loop.summary import RunSummary, format_table, write_summary
 
 RUNS_DIR = Path("runs")
+# Beside the .rrd segments of a recording folder: the run's summary and the plant's truth per cycle.
+RUN_SUMMARY = "summary.json"
+PLANT_TRACE = "plant_trace.npz"
 
 
 def _say(text: str) -> None:
@@ -120,6 +123,8 @@ class Session:
             duration_s=o.duration_s if o.walking else o.static_duration_s,
             disturbances=o.disturbances.as_dict() if o.plant else {},
         )
+        mpc = app.file.mpc  # what `amber-hil plot` needs to put the plan's first sample at its time
+        summary.extra["mpc"] = {"dt_s": mpc.dt, "terminal_constraints": mpc.terminal_constraints}
         loop, parts = self._build(app, summary, namespace, interface)
         plant = None
         plant_summary: dict[str, Any] | None = None
@@ -134,7 +139,8 @@ class Session:
             if o.plant and not self.stop_request.is_set():
                 from amber_hil.loop.plant_runner import make_plant
 
-                plant = make_plant(o, interface, namespace, app.rate_hz)
+                trace = None if o.rrd is None else Path(o.rrd) / PLANT_TRACE
+                plant = make_plant(o, interface, namespace, app.rate_hz, trace)
                 if self.on_plant is not None:
                     self.on_plant(plant)
                 plant.start()
@@ -173,6 +179,8 @@ class Session:
         self.summary_dict = result
         if o.summary is not None:
             write_summary(o.summary, result)
+        if o.rrd is not None and Path(o.rrd).is_dir():  # the recording folder: `amber-hil plot` reads both
+            write_summary(Path(o.rrd) / RUN_SUMMARY, result)
         print(format_table(result))
         return 0 if result["ok"] else 1
 

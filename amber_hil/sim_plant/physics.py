@@ -179,6 +179,11 @@ class MujocoPlant:
     def fallen(self) -> bool:
         return self.monitor.fall is not None
 
+    @property
+    def sole_sites(self) -> tuple[int, ...]:
+        """MuJoCo site ids of the sole points (left, right): `data.site_xpos[id]` is where each is."""
+        return tuple(self._sole_sites)
+
     def cop(self, side: str) -> float:
         """World x of `side`'s centre of pressure at the last step (nan when the foot is not loaded)."""
         return self.monitor.cop_x[SIDES.index(side)]

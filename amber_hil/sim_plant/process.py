@@ -30,11 +30,13 @@ Frames with unknown IDs or wrong lengths are counted, never fatal; a failed send
 Public API: `BusSpec(interface, channels={}, port=None, namespace="")`,
 `open_buses(spec, can_config) -> dict[str, Bus]`,
 `PlantProcess(robot, can_config, buses, mode="lockstep", plant=None, drive_config=None, seed=0,
-rate_hz=None, q0=None, duration_s=None)` (`plant`: a `schema.plant.PlantFile`, default the
+rate_hz=None, q0=None, duration_s=None, trace_path=None)` (`plant`: a `schema.plant.PlantFile`, default the
 default profile; `drive_config`: default its [drives] table; `q0`: default the plant file's start)
 with `.run(stop_event=None) -> dict` (blocking),
 `.start()` / `.stop(timeout=5.0) -> dict` (as a thread), `.summary() -> dict`, `.plant`, `.bank`,
 `.t`, `.cycles`, `.cycles_served`, `.done` (threading.Event set when the loop has ended), `.error`.
+With `trace_path` the plant records its truth every cycle (`sim_plant.trace`) and writes it there
+as .npz when the run ends (before `done` is set).
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ import threading
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import can
@@ -57,6 +60,7 @@ from amber_hil.schema.plant_drives import PlantDrives
 from amber_hil.sim_plant.drives import DriveBank
 from amber_hil.sim_plant.physics import MujocoPlant
 from amber_hil.sim_plant.profile import load_plant_file
+from amber_hil.sim_plant.trace import PlantTrace
 
 MODES = ("lockstep", "realtime")
 INTERFACES = ("socketcan", "virtual", "udp_multicast")
@@ -129,6 +133,7 @@ class PlantProcess:
         rate_hz: float | None = None,
         q0: np.ndarray | None = None,
         duration_s: float | None = None,
+        trace_path: Path | str | None = None,
     ) -> None:
         if mode not in MODES:
             raise PlantProcessError(f"--mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -168,6 +173,12 @@ class PlantProcess:
         self._thread: threading.Thread | None = None
         self._out: list[tuple[str, can.Message]] = []
         self._step_times = np.zeros(_STEP_TIMES_KEPT)  # ring buffer, written in place every cycle
+        # The robot's truth per cycle for `amber-hil plot` (sim_plant.trace), written when the run ends.
+        self.trace_path = None if trace_path is None else Path(trace_path)
+        self.trace = PlantTrace() if trace_path is not None else None
+        self.trace_error: str | None = None
+        if self.trace is not None:
+            self.trace.record(self.plant)
         self.bank.set_plant_state(self.plant.q, self.plant.v, self.plant.torso_pitch, self.plant.torso_pitch_rate)
 
     # ------------------------------------------------------------------------------- control
@@ -205,6 +216,11 @@ class PlantProcess:
             self.wall_time_s = time.perf_counter() - start - self.held_wall_s
             if self.stopped_by == "running":
                 self.stopped_by = "stop"
+            if self.trace is not None:
+                try:
+                    self.trace.save(self.trace_path)
+                except OSError as exc:  # the run's result stands; the summary says the trace is missing
+                    self.trace_error = f"could not write the plant trace {self.trace_path}: {exc}"
             self.done.set()
         return self.summary()
 
@@ -229,6 +245,8 @@ class PlantProcess:
         self.t = self.cycles * self.period
         p = self.plant
         self.bank.set_plant_state(p.q, p.v, p.torso_pitch, p.torso_pitch_rate)
+        if self.trace is not None:
+            self.trace.record(p)
 
     def _finished(self) -> bool:
         if self.duration_s is not None and self.t >= self.duration_s - 1e-12:
@@ -365,6 +383,8 @@ class PlantProcess:
             "step_us_p99": float(np.percentile(steps, 99) * 1e6),
             "late_periods": self.late_periods,
             "held_wall_s": self.held_wall_s,
+            "trace": None if self.trace_path is None else str(self.trace_path),
+            "trace_error": self.trace_error,
             "fell": p.fallen,
             "fall": None if p.fall is None else {"reason": p.fall.reason, "t": p.fall.t},
             "state": {

@@ -128,7 +128,15 @@ def snapshot_fields(joint_names: Sequence[str], channel_names: Sequence[str], ho
             "support-polygon bounds (lower, upper)",
             (Series("zmp/bounds", 0, 2, ("lower", "upper")),),
         ),
-        Field("com_plan", "f8", (horizon,), "m", "MPC COM x plan over the horizon (drawn as world/mpc/com_plan)"),
+        Field(
+            "com_plan",
+            "f8",
+            (horizon,),
+            "m",
+            "MPC COM x plan over the horizon (drawn as world/mpc/com_plan; its first sample, one MPC "
+            "sample time ahead, also as the series com/planned)",
+            (Series("com/planned", 0, 1, ("planned",)),),
+        ),
         Field("zmp_plan", "f8", (horizon,), "m", "MPC ZMP plan over the horizon (drawn as world/mpc/zmp_plan)"),
         Field("clf_v", "f8", (), "1", "CLF value V", (Series("clf/V", 0, 1, ("V",)),)),
         Field("clf_delta", "f8", (), "1", "CLF relaxation delta", (Series("clf/delta", 0, 1, ("delta",)),)),
