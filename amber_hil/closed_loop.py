@@ -27,6 +27,7 @@ from amber_hil.robot.description import SIDES, RobotDescription
 from amber_hil.schema.plant import PlantFile
 from amber_hil.sim_plant.physics import MujocoPlant
 from amber_hil.sim_plant.profile import load_plant_file
+from amber_hil.sim_plant.trace import PlantTrace
 
 
 @dataclass
@@ -166,6 +167,14 @@ def walk(
         rec["torque"] = np.zeros((n_ticks, 6))
         rec["q"] = np.zeros((n_ticks, robot.nq))
         rec["contact"] = np.zeros((n_ticks, 2), dtype=bool)
+        # For the paper's comparisons (amber_hil.analysis.paper): the QP's own forces, the bounds and the
+        # plan's first samples; the plant's truth per tick comes from sim_plant.trace.
+        rec["force_qp"] = np.zeros((n_ticks, 6))
+        rec["zmp_bounds"] = np.zeros((n_ticks, 2))
+        rec["com_plan0"] = np.full(n_ticks, np.nan)
+        rec["zmp_plan0"] = np.full(n_ticks, np.nan)
+        rec["fallback"] = np.zeros(n_ticks, dtype=bool)
+        truth = PlantTrace()
     recorded: dict[str, np.ndarray] = {}
     record_set = set(record_qp_ticks)
     k = 0
@@ -194,6 +203,13 @@ def walk(
             rec["torque"][k] = result.torque
             rec["q"][k] = state.q
             rec["contact"][k] = state.contact
+            rec["force_qp"][k] = result.contact_force
+            rec["zmp_bounds"][k] = result.zmp_bounds
+            if len(result.com_plan):
+                rec["com_plan0"][k] = result.com_plan[0]
+                rec["zmp_plan0"][k] = result.zmp_plan[0]
+            rec["fallback"][k] = result.fallback
+            truth.record(plant)
         if plant.fallen:
             break
     ticks = k + 1
@@ -204,6 +220,7 @@ def walk(
     fall = plant.fall
     if trace:
         rec = {key: v[:ticks] for key, v in rec.items()}
+        rec.update({f"plant_{key}": v for key, v in truth.arrays().items()})
     return WalkResult(
         controller=controller_name,
         steps_commanded=steps,

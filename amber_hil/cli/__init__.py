@@ -12,7 +12,7 @@ import importlib
 import sys
 
 # Sub-command modules, in the order `--help` lists them.
-COMMANDS = ("sim", "plant", "run", "ctl", "can", "config", "bench", "plot")
+COMMANDS = ("sim", "plant", "run", "ctl", "can", "config", "bench", "plot", "paper")
 
 
 def build_parser() -> argparse.ArgumentParser:
