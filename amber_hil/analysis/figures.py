@@ -3,7 +3,8 @@
 `plot_run(run, out_dir) -> list[Figure]` writes
 - `zmp.png`: the ZMP over time — from the plant's floor forces (the truth), as the loop estimates it
   from the drives' torques, and as the MPC plans it — between the support-polygon bounds (eq. 1);
-- `joints.png`: joint tracking, q (estimated) against the setpoint q_d, all six joints;
+- `joints.png`: joint tracking, q (estimated) against the drive's setpoint q_d, all six joints (in
+  the default setpoint mode q_d also carries u*, through the drive's PD law: controller.setpoints);
 - `torques.png`: joint torques, the QP's u* and the drives' report, against the ±limit;
 - `grf.png`: ground reaction forces per foot (Fx, Fz, τy): the plant's and the loop's estimate;
 - `com.png`: COM x planned (the plan's first sample, drawn at its time t + ΔT) against actual (the
@@ -153,7 +154,7 @@ def plot_joints(run: RunData, out: Path) -> Figure:
     def draw(ax, j):
         if "q_desired" in s:
             t, qd = s["q_desired"]
-            ax.plot(t, qd[:, j], color=_PLAN, lw=1.1, ls="--", label="desired q_d")
+            ax.plot(t, qd[:, j], color=_PLAN, lw=1.1, ls="--", label="drive setpoint q_d")
         t, q = s["q"]
         ax.plot(t, q[:, j], color=_TRUTH, lw=1.0, label="actual q")
 
