@@ -37,6 +37,10 @@ VARIANTS = (
     ("sequential", True),
     ("sequential", False),
 )
+# §IV's third adjustment, checked on its own: the unified QP (no terminal constraints) with the
+# post-impact COM velocity fed back to the planner as measured.
+IMPACT_FED_BACK = "unified, post-impact COM velocity fed back"
+IMPACT_CHANGES = {"post_impact_com_velocity_zeroing": False}
 # Two runs "are similar" (§IV: "the derived joint angle trajectories and ZMP patterns are similar")
 # when their ZMP differs by less than this RMS over the walk, and their joint angles likewise.
 SIMILAR_ZMP_M = 0.01
@@ -141,11 +145,21 @@ def measure(result, mpc_dt_s: float, wall_s: float, terminal: bool) -> Metrics:
     )
 
 
-def run_variant(controller: str, terminal: bool, steps: int, plant: str, config_path: Path | None) -> Run:
+def run_variant(
+    controller: str,
+    terminal: bool,
+    steps: int,
+    plant: str,
+    config_path: Path | None,
+    qp_changes: dict[str, Any] | None = None,
+) -> Run:
+    """One walk; `qp_changes` replace fields of the robot file's [controller] table for this run."""
     from amber_hil.closed_loop import walk
     from amber_hil.config import load_app_config
 
     app = load_app_config(config_path, terminal_constraints=terminal)
+    if qp_changes:
+        app = app.with_tables(controller=app.file.controller.updated(**qp_changes))
     t0 = time.perf_counter()
     result = walk(controller, steps=steps, config=app.controller_config(), plant=plant, robot=app.robot, trace=True)
     wall = time.perf_counter() - t0
@@ -230,6 +244,22 @@ def claims(runs: dict[str, Run]) -> list[dict[str, Any]]:
             "rule": "every commanded step landed, no fall",
         }
     )
+    if IMPACT_FED_BACK in runs:
+        fed = runs[IMPACT_FED_BACK].metrics
+        worse = (fed.fell and not b.fell) or fed.com_tracking_rms_m > 2.0 * b.com_tracking_rms_m
+        out.append(
+            {
+                "claim": "Feeding the post-impact COM velocity back to the planner makes the planned COM diverge; "
+                "the planner must see the COM as free of the impact (§IV).",
+                "measured": f"fed back: {fed.steps_landed} of {fed.steps_commanded} steps, "
+                + (f"fell at {fed.fall_time_s:.2f} s" if fed.fell else "no fall")
+                + f", COM tracking RMS {fed.com_tracking_rms_m * 1e3:.2f} mm, QP failures {fed.qp_failures}; "
+                f"impact removed: COM tracking RMS {b.com_tracking_rms_m * 1e3:.2f} mm",
+                "reproduces": bool(worse),
+                "rule": "fed back falls where the default walks, or its COM tracking error is more than twice the "
+                "default's",
+            }
+        )
     return out
 
 
@@ -283,5 +313,5 @@ def write_tables(runs: dict[str, Run], found: list[dict[str, Any]], out: Path, s
     out.mkdir(parents=True, exist_ok=True)
     text = ", ".join(f"{k} {v}" for k, v in setting.items())
     (out / "paper.md").write_text(markdown(runs, found, text))
-    data = {"setting": setting, "runs": [asdict(r.metrics) for r in runs.values()], "claims": found}
+    data = {"setting": setting, "runs": [{"name": name, **asdict(r.metrics)} for name, r in runs.items()], "claims": found}
     (out / "paper.json").write_text(json.dumps(_jsonable(data), indent=2, allow_nan=False) + "\n")

@@ -1,7 +1,8 @@
 """`amber-hil paper [--quick] [--out DIR]`: the paper's §IV comparisons on one walk, measured and drawn.
 
 Runs the unified QP and the sequential baseline, each with and without the MPC's terminal
-constraints, in the in-process lockstep loop on the same gait (TABLE I), and writes to DIR (default
+constraints, and the unified QP with the post-impact COM velocity fed back to the planner, in the
+in-process lockstep loop on the same gait (TABLE I), and writes to DIR (default
 runs/paper): paper.md and paper.json (the table and, per claim of §IV, whether it reproduces, with
 the numbers) and the figures fig3_zmp_joints.png, fig4_torques.png, fig5_grf.png,
 sequential_torques.png. What is measured and how: amber_hil.analysis.paper.
@@ -39,6 +40,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=handle)
 
 
+def _say_done(m) -> None:
+    print(
+        f"amber-hil paper:   {m.steps_landed}/{m.steps_commanded} steps"
+        + (f", FELL at {m.fall_time_s:.2f} s" if m.fell else "")
+        + f", {m.wall_s:.0f} s",
+        file=sys.stderr,
+        flush=True,
+    )
+
+
 def handle(args: argparse.Namespace) -> int:
     steps = args.steps if args.steps is not None else (QUICK_STEPS if args.quick else FULL_STEPS)
     if not 1 <= steps <= 1000:
@@ -57,14 +68,11 @@ def handle(args: argparse.Namespace) -> int:
         name = paper.label(controller, terminal)
         print(f"amber-hil paper: {name}, {steps} steps on the {args.plant} plant ...", file=sys.stderr, flush=True)
         runs[name] = r = paper.run_variant(controller, terminal, steps, args.plant, args.config)
-        m = r.metrics
-        print(
-            f"amber-hil paper:   {m.steps_landed}/{m.steps_commanded} steps"
-            + (f", FELL at {m.fall_time_s:.2f} s" if m.fell else "")
-            + f", {m.wall_s:.0f} s",
-            file=sys.stderr,
-            flush=True,
-        )
+        _say_done(r.metrics)
+    name = paper.IMPACT_FED_BACK
+    print(f"amber-hil paper: {name}, {steps} steps on the {args.plant} plant ...", file=sys.stderr, flush=True)
+    runs[name] = r = paper.run_variant("unified", False, steps, args.plant, args.config, paper.IMPACT_CHANGES)
+    _say_done(r.metrics)
     found = paper.claims(runs)
     setting = {
         "steps": steps,

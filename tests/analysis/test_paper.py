@@ -88,6 +88,12 @@ def test_the_claims_say_yes_only_when_the_numbers_do():
     found = paper.claims(runs)
     assert [c["reproduces"] for c in found] == [True, True, True, False]
     assert "fell at 0.50 s" in found[3]["measured"]
+    # the impact fed back: a fall where the default walks reproduces §IV's third adjustment
+    runs[paper.IMPACT_FED_BACK] = _run(smooth, fell=True, fall_time_s=0.7)
+    found = paper.claims(runs)
+    assert len(found) == 5 and found[4]["reproduces"] is True and "fell at 0.70 s" in found[4]["measured"]
+    runs[paper.IMPACT_FED_BACK] = _run(smooth)
+    assert paper.claims(runs)[4]["reproduces"] is False  # same tracking, no fall: not reproduced
     # the same chattering on both sides: not reproduced
     runs[paper.label("unified", False)] = _run(rough, force_chatter=10.0)
     assert paper.claims(runs)[0]["reproduces"] is False
@@ -99,12 +105,14 @@ def test_the_command_writes_the_table_the_claims_and_the_figures(tmp_path):
     r = subprocess.run([*CLI, "paper", "--steps", "1", "--out", str(out)], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stdout + r.stderr
     data = json.loads((out / "paper.json").read_text())
-    assert [(x["controller"], x["terminal_constraints"]) for x in data["runs"]] == list(paper.VARIANTS)
+    names = [paper.label(c, tc) for c, tc in paper.VARIANTS] + [paper.IMPACT_FED_BACK]
+    assert [x["name"] for x in data["runs"]] == names
+    assert [(x["controller"], x["terminal_constraints"]) for x in data["runs"][:4]] == list(paper.VARIANTS)
     for x in data["runs"]:
         assert x["steps_commanded"] == 1 and x["torque_limit_nm"] == 30.0
         assert x["torque_tv_nm_per_s"] > 0 and x["torque_step_rms_nm"] > 0 and 0 < x["torque_max_nm"] <= 30.0
         assert x["zmp_tracking_rms_m"] is not None and x["com_tracking_rms_m"] is not None
-    assert len(data["claims"]) == 4 and all(isinstance(c["reproduces"], bool) for c in data["claims"])
+    assert len(data["claims"]) == 5 and all(isinstance(c["reproduces"], bool) for c in data["claims"])
     md = (out / "paper.md").read_text()
     assert md.count("\n| unified, with terminal constraints |") == 1 and "reproduces?" in md and md in r.stdout
     rows = [line for line in md.splitlines() if line.startswith("| ")]
