@@ -47,6 +47,7 @@ def _ink(png) -> float:
     return float(np.mean(np.any(img < 0.97, axis=-1)))
 
 
+@pytest.mark.slow
 def test_the_recording_folder_holds_the_summary_and_the_plants_truth(recording):
     rrd, summary_path = recording
     summary = json.loads((rrd / RUN_SUMMARY).read_text())
@@ -69,6 +70,7 @@ def test_the_recording_folder_holds_the_summary_and_the_plants_truth(recording):
     assert np.max(np.abs(x_p - x_e[stand])) < 0.02
 
 
+@pytest.mark.slow
 def test_plot_writes_every_figure_with_axes_and_lines(recording, tmp_path):
     rrd, _ = recording
     out = tmp_path / "figs"
@@ -91,6 +93,7 @@ def test_plot_writes_every_figure_with_axes_and_lines(recording, tmp_path):
     assert len(figures["grf.png"].axes) == 6 and all(n == 2 for _, n in figures["grf.png"].axes)
 
 
+@pytest.mark.slow
 def test_plot_takes_the_summary_json_and_defaults_into_the_recording(recording):
     rrd, summary = recording
     r = subprocess.run([*CLI, "plot", str(summary)], capture_output=True, text=True, timeout=600, cwd=summary.parent)
