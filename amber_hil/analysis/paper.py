@@ -313,5 +313,6 @@ def write_tables(runs: dict[str, Run], found: list[dict[str, Any]], out: Path, s
     out.mkdir(parents=True, exist_ok=True)
     text = ", ".join(f"{k} {v}" for k, v in setting.items())
     (out / "paper.md").write_text(markdown(runs, found, text))
-    data = {"setting": setting, "runs": [{"name": name, **asdict(r.metrics)} for name, r in runs.items()], "claims": found}
+    named = [{"name": name, **asdict(r.metrics)} for name, r in runs.items()]
+    data = {"setting": setting, "runs": named, "claims": found}
     (out / "paper.json").write_text(json.dumps(_jsonable(data), indent=2, allow_nan=False) + "\n")
