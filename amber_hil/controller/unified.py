@@ -51,6 +51,7 @@ import scipy.sparse as sp
 
 from amber_hil.controller.clf import RapidClf
 from amber_hil.controller.config import ControllerConfig
+from amber_hil.controller.disturbance import OutputDisturbanceObserver
 from amber_hil.controller.gait import GaitSchedule
 from amber_hil.controller.lip_mpc import LipMpc
 from amber_hil.controller.outputs import (
@@ -268,6 +269,14 @@ class ClfQpController:
         self.clf = RapidClf(
             self.outputs.n, config.clf.epsilon, config.clf.q_position, config.clf.q_velocity, config.clf.rate_scale
         )
+        self.disturbance = OutputDisturbanceObserver(
+            self.outputs.n, self.dt, qp.disturbance_time_constant_s, qp.disturbance_limit
+        )
+        # Rows that learn a disturbance: the torso's, and the swing foot's in flight (controller.disturbance)
+        self._dob_eligible = np.zeros(self.outputs.n, dtype=bool)
+        self._dob_eligible[[self.outputs.row_com_z, self.outputs.row_pitch]] = True
+        self._dob_rows = np.zeros(self.outputs.n, dtype=bool)
+        self._Lf2_model = np.zeros(self.outputs.n)
         self.swing = SwingTrajectory(SwingProfile(config.gait.stride_height, qp.touchdown_depth, qp.swing_x_fraction))
         self.mpc = LipMpc(config.mpc, solver=qp.solver)  # its own QP is used by the sequential baseline
         self.N = config.mpc.n
@@ -343,6 +352,7 @@ class ClfQpController:
         self._impact_t = -INF
         self._prev_contact = np.array(state.contact, dtype=bool)
         self._prev_com_v = self.terms.com_velocity[0]
+        self.disturbance.reset()
         self.faulted = False
 
     # ------------------------------------------------------------------------------ the tick
@@ -355,6 +365,7 @@ class ClfQpController:
         phase = self.schedule.phase(t)
         compute_terms(self.robot, self.data, state.q, state.v, self.terms)
         swing_side = self._domain(phase, state)
+        contact_changed = bool(state.contact[0] != self._prev_contact[0] or state.contact[1] != self._prev_contact[1])
         self._impact_bookkeeping(state, t)
         self.outputs.com_x_desired[:] = 0.0
         horizon = self.schedule.horizon(t, self.horizon)
@@ -367,6 +378,12 @@ class ClfQpController:
         self.outputs.evaluate(self.terms, state.q, state.v, swing_side, self.swing)
         self.dyn.update(self.terms)
         self.outputs.affine(self.dyn)
+        # the swing foot's rows learn only while it flies (on the ground they would learn its reaction)
+        self._dob_eligible[self.outputs.row_swing] = swing_side is not None and self._lifted and not self._landed
+        np.logical_and(self.outputs.active, self._dob_eligible, out=self._dob_rows)
+        self.disturbance.update(self.outputs.dy, self._dob_rows, contact_changed)
+        self._Lf2_model[:] = self.outputs.Lf2
+        self.disturbance.correct(self.outputs.Lf2)
         self.clf.evaluate(self.outputs.y, self.outputs.dy)
         self._fill(self.problem, horizon)
         sol = self.problem.solve()
@@ -399,6 +416,7 @@ class ClfQpController:
                 self.ubar[:] = self.ubar_good
             else:
                 return self._fault(out)
+        self.disturbance.predict(self.outputs.A, self.ubar, self._Lf2_model, self._dob_rows)
         self._publish(out, horizon)
         return out
 

@@ -73,6 +73,15 @@ class QpParams(Section):
     transfer_window_s: float = Field(
         0.5, ge=0, le=5.0, description="End of SS in which the plan's ZMP must already be on both soles, s."
     )
+    disturbance_time_constant_s: float = Field(
+        0.05,
+        ge=0,
+        le=10.0,
+        description="Output disturbance observer's low-pass time constant, s (0: off; torso rows only).",
+    )
+    disturbance_limit: float = Field(
+        5.0, gt=0, le=100.0, description="Cap on the observer's |d| per output, m/s^2 or rad/s^2."
+    )
 
 
 class ClfParams(Section):
