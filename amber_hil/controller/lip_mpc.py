@@ -41,6 +41,7 @@ measured from contact forces, which is noisy and jumps at impacts.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -199,13 +200,13 @@ class LipMpc:
     def qp_blocks(self, x0: np.ndarray, horizon: Horizon) -> MpcBlocks:
         """Fill self.blocks for state x0 = (x_c, ẋ_c, x_z) and the horizon's bounds and goals."""
         p, b = self.params, self.blocks
-        if horizon.n != p.n or not np.isclose(horizon.dt, p.dt):
+        if horizon.n != p.n or not abs(horizon.dt - p.dt) <= 1e-8 + 1e-5 * abs(p.dt):  # np.isclose's rule
             raise ValueError(
                 f"horizon has n={horizon.n}, dt={horizon.dt}; this MPC needs n={p.n}, dt={p.dt}: "
                 f"make it with schedule.new_horizon({p.n}, {p.dt})"
             )
         x0 = np.asarray(x0, dtype=float)
-        if x0.shape != (3,) or not np.isfinite(x0).all():
+        if x0.shape != (3,) or not all(map(math.isfinite, x0.tolist())):
             raise ValueError(f"MPC state x0 must be finite (x_c, ẋ_c, x_z), got {x0!r}")
         goal = horizon.zmp_goal
         np.dot(self.A_zmp, x0, out=b.zmp_free)
@@ -213,7 +214,8 @@ class LipMpc:
         np.subtract(b.zmp_free, goal, out=self._err)
         np.dot(self._Bz_T, self._err, out=b.f)
         b.f *= 2.0 * p.w_zmp
-        np.multiply(self.c_xi, 2.0 * p.w_capture * (self.a_xi @ x0 - goal[-1] / self.unstable_gain), out=self._tmp)
+        a_xi_x0 = float(self.a_xi @ x0)
+        np.multiply(self.c_xi, 2.0 * p.w_capture * (a_xi_x0 - goal[-1] / self.unstable_gain), out=self._tmp)
         b.f += self._tmp
         # eq. 18: a − A_zmp x0 ≤ B_zmp U ≤ b − A_zmp x0
         np.subtract(horizon.a, b.zmp_free, out=b.lower)
@@ -225,7 +227,7 @@ class LipMpc:
         b.x_goal[1] = 0.0
         xi_goal = b.x_goal[0] + b.x_goal[1] / self.omega
         s_goal = b.x_goal[0] - b.x_goal[1] / self.omega
-        b.t_rhs[0] = xi_goal / self.unstable_gain - self.a_xi @ x0
+        b.t_rhs[0] = xi_goal / self.unstable_gain - a_xi_x0
         b.t_rhs[1] = s_goal - self.a_s @ x0
         b.bridge_const[0] = x0[2]
         return b

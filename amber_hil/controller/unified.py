@@ -218,6 +218,7 @@ class ClfQp:
         for i in range(self.i_delta + 1, n):
             Pd[i, i] = 2.0 * qp.zmp_slack_weight
         self.reg = np.r_[np.full(N_U, qp.regularisation_torque), np.full(2 * 3, qp.regularisation_force)]
+        self.reg_matrix = np.diag(2.0 * self.reg)  # added to 2AᵀA each tick
         self.q = np.zeros(n)
         if slack:
             self.q[self.i_delta + 1 :] = qp.zmp_slack_weight  # linear part: an exact penalty
@@ -306,8 +307,10 @@ class ClfQpController:
         self._com_row = np.zeros(N_UBAR + 1)
         self._tmp12 = np.zeros(N_UBAR)
         self._tmp1212 = np.zeros((N_UBAR, N_UBAR))
-        self._diag12 = np.diag_indices(N_UBAR)
-        self._tmpN = np.zeros(self.N)
+        self._stance_force_lower = np.array([-INF, qp.min_normal_force, -INF])
+        self._x0U = np.zeros(3 + self.N)
+        self._plan_com = np.hstack([self.mpc.A_com, self.mpc.B_com])
+        self._plan_zmp = np.hstack([self.mpc.A_zmp, self.mpc.B_zmp])
         self._hN = np.zeros(self.N)
         self._hI = np.zeros(self.N, dtype=np.intp)
         self._hmask = np.zeros(self.N, dtype=bool)
@@ -560,7 +563,7 @@ class ClfQpController:
         uu = self._tmp1212
         np.dot(out.A.T, out.A, out=uu)
         uu *= 2.0
-        uu[self._diag12] += 2.0 * P.reg
+        uu += P.reg_matrix
         Pd[:N_UBAR, :N_UBAR] = uu
         np.dot(out.Lf2, out.A, out=self._tmp12)
         np.multiply(self._tmp12, 2.0, out=P.q[:N_UBAR])
@@ -577,21 +580,20 @@ class ClfQpController:
         Ad[P.r_hol, :N_UBAR] = self.JhM[:, :N_UBAR]
         rh = P.r_hol.start
         box = P.r_box.start
-        Fmin = self.config.qp.min_normal_force
         for k, side in enumerate(SIDES):
             fs = FORCE_SLICE[side]
-            b = box + fs.start
+            hol = slice(rh + 3 * k, rh + 3 * k + 3)
+            b = slice(box + fs.start, box + fs.stop)
             if self._support[k]:
-                val = self.JhM[3 * k : 3 * k + 3, N_UBAR] - self.drift_h[3 * k : 3 * k + 3]
-                P.l[rh + 3 * k : rh + 3 * k + 3] = val
-                P.u[rh + 3 * k : rh + 3 * k + 3] = val
-                P.l[b : b + 3] = (-INF, Fmin, -INF)
-                P.u[b : b + 3] = INF
+                np.subtract(self.JhM[3 * k : 3 * k + 3, N_UBAR], self.drift_h[3 * k : 3 * k + 3], out=P.l[hol])
+                P.u[hol] = P.l[hol]
+                P.l[b] = self._stance_force_lower  # (-inf, F_min, -inf)
+                P.u[b] = INF
             else:
-                P.l[rh + 3 * k : rh + 3 * k + 3] = -INF
-                P.u[rh + 3 * k : rh + 3 * k + 3] = INF
-                P.l[b : b + 3] = 0.0
-                P.u[b : b + 3] = 0.0
+                P.l[hol] = -INF
+                P.u[hol] = INF
+                P.l[b] = 0.0
+                P.u[b] = 0.0
         if P.n_mpc:
             self._fill_mpc(P, horizon)
 
@@ -690,13 +692,17 @@ class ClfQpController:
         fz = 0.0
         mom = 0.0
         lo, hi = INF, -INF
+        forces = None
         for k, side in enumerate(SIDES):
             if not self._support[k]:
                 continue
-            f = ub[FORCE_SLICE[side]]
-            x = self.terms.sole_pose[side][0]
-            fz += f[1]
-            mom += x * f[1] - f[2]
+            if forces is None:
+                forces = ub.tolist()  # Python floats: the same values, without numpy scalar overhead
+            i = FORCE_SLICE[side].start
+            f_z, t_y = forces[i + 1], forces[i + 2]
+            x = float(self.terms.sole_pose[side][0])
+            fz += f_z
+            mom += x * f_z - t_y
             lo, hi = min(lo, x - self._heel_m), max(hi, x + self._toe_m)
         out.zmp = mom / fz if fz > 1e-9 else math.nan
         out.zmp_bounds[0], out.zmp_bounds[1] = lo, hi
@@ -710,13 +716,11 @@ class ClfQpController:
         if out.com_plan.shape != (self.N,):
             out.com_plan = np.zeros(self.N)
             out.zmp_plan = np.zeros(self.N)
-        m = self.mpc
-        np.dot(m.A_com, self.x0, out=out.com_plan)
-        np.dot(m.B_com, self.U, out=self._tmpN)
-        out.com_plan += self._tmpN
-        np.dot(m.A_zmp, self.x0, out=out.zmp_plan)
-        np.dot(m.B_zmp, self.U, out=self._tmpN)
-        out.zmp_plan += self._tmpN
+        xU = self._x0U  # (x₀, U): X_c = [A_com B_com] (x₀, U), X_z likewise
+        xU[:3] = self.x0
+        xU[3:] = self.U
+        np.dot(self._plan_com, xU, out=out.com_plan)
+        np.dot(self._plan_zmp, xU, out=out.zmp_plan)
 
 
 class UnifiedController(ClfQpController):
