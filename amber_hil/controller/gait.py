@@ -97,6 +97,7 @@ class Horizon:
         self.zmp_goal = np.zeros(n)
         self._steps = dt * np.arange(1, n + 1)
         self._tmp = np.zeros(n)
+        self._dphase = np.zeros(n, dtype=np.intp)
 
     def __iter__(self):
         return iter((self.domain, self.a, self.b, self.zmp_goal))
@@ -218,7 +219,7 @@ class GaitSchedule:
     def _index(self, t: float) -> int:
         if not t >= 0.0:
             raise ValueError(f"gait time must be >= 0 s (time since the walk's start), got {t!r}")
-        return int(np.searchsorted(self._starts, t + _BOUNDARY_EPS, side="right")) - 1
+        return int(self._starts.searchsorted(t + _BOUNDARY_EPS, side="right")) - 1
 
     def phase(self, t: float) -> GaitPhase:
         """The phase in force at time t (s since the walk's start)."""
@@ -257,31 +258,37 @@ class GaitSchedule:
 
     def horizon(self, t: float, out: Horizon) -> Horizon:
         """Fill `out` (from new_horizon) with the horizon at time t: the three domains, a, b, goal."""
+        # ndarray methods and ufuncs rather than the np.* wrappers, take(mode="clip") (the indices are
+        # valid; "raise" buffers `out`): the same values at about half the cost per tick
         i0 = self._index(t)
         np.add(out._steps, t + _BOUNDARY_EPS, out=out.sample_time)
         out.t = t
-        out.phase[:] = np.searchsorted(self._starts, out.sample_time, side="right")
+        out.phase[:] = self._starts.searchsorted(out.sample_time, side="right")
         out.phase -= 1
         np.subtract(out.sample_time, _BOUNDARY_EPS, out=out.sample_time)
-        np.take(self._support, out.phase, out=out.support)
-        np.take(self._a, out.phase, out=out.a)
-        np.take(self._b, out.phase, out=out.b)
+        phase, tmp = out.phase, out._tmp
+        self._support.take(phase, out=out.support, mode="clip")
+        self._a.take(phase, out=out.a, mode="clip")
+        self._b.take(phase, out=out.b, mode="clip")
         # goal = goal0 + clip((t_k − start)/ramp, 0, 1)·Δgoal, per sample
-        np.take(self._starts, out.phase, out=out._tmp)
-        np.subtract(out.sample_time, out._tmp, out=out._tmp)
-        np.take(self._ramp, out.phase, out=out.zmp_goal)
-        np.divide(out._tmp, out.zmp_goal, out=out._tmp)
-        np.clip(out._tmp, 0.0, 1.0, out=out._tmp)
-        np.take(self._dgoal, out.phase, out=out.zmp_goal)
-        np.multiply(out._tmp, out.zmp_goal, out=out._tmp)
-        np.take(self._goal0, out.phase, out=out.zmp_goal)
-        np.add(out.zmp_goal, out._tmp, out=out.zmp_goal)
+        self._starts.take(phase, out=tmp, mode="clip")
+        np.subtract(out.sample_time, tmp, out=tmp)
+        self._ramp.take(phase, out=out.zmp_goal, mode="clip")
+        np.divide(tmp, out.zmp_goal, out=tmp)
+        np.maximum(tmp, 0.0, out=tmp)
+        np.minimum(tmp, 1.0, out=tmp)
+        self._dgoal.take(phase, out=out.zmp_goal, mode="clip")
+        np.multiply(tmp, out.zmp_goal, out=tmp)
+        self._goal0.take(phase, out=out.zmp_goal, mode="clip")
+        np.add(out.zmp_goal, tmp, out=out.zmp_goal)
         # the three domains: current phase, next phase, the rest
-        np.subtract(out.phase, i0, out=out._tmp)
-        np.clip(out._tmp, 0.0, 2.0, out=out._tmp)
-        np.add(out._tmp, 1.0, out=out._tmp)
-        out.domain[:] = out._tmp
-        out.lengths[0] = np.count_nonzero(out.domain == 1)
-        out.lengths[1] = np.count_nonzero(out.domain == 2)
+        np.subtract(phase, i0, out=out._dphase)
+        np.maximum(out._dphase, 0, out=out._dphase)
+        np.minimum(out._dphase, 2, out=out._dphase)
+        np.add(out._dphase, 1, out=out.domain, casting="unsafe")
+        n1 = int(out._dphase.searchsorted(1))  # phases are sorted: domain 1 is a prefix, then 2
+        n2 = int(out._dphase.searchsorted(2)) - n1
+        out.lengths[0] = n1
+        out.lengths[1] = n2
         out.lengths[2] = out.n - out.lengths[0] - out.lengths[1]
         return out

@@ -9,6 +9,7 @@ Sagittal rows of a LOCAL_WORLD_ALIGNED 6-D frame quantity are [0, 2, 4]: x, z, p
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -58,33 +59,50 @@ def frame_pitch(data: pin.Data, frame_id: int) -> float:
 
 
 def compute_terms(robot: RobotDescription, data: pin.Data, q: np.ndarray, v: np.ndarray, out: ModelTerms) -> ModelTerms:
-    """Fill `out` with D, H, sole Jacobians/drifts/poses and COM terms at (q, v)."""
+    """Fill `out` with D, H, sole Jacobians/drifts/poses and COM terms at (q, v).
+
+    Written for the 1 kHz tick: each Pinocchio result is converted to numpy once (a Motion's
+    `.vector`, a placement's `.homogeneous`) and the sagittal rows are taken as strided views
+    ([0:5:2] = rows 0, 2, 4), so no fancy-indexing copies are made. Of `data.oMf` only the sole
+    frames are updated.
+    """
     model = robot.model
-    zero = np.zeros(model.nv)
+    zero = _zeros(model.nv)
     # Kinematics at zero acceleration: classical accelerations are then the drifts J̇ q̇.
     pin.forwardKinematics(model, data, q, v, zero)
-    pin.updateFramePlacements(model, data)
     pin.computeJointJacobians(model, data, q)
     out.D[:] = pin.crba(model, data, q)
     out.H[:] = pin.nonLinearEffects(model, data, q, v)
     for side, fid in robot.sole_frame.items():
-        out.sole_jacobian[side][:] = pin.getFrameJacobian(model, data, fid, _LWA)[SAGITTAL]
-        acc = pin.getFrameClassicalAcceleration(model, data, fid, _LWA)
-        out.sole_drift[side][0] = acc.linear[0]
-        out.sole_drift[side][1] = acc.linear[2]
-        out.sole_drift[side][2] = acc.angular[1]
-        t = data.oMf[fid].translation
-        out.sole_pose[side][0] = t[0]
-        out.sole_pose[side][1] = t[2]
-        out.sole_pose[side][2] = frame_pitch(data, fid)
+        M = pin.updateFramePlacement(model, data, fid).homogeneous
+        out.sole_jacobian[side][:] = pin.getFrameJacobian(model, data, fid, _LWA)[0:5:2]
+        acc = pin.getFrameClassicalAcceleration(model, data, fid, _LWA).vector
+        drift = out.sole_drift[side]
+        drift[0], drift[1], drift[2] = acc[0], acc[2], acc[4]  # linear x, linear z, angular y
+        pose = out.sole_pose[side]
+        pose[0], pose[1] = M[0, 3], M[2, 3]
+        pose[2] = math.atan2(M[0, 2], M[0, 0])  # frame_pitch, from the same rotation
     pin.centerOfMass(model, data, q, v, zero)
-    out.com[0], out.com[1] = data.com[0][0], data.com[0][2]
-    out.com_velocity[0], out.com_velocity[1] = data.vcom[0][0], data.vcom[0][2]
-    out.com_drift[0], out.com_drift[1] = data.acom[0][0], data.acom[0][2]
+    c, vc, ac = data.com[0], data.vcom[0], data.acom[0]
+    out.com[0], out.com[1] = c[0], c[2]
+    out.com_velocity[0], out.com_velocity[1] = vc[0], vc[2]
+    out.com_drift[0], out.com_drift[1] = ac[0], ac[2]
     Jcom = pin.jacobianCenterOfMass(model, data, q, False)
     out.com_jacobian[0] = Jcom[0]
     out.com_jacobian[1] = Jcom[2]
     return out
+
+
+_ZEROS: dict[int, np.ndarray] = {}
+
+
+def _zeros(n: int) -> np.ndarray:
+    """A shared read-only zero vector (Pinocchio only reads its acceleration argument)."""
+    z = _ZEROS.get(n)
+    if z is None:
+        z = _ZEROS[n] = np.zeros(n)
+        z.flags.writeable = False
+    return z
 
 
 def contact_jacobian(terms: ModelTerms, contacts: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
