@@ -353,12 +353,20 @@ class ActuatorBus:
 
     def collect(self, deadline: float) -> JointFeedback:
         """Receive until every expected frame arrived or `deadline` (clock() time) passed."""
+        self.await_feedback(deadline)
+        return self.close_cycle()
+
+    def await_feedback(self, deadline: float) -> None:
+        """The first half of `collect`: receive (and decode frame by frame) until complete or `deadline`."""
         clock = self.clock
         while self._pending > 0:
             remaining = deadline - clock()
             if remaining <= 0.0:
                 break
             self._poll(remaining)
+
+    def close_cycle(self) -> JointFeedback:
+        """The second half of `collect`: the cycle's feedback in SI units, fresh or stale per drive."""
         self._close()
         return self.feedback
 

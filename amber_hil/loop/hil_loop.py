@@ -31,6 +31,7 @@ import numpy as np
 
 from amber_hil.controller.types import ControlResult, RobotState, Setpoints
 from amber_hil.drivers.cia402 import NmtCommand, State
+from amber_hil.loop import cycle_profile
 from amber_hil.loop.clock import LoopClock
 from amber_hil.loop.contact import ContactEstimator
 from amber_hil.loop.modes import Mode, ModeMachine
@@ -139,6 +140,7 @@ class HilLoop:
         self._overrun = False
         self._cycle_us = 0.0
         self.snap = telemetry.new_snapshot() if telemetry is not None else None
+        self.profile: cycle_profile.CycleProfile | None = None  # attach one to time the parts of each cycle
         self._bus_load = np.zeros(len(bus.channel_names)) if bus_load_pct is None else np.asarray(bus_load_pct, float)
         if ops is not None:
             from amber_hil.ops.state import new_state
@@ -224,26 +226,49 @@ class HilLoop:
     # ------------------------------------------------------------------------------ one tick
     def _tick(self) -> None:
         clock, bus, s = self.clock, self.bus, self.summary
+        prof = self.profile  # loop.cycle_profile marks (bench cycle); None in ordinary runs
         t = clock.time_s
+        if prof is not None:
+            prof.mark(cycle_profile.START)
         t_start = time.perf_counter()
         bus.send_sync()
-        fb = bus.collect(clock.feedback_deadline())
+        if prof is None:
+            fb = bus.collect(clock.feedback_deadline())
+        else:
+            prof.mark(cycle_profile.SYNC)
+            bus.await_feedback(clock.feedback_deadline())
+            prof.mark(cycle_profile.FEEDBACK)
+            fb = bus.close_cycle()
+            prof.mark(cycle_profile.DECODED)
         t_fb = time.perf_counter()
         n_stale = fb.n - int(np.count_nonzero(fb.fresh)) + (0 if fb.imu_fresh else 1)
         self._check_drives(fb, t)
         if not self.modes.terminal and self.modes.mode is not Mode.STOPPING:
             self._estimate(fb, t)
+        if prof is not None:
+            prof.mark(cycle_profile.ESTIMATED)
         if self.modes.mode in (Mode.STANDING, Mode.WALKING, Mode.ENABLING):
             self._command(fb, t)
+        if prof is not None:
+            prof.mark(cycle_profile.COMMANDED)
         self._operator(t)
+        if prof is not None:
+            prof.mark(cycle_profile.OPERATOR)
         bus.send_setpoints(self.setpoints.position, self.setpoints.velocity, self.setpoints.torque_offset)
         cycle_us = (time.perf_counter() - t_start) * 1e6
+        if prof is not None:
+            prof.mark(cycle_profile.SENT)
         s.timing.record_tick(cycle_us, (t_fb - t_start) * 1e6, n_stale)
         self._cycle_us = cycle_us
         if self.snap is not None:
             self._record_telemetry(t, fb)
+        if prof is not None:
+            prof.mark(cycle_profile.TELEMETRY)
         if self.ops is not None and self.tick % self._ops_stride == 0:
             self._publish_ops(t)
+        if prof is not None:
+            prof.mark(cycle_profile.OPS)
+            prof.end_cycle()
         self.tick += 1
         self._overrun = clock.wait_next()
 
@@ -437,7 +462,13 @@ class HilLoop:
 
     def _control(self, t: float) -> None:
         r, sp = self.result, self.setpoints
+        prof = self.profile
+        if prof is not None:
+            prof.mark(cycle_profile.STEP_BEGIN)
         self.controller.step(self.state, r)
+        if prof is not None:
+            prof.mark(cycle_profile.STEP_END)
+            prof.solve_time(r.solve_time_s)
         s = self.summary
         s.qp_time.record(r.solve_time_s * 1e6)
         if self.controller.faulted:
