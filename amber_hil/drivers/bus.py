@@ -7,7 +7,9 @@ transport (e.g. the plant and the loop over `udp_multicast`) without editing the
 
 `udp_multicast` is `HostUdpMulticastBus`: python-can's bus on a socket that keeps the frames on this
 host (python-can's own binds 0.0.0.0, joins the group on the default interface and sends with TTL 1,
-so a LAN host could read the simulated robot's bus and inject frames into it).
+so a LAN host could read the simulated robot's bus and inject frames into it). `open_bus` opens the
+two simulation transports as the cheaper subclasses of `drivers.transports` (`InProcessBus`,
+`MulticastBus` on the same host-only socket).
 """
 
 from __future__ import annotations
@@ -108,15 +110,18 @@ def open_bus(channel: ChannelConfig, interface: str | None = None, namespace: st
         raise CanConfigError(f"interface {kind!r}: allowed {', '.join(INTERFACES)}")
     if kind == "socketcan":
         return can.Bus(interface="socketcan", channel=channel.name, fd=channel.fd, receive_own_messages=False)
+    # The simulation transports: python-can's buses with less Python per frame (transports.py; imported
+    # here because MulticastBus builds on HostUdpMulticastBus above).
+    from amber_hil.drivers.transports import InProcessBus, MulticastBus
+
     if kind == "virtual":
-        return can.Bus(
-            interface="virtual",
+        return InProcessBus(
             channel=f"{namespace}{channel.name}",
             receive_own_messages=False,
             protocol=can.CanProtocol.CAN_FD if channel.fd else can.CanProtocol.CAN_20,
         )
     group, port = udp_multicast_address(channel.name, namespace)
-    return HostUdpMulticastBus(channel=group, port=port, fd=channel.fd)
+    return MulticastBus(channel=group, port=port, fd=channel.fd)
 
 
 def open_buses(cfg: CanConfig, interface: str | None = None, namespace: str = "") -> dict[str, can.BusABC]:

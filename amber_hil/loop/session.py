@@ -44,14 +44,18 @@ def default_rrd(options: RunOptions) -> Path:
     return new_run_folder(RUNS_DIR, options.controller, os.getpid())
 
 
-def _can_summary(app: AppConfig, bus: Any, summary: RunSummary, plant: dict[str, Any] | None) -> dict[str, Any]:
+def _can_summary(
+    app: AppConfig, bus: Any, summary: RunSummary, plant: dict[str, Any] | None, raw: dict[str, Any] | None = None
+) -> dict[str, Any]:
     from amber_hil.drivers.budget import layout_load
 
     counters = {name: c.as_dict() for name, c in bus.counters.items()}
-    for c in counters.values():
+    for name, c in counters.items():
         # udp_multicast loops every frame back to its sender; the driver counts those in frames_rx and
         # separately as echo. rx here is what others sent, so one run counts the same on every transport.
         c["frames_rx"] -= c["echo"]
+        # drivers.transports.MulticastBus drops its echoes before they are decoded: still echoes
+        c["echo"] += int(getattr((raw or {}).get(name), "echoes_dropped", 0))
     checked = (
         "duplicate",
         "bad_statusword",
@@ -171,7 +175,7 @@ class Session:
             if not summary.fell
             else ("plant" if summary.fall_reason and summary.fall_reason.startswith("plant") else "estimate")
         )
-        summary.can = _can_summary(app, parts.bus, summary, plant_summary)
+        summary.can = _can_summary(app, parts.bus, summary, plant_summary, parts.buses)
         summary.rrd = parts.rrd
         if loop.error is not None:
             summary.extra["error"] = repr(loop.error)

@@ -228,7 +228,8 @@ def test_a_pushed_over_robot_is_stopped_as_a_fall_soon_after_the_plant_fell():
 
 
 def test_can_counters_are_the_same_on_virtual_and_udp_multicast():
-    """The loop's own multicast echo is counted as echo, not as received or unknown frames."""
+    """The loop's own multicast echo is counted as echo, not as received or unknown frames (the
+    transport drops it undecoded, drivers.transports, and the summary still counts it)."""
 
     def hold_on(bus):
         session = Session(validate(RunOptions(bus=bus, controller="hold", duration_s=0.3, mode="lockstep")))
@@ -236,8 +237,10 @@ def test_can_counters_are_the_same_on_virtual_and_udp_multicast():
         return session.summary_dict["can"]
 
     virtual, udp = hold_on("virtual"), hold_on("udp_multicast")
-    # Echoes of the last few frames may still be in flight when the bus closes.
-    assert virtual["echo"] == 0 and 0.99 * udp["frames_tx"] <= udp["echo"] <= udp["frames_tx"]
+    # Echoes of the last few frames may still be in flight when the bus closes; the echoes of the
+    # drives' SDO set-up (canopen's frames, not in frames_tx) are dropped and counted too.
+    sdo_setup_frames = 2 * 6 * 30  # at most ~30 SDO requests per drive, two channels' worth
+    assert virtual["echo"] == 0 and 0.99 * udp["frames_tx"] <= udp["echo"] <= udp["frames_tx"] + sdo_setup_frames
     for key in ("frames_tx", "frames_rx", "unknown", "bad_length"):
         assert udp[key] == virtual[key], key
     # The loop's own SYNC, NMT and RPDOs coming back are echoes, never a stranger's frames.

@@ -1,0 +1,101 @@
+"""drivers.transports: the cheaper simulation buses deliver the same frames as python-can's own,
+interoperate with them, keep their own data buffers and never hand a bus its own frames."""
+
+import os
+import socket
+import time
+
+import can
+import pytest
+
+from amber_hil.drivers.bus import HostUdpMulticastBus, udp_multicast_address
+from amber_hil.drivers.transports import InProcessBus, MulticastBus
+
+
+def frame(i=0x181, data=b"\x01\x02\x03\x04", fd=False):
+    return can.Message(arbitration_id=i, data=bytearray(data), is_extended_id=False, is_fd=fd)
+
+
+def same_frame(a, b):
+    return (a.arbitration_id, bytes(a.data), a.is_extended_id, a.is_fd, a.dlc) == (
+        b.arbitration_id,
+        bytes(b.data),
+        b.is_extended_id,
+        b.is_fd,
+        b.dlc,
+    )
+
+
+def test_in_process_bus_delivers_to_plain_virtual_peers_with_its_own_buffer():
+    channel = f"transports-{os.getpid()}"
+    fast = InProcessBus(channel=channel, receive_own_messages=False)
+    plain = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    other = InProcessBus(channel=channel, receive_own_messages=False)
+    try:
+        msg = frame()
+        fast.send(msg)
+        msg.data[0] = 0xFF  # the sender refills its message in place after sending
+        for peer in (plain, other):
+            got = peer.recv(1.0)
+            assert got is not None and same_frame(got, frame())
+            assert got.is_rx and got.channel == channel
+        assert fast.recv(0.0) is None  # no own messages
+        plain.send(frame(0x201, b"\x09"))
+        got = fast.recv(1.0)
+        assert got is not None and same_frame(got, frame(0x201, b"\x09"))
+    finally:
+        for b in (fast, plain, other):
+            b.shutdown()
+
+
+@pytest.fixture
+def group():
+    return udp_multicast_address("can0", f"transports-test-{os.getpid()}-{time.monotonic_ns()}")
+
+
+def recv_until(bus, timeout=1.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        msg = bus.recv(0.05)
+        if msg is not None:
+            return msg
+    return None
+
+
+def test_multicast_bus_drops_its_own_echo_and_interoperates_with_python_can(group):
+    """`plain` is python-can's UdpMulticastBus on the same host-only socket (drivers.bus)."""
+    address, port = group
+    a = MulticastBus(channel=address, port=port, fd=True)
+    b = MulticastBus(channel=address, port=port, fd=True)
+    plain = HostUdpMulticastBus(channel=address, port=port, fd=True)
+    try:
+        a.send(frame(0x181, bytes(range(12)), fd=True))
+        for peer in (b, plain):
+            got = recv_until(peer)
+            assert got is not None and same_frame(got, frame(0x181, bytes(range(12)), fd=True))
+            assert got.timestamp > 0
+        assert a.recv(0.2) is None  # its own frame came back to its socket and was dropped undecoded
+        assert a.echoes_dropped == 1 and not a.echoes_own_frames
+        plain.send(frame(0x201, b"\x07"))
+        got = recv_until(a)
+        assert got is not None and same_frame(got, frame(0x201, b"\x07"))
+        # python-can's own bus still sees its echo: the difference is the transport's, not the wire's
+        assert recv_until(plain) is not None
+    finally:
+        for bus in (a, b, plain):
+            bus.shutdown()
+
+
+def test_multicast_bus_refuses_fd_frames_on_a_classic_bus(group):
+    address, port = group
+    bus = MulticastBus(channel=address, port=port, fd=False)
+    try:
+        with pytest.raises(can.CanOperationError, match="FD"):
+            bus.send(frame(fd=True))
+        # the send socket keeps the host-only options of the receiving one (lo, TTL 0)
+        rx, tx = bus.socket, bus._tx
+        for opt in (socket.IP_MULTICAST_TTL, socket.IP_MULTICAST_IF, socket.IP_MULTICAST_LOOP):
+            assert tx.getsockopt(socket.IPPROTO_IP, opt, 4) == rx.getsockopt(socket.IPPROTO_IP, opt, 4)
+        assert tx.getsockname()[0] == "127.0.0.1"
+    finally:
+        bus.shutdown()
