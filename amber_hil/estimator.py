@@ -25,6 +25,7 @@ and "flat on the ground" agree; the loop can watch it as a tip-over or IMU fault
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -35,7 +36,6 @@ from amber_hil.robot.description import N_BASE, SIDES, RobotDescription
 from amber_hil.robot.model_terms import frame_pitch
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-_XZ = np.array([0, 2])  # x, z rows of a translation / of a 6-D Jacobian's linear part
 
 
 class EstimatorError(ValueError):
@@ -143,15 +143,16 @@ class StateEstimator:
             self._v_rest[1:] = joint_rates
         else:
             pin.forwardKinematics(model, data, q)
-        pin.updateFramePlacements(model, data)
         for i, fid in enumerate(self._sole):
-            self._offset[i] = data.oMf[fid].translation[_XZ]
-            self._pitch[i] = frame_pitch(data, fid)
+            M = pin.updateFramePlacement(model, data, fid).homogeneous  # only the soles are placed
+            self._offset[i, 0], self._offset[i, 1] = M[0, 3], M[2, 3]
+            self._pitch[i] = math.atan2(M[0, 2], M[0, 0])  # frame_pitch of the same rotation
             if velocities:
                 J = pin.getFrameJacobian(model, data, fid, _LWA)
                 # Base columns of the x, z rows are the identity (PX, PZ in world axes), so the sole
                 # at rest (eq. 11) gives the base rate directly.
-                self._rate[i] = -(J[_XZ, 2:] @ self._v_rest)
+                np.dot(J[0:3:2, 2:], self._v_rest, out=self._rate[i])
+                np.negative(self._rate[i], out=self._rate[i])
 
     def _place_base(self, flags: tuple[bool, bool]) -> None:
         n = int(flags[0]) + int(flags[1])

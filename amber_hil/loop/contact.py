@@ -40,11 +40,11 @@ import math
 
 import numpy as np
 import pinocchio as pin
+import scipy.linalg.lapack
 
 from amber_hil.robot.description import SIDES, RobotDescription
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-_SAGITTAL = np.array([0, 2, 4])
 
 
 class ContactEstimator:
@@ -97,6 +97,8 @@ class ContactEstimator:
         self._J6 = np.zeros((6, nv))
         self._JT = np.zeros((nv, 6))  # [J_Lᵀ J_Rᵀ]
         self._rhs = np.zeros(nv)
+        self._JT_f = np.zeros((nv, 6), order="F")
+        self._rhs_f = np.zeros((nv, 1), order="F")
         self._btau = np.zeros(nv)
         self.force = np.zeros(6)  # (Fx, Fz, τy) left, right, world axes at the sole points
         self.contact = np.ones(2, dtype=bool)
@@ -116,14 +118,16 @@ class ContactEstimator:
     def update(self, q: np.ndarray, v: np.ndarray, torque: np.ndarray, qdd: np.ndarray | None) -> np.ndarray:
         model, data = self.model, self.data
         pin.computeJointJacobians(model, data, q)
-        pin.updateFramePlacements(model, data)
+        # Only the six frames used are placed (updateFramePlacement), each read once as a matrix.
         for i, fid in enumerate(self.sole):
             self._J6[:] = pin.getFrameJacobian(model, data, fid, _LWA)
-            self._JT[:, 3 * i : 3 * i + 3] = self._J6[_SAGITTAL].T
-            p = data.oMf[fid].translation
-            self.sole_x[i], self.sole_height[i] = p[0], p[2]
+            self._JT[:, 3 * i : 3 * i + 3] = self._J6[0:5:2].T  # sagittal rows x, z, pitch
+            p = pin.updateFramePlacement(model, data, fid).homogeneous
+            self.sole_x[i], self.sole_height[i] = p[0, 3], p[2, 3]
             toe, heel = self.edges[i]
-            self.low_height[i] = min(p[2], data.oMf[toe].translation[2], data.oMf[heel].translation[2])
+            z_toe = pin.updateFramePlacement(model, data, toe).homogeneous[2, 3]
+            z_heel = pin.updateFramePlacement(model, data, heel).homogeneous[2, 3]
+            self.low_height[i] = min(p[2, 3], z_toe, z_heel)
             self.sole_rate[i] = self._J6[2] @ v
             self.sole_roll_rate[i] = self._J6[4] @ v
         h = pin.nonLinearEffects(model, data, q, v)
@@ -135,7 +139,15 @@ class ContactEstimator:
             rhs[:] = h
         self._btau[3:] = torque
         rhs -= self._btau
-        self.force[:] = np.linalg.lstsq(self._JT, rhs, rcond=None)[0]
+        # Least squares by LAPACK's QR (dgels) on preallocated Fortran copies: the solution
+        # np.linalg.lstsq (SVD) gives for this full-rank 9×6 system, at a fraction of its overhead.
+        self._JT_f[:] = self._JT
+        self._rhs_f[:, 0] = rhs
+        _, x, info = scipy.linalg.lapack.dgels(self._JT_f, self._rhs_f, overwrite_a=1, overwrite_b=1)
+        if info == 0:
+            self.force[:] = x[:6, 0]
+        else:  # rank-deficient (never seen on AMBER 3's legs): the minimum-norm solution, as before
+            self.force[:] = np.linalg.lstsq(self._JT, rhs, rcond=None)[0]
         was = self._was
         was[:] = self.contact
         for i in (0, 1):
