@@ -19,6 +19,7 @@ caller that ignores the flag cannot turn garbage into torques.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import Protocol
@@ -123,13 +124,18 @@ class _Base:
     def _store_bounds(self, l, u) -> None:
         # np.maximum/np.minimum rather than np.clip: the same values, without np.clip's Python layer
         if l is not None:
-            self._copy_vec("l", l, self._l)
-            np.maximum(self._l, -INFINITY, out=self._l)
-            np.minimum(self._l, INFINITY, out=self._l)
+            self._clip_vec("l", l, self._l)
         if u is not None:
-            self._copy_vec("u", u, self._u)
-            np.maximum(self._u, -INFINITY, out=self._u)
-            np.minimum(self._u, INFINITY, out=self._u)
+            self._clip_vec("u", u, self._u)
+
+    def _clip_vec(self, name: str, src, dst: np.ndarray) -> None:
+        """dst = src clipped to ±INFINITY (copied while clipping: two ufunc calls)."""
+        if not (isinstance(src, np.ndarray) and src.dtype == np.float64):
+            src = np.asarray(src, dtype=float)
+        if src.shape != dst.shape:
+            raise QpShapeError(f"{name} has shape {src.shape}, expected {dst.shape}")
+        np.maximum(src, -INFINITY, out=dst)
+        np.minimum(dst, INFINITY, out=dst)
 
     def _copy_vec(self, name: str, src, dst: np.ndarray) -> None:
         src = np.asarray(src, dtype=float)
@@ -138,6 +144,8 @@ class _Base:
         np.copyto(dst, src)
 
     def _check_pattern(self, name: str, M, indptr, indices, src, shape) -> None:
+        if getattr(M, "indptr", None) is src[0] and getattr(M, "indices", None) is src[1] and M.shape == shape:
+            return  # the caller refilled the same matrix's .data in place (every tick): pattern unchanged
         if not sp.issparse(M) or M.format != "csc" or M.shape != shape:
             raise QpShapeError(
                 f"{name} must be a csc_matrix of shape {shape} with the setup() pattern, "
@@ -307,10 +315,11 @@ class DaqpSolver(_Base):
         np.put(self._H, self._p_flat, P.data)
         np.put(self._A, self._a_flat, A.data)
         self._eq = np.empty(m, dtype=bool)
-        self._eq_prev = np.empty(m, dtype=bool)
+        self._eq_key = b""
         self._sense = np.zeros(m, dtype=np.int32)
         self._ax = np.empty(m)
         self._viol = np.empty(m)
+        self._viol2 = np.empty(m)
         if self._inconsistent_bounds():
             raise QpShapeError(f"setup bounds have l > u on rows {np.flatnonzero(self._bad).tolist()}")
         self._blocks = _hessian_blocks(P)
@@ -374,11 +383,14 @@ class DaqpSolver(_Base):
 
     def _refresh_sense(self) -> bool:
         """Equality flags from l == u; returns True if the set of equality rows changed."""
-        np.copyto(self._eq_prev, self._eq)
         np.equal(self._l, self._u, out=self._eq)
+        key = self._eq.tobytes()  # a cheap exact comparison with the last set
+        if key == self._eq_key:
+            return False
+        self._eq_key = key
         np.multiply(self._eq, self.SENSE_EQUALITY - self.SENSE_INEQUALITY, out=self._sense)
         self._sense += self.SENSE_INEQUALITY
-        return not np.array_equal(self._eq, self._eq_prev)
+        return True
 
     def update(self, *, P=None, q=None, A=None, l=None, u=None) -> None:
         self._require_setup()
@@ -446,11 +458,13 @@ class DaqpSolver(_Base):
             return self._fail(self.EXIT.get(flag, f"daqp exit {flag}"), iters, t0)
         np.dot(self._Rinv, w, out=self._w)  # x = R⁻¹ w
         np.dot(self._A, self._w, out=self._ax)
-        np.subtract(self._l, self._ax, out=self._viol)
-        worst = self._viol.max() if self.m else 0.0
-        np.subtract(self._ax, self._u, out=self._viol)
-        worst = max(worst, self._viol.max() if self.m else 0.0)
-        if not np.isfinite(worst) or worst > self.check_tol:
+        worst = 0.0
+        if self.m:
+            np.subtract(self._l, self._ax, out=self._viol)
+            np.subtract(self._ax, self._u, out=self._viol2)
+            np.maximum(self._viol, self._viol2, out=self._viol)
+            worst = float(np.maximum.reduce(self._viol))
+        if not math.isfinite(worst) or worst > self.check_tol:
             self._cold = True
             return self._fail(f"solution violates l <= A x <= u by {worst:.2e}", iters, t0)
         np.copyto(self._x, self._w)
