@@ -99,3 +99,14 @@ def test_multicast_bus_refuses_fd_frames_on_a_classic_bus(group):
         assert tx.getsockname()[0] == "127.0.0.1"
     finally:
         bus.shutdown()
+
+
+def test_bench_transports_reports_each_transport():
+    import argparse
+
+    from amber_hil.bench import transports
+
+    out = transports.run(argparse.Namespace(quick=True, transports_frames=100))
+    for name in ("virtual_python_can", "virtual_inprocess", "udp_python_can", "udp_multicast_bus"):
+        for part in ("send", "recv", "echo"):
+            assert out[f"{name}_{part}_cpu_us_p50"] >= 0.0
