@@ -580,6 +580,8 @@ class ClfQpController:
         Ad[P.r_hol, :N_UBAR] = self.JhM[:, :N_UBAR]
         rh = P.r_hol.start
         box = P.r_box.start
+        stance_lower = self._stance_force_lower  # (-inf, F_min, -inf), F_min read from the config each tick
+        stance_lower[1] = self.config.qp.min_normal_force
         for k, side in enumerate(SIDES):
             fs = FORCE_SLICE[side]
             hol = slice(rh + 3 * k, rh + 3 * k + 3)
@@ -587,7 +589,7 @@ class ClfQpController:
             if self._support[k]:
                 np.subtract(self.JhM[3 * k : 3 * k + 3, N_UBAR], self.drift_h[3 * k : 3 * k + 3], out=P.l[hol])
                 P.u[hol] = P.l[hol]
-                P.l[b] = self._stance_force_lower  # (-inf, F_min, -inf)
+                P.l[b] = stance_lower
                 P.u[b] = INF
             else:
                 P.l[hol] = -INF
