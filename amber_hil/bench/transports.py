@@ -1,5 +1,6 @@
 """Per-frame cost of the simulation transports: python-can's own `virtual` and `udp_multicast` buses
-against this stack's subclasses (`drivers.transports`), measured the same way.
+(the latter on the host-only socket of `drivers.bus.HostUdpMulticastBus`) against this stack's
+subclasses (`drivers.transports`), measured the same way.
 
 For each transport a sender bus and a receiver bus on one channel (in this process, one thread):
 `send` of one 8-byte frame, then `recv` of it on the receiver, and (udp_multicast) the sender's
@@ -29,9 +30,8 @@ def add_arguments(group) -> None:
 
 def _pairs():
     import can
-    from can.interfaces.udp_multicast import UdpMulticastBus
 
-    from amber_hil.drivers.bus import udp_multicast_address
+    from amber_hil.drivers.bus import HostUdpMulticastBus, udp_multicast_address
     from amber_hil.drivers.transports import InProcessBus, MulticastBus
 
     tag = f"bench-transports-{os.getpid()}"
@@ -39,7 +39,7 @@ def _pairs():
     yield "virtual_inprocess", lambda ch: InProcessBus(channel=f"{tag}-b", receive_own_messages=False)
     g1, p1 = udp_multicast_address("c", f"{tag}-c")
     g2, p2 = udp_multicast_address("d", f"{tag}-d")
-    yield "udp_python_can", lambda ch: UdpMulticastBus(channel=g1, port=p1, fd=True)
+    yield "udp_python_can", lambda ch: HostUdpMulticastBus(channel=g1, port=p1, fd=True)
     yield "udp_multicast_bus", lambda ch: MulticastBus(channel=g2, port=p2, fd=True)
 
 

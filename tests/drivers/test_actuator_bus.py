@@ -357,7 +357,10 @@ def test_own_sync_and_nmt_echoed_by_udp_multicast_are_not_foreign():
         master.drain()
         for name in master.channel_names:
             c = master.counters[name]
-            assert c.foreign_nmt == c.foreign_sync == 0 and c.echo >= 21, c.as_dict()
+            # the echoes are dropped by the transport (drivers.transports.MulticastBus, by source
+            # port) or counted by the actuator bus; either way none is taken for a foreign frame
+            echoes = c.echo + getattr(buses[name], "echoes_dropped", 0)
+            assert c.foreign_nmt == c.foreign_sync == 0 and echoes >= 21, c.as_dict()
         assert master.intrusion is None
         # The same frames from another socket are foreign.
         stranger = open_buses(cfg, "udp_multicast", ns)

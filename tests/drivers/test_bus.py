@@ -49,18 +49,24 @@ def test_the_udp_multicast_bus_is_python_can_s_on_a_host_only_socket(bus):
     assert sock.getsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP) == 1
     assert sock.getsockopt(socket.IPPROTO_IP, IP_MULTICAST_ALL) == 0
     assert sock.getsockname() == udp_multicast_address("can0", NAMESPACE)  # the group, not 0.0.0.0
-    assert bus.echoes_own_frames is True
+    # open_bus gives drivers.transports.MulticastBus: it sends from its own socket, host-only too
+    # (bound to 127.0.0.1, same TTL, interface and loopback), and drops its echoes itself
+    tx = bus._tx
+    assert tx.getsockname()[0] == "127.0.0.1"
+    for opt in (socket.IP_MULTICAST_TTL, socket.IP_MULTICAST_IF, socket.IP_MULTICAST_LOOP):
+        assert tx.getsockopt(socket.IPPROTO_IP, opt, 4) == sock.getsockopt(socket.IPPROTO_IP, opt, 4)
+    assert bus.echoes_own_frames is False
 
 
-def test_two_host_only_buses_exchange_frames_and_each_hears_its_own():
+def test_two_host_only_buses_exchange_frames_and_each_drops_its_own():
     ns = f"pair-{time.monotonic_ns()}"
     a, b = open_bus(_channel(), None, ns), open_bus(_channel(), None, ns)
     try:
         a.send(can.Message(arbitration_id=0x080, data=b"", is_fd=True, is_extended_id=False))
         got = b.recv(1.0)
         assert got is not None and got.arbitration_id == 0x080
-        echo = a.recv(1.0)
-        assert echo is not None and echo.arbitration_id == 0x080  # the actuator bus counts it as echo
+        assert a.recv(0.2) is None  # its own frame came back to its socket and was dropped undecoded
+        assert a.echoes_dropped == 1  # and counted (the run summary's can.echo)
     finally:
         a.shutdown()
         b.shutdown()
