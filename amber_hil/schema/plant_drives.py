@@ -53,8 +53,8 @@ PROFILE_VALUES: dict[str, dict[str, Any]] = {
         "torque_noise_nm": 0.0,
     },
 }
-# The profile a [drives] table starts from when it names none: the ideal drive, because today's
-# controller does not walk on the realistic one (docs/drives.md, "Walk outcome").
+# The profile a [drives] table starts from when it names none: the ideal drive (the packaged realistic
+# plant names the realistic one).
 DEFAULT_PROFILE = "ideal"
 
 
