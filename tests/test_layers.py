@@ -20,6 +20,7 @@ FORBIDDEN = {
         "ops",
         "cli",
         "bench",
+        "campaign",
         "config",
         "schema",
         "analysis",
@@ -35,14 +36,15 @@ FORBIDDEN = {
         "ops",
         "cli",
         "bench",
+        "campaign",
         "config",
         "estimator",
         "closed_loop",
         "analysis",
     },
-    "controller": {"analysis", "drivers", "sim_plant", "loop", "telemetry", "ops", "cli", "bench"},
-    "sim_plant": {"analysis", "controller", "loop", "telemetry", "ops", "cli", "bench"},
-    "drivers": {"analysis", "controller", "sim_plant", "loop", "telemetry", "ops", "cli", "bench"},
+    "controller": {"analysis", "drivers", "sim_plant", "loop", "telemetry", "ops", "cli", "bench", "campaign"},
+    "sim_plant": {"analysis", "controller", "loop", "telemetry", "ops", "cli", "bench", "campaign"},
+    "drivers": {"analysis", "controller", "sim_plant", "loop", "telemetry", "ops", "cli", "bench", "campaign"},
 }
 
 

@@ -13,6 +13,8 @@ pkgutil, so a new module needs no registration):
   least ``quick`` (bool: a short run for smoke checks) and whatever `add_arguments` added.
 - ``add_arguments(parser)`` (optional): add the module's own options to an argparse group. Use
   names prefixed with the module's name (``--setpoints-seconds``) so modules never collide.
+- ``format_result(result) -> str`` (optional): the module's own text for its result, printed
+  instead of its rows of the generic table (a campaign whose numbers are a table of their own).
 - Keep heavy work out of import time: the command imports every module to list them.
 - Runnable alone: end the module with ``if __name__ == "__main__": sys.exit(main(sys.modules[__name__]))``
   using `main` below (``python -m amber_hil.bench.<name> [--quick] [--json PATH]``).
@@ -111,6 +113,19 @@ def format_table(results: Mapping[str, Mapping[str, float]], info: Mapping[str, 
     return "\n".join(lines)
 
 
+def print_results(
+    results: Mapping[str, Mapping[str, float]], modules: Mapping[str, ModuleType], info: Mapping[str, Any]
+) -> None:
+    """The generic table of every result, then the own text of modules that have `format_result`."""
+    own = {n for n in results if hasattr(modules.get(n), "format_result")}
+    generic = {n: r for n, r in results.items() if n not in own}
+    if generic or not own:
+        print(format_table(generic, info))
+    for name in own:
+        print(f"\n{name}:" if generic else f"{name}:")
+        print(modules[name].format_result(results[name]))
+
+
 def write_json(path: str, results: Mapping[str, Mapping[str, float]], errors: Mapping[str, str]) -> None:
     with open(path, "w", encoding="utf-8") as f:
         json.dump({"machine": machine(), "results": results, "errors": dict(errors)}, f, indent=2)
@@ -130,10 +145,19 @@ def main(module: ModuleType, argv: Iterable[str] | None = None) -> int:
         module.add_arguments(parser.add_argument_group(module.NAME))
     args = parser.parse_args(None if argv is None else list(argv))
     results = {module.NAME: check_result(module.NAME, module.run(args))}
-    print(format_table(results, machine()))
+    print_results(results, {module.NAME: module}, machine())
     if args.json:
         write_json(args.json, results, {})
     return 0
 
 
-__all__ = ["machine", "percentiles_us", "check_result", "format_table", "write_json", "add_common_arguments", "main"]
+__all__ = [
+    "machine",
+    "percentiles_us",
+    "check_result",
+    "format_table",
+    "print_results",
+    "write_json",
+    "add_common_arguments",
+    "main",
+]

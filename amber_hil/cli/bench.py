@@ -16,7 +16,7 @@ import traceback
 from types import ModuleType
 
 import amber_hil.bench as bench_pkg
-from amber_hil.bench import add_common_arguments, check_result, format_table, machine, write_json
+from amber_hil.bench import add_common_arguments, check_result, machine, print_results, write_json
 
 
 class BenchError(ValueError):
@@ -87,7 +87,7 @@ def handle(args: argparse.Namespace) -> int:
         except Exception as exc:  # report and go on: one broken benchmark must not hide the others
             errors[name] = f"{type(exc).__name__}: {exc}"
             traceback.print_exc(file=sys.stderr)
-    print(format_table(results, machine()))
+    print_results(results, modules, machine())
     for name, err in errors.items():
         print(f"FAILED {name}: {err}")
     if opts.json:

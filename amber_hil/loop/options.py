@@ -99,6 +99,7 @@ class RunOptions:
     plant: bool = True  # sim: a plant is started; run: real drives, no plant
     plant_file: str | None = None  # --plant NAME|FILE: the robot as built (None: the default profile)
     start: str | None = None  # --start ground|support (None: the plant file's)
+    record: bool = True  # a Rerun recording under runs/ when --rrd is not given (campaigns run without)
 
     @property
     def walking(self) -> bool:

@@ -270,8 +270,12 @@ class Session:
                 if note is not None:
                     app = dataclasses.replace(app, can=dataclasses.replace(app.can, rpdo_timeout_ms=timeout_ms))
                     notes.append(note)
-        if o.rrd is None:
-            RUNS_DIR.mkdir(exist_ok=True)  # the default folder, relative to the current directory
+        if o.rrd is not None:
+            from amber_hil.telemetry.segments import check_folder
+
+            check_folder(o.rrd)
+        elif o.record:  # the default folder, relative to the current directory
+            RUNS_DIR.mkdir(exist_ok=True)
             check_output_path("--rrd", RUNS_DIR / "x.rrd")
             removed = prune_runs(RUNS_DIR, o.keep_runs - 1)  # with this run, keep_runs remain
             if removed:
@@ -280,10 +284,6 @@ class Session:
                     f"(--keep-runs): {', '.join(p.name for p in removed)}"
                 )
             self.options = dataclasses.replace(o, rrd=default_rrd(o))
-        else:
-            from amber_hil.telemetry.segments import check_folder
-
-            check_folder(o.rrd)
         # A sim run's buses are its own (several runs share a host); `run` uses the real channel names.
         namespace = sim_namespace(interface or "", names, os.getpid()) if o.plant else ""
         return app, choice, bus_text, namespace, notes
@@ -292,7 +292,7 @@ class Session:
     def _wait_loop(self, thread: threading.Thread, loop) -> None:
         """Main thread while the loop runs: the progress line (signals: see `_signals`)."""
         o = self.options
-        progress = Progress(live=o.progress)
+        progress = Progress(live=o.progress, stream=sys.stderr)  # sys.stderr now: a caller may have redirected it
         wall0 = time.perf_counter()
         try:
             while thread.is_alive():

@@ -121,6 +121,9 @@ class PlantDrives(Section):
     """Gaussian noise on the IMU's pitch, rad (1 sigma)."""
     imu_rate_noise_rad_s: float = Field(0.0, ge=0, le=10)
     """Gaussian noise on the IMU's pitch rate, rad/s (1 sigma)."""
+    imu_pitch_bias_rad: float = Field(0.0, ge=-0.5, le=0.5)
+    """Constant error added to the IMU's pitch, rad (+: the torso reads as leaning further forward
+    than it does): a mounting misalignment or an accelerometer offset the attitude filter settles on."""
     tx_loss: Probability = 0.0
     """Probability a plant -> master frame is lost."""
     rx_loss: Probability = 0.0

@@ -638,7 +638,7 @@ class DriveBank:
         if self.imu is not None and (channel is None or self.imu.channel == channel):
             pn, rn = st.imu_pitch_noise_rad, st.imu_rate_noise_rad_s
             self._imu_samples[now] = (
-                self._pitch + (self.rng.normal(0.0, pn) if pn else 0.0),
+                self._pitch + st.imu_pitch_bias_rad + (self.rng.normal(0.0, pn) if pn else 0.0),
                 self._rate + (self.rng.normal(0.0, rn) if rn else 0.0),
             )
             frames.append((self.imu.channel, self.imu.sync(*self._imu_samples[then])))

@@ -104,6 +104,10 @@ class EventMonitor:
         self._support = [0, 0]  # index into _SUPPORT_NAMES
         self._slipping = [False, False, False, False]
         self.fall: Fall | None = None
+        # Least distance of the measured centre of pressure (both feet's loaded contact points) to the
+        # nearer edge of their hull, before any fall; 0: the robot stood on one edge (rolling). inf:
+        # no foot was loaded yet (hanging in the support).
+        self.cop_margin_min_m = math.inf
 
     def reset(self, values: list[float]) -> None:
         """Take the contact state at a (re)start as it is, without events."""
@@ -163,7 +167,29 @@ class EventMonitor:
                 self._slipped(t, side, k, heel_slip, toe_slip, s[ihv], s[itv], fh, ft)
             self._slipping[k], self._slipping[k + 1] = heel_slip, toe_slip
         if self.fall is None:
+            self._cop_margin(s)
             self._check_fall(t, s)
+
+    def _cop_margin(self, s: list[float]) -> None:
+        """The support's CoP margin now (one pass over the four points, no allocation)."""
+        point_on = self._point_on
+        force = moment = 0.0
+        lo, hi = math.inf, -math.inf
+        for i in (0, 1):
+            ih, it, ihx, _, itx, _, _ = self._foot[i]
+            if point_on[2 * i]:
+                f, x = s[ih], s[ihx]
+                force, moment = force + f, moment + f * x
+                lo, hi = min(lo, x), max(hi, x)
+            if point_on[2 * i + 1]:
+                f, x = s[it], s[itx]
+                force, moment = force + f, moment + f * x
+                lo, hi = min(lo, x), max(hi, x)
+        if force > 0.0:
+            cop = moment / force
+            margin = min(cop - lo, hi - cop)
+            if margin < self.cop_margin_min_m:
+                self.cop_margin_min_m = margin
 
     def _slipped(
         self, t: float, side: str, k: int, heel: bool, toe: bool, vh: float, vt: float, fh: float, ft: float

@@ -222,6 +222,12 @@ class MujocoPlant:
             float(d.geom_xpos[g][2]) - r - self.ground_height(float(d.geom_xpos[g][0])) for g in self._foot_geoms
         )
 
+    @property
+    def cop_margin_min_m(self) -> float | None:
+        """Least CoP margin measured before a fall (EventMonitor); None: no foot was loaded yet."""
+        m = self.monitor.cop_margin_min_m
+        return None if math.isinf(m) else m
+
     def describe(self) -> dict[str, Any]:
         """The plant this is and the disturbances it runs with (for a run's summary)."""
         p = self.plant

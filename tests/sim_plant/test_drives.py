@@ -180,3 +180,14 @@ def test_feedback_delay_sends_the_state_of_sync_k_minus_cycles(robot, can_config
     assert got[:delay] == [first] * delay
     assert got[delay:] == sent[:-delay]
     np.testing.assert_allclose(pitches[delay:], 0.001 * np.arange(10 - delay), atol=1e-6)
+
+
+def test_imu_pitch_bias_is_added_to_every_pitch_the_imu_sends(robot, can_config):
+    b = Bench(robot, can_config, PlantDrives.ideal(imu_pitch_bias_rad=0.01))
+    pitches = []
+    for k in range(5):
+        b.bank.set_plant_state(b.q, b.v, 0.002 * k, 0.3)
+        imu = next(m for c, m in b.sync() if m.arbitration_id == cia402.TPDO1_BASE + can_config.imu.node_id)
+        pitches.append(unpack_imu(imu.data))
+    np.testing.assert_allclose([p for p, _ in pitches], 0.01 + 0.002 * np.arange(5), atol=1e-6)
+    np.testing.assert_allclose([r for _, r in pitches], 0.3, atol=1e-6)  # the rate carries no bias

@@ -130,6 +130,37 @@ def test_a_foot_placed_on_its_heel_rolls_flat_under_load(robot):
     assert not plant.fallen and all(plant.contact)
 
 
+def test_the_cop_margin_is_the_measured_cops_distance_to_the_nearer_edge_of_the_support(robot):
+    """Standing flat in the squat the CoP lies inside the soles (the margin now is its distance to the
+    nearer of heel and toe, both feet side by side); a robot that stood on its heels alone had none."""
+    plant = plant_of(robot, "realistic")
+    assert plant.monitor.cop_margin_min_m == float("inf") and plant.cop_margin_min_m is None
+    plant.reset(robot.squat_configuration())
+    plant.advance(1.0, Hold(robot.initial_pose_rad))
+    mujoco.mj_kinematics(plant.model, plant.data)
+    r = plant.plant.contact.sphere_radius_m
+    heel = plant.data.geom_xpos[plant.model.geom("left_heel_contact").id][0]
+    toe = plant.data.geom_xpos[plant.model.geom("left_toe_contact").id][0]
+    cop = 0.5 * (plant.cop("left") + plant.cop("right"))
+    now = min(cop - heel, toe - cop)
+    assert 0.03 < now < 0.5 * (toe - heel + 2 * r)
+    assert 0.0 < plant.monitor.cop_margin_min_m <= now + 1e-6
+    assert plant.cop_margin_min_m == plant.monitor.cop_margin_min_m
+
+    on_heels = plant_of(robot, "realistic")
+    q = robot.squat_configuration()
+    q[5] -= 0.1
+    q[8] -= 0.1
+    on_heels.reset(q)
+    mujoco.mj_kinematics(on_heels.model, on_heels.data)
+    heels = [on_heels.model.geom(f"{s}_heel_contact").id for s in ("left", "right")]
+    q[1] -= min(on_heels.data.geom_xpos[g][2] - r for g in heels)
+    on_heels.reset(q)
+    on_heels.advance(0.25, Hold(q[3:]))
+    assert all(on_heels.contact)
+    assert on_heels.monitor.cop_margin_min_m < 2e-3  # both heels at one x: the CoP on that edge
+
+
 def test_energy_of_a_swinging_leg_is_conserved_without_contact_or_friction(robot):
     """The ideal plant's own generated model with the torso fixed in the air: one leg swings from 0.6 rad
     under gravity, the other folds; the energy computed by Pinocchio from the URDF stays constant."""
