@@ -72,6 +72,13 @@ def add_arguments(group: argparse._ArgumentGroup) -> None:
         help="only these cases (keys as in the JSON: nominal, mass_x1.1, ...; default: the table)",
     )
     group.add_argument(
+        "--robustness-plants",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="also write each case's plant file to DIR/<case>.toml (re-run a row: amber-hil sim --plant FILE)",
+    )
+    group.add_argument(
         "--robustness-controllers",
         default="unified,sequential",
         metavar="NAME,...",
@@ -100,6 +107,14 @@ def _selected(args: argparse.Namespace):
     return quick_table(timing()) if args.quick else every
 
 
+def _write_plants(cases, folder: Path) -> None:
+    from amber_hil.campaign.runner import plant_table, write_plant
+
+    folder.mkdir(parents=True, exist_ok=True)
+    for case in cases:
+        write_plant(plant_table(case, case.rate_hz), folder / f"{case.key}.toml")
+
+
 def run(args: argparse.Namespace) -> dict[str, float]:
     from amber_hil.campaign.campaign import CONTROLLERS, run_campaign
     from amber_hil.campaign.executors import cluster_pool, local_pool
@@ -126,6 +141,8 @@ def run(args: argparse.Namespace) -> dict[str, float]:
     if args.robustness_doc is not None and not Path(args.robustness_doc).is_file():
         raise RobustnessArgumentError(f"--doc {args.robustness_doc}: no such file (docs/robustness.md in the repo)")
     cases = _selected(args)
+    if args.robustness_plants is not None:
+        _write_plants(cases, Path(args.robustness_plants))
     found = searches(controllers, bisect, timing())
     pool = cluster_pool(args.robustness_cluster) if args.robustness_cluster else local_pool(args.robustness_jobs)
     walks = len(cases) * len(controllers) + sum(s.iterations for s in found)

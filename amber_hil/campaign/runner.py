@@ -2,7 +2,8 @@
 in-process virtual bus, reduced to the table's numbers.
 
 The case's plant is the realistic profile with the case's changes, written as a complete plant file
-(the same file `amber-hil sim --plant FILE` takes, so any row can be re-run by hand with `--keep`).
+(the file `amber-hil sim --plant FILE` takes; `bench robustness --robustness-plants DIR` writes
+them, so any row can be re-run by hand).
 Runs without a Rerun recording. `walk` is a top-level function of plain, picklable arguments and
 results: it is what a local worker process or a Dask worker calls.
 """
@@ -48,7 +49,6 @@ class Job:
     steps: int
     seed: int = 0
     duration_s: float | None = None  # a cap on simulated time (hold runs: their length)
-    keep_plant_file: str | None = None  # write the case's plant file here too (re-run it by hand)
 
 
 @functools.cache
@@ -94,7 +94,7 @@ def plant_table(case: Case, rate_hz: float | None) -> dict[str, Any]:
     return table
 
 
-def _write_plant(table: dict[str, Any], path: Path) -> None:
+def write_plant(table: dict[str, Any], path: Path) -> None:
     from amber_hil.cli.config import to_toml
 
     path.write_text(to_toml(table))
@@ -152,9 +152,7 @@ def walk(job: Job) -> dict[str, float]:
     push_time = table["push"][-1]["time_s"] if case.push_at_walk_s is not None and case.push_ns else None
     with tempfile.TemporaryDirectory(prefix="amber-hil-case-") as tmp:
         path = Path(tmp) / f"{case.key.replace('@', '_')}.toml"
-        _write_plant(table, path)
-        if job.keep_plant_file:
-            _write_plant(table, Path(job.keep_plant_file))
+        write_plant(table, path)
         options = validate(
             RunOptions(
                 bus=BUS,
