@@ -1,0 +1,53 @@
+"""`amber-hil bench robustness`: its options are checked before anything walks (bad input: a clear error)."""
+
+from __future__ import annotations
+
+import argparse
+
+import pytest
+
+from amber_hil.bench import add_common_arguments, robustness
+
+
+def _args(*argv: str) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    add_common_arguments(parser)
+    robustness.add_arguments(parser.add_argument_group("robustness"))
+    return parser.parse_args(list(argv))
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--robustness-cases", "nominal,bogus"], "no case bogus; cases: nominal, mass_x0.9"),
+        (["--jobs", "0"], "--jobs must be >= 1"),
+        (["--jobs", "2", "--cluster", "tcp://h:1"], "--jobs is for local processes"),
+        (["--robustness-steps", "0"], "--robustness-steps must be 1..100"),
+        (["--robustness-bisect", "-1"], "--robustness-bisect must be 0..20"),
+        (["--robustness-controllers", "unified,hold"], "--robustness-controllers: hold; walking controllers"),
+        (["--doc", "no/such/file.md"], "--doc no/such/file.md: no such file"),
+    ],
+)
+def test_bad_options_are_refused_before_any_walk(argv, message):
+    with pytest.raises(robustness.RobustnessArgumentError, match=message.replace(".", r"\.")):
+        robustness.run(_args(*argv))
+
+
+def test_the_short_and_the_prefixed_option_names_are_the_same():
+    a, b = (
+        _args("--jobs", "3", "--cluster", "tcp://x:1"),
+        _args("--robustness-jobs", "3", "--robustness-cluster", "tcp://x:1"),
+    )
+    assert (a.robustness_jobs, a.robustness_cluster) == (b.robustness_jobs, b.robustness_cluster) == (3, "tcp://x:1")
+
+
+def test_quick_selects_the_quick_subset_and_cases_a_given_list(tmp_path):
+    assert [c.key for c in robustness._selected(_args("--quick"))] == [
+        c.key for c in robustness._selected(_args()) if c.quick
+    ]
+    assert [c.key for c in robustness._selected(_args("--robustness-cases", "rate_250,nominal"))] == [
+        "rate_250",
+        "nominal",
+    ]
+    robustness._write_plants(robustness._selected(_args("--robustness-cases", "imu_bias")), tmp_path / "p")
+    assert "imu_pitch_bias_rad = 0.01" in (tmp_path / "p" / "imu_bias.toml").read_text()
