@@ -124,6 +124,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="X",
         help="factor on the nominal encoder (1 count) and IMU (0.1 mrad, 1 mrad/s) noise",
     )
+    d.add_argument(
+        "--imu-bias",
+        type=float,
+        default=None,
+        metavar="RAD",
+        help="constant error of the IMU's pitch, rad (+: the torso reads as leaning further forward)",
+    )
     d.add_argument("--frame-loss", type=float, default=None, metavar="P", help="probability a frame is lost (each way)")
     d.add_argument(
         "--delay",
@@ -177,7 +184,11 @@ def build(args: argparse.Namespace) -> dict[str, Any]:
         drive_over["tx_loss"] = drive_over["rx_loss"] = args.frame_loss
     if args.delay is not None:
         drive_over["feedback_delay_cycles"] = args.delay
-    drive_cfg = _flag_value("--sensor-noise/--frame-loss/--delay", "", lambda: plant.drives.updated(**drive_over))
+    if args.imu_bias is not None:
+        drive_over["imu_pitch_bias_rad"] = args.imu_bias
+    drive_cfg = _flag_value(
+        "--sensor-noise/--frame-loss/--delay/--imu-bias", "", lambda: plant.drives.updated(**drive_over)
+    )
 
     names = [c.name for c in can_cfg.channels]
     channels: dict[str, str] = {}

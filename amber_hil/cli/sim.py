@@ -31,6 +31,8 @@ from amber_hil.loop.options import (
     parse_frame_loss,
     parse_friction,
     parse_ground_step,
+    parse_imu_bias,
+    parse_inertia_scale,
     parse_joint_friction,
     parse_mass_scale,
     parse_push,
@@ -166,8 +168,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="push the torso at T s with IMPULSE N*s (+ forward, - backward; within ±200)",
     )
     d.add_argument("--mass-scale", default=None, metavar="X", help="scale the plant's masses/inertias")
+    d.add_argument(
+        "--inertia-scale", default=None, metavar="X", help="scale every link's inertia about its COM (masses kept)"
+    )
     d.add_argument("--frame-loss", default=None, metavar="P", help="drop each CAN frame with probability P")
     d.add_argument("--sensor-noise", default=None, metavar="X", help="encoder/IMU noise factor")
+    d.add_argument(
+        "--imu-bias", default=None, metavar="RAD", help="constant error of the IMU's pitch (+: reads leaning forward)"
+    )
     d.add_argument("--ground-step", default=None, metavar="X,H", help="ground height H m from x = X m on")
     d.add_argument("--friction", default=None, metavar="MU", help="sole-floor friction coefficient")
     d.add_argument(
@@ -198,6 +206,8 @@ def options_from_args(args: argparse.Namespace, *, plant: bool = True) -> RunOpt
         friction=flag("friction", parse_friction, None),
         joint_friction=flag("joint_friction", parse_joint_friction, None),
         delay_cycles=flag("delay", parse_delay, 0),
+        inertia_scale=flag("inertia_scale", parse_inertia_scale, 1.0),
+        imu_bias_rad=flag("imu_bias", parse_imu_bias, 0.0),
     )
     return validate(
         RunOptions(

@@ -50,6 +50,8 @@ class Disturbances:
     friction: float | None = None  # sole-floor friction coefficient; None: the plant file's
     joint_friction: JointFriction | None = None  # every joint's; None: the plant file's
     delay_cycles: int = 0  # feedback latency: TPDOs answering SYNC k carry the state of SYNC k - this
+    inertia_scale: float = 1.0  # every link's inertia about its COM (masses kept)
+    imu_bias_rad: float = 0.0  # constant error of the IMU's pitch
 
     def as_dict(self) -> dict:
         return {
@@ -68,6 +70,8 @@ class Disturbances:
                 "coulomb_nm": self.joint_friction.coulomb_nm,
             },
             "delay_cycles": self.delay_cycles,
+            "inertia_scale": self.inertia_scale,
+            "imu_bias_rad": self.imu_bias_rad,
         }
 
     @property
@@ -151,6 +155,20 @@ def parse_mass_scale(text: str) -> float:
     value = _float("--mass-scale", text)
     if not 0.2 <= value <= 5.0:
         raise OptionError(f"--mass-scale must be within 0.2..5 (a factor on the plant's masses), got {value}")
+    return value
+
+
+def parse_inertia_scale(text: str) -> float:
+    value = _float("--inertia-scale", text)
+    if not 0.2 <= value <= 5.0:
+        raise OptionError(f"--inertia-scale must be within 0.2..5 (a factor on the links' inertias), got {value}")
+    return value
+
+
+def parse_imu_bias(text: str) -> float:
+    value = _float("--imu-bias", text)
+    if not -0.5 <= value <= 0.5:
+        raise OptionError(f"--imu-bias is the IMU pitch's constant error in rad, within ±0.5, got {value}")
     return value
 
 

@@ -77,6 +77,10 @@ def plant_argv(
         argv += ["--joint-friction", f"{d.joint_friction.viscous_nms_per_rad!r},{d.joint_friction.coulomb_nm!r}"]
     if d.delay_cycles:
         argv += ["--delay", str(d.delay_cycles)]
+    if d.inertia_scale != 1.0:
+        argv += ["--inertia-scale", repr(d.inertia_scale)]
+    if d.imu_bias_rad:
+        argv += ["--imu-bias", repr(d.imu_bias_rad)]
     return argv
 
 

@@ -55,6 +55,10 @@ def test_every_flag_is_parsed(tmp_path):
         "0.35,0.02",
         "--delay",
         "2",
+        "--inertia-scale",
+        "0.8",
+        "--imu-bias",
+        "-0.01",
         "--rrd",
         str(tmp_path / "a.rrd"),
         "--spawn",
@@ -74,6 +78,8 @@ def test_every_flag_is_parsed(tmp_path):
     d = o.disturbances
     assert d.push == Push(2.5, -8.0) and d.ground_step == GroundStep(0.35, 0.02)
     assert (d.mass_scale, d.frame_loss, d.sensor_noise, d.delay_cycles) == (1.2, 0.01, 2.0, 2) and d.any
+    assert (d.inertia_scale, d.imu_bias_rad) == (0.8, -0.01)
+    assert d.as_dict()["inertia_scale"] == 0.8 and d.as_dict()["imu_bias_rad"] == -0.01
     assert o.rrd.name == "a.rrd" and o.candump.name == "c.log" and o.summary.name == "s.json"
     assert parse("--no-terminal-constraints").terminal_constraints is False
     assert parse("--connect", "rerun+http://10.0.0.2:9876/proxy").connect.endswith("/proxy")
@@ -131,6 +137,8 @@ def test_bad_values_caught_after_parsing_exit_2_with_one_line(argv, word, capsys
         (["--sensor-noise", "-1"], "--sensor-noise is a factor >= 0"),
         (["--delay", "1.5"], "--delay takes a whole number of control cycles (0..100), got '1.5'"),
         (["--delay", "101"], "--delay takes a whole number of control cycles (0..100), got 101"),
+        (["--inertia-scale", "0.1"], "--inertia-scale must be within 0.2..5"),
+        (["--imu-bias", "1"], "--imu-bias is the IMU pitch's constant error in rad, within ±0.5, got 1.0"),
     ],
 )
 def test_disturbance_flags_print_their_own_message_on_one_line(argv, message, capsys):

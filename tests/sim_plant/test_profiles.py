@@ -133,14 +133,20 @@ def test_the_physical_flags_reach_the_plant_file_of_the_run():
             "0.4",
             "--joint-friction",
             "0.5,1",
+            "--inertia-scale",
+            "1.2",
+            "--imu-bias",
+            "0.01",
         ]
     )
     options = options_from_args(sim_args)
     argv = plant_argv(options, "virtual", "ns", 1000.0, Path("unused.json"))
-    plant = build(build_parser().parse_args(["plant", *argv]))["plant"]
+    built = build(build_parser().parse_args(["plant", *argv]))
+    plant = built["plant"]
+    assert built["drives"].imu_pitch_bias_rad == 0.01
     assert plant.name == "ideal" and plant.start.mode == "support"
     assert [(p.time_s, p.impulse_ns, p.duration_s) for p in plant.push] == [(1.5, -3.0, 0.0)]
-    assert plant.mass_scale == plant.inertia_scale == 1.1
+    assert plant.mass_scale == 1.1 and plant.inertia_scale == 1.2
     assert plant.ground.step.x_m == 0.3 and plant.ground.step.height_m == 0.01 and plant.ground.friction == 0.4
     assert set(plant.joints) == {"left_hip", "left_knee", "left_ankle", "right_hip", "right_knee", "right_ankle"}
     assert all(j.viscous_nms_per_rad == 0.5 and j.coulomb_nm == 1.0 for j in plant.joints.values())
