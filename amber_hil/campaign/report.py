@@ -48,6 +48,8 @@ def flatten(result: CampaignResult, **info: float) -> dict[str, float]:
     out["campaign/walks"] = len(result.rows) + sum(len(s.probes) for s in result.searches)
     out["campaign/errors"] = len(result.errors) + sum(s.error is not None for s in result.searches)
     out["campaign/wall_s"] = round(result.wall_s, 1)
+    cpu = [r["cpu_s"] for r in result.rows.values() if not math.isnan(r.get("cpu_s", math.nan))]
+    out["campaign/cpu_s"] = round(sum(cpu), 1)  # of the table's walks (the searches' are not summed)
     out.update(info)
     return out
 
@@ -138,7 +140,9 @@ def _header(flat: dict[str, float]) -> str:
     steps = int(flat.get("campaign/steps", 0))
     return (
         f"{steps}-step lockstep walks over CAN (in-process virtual bus) on the realistic plant; "
-        f"{int(flat.get('campaign/walks', 0))} walks in {flat.get('campaign/wall_s', math.nan):.0f} s wall"
+        f"{int(flat.get('campaign/walks', 0))} walks in {flat.get('campaign/wall_s', math.nan):.0f} s wall "
+        f"on {int(flat.get('campaign/workers', 0))} worker(s); the table's walks took "
+        f"{flat.get('campaign/cpu_s', math.nan):.0f} CPU s"
         + (" (--quick subset)" if flat.get("campaign/quick") else "")
         + (f", {int(flat['campaign/errors'])} error(s)" if flat.get("campaign/errors") else "")
     )

@@ -37,6 +37,7 @@ FIELDS = (
     "qp_failures",
     "qp_fallbacks",
     "wall_s",
+    "cpu_s",  # CPU time of the walk's process (plant and loop threads): the cost on an idle machine
     "sim_s",
     "push_at_walk_s",  # gait time the push landed at (NaN: no push, or the run ended before it)
 )
@@ -137,6 +138,7 @@ def reduce_summary(summary: dict[str, Any], steps: int, push_time_s: float | Non
         "qp_failures": int(summary["qp"]["failures"] or 0),
         "qp_fallbacks": int(summary["qp"]["fallbacks"] or 0),
         "wall_s": float(summary["wall_time_s"]),
+        "cpu_s": math.nan,
         "sim_s": float(summary["sim_time_s"]),
         "push_at_walk_s": math.nan if not pushed or walk is None else pushed[0] - walk,
     }
@@ -169,7 +171,7 @@ def walk(job: Job) -> dict[str, float]:
             )
         )
         session = Session(options)
-        wall0 = time.perf_counter()
+        wall0, cpu0 = time.perf_counter(), time.process_time()
         out, err = io.StringIO(), io.StringIO()
         # The session's start-up lines and final table would interleave across parallel runs; the
         # numbers come back in its summary.
@@ -182,6 +184,7 @@ def walk(job: Job) -> dict[str, float]:
         )
     result = reduce_summary(summary, job.steps, push_time)
     result["wall_s"] = max(result["wall_s"], time.perf_counter() - wall0)
+    result["cpu_s"] = time.process_time() - cpu0
     return result
 
 

@@ -22,8 +22,8 @@ def _rows(pool):
     finally:
         pool.close()
     assert not result.errors
-    # wall time differs; NaN (no QP in a hold run, no push) is left out: NaN != NaN
-    return {k: {f: v for f, v in r.items() if f != "wall_s" and v == v} for k, r in result.rows.items()}
+    # wall and CPU time differ; NaN (no QP in a hold run, no push) is left out: NaN != NaN
+    return {k: {f: v for f, v in r.items() if f not in ("wall_s", "cpu_s") and v == v} for k, r in result.rows.items()}
 
 
 @pytest.fixture(autouse=True)

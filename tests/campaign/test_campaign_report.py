@@ -35,6 +35,7 @@ def _fake(job):
         "qp_failures": 0 if ok else 3,
         "qp_fallbacks": 0,
         "wall_s": 0.0,
+        "cpu_s": 20.0,
         "sim_s": 30.0,
         "push_at_walk_s": math.nan if not job.case.push_ns else 9.5,
     }
@@ -114,6 +115,7 @@ def test_flat_results_render_as_text_and_as_the_documents_block(tmp_path):
     assert flat["mass_x1.1/unified/survived"] == 1 and flat["mass_x1.1/sequential/survived"] == 0
     assert "nominal/unified/push_at_walk_s" not in flat  # NaN fields are left out
     assert flat["search/mass_up/unified/probes"] == 2 and flat["campaign/walks"] == 6 + 20
+    assert flat["campaign/cpu_s"] == 6 * 20.0
 
     text = report.text_table(flat)
     assert "4-step lockstep walks" in text and "(--quick subset)" in text
