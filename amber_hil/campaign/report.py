@@ -79,7 +79,11 @@ def _outcome(r: dict[str, float] | None, steps: int, push: bool = False) -> str:
     missed = " (before the push)" if push and "push_at_walk_s" not in r else ""
     if r.get("survived"):
         return "walked" + missed
-    what = "fell" if r.get("fell") else "fault" if r.get("faulted") else "stopped"
+    if not r.get("fell") and not r.get("faulted"):  # ended standing without its steps
+        if r.get("loop_ok"):
+            return f"loop said OK{missed}"  # the loop's verdict, refuted by the steps column
+        return f"ended {r.get('end_s', math.nan):.1f} s{missed}"
+    what = "fell" if r.get("fell") else "fault"
     return f"{what} {r.get('end_s', math.nan):.1f} s{missed}"
 
 

@@ -30,6 +30,7 @@ FIELDS = (
     "steps",  # steps the loop saw completed
     "fell",
     "faulted",
+    "loop_ok",  # the loop's own verdict (summary "ok"); 1 with steps missing is a verdict that lies
     "end_s",  # simulated time of the fall / fault / end, s
     "cop_margin_min_mm",  # the plant's measured CoP: least distance to its support's edge before a fall
     "zmp_margin_min_mm",  # the controller's ZMP: least distance to the support's edge (NaN: no QP ran)
@@ -131,6 +132,7 @@ def reduce_summary(summary: dict[str, Any], steps: int, push_time_s: float | Non
         "steps": int(done),
         "fell": int(fell),
         "faulted": int(faulted),
+        "loop_ok": int(bool(summary["ok"])),
         "end_s": end,
         "cop_margin_min_mm": math.nan if cop is None else 1000.0 * float(cop),
         "zmp_margin_min_mm": math.nan if margin is None else 1000.0 * float(margin),
@@ -196,4 +198,4 @@ def describe_end(r: dict[str, float], steps: int) -> str:
         return f"fell {r['end_s']:.1f} s"
     if r["faulted"]:
         return f"fault {r['end_s']:.1f} s"
-    return f"stopped ({int(r['steps'])}/{steps})"
+    return "loop said OK, steps missing" if r["loop_ok"] else f"ended {r['end_s']:.1f} s, steps missing"

@@ -28,6 +28,7 @@ def _fake(job):
         "steps": job.steps if ok else 1,
         "fell": int(not ok),
         "faulted": 0,
+        "loop_ok": int(ok),
         "end_s": 30.0 if ok else 2.0,
         "cop_margin_min_mm": 12.5,
         "zmp_margin_min_mm": 10.0,
@@ -63,7 +64,10 @@ def _summary(**over):
 def test_a_walk_survives_only_with_every_step_done_no_fall_and_no_fault():
     assert reduce_summary(_summary(), 4, None)["survived"] == 1
     r = reduce_summary(_summary(steps_completed=0), 4, None)  # the "OK with 0 of 4 steps" run
-    assert r["survived"] == 0 and r["steps"] == 0
+    assert r["survived"] == 0 and r["steps"] == 0 and r["loop_ok"] == 1
+    assert report._outcome(r, 4) == "loop said OK"
+    timed_out = reduce_summary(_summary(ok=False, steps_completed=0, sim_time_s=40.0), 4, None)
+    assert report._outcome(timed_out, 4) == "ended 40.0 s"
     fell = reduce_summary(_summary(plant={"fell": True, "cop_margin_min_m": 0.0}, fall_time_s=None), 4, None)
     assert fell["survived"] == 0 and fell["fell"] == 1  # the plant's fall counts though the estimate missed it
     fault = reduce_summary(_summary(ok=False, faults=[{"time": 4.17, "source": "limits", "reason": "x"}]), 4, None)
