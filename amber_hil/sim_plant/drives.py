@@ -833,6 +833,16 @@ class DriveBank:
             "feedback_delay_cycles": st.feedback_delay_cycles,
         }
 
+    def all_enabled(self) -> bool:
+        """Every drive applies its law (CiA 402 operation enabled; MIT motor mode)."""
+        for d in self.cia:
+            if d.state is not State.OPERATION_ENABLED:
+                return False
+        for d in self.mit:
+            if not d.enabled:
+                return False
+        return True
+
     def drive_states(self) -> dict[str, str]:
         return {d.cfg.joint: (d.state.name if isinstance(d, Cia402Drive) else d.state) for d in self.drives}
 

@@ -108,6 +108,9 @@ class EventMonitor:
         # nearer edge of their hull, before any fall; 0: the robot stood on one edge (rolling). inf:
         # no foot was loaded yet (hanging in the support).
         self.cop_margin_min_m = math.inf
+        # Set by the plant process: the margin counts only while the drives hold the robot (all in
+        # operation enabled); a quick-stopped robot going down is not the controller's margin.
+        self.cop_tracking = True
 
     def reset(self, values: list[float]) -> None:
         """Take the contact state at a (re)start as it is, without events."""
@@ -167,7 +170,8 @@ class EventMonitor:
                 self._slipped(t, side, k, heel_slip, toe_slip, s[ihv], s[itv], fh, ft)
             self._slipping[k], self._slipping[k + 1] = heel_slip, toe_slip
         if self.fall is None:
-            self._cop_margin(s)
+            if self.cop_tracking:
+                self._cop_margin(s)
             self._check_fall(t, s)
 
     def _cop_margin(self, s: list[float]) -> None:
@@ -187,7 +191,7 @@ class EventMonitor:
                 lo, hi = min(lo, x), max(hi, x)
         if force > 0.0:
             cop = moment / force
-            margin = min(cop - lo, hi - cop)
+            margin = max(0.0, min(cop - lo, hi - cop))  # >= 0 but for rounding: a convex combination
             if margin < self.cop_margin_min_m:
                 self.cop_margin_min_m = margin
 

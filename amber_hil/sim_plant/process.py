@@ -239,6 +239,7 @@ class PlantProcess:
 
     def _advance(self) -> None:
         t0 = time.perf_counter()
+        self.plant.monitor.cop_tracking = self.bank.all_enabled()
         self.plant.advance(self.period, self.bank)
         self._step_times[self.cycles % _STEP_TIMES_KEPT] = time.perf_counter() - t0
         self.cycles += 1

@@ -191,3 +191,10 @@ def test_imu_pitch_bias_is_added_to_every_pitch_the_imu_sends(robot, can_config)
         pitches.append(unpack_imu(imu.data))
     np.testing.assert_allclose([p for p, _ in pitches], 0.01 + 0.002 * np.arange(5), atol=1e-6)
     np.testing.assert_allclose([r for _, r in pitches], 0.3, atol=1e-6)  # the rate carries no bias
+
+
+def test_all_enabled_is_true_only_while_every_drive_is_in_operation_enabled(robot, can_config):
+    b = Bench(robot, can_config, PlantDrives.ideal())
+    assert b.bank.all_enabled()
+    b.sync(0x02)  # controlword quick stop (CiA 402): the drives leave operation enabled
+    assert not b.bank.all_enabled()

@@ -160,6 +160,12 @@ def test_the_cop_margin_is_the_measured_cops_distance_to_the_nearer_edge_of_the_
     assert all(on_heels.contact)
     assert on_heels.monitor.cop_margin_min_m < 2e-3  # both heels at one x: the CoP on that edge
 
+    untracked = plant_of(robot, "realistic")  # the plant process's switch: drives not all enabled
+    untracked.monitor.cop_tracking = False
+    untracked.reset(q)
+    untracked.advance(0.25, Hold(q[3:]))
+    assert untracked.cop_margin_min_m is None
+
 
 def test_energy_of_a_swinging_leg_is_conserved_without_contact_or_friction(robot):
     """The ideal plant's own generated model with the torso fixed in the air: one leg swings from 0.6 rad
