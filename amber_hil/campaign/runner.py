@@ -50,7 +50,7 @@ class Job:
     controller: str  # unified / sequential
     steps: int
     seed: int = 0
-    duration_s: float | None = None  # a cap on simulated time (hold runs: their length)
+    duration_s: float | None = None  # a cap on simulated time (None: walk_cap_s; hold runs: their length)
 
 
 @functools.cache
@@ -77,6 +77,23 @@ def walk_start_s(rate_hz: float | None) -> float:
 
     app = load_app_config(None, rate_hz=rate_hz, check_budget=False)
     return 3.0 / app.rate_hz + app.loop.stand_s
+
+
+# A walk's cap on simulated time, against a loop that never ends its gait (a missed touchdown that
+# holds the gait, a robot stuck standing): this times the walk's own length, plus the support's
+# lowering and stand-up on a support start.
+CAP_FACTOR = 1.5
+SUPPORT_START_S = 5.0
+
+
+def walk_cap_s(steps: int, start: str | None, rate_hz: float | None = None) -> float:
+    """Simulated seconds after which a walk of `steps` is ended ("ended T s, steps missing")."""
+    from amber_hil.config import load_app_config
+
+    app = load_app_config(None, rate_hz=rate_hz, check_budget=False)
+    g = timing()
+    length = walk_start_s(rate_hz) + g.t_start_ds + steps * (g.t_ss + g.t_ds) + app.loop.settle_s
+    return round(CAP_FACTOR * length + (SUPPORT_START_S if start == "support" else 0.0), 3)
 
 
 def plant_table(case: Case, rate_hz: float | None) -> dict[str, Any]:
@@ -161,7 +178,9 @@ def walk(job: Job) -> dict[str, float]:
             RunOptions(
                 bus=BUS,
                 steps=job.steps,
-                duration_s=job.duration_s,
+                duration_s=job.duration_s
+                if job.duration_s is not None
+                else walk_cap_s(job.steps, case.start, case.rate_hz),
                 controller=job.controller,
                 mode=MODE,
                 rate_hz=case.rate_hz,

@@ -143,3 +143,11 @@ def test_apply_changes_adds_pairs_sets_every_joint_and_names_a_bad_path():
         apply_changes(t, (PlantChange("links.thigh.com_offset_m", (0.01, 0.0), add=True),), ())
     with pytest.raises(CaseError, match="is not a table"):
         apply_changes({"mass_scale": 1.0}, (PlantChange("mass_scale.x", 1.0),), ())
+
+
+def test_a_walk_is_capped_at_one_and_a_half_times_its_length():
+    from amber_hil.campaign.runner import walk_cap_s
+
+    length = walk_start_s(None) + 1.0 + 10 * 3.0 + 0.5  # stand, first DS, 10 steps of SS + DS, settle
+    assert walk_cap_s(10, None) == pytest.approx(1.5 * length, abs=1e-3)
+    assert walk_cap_s(10, "support") > walk_cap_s(10, None) > 45.0
