@@ -5,8 +5,9 @@ with one change of the robot as built, for the unified and the sequential contro
 bisections find the largest push and mass error each survives. Walks run in `--jobs` worker
 processes here, or on the Dask cluster at `--cluster ADDRESS`.
 
---quick: the 14 cases marked quick (cases.quick_table), 4-step walks, no bisection: 28 walks. The
+--quick: the 13 cases marked quick (cases.quick_table), 4-step walks, no bisection: 26 walks. The
 full table: every case, 10-step walks, 4 bisection walks per search (10 searches per controller).
+--robustness-cases runs the rows named, without bisection unless --robustness-bisect is given.
 """
 
 from __future__ import annotations
@@ -63,7 +64,7 @@ def add_arguments(group: argparse._ArgumentGroup) -> None:
         type=int,
         default=None,
         metavar="N",
-        help=f"walks per bisection search (default {FULL_BISECT}; --quick 0: none)",
+        help=f"walks per bisection search (default {FULL_BISECT}; with --quick or --robustness-cases 0: none)",
     )
     group.add_argument(
         "--robustness-cases",
@@ -123,7 +124,10 @@ def run(args: argparse.Namespace) -> dict[str, float]:
     from amber_hil.campaign.search import searches
 
     steps = args.robustness_steps if args.robustness_steps is not None else (QUICK_STEPS if args.quick else FULL_STEPS)
-    bisect = args.robustness_bisect if args.robustness_bisect is not None else (0 if args.quick else FULL_BISECT)
+    if args.robustness_bisect is not None:
+        bisect = args.robustness_bisect
+    else:  # a subset of cases (--quick, --robustness-cases) is a check of those rows: no searches
+        bisect = 0 if args.quick or args.robustness_cases else FULL_BISECT
     if not 1 <= steps <= 100:
         raise RobustnessArgumentError(f"--robustness-steps must be 1..100, got {steps}")
     if not 0 <= bisect <= 20:

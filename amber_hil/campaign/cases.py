@@ -74,11 +74,13 @@ class Case:
     start: str | None = None  # ground / support; None: the plant file's
     push_at_walk_s: float | None = None  # a push on the torso this long after the walk started
     push_ns: float = 0.0
+    phase: str = ""  # the gait phase of the push (push cases)
     quick: bool = False  # part of the --quick subset
 
     def with_push(self, impulse_ns: float) -> Case:
+        """This push case with another impulse (the bisection's walks)."""
         return replace(
-            self, key=f"{self.key}@{impulse_ns:g}", name=f"{self.name} {impulse_ns:+g} N·s", push_ns=impulse_ns
+            self, key=f"{self.key}@{impulse_ns:g}", name=f"push {impulse_ns:+g} N·s, {self.phase}", push_ns=impulse_ns
         )
 
 
@@ -100,6 +102,7 @@ def push_cases(timing: GaitTiming) -> list[Case]:
                     group="push",
                     push_at_walk_s=t,
                     push_ns=sign * PUSH_NS,
+                    phase=phase,
                     quick=(phase, word) in (("early SS", "fwd"), ("late SS", "back")),
                 )
             )
@@ -158,12 +161,13 @@ def table(timing: GaitTiming = PAPER_TIMING) -> list[Case]:
             (PlantChange("drives.imu_pitch_bias_rad", 0.01),),
             quick=True,
         ),
+        # Not in --quick: a lost frame stalls the lockstep plant (measured 159 s of wall time for 4.2 s
+        # simulated at 1 %), which alone would take a 4-step walk past the quick budget.
         Case(
             "loss_1pct",
             "frame loss 1 %",
             "link",
             (PlantChange("drives.tx_loss", 0.01), PlantChange("drives.rx_loss", 0.01)),
-            quick=True,
         ),
         Case(
             "loss_5pct",

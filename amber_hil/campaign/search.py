@@ -81,7 +81,7 @@ def searches(controllers: tuple[str, ...], iterations: int, timing: GaitTiming =
             out.append(
                 Search(
                     case.key,
-                    case.name.split(", ", 1)[1] + (" forward" if sign > 0 else " backward"),
+                    f"push {'forward' if sign > 0 else 'backward'}, {case.phase}",
                     "N·s",
                     controller,
                     case.with_push,

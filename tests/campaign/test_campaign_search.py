@@ -52,5 +52,6 @@ def test_the_campaigns_searches_cover_mass_both_ways_and_every_push_per_controll
     assert unified["push_early_SS_back"].bound == -PUSH_BOUND_NS and unified["push_DS_fwd"].bound == PUSH_BOUND_NS
     probe = unified["push_DS_fwd"].make(6.0)
     assert probe.push_ns == 6.0 and probe.push_at_walk_s is not None and probe.key == "push_DS_fwd@6"
+    assert probe.name == "push +6 N·s, DS" and unified["push_DS_fwd"].name == "push forward, DS"
     assert unified["mass_up"].make(1.3).plant[0].value == 1.3
     assert searches(("unified",), 0) == []
