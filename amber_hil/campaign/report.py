@@ -79,6 +79,8 @@ def _outcome(r: dict[str, float] | None, steps: int, push: bool = False) -> str:
     missed = " (before the push)" if push and "push_at_walk_s" not in r else ""
     if r.get("survived"):
         return "walked" + missed
+    if r.get("timed_out"):  # the campaign's wall-time watchdog stopped it: it stopped advancing
+        return f"timed out at {r.get('end_s', math.nan):.1f} s{missed}"
     if not r.get("fell") and not r.get("faulted"):  # ended standing without its steps
         if r.get("loop_ok"):
             return f"loop said OK{missed}"  # the loop's verdict, refuted by the steps column

@@ -15,6 +15,7 @@ import functools
 import io
 import math
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +31,7 @@ FIELDS = (
     "steps",  # steps the loop saw completed
     "fell",
     "faulted",
+    "timed_out",  # 1: stopped by the campaign's wall-time watchdog (a stall), not by the walk
     "loop_ok",  # the loop's own verdict (summary "ok"); 1 with steps missing is a verdict that lies
     "end_s",  # simulated time of the fall / fault / end, s
     "cop_margin_min_mm",  # the plant's measured CoP: least distance to its support's edge before a fall
@@ -84,6 +86,17 @@ def walk_start_s(rate_hz: float | None) -> float:
 # lowering and stand-up on a support start.
 CAP_FACTOR = 1.5
 SUPPORT_START_S = 5.0
+
+
+# The wall-time watchdog of one walk: this many wall seconds per simulated second of its cap, plus
+# start-up. Far beyond a walk's cost (about 1.5 wall s per simulated s on a 2-core machine, 10 under
+# heavy load); what it catches is a walk that stops advancing (a lockstep stall or deadlock).
+WALL_PER_SIM_S = 20.0
+WALL_START_S = 120.0
+
+
+def wall_limit_s(cap_s: float) -> float:
+    return WALL_START_S + WALL_PER_SIM_S * cap_s
 
 
 def walk_cap_s(steps: int, start: str | None, rate_hz: float | None = None) -> float:
@@ -149,6 +162,7 @@ def reduce_summary(summary: dict[str, Any], steps: int, push_time_s: float | Non
         "steps": int(done),
         "fell": int(fell),
         "faulted": int(faulted),
+        "timed_out": 0,
         "loop_ok": int(bool(summary["ok"])),
         "end_s": end,
         "cop_margin_min_mm": math.nan if cop is None else 1000.0 * float(cop),
@@ -174,13 +188,12 @@ def walk(job: Job) -> dict[str, float]:
     with tempfile.TemporaryDirectory(prefix="amber-hil-case-") as tmp:
         path = Path(tmp) / f"{case.key.replace('@', '_')}.toml"
         write_plant(table, path)
+        cap_s = job.duration_s if job.duration_s is not None else walk_cap_s(job.steps, case.start, case.rate_hz)
         options = validate(
             RunOptions(
                 bus=BUS,
                 steps=job.steps,
-                duration_s=job.duration_s
-                if job.duration_s is not None
-                else walk_cap_s(job.steps, case.start, case.rate_hz),
+                duration_s=cap_s,
                 controller=job.controller,
                 mode=MODE,
                 rate_hz=case.rate_hz,
@@ -196,14 +209,27 @@ def walk(job: Job) -> dict[str, float]:
         out, err = io.StringIO(), io.StringIO()
         # The session's start-up lines and final table would interleave across parallel runs; the
         # numbers come back in its summary.
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-            session.run()
+        expired = threading.Event()
+
+        def expire() -> None:  # the loop's safe stop, as on SIGTERM
+            expired.set()
+            session.stop_request.set()
+
+        watchdog = threading.Timer(wall_limit_s(cap_s), expire)
+        watchdog.daemon = True
+        watchdog.start()
+        try:
+            with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+                session.run()
+        finally:
+            watchdog.cancel()
         summary = session.summary_dict
     if summary is None:
         raise RuntimeError(
             f"case {case.key} ({job.controller}): the run left no summary; its output:\n{err.getvalue()}"
         )
     result = reduce_summary(summary, job.steps, push_time)
+    result["timed_out"] = int(expired.is_set())
     result["wall_s"] = max(result["wall_s"], time.perf_counter() - wall0)
     result["cpu_s"] = time.process_time() - cpu0
     return result
@@ -215,6 +241,8 @@ def describe_end(r: dict[str, float], steps: int) -> str:
         return "walked"
     if r["fell"]:
         return f"fell {r['end_s']:.1f} s"
+    if r.get("timed_out"):
+        return f"timed out at {r['end_s']:.1f} s"
     if r["faulted"]:
         return f"fault {r['end_s']:.1f} s"
     return "loop said OK, steps missing" if r["loop_ok"] else f"ended {r['end_s']:.1f} s, steps missing"

@@ -56,3 +56,12 @@ def test_a_cluster_that_does_not_answer_or_a_bad_address_is_a_clear_error():
         cluster_pool("localhost")
     with pytest.raises(ClusterError, match="no Dask scheduler answered"):
         cluster_pool("tcp://127.0.0.1:9", timeout_s=1.0)
+
+
+def test_a_walk_that_stops_advancing_is_ended_by_the_wall_time_watchdog(monkeypatch):
+    from amber_hil.campaign import runner
+
+    monkeypatch.setattr(runner, "wall_limit_s", lambda cap_s: 2.0)  # a 30 s hold takes far longer
+    r = runner.walk(runner.Job(CASES[0], "hold", 0, 0, 30.0))
+    assert r["timed_out"] == 1 and r["survived"] == 0 and r["sim_s"] < 30.0
+    assert runner.describe_end(r, 0).startswith("timed out at")
