@@ -51,3 +51,15 @@ def test_quick_selects_the_quick_subset_and_cases_a_given_list(tmp_path):
     ]
     robustness._write_plants(robustness._selected(_args("--robustness-cases", "imu_bias")), tmp_path / "p")
     assert "imu_pitch_bias_rad = 0.01" in (tmp_path / "p" / "imu_bias.toml").read_text()
+
+
+def test_a_module_with_its_own_text_is_printed_by_it_and_not_in_the_generic_table(capsys):
+    import types
+
+    from amber_hil.bench import machine, print_results
+
+    own = types.SimpleNamespace(format_result=lambda r: f"OWN TABLE {r['x/y/z']}")
+    plain = types.SimpleNamespace()
+    print_results({"plain": {"tick_us_p50": 3.0}, "own": {"x/y/z": 7}}, {"plain": plain, "own": own}, machine())
+    out = capsys.readouterr().out
+    assert "tick" in out and "OWN TABLE 7" in out and "x/y/z" not in out
