@@ -28,6 +28,7 @@ def _fake(job):
         "steps": job.steps if ok else 1,
         "fell": int(not ok),
         "faulted": 0,
+        "timed_out": 0,
         "loop_ok": int(ok),
         "end_s": 30.0 if ok else 2.0,
         "cop_margin_min_mm": 12.5,
