@@ -19,6 +19,10 @@ With no foot in stance the base is unobservable here: position is held, base vel
 `contact` is all False, which the loop's fall detection treats as such.
 
 The stance set comes from the caller (gait schedule or contact belief), not from a simulator.
+IMU bias. Standing on both feet, the soles are flat: the mean signed sole pitch the kinematics give
+over the first 0.5 s of standing is the IMU's pitch error (mounting, offset), and from then on it is
+subtracted from every IMU pitch (`imu_bias`; a mean beyond 0.05 rad is not taken for a bias).
+
 `stance_pitch_residual` is the largest |sole pitch| of the stance feet: ~0 when the IMU, the joints
 and "flat on the ground" agree; the loop can watch it as a tip-over or IMU fault sign.
 """
@@ -59,6 +63,11 @@ def stance_flags(stance: Sequence[str] | Sequence[bool] | np.ndarray) -> tuple[b
     return bool(stance[0]), bool(stance[1])
 
 
+# Standing time over which the IMU's pitch bias is measured, and the largest bias taken as one.
+LEVEL_CALIBRATION_S = 0.5
+MAX_IMU_BIAS_RAD = 0.05
+
+
 class StateEstimator:
     """Encoders + IMU pitch + stance feet → `RobotState` (q, v in model order), filled in place."""
 
@@ -81,6 +90,14 @@ class StateEstimator:
         q0 = np.zeros(robot.nq)
         pin.framesForwardKinematics(self._model, self._data, q0)
         self._imu_offset = frame_pitch(self._data, robot.imu_frame)
+        self._imu_mount = self._imu_offset
+        # Level calibration: the IMU's pitch bias (mounting error, sensor offset) from the first
+        # LEVEL_CALIBRATION_S of standing on both feet, when the soles are flat on flat ground.
+        self.imu_bias = 0.0  # rad, estimated; subtracted from every IMU pitch once known
+        self._level_sum = 0.0
+        self._level_n = 0
+        self._level_t0: float | None = None
+        self._levelled = False
 
     def reset(self, q0: np.ndarray) -> None:
         """Start from the full configuration `q0` (the initial squat), both feet in stance where q0 puts them."""
@@ -92,6 +109,7 @@ class StateEstimator:
         self.anchor[:] = self.base + self._offset
         self.base_velocity[:] = 0.0
         self.stance = (True, True)
+        self._level_sum, self._level_n, self._level_t0 = 0.0, 0, None
 
     def update(
         self,
@@ -116,6 +134,8 @@ class StateEstimator:
                     self.anchor[i, 1] = self.base[1] + self._offset[i, 1] if self.stance[i] else 0.0
             self.stance = flags
         self._place_base(flags)
+        if not self._levelled:
+            self._level(t, flags)
         out.t = t
         out.q[0] = self.base[0]
         out.q[1] = self.base[1]
@@ -153,6 +173,26 @@ class StateEstimator:
                 # at rest (eq. 11) gives the base rate directly.
                 np.dot(J[0:3:2, 2:], self._v_rest, out=self._rate[i])
                 np.negative(self._rate[i], out=self._rate[i])
+
+    def _level(self, t: float, flags: tuple[bool, bool]) -> None:
+        """Average the stance soles' signed pitch while both feet stand; then take it as the IMU's bias.
+
+        Both soles flat on flat ground have pitch 0; what the kinematics with the IMU's pitch give
+        instead is the IMU's error. The window restarts whenever a foot leaves stance; a mean beyond
+        MAX_IMU_BIAS_RAD is not a bias (the robot is not standing level) and is not applied."""
+        if not (flags[0] and flags[1]):
+            self._level_sum, self._level_n, self._level_t0 = 0.0, 0, None
+            return
+        if self._level_t0 is None:
+            self._level_t0 = t
+        self._level_sum += 0.5 * (self._pitch[0] + self._pitch[1])
+        self._level_n += 1
+        if t - self._level_t0 >= LEVEL_CALIBRATION_S:
+            bias = self._level_sum / self._level_n
+            self._levelled = True
+            if abs(bias) <= MAX_IMU_BIAS_RAD:
+                self.imu_bias = bias
+                self._imu_offset = self._imu_mount + bias
 
     def _place_base(self, flags: tuple[bool, bool]) -> None:
         n = int(flags[0]) + int(flags[1])

@@ -202,3 +202,41 @@ def test_imu_pitch_is_the_torso_pitch():
     est.stance = (True, False)
     out = est.update(0.0, q[3:], v[3:], imu, float(v[2]), ("left",), RobotState())
     assert np.allclose(out.q, q, atol=1e-9)
+
+
+def test_an_imu_pitch_bias_is_measured_standing_and_removed():
+    """The IMU reads 0.01 rad too much: standing on both flat feet the kinematics show both soles
+    pitched by that much; after 0.5 s of standing the estimate takes it for the IMU's bias."""
+    rng = np.random.default_rng(11)
+    q, v = double_support_state(rng, 0.1)
+    v[:] = 0.0
+    est = StateEstimator(ROBOT)
+    est.reset(q)
+    bias = 0.01
+    out = RobotState()
+    for k in range(400):
+        est.update(k * 1e-3, q[3:], v[3:], float(q[2]) + bias, 0.0, ("left", "right"), out)
+    assert out.q[2] == pytest.approx(q[2] + bias, abs=1e-9)  # not yet: 0.4 s of standing
+    for k in range(400, 700):
+        est.update(k * 1e-3, q[3:], v[3:], float(q[2]) + bias, 0.0, ("left", "right"), out)
+    assert est.imu_bias == pytest.approx(bias, abs=1e-9)
+    assert out.q[2] == pytest.approx(q[2], abs=1e-9)
+    assert est.stance_pitch_residual == pytest.approx(0.0, abs=1e-9)
+
+
+def test_standing_on_one_foot_or_far_from_level_measures_no_bias():
+    rng = np.random.default_rng(12)
+    q, v = double_support_state(rng, 0.1)
+    v[:] = 0.0
+    est = StateEstimator(ROBOT)
+    est.reset(q)
+    out = RobotState()
+    for k in range(700):  # a foot off every 0.3 s: the window restarts and never completes
+        stance = ("left",) if k % 300 == 299 else ("left", "right")
+        est.update(k * 1e-3, q[3:], v[3:], float(q[2]) + 0.01, 0.0, stance, out)
+    assert est.imu_bias == 0.0
+    est = StateEstimator(ROBOT)
+    est.reset(q)
+    for k in range(700):  # 0.2 rad: not a bias, a robot that is not standing level
+        est.update(k * 1e-3, q[3:], v[3:], float(q[2]) + 0.2, 0.0, ("left", "right"), out)
+    assert est.imu_bias == 0.0

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import pytest
 
-from amber_hil.loop.options import RunOptions, validate
+from amber_hil.loop.options import Disturbances, Push, RunOptions, validate
 from amber_hil.loop.session import Session
 
 # Physics steps (0.5 ms) a landing heel may slide before it sticks: measured 5-6 on the realistic plant.
@@ -22,10 +22,37 @@ def _in_tmp(tmp_path, monkeypatch):
     monkeypatch.setenv("RERUN_ANALYTICS", "0")
 
 
-def walk(controller: str, steps: int = 10):
-    options = validate(RunOptions(bus="virtual", controller=controller, steps=steps, mode="lockstep"))
+def walk(controller: str, steps: int = 10, **changes):
+    options = validate(RunOptions(bus="virtual", controller=controller, steps=steps, mode="lockstep", **changes))
     session = Session(options)
     return session.run(), session.summary_dict
+
+
+def assert_walked(code, s, steps):
+    assert s["plant"]["fell"] is False, s["plant"]["fall"]
+    assert s["fell"] is False and s["faults"] == [], s["faults"]
+    assert s["steps_completed"] == steps and s["touchdowns_seen"] == steps
+    assert s["plant"]["events"]["touchdown"] >= steps
+    assert s["stopped_by"] == "completed" and code == 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "case",
+    [
+        # the plant 10 % heavier than the controller's model (masses and inertias)
+        {"disturbances": Disturbances(mass_scale=1.1)},
+        {"disturbances": Disturbances(mass_scale=0.9)},
+        # the loop at 500 Hz: each setpoint holds for 2 ms, the drives' own position loop runs at 4 kHz
+        {"rate_hz": 500.0},
+        # a 4 N*s push backwards in the double support after the first step
+        {"disturbances": Disturbances(push=Push(time_s=3.6, impulse_ns=-4.0))},
+    ],
+    ids=["mass-x1.1", "mass-x0.9", "500Hz", "push-4Ns-DS"],
+)
+def test_the_unified_walk_survives_an_imperfect_robot(case):
+    code, s = walk("unified", steps=4, **case)
+    assert_walked(code, s, 4)
 
 
 @pytest.mark.slow
