@@ -80,7 +80,7 @@ class StateEstimator:
         self._v_rest = np.zeros(robot.nv - 2)  # (pitch rate, joint rates)
         self._offset = np.zeros((2, 2))  # per side: s = sole (x, z) relative to the base (x, z)
         self._rate = np.zeros((2, 2))  # per side: −J_rest q̇_rest = base (ẋ, ż) if that foot is at rest
-        self._pitch = np.zeros(2)
+        self.sole_pitch = np.zeros(2)  # per side: the sole's world pitch (0 = flat), from the joints and the IMU
         self.anchor = np.zeros((2, 2))  # per side (left, right): sole (x, z) on the ground
         self.base = np.zeros(2)  # x, z
         self.base_velocity = np.zeros(2)
@@ -166,7 +166,7 @@ class StateEstimator:
         for i, fid in enumerate(self._sole):
             M = pin.updateFramePlacement(model, data, fid).homogeneous  # only the soles are placed
             self._offset[i, 0], self._offset[i, 1] = M[0, 3], M[2, 3]
-            self._pitch[i] = math.atan2(M[0, 2], M[0, 0])  # frame_pitch of the same rotation
+            self.sole_pitch[i] = math.atan2(M[0, 2], M[0, 0])  # frame_pitch of the same rotation
             if velocities:
                 J = pin.getFrameJacobian(model, data, fid, _LWA)
                 # Base columns of the x, z rows are the identity (PX, PZ in world axes), so the sole
@@ -207,7 +207,7 @@ class StateEstimator:
             if flags[i]:
                 self.base += self.anchor[i] - self._offset[i]
                 self.base_velocity += self._rate[i]
-                residual = max(residual, abs(self._pitch[i]))
+                residual = max(residual, abs(self.sole_pitch[i]))
         if n == 2:
             self.base *= 0.5
             self.base_velocity *= 0.5

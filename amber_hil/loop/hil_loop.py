@@ -34,6 +34,7 @@ from amber_hil.drivers.cia402 import NmtCommand, State
 from amber_hil.loop import cycle_profile
 from amber_hil.loop.clock import LoopClock
 from amber_hil.loop.contact import ContactEstimator
+from amber_hil.loop.fall import FallDetector
 from amber_hil.loop.modes import Mode, ModeMachine
 from amber_hil.loop.rt import RtSettings, apply_realtime, release_realtime
 from amber_hil.loop.safety import SafetyMonitor
@@ -116,6 +117,7 @@ class HilLoop:
         self.modes = ModeMachine()
         self.safety = SafetyMonitor(robot, settings)
         self.contacts = ContactEstimator(robot, period_s=clock.period_s)
+        self.falls = FallDetector(robot, settings, clock.period_s)
         n = robot.n_joints
         self.state = RobotState()
         self.result = ControlResult() if self.walking else None
@@ -123,7 +125,9 @@ class HilLoop:
         self.hold_pose = robot.initial_pose_rad.copy()
         self.setpoints.position[:] = self.hold_pose
         self.phase = None
-        self.steps_completed = 0
+        self.steps_completed = 0  # min(seen, planned): what the progress line and ops show
+        self.steps_seen = 0
+        self.steps_planned = 0
         self.touchdowns = 0  # swing-foot landings seen by the contact estimate
         self._last_swing: str | None = None
         self.mode_since = 0.0
@@ -195,6 +199,8 @@ class HilLoop:
                 release_realtime()
         s.sim_time_s = self.clock.time_s
         s.steps_completed = self.steps_completed
+        s.steps_seen = self.steps_seen
+        s.steps_planned = self.steps_planned
         s.stopped_by = self.stopped_by
         s.timing.overruns = self.clock.overruns
         s.timing.skipped_periods = self.clock.skipped_periods
@@ -403,7 +409,7 @@ class HilLoop:
                 self._last_swing = ph.swing
         if not self._seen_feedback:
             return  # nothing measured yet: the estimate is the reset pose
-        why = self.safety.fall(self.state)
+        why = self.falls.check(t, self.state, self.contacts.contact, self.estimator.sole_pitch)
         if why is not None:
             s = self.summary
             s.fell, s.fall_reason, s.fall_time_s = True, why, t
@@ -452,7 +458,9 @@ class HilLoop:
         # A step counts when the gait has moved past its swing AND the swing foot was seen landing
         # (contact estimate), so a robot that stopped moving does not "complete" steps on the clock.
         done = ph.step_index if ph.domain == "DS" else ph.step_index - 1
-        self.steps_completed = max(self.steps_completed, min(max(done, 0), self.touchdowns, self.steps))
+        self.steps_planned = max(self.steps_planned, min(max(done, 0), self.steps))
+        self.steps_seen = min(self.touchdowns, self.steps)
+        self.steps_completed = max(self.steps_completed, min(self.steps_planned, self.steps_seen))
         if mode is Mode.WALKING and ph.finished:
             self._to(Mode.STANDING, f"gait finished: {self.steps_completed} steps, standing in double support", t)
         elif mode is Mode.STANDING and elapsed >= self.settings.settle_s:

@@ -1,7 +1,6 @@
-"""Fault checks of every tick from what the loop measures, never simulator truth.
+"""Limit checks of every tick from what the loop measures, never simulator truth (falls: loop.fall).
 
-Fall: the estimate's torso pitch (IMU) beyond ±fall_pitch_rad, or its hip height (stance-foot
-kinematics) more than fall_height_drop_m below the start squat. Limits: a measured joint position
+Limits: a measured joint position
 outside [limits] by more than the margin, or a measured or commanded torque above
 torque_limit_factor · the torque limit. Each check is a few comparisons on preallocated arrays; a
 message is built only when a check fails (then the run is ending anyway).
@@ -19,9 +18,6 @@ from amber_hil.robot.description import N_BASE, RobotDescription
 class SafetyMonitor:
     def __init__(self, robot: RobotDescription, settings: LoopSettings) -> None:
         self.names = robot.joint_names
-        self.fall_pitch = settings.fall_pitch_rad
-        self.fall_drop = settings.fall_height_drop_m
-        self.height0 = float(robot.squat_configuration()[1])
         margin = settings.joint_limit_margin_rad
         self.q_low = robot.limits.position_rad[:, 0] - margin
         self.q_high = robot.limits.position_rad[:, 1] + margin
@@ -29,18 +25,6 @@ class SafetyMonitor:
         self._abs = np.zeros(robot.n_joints)
         self._bad = np.zeros(robot.n_joints, dtype=bool)
         self._bad2 = np.zeros(robot.n_joints, dtype=bool)
-
-    def fall(self, state: RobotState) -> str | None:
-        pitch = state.q[2]
-        if abs(pitch) > self.fall_pitch:
-            return f"torso pitch {pitch:+.3f} rad beyond ±{self.fall_pitch:.3f} rad (IMU)"
-        height = state.q[1]
-        if height < self.height0 - self.fall_drop:
-            return (
-                f"hip height {height:.3f} m is {self.height0 - height:.3f} m below the squat's {self.height0:.3f} m "
-                f"(limit {self.fall_drop:.3f} m, stance-foot kinematics)"
-            )
-        return None
 
     def joint_limits(self, state: RobotState) -> str | None:
         q = state.q[N_BASE:]

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from amber_hil.loop.timing import LatencyHistogram, LoopTiming
+from amber_hil.loop.verdict import StepCount, Verdict, verdict
 
 # Why a run ended. "duration" (the --duration cap came before the requested steps) and "operator"
 # (a stop command over ops) are this project's additions to the list; only "completed" is a
@@ -27,6 +28,9 @@ REQUIRED_KEYS = (
     "rate_hz",
     "steps_requested",
     "steps_completed",
+    "steps_seen",
+    "steps_planned",
+    "verdict",
     "sim_time_s",
     "wall_time_s",
     "fell",
@@ -83,7 +87,9 @@ class RunSummary:
     duration_s: float | None = None
     disturbances: dict[str, Any] = field(default_factory=dict)
     rrd: str | None = None
-    steps_completed: int = 0
+    steps_completed: int = 0  # min(steps_seen, steps_planned)
+    steps_seen: int = 0  # swing-foot landings the loop's contact estimate saw (capped at steps_requested)
+    steps_planned: int = 0  # steps the gait schedule passed (the clock's count)
     sim_time_s: float = 0.0
     wall_time_s: float = 0.0
     fell: bool = False
@@ -119,12 +125,23 @@ class RunSummary:
         self.faults.append(Fault(time, source, reason))
 
     @property
+    def verdict(self) -> Verdict:
+        return verdict(
+            stopped_by=self.stopped_by,
+            fell=self.fell,
+            fall_reason=self.fall_reason,
+            faults=[f"{f.source}: {f.reason}" for f in self.faults],
+            steps=StepCount(self.steps_requested, self.steps_seen, self.steps_planned),
+        )
+
+    @property
     def ok(self) -> bool:
-        return self.stopped_by == "completed" and not self.fell and not self.faults
+        return self.verdict.ok
 
     def as_dict(self) -> dict[str, Any]:
         t = self.timing
         qp_ran = self.qp_solves > 0
+        v = self.verdict
         return {
             "controller": self.controller,
             "bus": self.bus,
@@ -136,6 +153,8 @@ class RunSummary:
             "duration_s": self.duration_s,
             "steps_requested": self.steps_requested,
             "steps_completed": self.steps_completed,
+            "steps_seen": self.steps_seen,
+            "steps_planned": self.steps_planned,
             "sim_time_s": round(self.sim_time_s, 6),
             "wall_time_s": round(self.wall_time_s, 3),
             "realtime_factor": round(self.sim_time_s / self.wall_time_s, 3) if self.wall_time_s > 0 else None,
@@ -143,7 +162,8 @@ class RunSummary:
             "fall_reason": self.fall_reason,
             "fall_time_s": self.fall_time_s,
             "stopped_by": self.stopped_by,
-            "ok": self.ok,
+            "ok": v.ok,
+            "verdict": v.reason,
             "faults": [{"time": round(f.time, 6), "source": f.source, "reason": f.reason} for f in self.faults],
             "qp": {
                 "solves": self.qp_solves,
@@ -256,9 +276,12 @@ def format_table(s: dict[str, Any]) -> str:
     rtf = s.get("realtime_factor")
     fell = "no" if not s["fell"] else "yes" + (f": {s['fall_reason']}" if s["fall_reason"] else "")
     rows = [
-        ("result", f"{'OK' if s['ok'] else 'FAILED'} ({_stopped_text(s['stopped_by'])})"),
+        ("result", f"{'OK' if s['ok'] else 'FAILED'} ({s.get('verdict') or _stopped_text(s['stopped_by'])})"),
         ("controller / bus / mode", f"{s['controller']} / {s['bus']} / {s['mode']} at {_fmt(s['rate_hz'])} Hz"),
-        ("steps", f"{s['steps_completed']} of {s['steps_requested']}"),
+        (
+            "steps requested / seen / planned",
+            f"{s['steps_requested']} / {s.get('steps_seen', '-')} / {s.get('steps_planned', '-')}",
+        ),
         (
             "sim time / wall time",
             f"{_seconds(s['sim_time_s'])} / {_seconds(s['wall_time_s'])}"

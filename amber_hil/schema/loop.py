@@ -30,6 +30,10 @@ class LoopSettings(Section):
     fall_height_drop_m: float = Field(
         0.15, gt=0, lt=1, description="Fall: estimated hip height this far below the start squat, m."
     )
+    fall_sole_tilt_rad: float = Field(
+        0.35, gt=0, lt=math.pi / 2, description="Fall: a sole believed on the ground pitched beyond +-this, rad."
+    )
+    fall_airborne_s: float = Field(0.2, gt=0, le=5, description="Fall: both feet believed off the ground this long, s.")
     joint_limit_margin_rad: float = Field(
         0.05, ge=0, le=0.5, description="A measured joint angle this far outside [limits] is a breach, rad."
     )

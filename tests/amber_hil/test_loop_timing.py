@@ -61,4 +61,6 @@ def test_summary_has_every_key_of_the_issue(tmp_path):
     path = tmp_path / "sub" / "s.json"
     write_summary(path, d)
     assert json.loads(path.read_text())["controller"] == "hold"
-    assert "(completed)" in format_table(d) and "stopped by completed" not in format_table(d)
+    # The result row gives the verdict's reason: the fault, not "completed".
+    assert "FAILED (1 fault(s); first: drive left_knee: EMCY 0x8130)" in format_table(d)
+    assert "stopped by completed" not in format_table(d)
