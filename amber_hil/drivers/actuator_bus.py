@@ -7,7 +7,9 @@ A cycle is `send_sync()` → `collect(deadline)` → `send_setpoints(...)`:
   and sends SYNC on each channel that has one.
 - `collect(deadline)` polls the buses until every open window is complete or the monotonic deadline
   passes, then marks each drive fresh or stale and converts its feedback to joint units in the
-  preallocated `JointFeedback`.
+  preallocated `JointFeedback`. A lockstep plant says when it has answered this cycle's SYNC on a
+  channel (`drivers.lockstep`): once every SYNC channel is served (and no MIT reply is pending) the
+  cycle closes at once, a frame that did not come was lost, and nobody waits for it.
 - `send_setpoints(position, velocity, torque_offset)` sends each CiA 402 drive its RPDO(s), with the
   controlword that moves it toward the requested goal (CiA 402 table in `drivers.cia402`), and each
   MIT motor its command; an MIT command opens that motor's window (its reply is this cycle's
@@ -40,14 +42,14 @@ from dataclasses import dataclass, fields
 import can
 import numpy as np
 
-from amber_hil.drivers import cia402, mit
+from amber_hil.drivers import cia402, lockstep, mit
 from amber_hil.drivers import imu as imu_codec
 from amber_hil.drivers.bus import echoes_own_frames
 from amber_hil.drivers.cia402 import State
 from amber_hil.drivers.config import CanConfig
 from amber_hil.drivers.feedback import JointFeedback
 
-_TPDO, _IMU, _MIT_REPLY, _EMCY, _HEARTBEAT, _COMMAND, _SYNC, _NMT = range(8)
+_TPDO, _IMU, _MIT_REPLY, _EMCY, _HEARTBEAT, _COMMAND, _SYNC, _NMT, _SERVED = range(9)
 POLL_SLICE_S = 0.0002  # fallback polling of several buses that have no file descriptor (virtual)
 DRAIN_LIMIT = 4096  # frames per bus per drain: a flooded bus cannot hold the loop forever
 # Position plausibility: a joint does not move faster than this times its speed bound between two
@@ -72,7 +74,8 @@ class ChannelCounters:
     SDO request) this master did not send; `emcy`: every EMCY;
     `feedback`: frames taken (TPDOs, IMU, MIT replies), `heartbeat`: heartbeats. Every received frame
     that is not an error frame is in exactly one of these counters and `unknown`, `bad_length`,
-    `late`, `echo`."""
+    `late`, `echo`; the lockstep plant's served frames (drivers.lockstep) are the simulator's, not
+    the robot's traffic: counted apart in `served` / `served_stale`, not in `frames_rx`."""
 
     frames_tx: int = 0
     frames_rx: int = 0
@@ -92,6 +95,21 @@ class ChannelCounters:
     echo: int = 0
     tx_errors: int = 0
     rx_errors: int = 0
+    served: int = 0  # lockstep served frames of the latest cycle (drivers.lockstep; not in frames_rx)
+    served_stale: int = 0  # served frames of an older cycle (the plant was later than the deadline)
+
+    def as_dict(self) -> dict[str, int]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass
+class CycleCounters:
+    """How the cycles' feedback windows ended, since start: every frame in, closed by the plant's
+    served frames with some frames lost, or at the deadline with frames missing."""
+
+    complete: int = 0
+    served_short: int = 0
+    deadline: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -257,6 +275,14 @@ class ActuatorBus:
                 )
             )
         self._pending = 0
+        self._mit_pending = 0  # open MIT reply windows (the served frames do not cover them)
+        self._syncs = 0  # SYNCs sent (cycles): the served frame of this cycle carries this count
+        self._sync_channels = tuple(k for k in range(len(self.channel_names)) if self._has_sync[k])
+        self._served_missing = 0  # SYNC channels not yet served this cycle
+        self._served = [False] * len(self.channel_names)
+        for k in self._sync_channels:
+            self._tables[k][lockstep.SERVED_ID] = (_SERVED, None, 0)
+        self.cycles = CycleCounters()
         self._fds = None
         if len(self._buses) > 1:
             try:
@@ -346,6 +372,11 @@ class ActuatorBus:
         if self._imu is not None and not self._imu_window:
             self._imu_window, self._imu_done = True, False
             self._pending += 1
+        if self._sync_channels:
+            self._syncs += 1
+            self._served_missing = len(self._sync_channels)
+            for k in self._sync_channels:
+                self._served[k] = False
         for k, msg in enumerate(self._sync):
             if self._has_sync[k]:
                 self._expect_own(self._sync_due, k)
@@ -360,10 +391,16 @@ class ActuatorBus:
         """The first half of `collect`: receive (and decode frame by frame) until complete or `deadline`."""
         clock = self.clock
         while self._pending > 0:
+            if self._served_missing == 0 and self._mit_pending == 0:
+                self.cycles.served_short += 1  # the plant answered; what is missing was lost
+                break
             remaining = deadline - clock()
             if remaining <= 0.0:
+                self.cycles.deadline += 1
                 break
             self._poll(remaining)
+        else:
+            self.cycles.complete += 1
 
     def close_cycle(self) -> JointFeedback:
         """The second half of `collect`: the cycle's feedback in SI units, fresh or stale per drive."""
@@ -434,6 +471,8 @@ class ActuatorBus:
             d.window = True
             d.received = 0
             self._pending += 1
+            if not d.cia:
+                self._mit_pending += 1
 
     def _close(self) -> None:
         fb = self.feedback
@@ -467,6 +506,8 @@ class ActuatorBus:
             fb.imu_fresh = self._imu_window and self._imu_done
             self._imu_window = False
         self._pending = 0
+        self._mit_pending = 0
+        self._served_missing = 0
         fb.cycle += 1
 
     def _poll(self, timeout: float) -> None:
@@ -559,6 +600,7 @@ class ActuatorBus:
                 d.received = 1
                 d.complete_at = self.clock()
                 self._pending -= 1
+                self._mit_pending -= 1
         elif kind is _IMU:
             if n != imu_codec.IMU_LEN:
                 c.bad_length += 1
@@ -610,6 +652,20 @@ class ActuatorBus:
                 self.imu_nmt_state = data[0]
             else:
                 self.feedback.nmt_state[d.index] = data[0]
+        elif kind is _SERVED:
+            # The simulator's frame, not the robot's traffic: counted as served, never in frames_rx.
+            c.frames_rx -= 1
+            if n != lockstep.SERVED_LEN:
+                c.bad_length += 1
+                return
+            cycle, _ = lockstep.unpack_served(data)
+            if cycle != self._syncs & 0xFFFFFFFF:
+                c.served_stale += 1
+                return
+            c.served += 1  # also when every frame came first and the window is already closed
+            if self._served_missing > 0 and not self._served[k]:
+                self._served[k] = True
+                self._served_missing -= 1
         elif kind is _SYNC:
             if self._sync_due[k] > 0:
                 self._sync_due[k] -= 1

@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from amber_hil.drivers import cia402, mit
+from amber_hil.drivers import cia402, lockstep, mit
 from amber_hil.schema import can as schema_can
 from amber_hil.schema.can import BITRATES, DATA_BITRATES, INTERFACES, PROTOCOLS  # noqa: F401 (the layer's names)
 
@@ -131,6 +131,7 @@ def frame_ids(cfg_channel: ChannelConfig, drives: Sequence[DriveConfig], imu: Im
     if any(d.protocol == "cia402" for d in drives) or imu is not None:
         claim(cia402.NMT_ID, "NMT")
         claim(cia402.SYNC_ID, "SYNC")
+        claim(lockstep.SERVED_ID, "the lockstep plant's served frame")
     for d in drives:
         who = f"drive {d.joint!r} (node {d.node_id})"
         if d.protocol == "cia402":

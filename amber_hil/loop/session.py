@@ -6,9 +6,10 @@ thread (the main thread handles SIGINT/SIGTERM and draws the progress line), sto
 its summary, write the JSON summary and print the final table.
 run: the same without a plant, on the robot file's own channels, realtime.
 
-The exit status is 0 only when the run completed (its steps; hold/limp: its duration) without a
-fall or a fault. A fall is what the loop's estimate saw; the plant's own fall report (truth, read
-after the run) is merged in, so a fall the estimate missed still fails the run and says so.
+The exit status is 0 only when the verdict (loop.verdict) is OK: completed, no fall, no fault, every
+requested step seen landing by the loop's estimate; the same rule for sim and run. A fall is what
+the loop's estimate saw (loop.fall); in sim the plant's own fall report (truth, read after the run)
+is merged in, so a fall the estimate missed still fails the run and says so.
 """
 
 from __future__ import annotations
@@ -77,6 +78,9 @@ def _can_summary(
         "late": total["late"],
         "load_pct": loads,
         "load_note": "worst-case load of the configured layout (drivers.budget), not measured on this transport",
+        # How each cycle's feedback window closed: complete, by the lockstep plant's served frames
+        # with frames lost, or at the deadline (drivers.actuator_bus CycleCounters).
+        "feedback_windows": bus.cycles.as_dict(),
         "channels": counters,
     }
     if plant:

@@ -45,6 +45,7 @@ import numpy as np
 
 from amber_hil.drivers import cia402, mit
 from amber_hil.drivers import drive_objects as obj
+from amber_hil.drivers import lockstep as lockstep_frame
 from amber_hil.drivers.cia402 import Command, Event, NmtCommand, NmtState, State
 from amber_hil.drivers.config import CanConfig, DriveConfig
 from amber_hil.drivers.imu import ImuFrames
@@ -525,6 +526,8 @@ class DriveBank:
             own.add((d.channel, d.cfg.reply_id))
         if self.imu is not None:
             own.add((self.imu.channel, self.imu.frames.cob_id))
+        for c in self.sync_channels:
+            own.add((c, lockstep_frame.SERVED_ID))  # the plant's own served frame (udp_multicast echo)
         self._routes, self._own = routes, own
 
     # ----------------------------------------------------------------------------- frames in

@@ -7,6 +7,9 @@ Clock modes (docs/design.md §5)
   timing). Then the plant commits the RPDOs received since the previous SYNC, advances exactly one
   control period (1 / [can] rate_hz), and the drives and the IMU answer with the new state. Nothing
   depends on the wall clock: two runs with one seed and one frame sequence give identical frames.
+  After its answers the plant sends a served frame on every SYNC channel (`drivers.lockstep`: the
+  cycle count and how many frames it sent there), so a master whose feedback frame was lost closes
+  the cycle at once instead of waiting out its timeout.
   (With only MIT motors, there is no SYNC: a cycle is one command to every motor.)
 - ``realtime``: the plant advances one period per period of wall time (absolute deadlines) whether
   or not the master keeps up, so lateness shows as it would on the robot; a SYNC on a channel
@@ -53,6 +56,7 @@ import can
 import numpy as np
 
 from amber_hil.drivers import bus as bus_io
+from amber_hil.drivers import lockstep as lockstep_frame
 from amber_hil.drivers.config import CanConfig
 from amber_hil.robot.description import RobotDescription
 from amber_hil.schema.plant import PlantFile
@@ -172,6 +176,8 @@ class PlantProcess:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._out: list[tuple[str, can.Message]] = []
+        fd = {c.name: c.fd for c in can_config.channels}
+        self._served = {c: lockstep_frame.served_message(fd[c]) for c in self.bank.sync_channels}
         self._step_times = np.zeros(_STEP_TIMES_KEPT)  # ring buffer, written in place every cycle
         # The robot's truth per cycle for `amber-hil plot` (sim_plant.trace), written when the run ends.
         self.trace_path = None if trace_path is None else Path(trace_path)
@@ -237,6 +243,16 @@ class PlantProcess:
         self.bank.housekeeping(self.t, self._out)
         self._send()
 
+    def _answer_cycle(self) -> None:
+        """Lockstep: this cycle's answers, then on every SYNC channel the served frame saying so."""
+        self.bank.feedback(self.t, self._out)
+        self.bank.housekeeping(self.t, self._out)
+        for c, msg in self._served.items():
+            sent = sum(1 for channel, _ in self._out if channel == c)
+            lockstep_frame.pack_served(msg.data, self.cycles, sent)
+            self._out.append((c, msg))
+        self._send()
+
     def _advance(self) -> None:
         t0 = time.perf_counter()
         self.plant.monitor.cop_tracking = self.bank.all_enabled()
@@ -281,8 +297,7 @@ class PlantProcess:
             if ready:
                 bank.commit(self.t)
                 self._advance()
-                bank.feedback(self.t, self._out)
-                self._housekeeping()
+                self._answer_cycle()
                 self.cycles_served = self.cycles
                 for c in synced:
                     synced[c] = False

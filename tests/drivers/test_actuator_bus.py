@@ -423,3 +423,54 @@ def test_a_command_to_a_drive_the_master_did_not_send_is_an_intrusion(rig):
     assert master.intrusion.startswith(
         "an RPDO1 of left_knee (node 2) (COB-ID 0x202) on can0 that this master did not send"
     )
+
+
+def _served(dev, master, sent=0):
+    """The lockstep plant's served frame of the master's current cycle on every SYNC channel."""
+    from amber_hil.drivers import lockstep
+
+    for name in dev.names:
+        msg = lockstep.served_message(dev.cfg.channel(name).fd)
+        lockstep.pack_served(msg.data, master._syncs, sent)
+        dev.send(name, msg)
+
+
+def test_a_served_frame_closes_the_cycle_at_once_when_a_frame_was_lost(rig):
+    cfg, master, dev, _ = rig()
+    master.enable()
+    dev.service()
+    for _ in range(4):
+        cycle(master, dev)
+    assert master.all_enabled and master.cycles.deadline == 0
+    dev.silent = {4}
+    master.send_sync()
+    dev.service()
+    _served(dev, master)
+    # A deadline a minute away: only the served frames can end this collect early (if they did not,
+    # the test would take a minute and fail on the counters).
+    fb = master.collect(time.monotonic() + 60.0)
+    assert fb.fresh.tolist() == [True, True, True, True, False, True] and fb.stale_cycles[4] == 1
+    assert master.cycles.served_short == 1 and master.cycles.deadline == 0
+    assert {n: c.served for n, c in master.counters.items()} == {"can0": 1, "can1": 1}
+
+
+def test_a_served_frame_of_an_older_cycle_does_not_close_this_one(rig):
+    cfg, master, dev, _ = rig()
+    master.enable()
+    dev.service()
+    cycle(master, dev)
+    dev.silent = {4}
+    master.send_sync()
+    dev.service()
+    _served(dev, master)  # this cycle's, then the master moves on without reading them
+    master.collect(time.monotonic() + 60.0)
+    master.send_sync()  # the next cycle: nothing answers but a repeat of the old served frames
+    from amber_hil.drivers import lockstep
+
+    for name in dev.names:
+        msg = lockstep.served_message(dev.cfg.channel(name).fd)
+        lockstep.pack_served(msg.data, master._syncs - 1, 0)
+        dev.send(name, msg)
+    fb = master.collect(time.monotonic() + 0.05)
+    assert not fb.fresh.any() and master.cycles.deadline == 1
+    assert sum(c.served_stale for c in master.counters.values()) == 2

@@ -278,3 +278,20 @@ def test_an_nmt_stop_from_a_stranger_is_a_fault_that_names_it():
     assert s["can"]["foreign_nmt"] == 1 and s["can"]["channels"]["can0"]["foreign_nmt"] == 1
     # can1's drives were not stopped: they confirm the loop's quick stop.
     assert {s["plant"]["drive_states"][j] for j in ("right_hip", "right_knee", "right_ankle")} == {"QUICK_STOP_ACTIVE"}
+
+
+def test_frame_loss_in_lockstep_costs_no_wait_for_the_frames_that_never_come():
+    # 5 % of the plant's frames (and of the loop's RPDOs) lost: each cycle's window still closes when
+    # the plant's served frames are in, never at the lockstep timeout. Checked on counts, not on
+    # wall time: no window reached its deadline, the lost frames were seen as stale in that one cycle.
+    from amber_hil.loop.options import Disturbances
+
+    code, s = run("hold", duration=0.5, disturbances=Disturbances(frame_loss=0.05))
+    assert code == 0, s["verdict"]
+    windows = s["can"]["feedback_windows"]
+    assert windows["deadline"] == 0
+    assert (
+        windows["served_short"] > 0 and windows["complete"] + windows["served_short"] >= s["loop"]["ticks"]
+    )  # + the safe stop's cycles
+    assert s["can"]["lost"] >= windows["served_short"] and s["can"]["plant"]["tx_lost"] > 0
+    assert s["sim_time_s"] == pytest.approx(0.5, abs=0.01)
