@@ -75,17 +75,29 @@ def build_parts(
     from amber_hil.controller.smoothing import SetpointSmoother
     from amber_hil.drivers.actuator_bus import ActuatorBus
     from amber_hil.drivers.bus import open_buses
-    from amber_hil.estimator import StateEstimator
+    from amber_hil.loop.behaviour import Behaviour, HoldBehaviour, LimpBehaviour, WalkBehaviour
 
     robot = app.robot
-    controller = None
-    converter = None
+    smoother = SetpointSmoother(app.smoothing, app.period_s)
+    behaviour: Behaviour
     if options.walking:
         from amber_hil.controller import make_controller
 
-        controller = make_controller(options.controller, robot, app.controller_config())
-        converter = SetpointConverter(robot, drive_gains(robot, app.file.drives), app.period_s, app.setpoints)
-    smoother = SetpointSmoother(app.smoothing, app.period_s)
+        behaviour = WalkBehaviour(
+            options.controller,
+            robot,
+            make_controller(options.controller, robot, app.controller_config()),
+            SetpointConverter(robot, drive_gains(robot, app.file.drives), app.period_s, app.setpoints),
+            smoother,
+            app.loop,
+            summary,
+            steps=options.steps_requested,
+            duration_s=options.duration_s,
+        )
+    elif options.controller == "limp":
+        behaviour = LimpBehaviour(robot.initial_pose_rad, smoother, options.static_duration_s)
+    else:
+        behaviour = HoldBehaviour(robot.initial_pose_rad, smoother, options.static_duration_s)
     clock = LoopClock(
         ClockSettings(
             mode=options.mode,
@@ -123,27 +135,22 @@ def build_parts(
             io_buses = candump.wrap(buses)
         bus = ActuatorBus(app.can, io_buses)
         from amber_hil.drivers.drive_objects import drive_parameters
+        from amber_hil.loop.drive_lifecycle import DriveLifecycle
+        from amber_hil.loop.observer import Observer
 
+        drives = DriveLifecycle(
+            bus, robot.joint_names, app.loop, clock, summary, drive_parameters(app.can, robot.limits.torque_nm)
+        )
         loop = HilLoop(
-            robot=robot,
-            settings=app.loop,
-            clock=clock,
-            bus=bus,
-            controller_name=options.controller,
-            controller=controller,
-            estimator=StateEstimator(robot),
-            converter=converter,
-            smoother=smoother,
-            summary=summary,
-            steps=options.steps_requested,
-            duration_s=options.duration_s if options.walking else options.static_duration_s,
-            stop_request=stop_request,
-            rt=rt_settings(app.loop),
-            telemetry=telemetry,
-            ops=ops,
+            robot,
+            app.loop,
+            clock,
+            drives,
+            behaviour,
+            Observer(telemetry, ops, app.period_s, _bus_load(app)),
+            stop_request,
             wait_for_start=ops is not None and not options.plant,
-            bus_load_pct=_bus_load(app),
-            drive_parameters=drive_parameters(app.can, robot.limits.torque_nm),
+            rt=rt_settings(app.loop),
         )
     except BaseException:
         Parts(loop=None, bus=None, buses=buses, candump=candump, telemetry=telemetry, ops=ops).close()
@@ -152,9 +159,11 @@ def build_parts(
 
 
 def _bus_load(app: AppConfig):
+    import numpy as np
+
     from amber_hil.drivers.budget import layout_load
 
-    return [load.load_pct for load in layout_load(app.can)]
+    return np.array([load.load_pct for load in layout_load(app.can)], dtype=float)
 
 
 def _telemetry(options: RunOptions, app: AppConfig):

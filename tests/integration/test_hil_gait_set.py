@@ -111,16 +111,19 @@ def test_a_set_before_start_is_applied_and_a_set_mid_walk_is_held():
 
 
 def test_a_set_in_fault_is_refused_with_the_reason_and_changes_nothing():
+    import numpy as np
+
     from amber_hil.loop import hil_loop
     from amber_hil.loop.modes import Mode
+    from amber_hil.loop.observer import Observer
     from amber_hil.ops.commands import Command
 
     class Loop(hil_loop.HilLoop):
         def __init__(self):  # only what _gait_set touches
             self.modes = hil_loop.ModeMachine()
             self.modes.fault("test", 0.0)
-            self.walking, self.controller_name, self.phase = True, "unified", None
-            self.gait_sets, self.telemetry, self.ops = [], None, None
+            self.gait_sets, self.ops = [], None
+            self.observer = Observer(None, None, 0.001, np.zeros(2))
 
     loop = Loop()
     assert loop.modes.mode is Mode.FAULT
