@@ -295,3 +295,17 @@ def test_frame_loss_in_lockstep_costs_no_wait_for_the_frames_that_never_come():
     )  # + the safe stop's cycles
     assert s["can"]["lost"] >= windows["served_short"] and s["can"]["plant"]["tx_lost"] > 0
     assert s["sim_time_s"] == pytest.approx(0.5, abs=0.01)
+
+
+def test_a_walk_whose_landings_the_estimate_did_not_see_fails_with_the_reason():
+    # The loop's step count is blinded (its contact belief still drives the controller; only the
+    # landings are not counted), so the gait runs out on the clock with 0 of 1 steps seen: the run
+    # that used to print "OK (completed)" must fail, with exit status 1 and the reason in words.
+    def blind(parts):
+        parts.loop.behaviour.observe_contact = lambda before, after: None
+
+    code, s = run("unified", steps=1, on_parts=blind)
+    assert s["stopped_by"] == "completed" and not s["fell"] and s["faults"] == [], s["verdict"]
+    assert s["steps_requested"] == 1 and s["steps_planned"] == 1 and s["steps_seen"] == 0
+    assert code == 1 and s["ok"] is False
+    assert s["verdict"] == "only 0 of 1 requested steps seen landing, 1 planned by the gait"
