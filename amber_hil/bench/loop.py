@@ -48,6 +48,8 @@ class _InstantBus:
         fb.imu_fresh = True
         fb.state[:] = self._enabled
         self.all_enabled = True
+        self.intrusion: str | None = None  # no stranger on an in-memory bus
+        self.emcy_log: list[dict] = []
         self.wall: list[float] = []
         self.cpu: list[float] = []
         self._t: tuple[float, float] | None = None

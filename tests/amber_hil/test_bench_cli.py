@@ -40,3 +40,13 @@ def test_a_quick_run_writes_named_numbers_and_the_machine(tmp_path):
     text = json.dumps(doc)
     assert "cpu" in text or "machine" in text
     assert "setpoints" in text
+
+
+def test_bench_loop_times_the_loop_part_of_real_hold_ticks():
+    import argparse
+
+    from amber_hil.bench import loop as bench_loop
+
+    out = bench_loop.run(argparse.Namespace(quick=True, loop_ticks=0))
+    assert out["ticks_count"] > 400  # 500 quick ticks, the first ones skipped
+    assert 0 < out["tick_cpu_us_p50"] <= out["tick_cpu_us_p99"] <= out["tick_cpu_us_max"]
