@@ -185,7 +185,7 @@ class StateEstimator:
             return
         if self._level_t0 is None:
             self._level_t0 = t
-        self._level_sum += 0.5 * (self._pitch[0] + self._pitch[1])
+        self._level_sum += 0.5 * (self.sole_pitch[0] + self.sole_pitch[1])
         self._level_n += 1
         if t - self._level_t0 >= LEVEL_CALIBRATION_S:
             bias = self._level_sum / self._level_n

@@ -37,6 +37,7 @@ from amber_hil.loop.observer import MODE_NAMES, Observer
 from amber_hil.loop.rt import RtSettings, apply_realtime, release_realtime
 from amber_hil.loop.safety import SafetyMonitor
 from amber_hil.loop.settings import LoopSettings
+from amber_hil.loop.stale_joints import StaleJointPredictor
 from amber_hil.loop.summary import RunSummary
 from amber_hil.robot.description import RobotDescription
 
@@ -79,6 +80,7 @@ class HilLoop:
         self.modes = ModeMachine()
         self.estimator = StateEstimator(robot)
         self.contacts = ContactEstimator(robot, period_s=clock.period_s)
+        self.stale_joints = StaleJointPredictor(robot.n_joints, clock.period_s)
         self.safety = SafetyMonitor(robot, settings)
         self.falls = FallDetector(robot, settings, clock.period_s)
         self.state = RobotState()
@@ -221,7 +223,10 @@ class HilLoop:
         # from the drives' torques and the kinematics (loop.contact): no force sensor, no truth.
         c = self.contacts.contact
         before = (bool(c[0]), bool(c[1]))
-        self.estimator.update(t, fb.position, fb.velocity, fb.imu_pitch, fb.imu_rate, before, self.state)
+        # A drive whose frame was lost this cycle is predicted, not taken at its frozen last angle.
+        joints = self.stale_joints
+        joints.update(fb.position, fb.velocity, fb.fresh)
+        self.estimator.update(t, joints.position, joints.velocity, fb.imu_pitch, fb.imu_rate, before, self.state)
         if not self.drives.seen_feedback:
             return  # nothing measured yet: the estimate is the reset pose
         self.contacts.update(self.state.q, self.state.v, fb.torque, b.acceleration())
@@ -278,6 +283,8 @@ class HilLoop:
         s.steps_completed = self.steps_completed
         s.steps_seen, s.steps_planned = steps.seen, steps.planned
         s.stopped_by = self.stopped_by
+        s.extra["stale_joint_cycles_predicted"] = self.stale_joints.predicted_count
+        s.extra["imu_pitch_bias_rad"] = self.estimator.imu_bias
         s.timing.overruns = self.clock.overruns
         s.timing.skipped_periods = self.clock.skipped_periods
         s.modes = [

@@ -47,12 +47,16 @@ def assert_walked(code, s, steps):
         {"rate_hz": 500.0},
         # a 4 N*s push backwards in the double support after the first step
         {"disturbances": Disturbances(push=Push(time_s=3.6, impulse_ns=-4.0))},
+        # 1 % of the CAN frames lost (both ways): the lost joints are predicted, the cycle does not stall
+        {"disturbances": Disturbances(frame_loss=0.01)},
     ],
-    ids=["mass-x1.1", "mass-x0.9", "500Hz", "push-4Ns-DS"],
+    ids=["mass-x1.1", "mass-x0.9", "500Hz", "push-4Ns-DS", "frame-loss-1%"],
 )
 def test_the_unified_walk_survives_an_imperfect_robot(case):
     code, s = walk("unified", steps=4, **case)
     assert_walked(code, s, 4)
+    if case.get("disturbances", Disturbances()).frame_loss:
+        assert s["stale_joint_cycles_predicted"] > 0
 
 
 @pytest.mark.slow
