@@ -32,6 +32,7 @@ from amber_hil.loop.clock import LoopClock
 from amber_hil.loop.contact import ContactEstimator
 from amber_hil.loop.drive_lifecycle import DriveLifecycle
 from amber_hil.loop.fall import FallDetector
+from amber_hil.loop.gait_sets import GaitSet
 from amber_hil.loop.modes import Mode, ModeMachine
 from amber_hil.loop.observer import MODE_NAMES, Observer
 from amber_hil.loop.rt import RtSettings, apply_realtime, release_realtime
@@ -93,7 +94,7 @@ class HilLoop:
         self.overrun = False
         self.cycle_us = 0.0
         self._profile: cycle_profile.CycleProfile | None = None
-        self.gait_sets: list[dict[str, Any]] = []  # every operator `set`: applied / held / refused
+        self.gait_sets: list[GaitSet] = []  # every operator `set`: held, then applied or refused
         self.estop_taken = False
         self.stopped_by: str | None = None
         self.error: BaseException | None = None
@@ -292,9 +293,9 @@ class HilLoop:
             for h in self.modes.history
         ]
         for e in self.gait_sets:
-            if e["status"] == "held":
-                e["reason"] += "; not applied: the run ended before the robot stood before another walk"
-        s.extra["gait_sets"] = self.gait_sets
+            if e.held:
+                e.hold(e.reason + "; not applied: the run ended before the robot stood before another walk")
+        s.extra["gait_sets"] = [e.as_dict() for e in self.gait_sets]
         self.behaviour.report(s)
         s.extra["emcy"] = list(self.bus.emcy_log)
         s.extra["drive_states_at_end"] = self.drives.states_at_end()
@@ -360,13 +361,7 @@ class HilLoop:
         """An operator `set` (validated by amber_hil.ops against GAIT_PARAMETERS): refused in FAULT /
         DISABLED and by a behaviour without a gait, otherwise held and applied at the next safe point:
         STANDING before the walk (`apply_held_gait_sets`), never during a walk or its final stand."""
-        entry = {
-            "id": command.id,
-            "t_received": round(t, 6),
-            "params": dict(command.params),
-            "status": "held",
-            "mode_received": self.modes.mode.value,
-        }
+        entry = GaitSet(command.id, round(t, 6), dict(command.params), self.modes.mode.value)
         self.gait_sets.append(entry)
         mode = self.modes.mode
         if self.modes.terminal:
@@ -383,23 +378,25 @@ class HilLoop:
                 entry, "held", t, f"received in {where}: applied when the robot next stands before a walk"
             )
 
-    def _gait_outcome(self, entry: dict[str, Any], status: str, t: float, reason: str) -> None:
-        entry["status"] = status
-        entry["reason"] = reason
+    def _gait_outcome(self, entry: GaitSet, status: str, t: float, reason: str) -> None:
+        if status == "refused":
+            entry.refuse(reason)
+        elif status == "held":
+            entry.hold(reason)
         level = "WARN" if status == "refused" else "INFO"
-        self._announce(t, f"gait set {entry['id']} {entry['params']} {status}: {reason}", level)
+        self._announce(t, f"gait set {entry.id} {entry.params} {entry.status.value}: {reason}", level)
 
     def apply_held_gait_sets(self, t: float) -> bool:
         """Apply every held set, merged in arrival order (a later value wins), by building a new
         controller on the replaced [gait] (its schedule, swing profile and QPs are built from the
         config at construction). Runs on the loop thread in STANDING before the walk, where the tick
         only holds the squat; its time is measured and a tick it made overrun is counted by the clock."""
-        held = [e for e in self.gait_sets if e["status"] == "held"]
+        held = [e for e in self.gait_sets if e.held]
         if not held:
             return False
         params: dict[str, Any] = {}
         for e in held:
-            params.update(e["params"])
+            params.update(e.params)
         t0 = time.perf_counter()
         try:
             n_steps, gait = self.behaviour.rebuild(params)
@@ -419,14 +416,8 @@ class HilLoop:
                 else "lockstep: the plant waits for the next SYNC)"
             )
         for e in held:
-            e["t_applied"] = round(t, 6)
-            e["rebuild_ms"] = round(rebuild_ms, 3)
-            e["rebuild_overran_period"] = overran
-            self._gait_outcome(
-                e,
-                "applied",
-                t,
-                f"new {self.behaviour.name} controller with gait {params} built in {rebuild_ms:.1f} ms{note}",
-            )
+            reason = f"new {self.behaviour.name} controller with gait {params} built in {rebuild_ms:.1f} ms{note}"
+            e.apply(t, rebuild_ms, overran, reason)
+            self._gait_outcome(e, "applied", t, reason)
         self.summary.extra["gait"] = gait
         return True

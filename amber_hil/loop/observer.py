@@ -152,6 +152,6 @@ def _status(loop: HilLoop) -> dict[str, Any]:
         "steps_completed": loop.steps_completed,
         "steps_requested": b.steps().requested,
         "faults": [{"time": f.time, "source": f.source, "reason": f.reason} for f in loop.summary.faults],
-        "gait_sets": [dict(e) for e in loop.gait_sets],
+        "gait_sets": [e.as_dict() for e in loop.gait_sets],
         "waiting_for_start": loop.modes.mode is Mode.STANDING and b.accepts_gait and not loop.start_requested,
     }

@@ -129,4 +129,4 @@ def test_a_set_in_fault_is_refused_with_the_reason_and_changes_nothing():
     assert loop.modes.mode is Mode.FAULT
     loop._gait_set(Command("set", {"step_length": 0.05}, id=3), 1.25)
     (entry,) = loop.gait_sets
-    assert entry["status"] == "refused" and "FAULT" in entry["reason"] and entry["t_received"] == 1.25
+    assert entry.status.value == "refused" and "FAULT" in entry.reason and entry.t_received == 1.25
