@@ -4,7 +4,7 @@ scaled to joint units.
 
 Both sides of the wire live here so the master (`drivers.actuator_bus`) and the emulated drive
 (`sim_plant`) cannot disagree: the master encodes RPDOs and decodes TPDOs, the device decodes RPDOs
-and encodes TPDOs, with the same `PdoLayout`. The mapping is documented in `drivers/__init__.py`;
+and encodes TPDOs, with the same `PdoLayout`. The mapping is documented in docs/drives.md, "PDO mapping";
 the master writes it to each drive over SDO at start (`drivers.drive_setup`).
 """
 

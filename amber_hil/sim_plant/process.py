@@ -1,45 +1,16 @@
 """The simulated AMBER 3 on CAN: `MujocoPlant` + `DriveBank` behind python-can buses, as a thread or a process.
 
-Clock modes (docs/design.md §5)
-- ``lockstep``: the master's SYNC is the clock. A cycle is complete when a SYNC has arrived on every
-  channel that carries SYNC (channels are read in their own FIFO order and a channel is not read past
-  its SYNC until the cycle is done, so the split of frames between cycles does not depend on thread
-  timing). Then the plant commits the RPDOs received since the previous SYNC, advances exactly one
-  control period (1 / [can] rate_hz), and the drives and the IMU answer with the new state. Nothing
-  depends on the wall clock: two runs with one seed and one frame sequence give identical frames.
-  After its answers the plant sends a served frame on every SYNC channel (`drivers.lockstep`: the
-  cycle count and how many frames it sent there), so a master whose feedback frame was lost closes
-  the cycle at once instead of waiting out its timeout.
-  (With only MIT motors, there is no SYNC: a cycle is one command to every motor.)
-- ``realtime``: the plant advances one period per period of wall time (absolute deadlines) whether
-  or not the master keeps up, so lateness shows as it would on the robot; a SYNC on a channel
-  commits that channel's latched RPDOs and is answered at once with the current state. Periods the
-  plant itself could not simulate in time are counted (``late_periods``) and caught up.
-  Like a robot hanging in its gantry until the operator starts, the plant holds still until the
-  master's first SYNC (or, with only MIT motors, its first motor command): until then no simulated
-  time passes (frames are served: boot-ups, NMT, latched RPDOs), so a limp robot does not collapse
-  before the controller has connected. The realtime clock starts at that first SYNC (t = 0, which
-  is answered at once); ``held_wall_s`` in the summary is how long it waited. Lockstep is unaffected
-  (its clock is the SYNC anyway).
+Clock modes (docs/plant.md, "Clock modes"): ``lockstep``, the master's SYNC is the clock (one control
+period per SYNC on every channel, deterministic for a seed; a served frame per SYNC channel closes
+the master's cycle at once); ``realtime``, one period per period of wall time from the master's
+first SYNC on. SDO requests are answered at once without advancing time. A fall does not end the
+simulation: the robot lies where it fell and the drives keep answering (docs/plant.md, "Events and
+falls"). Bad frames are counted, never fatal.
 
-SDO requests (the master's set-up in pre-operational, before its first SYNC) are answered at once in
-both modes, without advancing time.
-
-A fall does not end the simulation: the robot lies where it fell, the drives keep answering and the
-encoders and IMU show the fallen robot, so the master sees it as it would on the lab floor; the
-summary says when and why it fell, with the plant's events (touchdowns, rotations, slips, support).
-Frames with unknown IDs or wrong lengths are counted, never fatal; a failed send is counted.
-
-Public API: `BusSpec(interface, channels={}, port=None, namespace="")`,
-`open_buses(spec, can_config) -> dict[str, Bus]`,
-`PlantProcess(robot, can_config, buses, mode="lockstep", plant=None, drive_config=None, seed=0,
-rate_hz=None, q0=None, duration_s=None, trace_path=None)` (`plant`: a `schema.plant.PlantFile`, default the
-default profile; `drive_config`: default its [drives] table; `q0`: default the plant file's start)
-with `.run(stop_event=None) -> dict` (blocking),
-`.start()` / `.stop(timeout=5.0) -> dict` (as a thread), `.summary() -> dict`, `.plant`, `.bank`,
-`.t`, `.cycles`, `.cycles_served`, `.done` (threading.Event set when the loop has ended), `.error`.
-With `trace_path` the plant records its truth every cycle (`sim_plant.trace`) and writes it there
-as .npz when the run ends (before `done` is set).
+Public API: `BusSpec`, `open_buses(spec, can_config) -> dict[str, Bus]`, `PlantProcess(robot,
+can_config, buses, mode="lockstep", ...)` with `.run(stop_event=None) -> dict` (blocking),
+`.start()` / `.stop(timeout=5.0) -> dict` (as a thread), `.summary()`, `.done` (set when the loop has
+ended), `.error`. With `trace_path` the plant writes its per-cycle truth as .npz (`sim_plant.trace`).
 """
 
 from __future__ import annotations
@@ -139,6 +110,8 @@ class PlantProcess:
         duration_s: float | None = None,
         trace_path: Path | str | None = None,
     ) -> None:
+        """`plant`: a `schema.plant.PlantFile` (default: the default profile); `drive_config`: default its
+        [drives] table; `q0`: default the plant file's start; `rate_hz`: default [can] rate_hz."""
         if mode not in MODES:
             raise PlantProcessError(f"--mode must be one of {', '.join(MODES)}, got {mode!r}")
         missing = [c.name for c in can_config.channels if c.name not in buses]
