@@ -1,44 +1,16 @@
 """The unified CLF-QP + LIP-MPC controller of paper eq. (22), and the CLF-QP machinery it shares with
 the sequential baseline (`controller.sequential`).
 
-Decision vector (fixed for the controller's lifetime, the same in every domain):
+Decision vector z = [ū (12) = (u 6, F_left 3, F_right 3); U (N ZMP velocities, eq. 5); δ], fixed for
+the controller's lifetime. Rows: CLF (12), holonomic (11, 13), foot ZMP and friction (10, 1), box
+limits, MPC ZMP and optional terminal rows (17, 18), the bridge (22); cost (14) + (21). The row
+table, the bridge's ZMP sample (`[mpc] bridge_lead`, default one control period) and the failure
+handling in detail: docs/design.md §3, "The unified QP's rows".
 
-    z = [ū (12) = (u 6, F_left 3, F_right 3);  U (N, ZMP velocities of the plan, eq. 5);  δ]
-
-Rows (l ≤ A z ≤ u; equalities have l = u):
-
-    CLF (12)            L_gV A ū − δ ≤ −γV − L_fV − L_gV L_f²y                       1 row
-    holonomic (11, 13)  J_h D⁻¹B̄ ū = J_h D⁻¹H − J̇_h q̇  for each sole in contact    3 per foot
-                        (a foot off the ground: the same rows with ±∞ bounds)
-    foot ZMP (10, 1)    −(heel − m) F_z ≤ −τ_y ≤ (toe − m) F_z  (m = zmp_margin)        2 per foot
-    friction (10)       −μ F_z ≤ F_x ≤ μ F_z                                          2 per foot
-    box                 −u_max ≤ u ≤ u_max; stance F_z ≥ F_min; swing F = 0 (so the QP keeps its
-                        shape between single and double support)                      12 rows
-    δ ≥ 0                                                                             1 row
-    MPC ZMP (17, 18)    a − A_zmp x₀ ≤ B_zmp U ≤ b − A_zmp x₀                         N rows
-    terminal (17, 18)   optional (switch, default off in the unified QP, paper §IV)   0 or 2 rows
-    bridge (22)         (z₀/g)(L_f²x_c + J_xc D⁻¹B̄ ū) + x_z(U) = x_c                1 row
-
-Cost: μᵀμ + ūᵀRū (14, plus a small regularisation, Hessian PD in double support) + p δ² +
-w·(½UᵀH_pU + f_pᵀU) (21); ½zᵀPz + qᵀz for the solver.
-
-The bridge's ZMP sample ([mpc] bridge_lead τ, x_z(t + τ) = x_z0 + τ·U₀): this controller's default
-is τ = the control period, the plan's ZMP at the next tick, so the robot's LIP ZMP x_c − (z₀/g)ẍ_c
-IS the plan's continuous ZMP. The measured alternative, the plan's first sample x_z[1] (τ = ΔT =
-0.1 s, bridge_lead unset), makes the robot's ZMP lead the plan by 0.1 s·U₀: with it the robot
-falls in the first single support (tip at 2.6 s, 105 QP failures, TABLE I, 30-step walk), with
-τ = 1 ms it walks 30 steps with no failure. x_z0, the plan's ZMP "now", is the previous tick's
-plan propagated by one period (x_z0 ← x_z0 + Δt·U₀); the COM (x_c, ẋ_c) of x₀ is measured.
-
-Failure handling: the primary QP already has δ. If it is not solved, a second
-pre-built problem with the same rows plus ZMP slacks σ_f (foot ZMP rows) and σ_m (MPC ZMP rows),
-weighted `zmp_slack_weight`, is solved; if that fails too the last good ū is reused for at most
-`fallback_budget` consecutive ticks, then the controller reports a fault (zero torque, status
-"fault") and stays faulted until `reset`: torques never come from an unsolved QP. Every case is
-counted in `counters`.
-
-Setup happens once in the constructor; every tick is `update` + warm `solve` on value arrays
-filled in place (no scipy.sparse construction in the tick).
+Failures: an unsolved QP is retried with ZMP slacks, then the last good ū is reused for at most
+`fallback_budget` ticks, then the controller latches a fault (zero torque, status "fault") until
+`reset`; torques never come from an unsolved QP. Every case is counted in `counters`. Setup happens
+once in the constructor; every tick is `update` + warm `solve` on arrays filled in place.
 """
 
 from __future__ import annotations
