@@ -1,42 +1,13 @@
 """LIP-MPC of paper §III-D: prediction matrices (eq. 16), ZMP bounds and goals over three domains
 (eq. 18), cost (eq. 19–21), optional terminal equalities (eq. 17–18), and the bridge data of eq. 22.
 
-State x = (x_c, ẋ_c, x_z) (COM position, COM velocity, ZMP; world x), input U_k = ZMP velocity held
-over sample k (eq. 5). LIP: ẍ_c = ω²(x_c − x_z), ω² = g/z0 (eq. 4).
-
-Discretisation. "zoh" (default) is exact for a ZMP moving at constant velocity over each sample:
-with c = cosh ωΔT, s = sinh ωΔT,
-    A_d = [[c, s/ω, 1−c], [ω s, c, −ω s], [0, 0, 1]],   B_d = [ΔT − s/ω, 1 − c, ΔT].
-"euler" is the paper's eq. 5 (forward Euler); at ωΔT ≈ 0.39 it is visibly coarse (tests quantify it).
-Either way x_z is an exact integrator, so B_zmp = ΔT·tril(1) and its pattern never changes.
-
-The unstable mode. The LIP's divergent component ξ = x_c + ẋ_c/ω obeys ξ̇ = ω(ξ − x_z). The cost of
-eq. 19 penalises only U and the ZMP's distance from its goal, so with no terminal equalities (the
-unified QP's default, paper §IV) nothing in the plan stops ξ from running away after the horizon, and
-a receding-horizon loop on such plans drifts off (a test shows it). This module therefore adds a
-terminal CAPTURE-POINT cost w_capture·(λ^(−N)(ξ_N − x_z,N^goal))²: the plan must end with the divergent
-component over the last ZMP goal, i.e. a state from which holding the ZMP at that goal brings the
-COM to rest over it (capturable). λ^(−N) (λ = e^{ωΔT}) rescales the residual to metres of DCM offset
-NOW (see __init__), without which the row has entries ~1e5 and OSQP fails. It is one rank-one term in
-the Hessian, adds no rows (so it cannot make the QP infeasible), and it is on by default with or
-without the terminal equalities. Measured on a receding-horizon LIP walk (tests): w_capture = 10
-diverges (a soft capture term only corrects a fraction of the DCM gap per replanning, and the gap
-grows at ω), 1e3 and above walk and stop at rest, and w_capture = 0 diverges (the LIP tests use 1e4; the
-robot file's default, 100, is the whole-body controller's choice, docs/config.md). The ZMP
-goals (controller.gait) are the centres of the support regions with ramps across DS, so the capture
-target is always well inside a support region.
-
-Terminal equalities (eq. 17–18, switch `terminal_constraints`, rule "rest"): x_c,N = x_z,N^goal and
-ẋ_c,N = 0, i.e. the pendulum at rest over the last goal (which is ξ_N = goal too).
-
-Bridge (eq. 22). The unified QP equates x_c − (z0/g)ẍ_c to "x_z", the ZMP of the plan `bridge_lead`
-seconds ahead: x_z(t + τ) = x_z0 + τ·U_0 (exact under both discretisations since U is held over a
-sample), i.e. bridge_row·U + bridge_const with bridge_row = τ e₀. The default τ = ΔT is the first
-predicted sample x_z[1] = e₀ᵀ(A_zmp x0 + B_zmp U). τ → 0 would decouple U from the torques entirely.
-
-x0's x_z component is the caller's choice; the usual one is the previous plan propagated to now,
-`predict_zmp(elapsed)` = x_z0 + U_0·elapsed (the ZMP the LIP is following), rather than the ZMP
-measured from contact forces, which is noisy and jumps at impacts.
+State x = (x_c, ẋ_c, x_z) (COM position, COM velocity, ZMP; world x, m and m/s), input U_k = ZMP
+velocity held over sample k (eq. 5). LIP: ẍ_c = ω²(x_c − x_z), ω² = g/z0 (eq. 4). Discretisation
+"zoh" (exact, default) or "euler" (the paper's eq. 5). A terminal capture-point cost
+w_capture·(λ^(−N)(ξ_N − x_z,N^goal))² keeps the divergent mode ξ = x_c + ẋ_c/ω bounded after the
+horizon; it adds no rows. The bridge's ZMP is x_z(t + τ) = x_z0 + τ·U₀, τ = `bridge_lead` (default
+ΔT); x0's x_z is usually `predict_zmp(elapsed)`. Matrices, the capture cost's measurements and the
+bridge in detail: docs/design.md §3, "The LIP-MPC".
 """
 
 from __future__ import annotations
