@@ -4,30 +4,9 @@ One `Cia402Drive` per joint (or `MitDrive` when the robot file's ``protocol = "m
 `ImuNode`; a `DriveBank` holds them all and is the `TorqueSource` of the physics: at every physics
 step `joint_torque(t, q, v, out)` runs each drive's servo (`sim_plant.servo`: its own loop rate,
 encoder, velocity filter, current lag, saturation) up to t. Settings: `schema.plant_drives`.
-
-Behaviour (CiA 301 / CiA 402; docs/drives.md)
-- Object dictionary and SDO: each CiA 402 drive serves its EDS's objects over SDO (`drive_od`); it
-  runs on what is written there: gains 0x60FB, mode 0x6060, max torque 0x6072, heartbeat 0x1017,
-  the PDO parameters and the RPDO deadline 0x1400:05. Until the master writes them: factory values.
-- NMT: a node boots into pre-operational and sends its boot-up heartbeat; start → operational (the
-  PDOs as configured then; PDOs only in operational), stop → stopped (no SDO either), pre-operational,
-  reset node (every object back to factory, state machine reset) / reset communication (0x1xxx back
-  to factory). Leaving operational while enabled is a loss of communication: quick stop, EMCY 0x8130.
-- RPDOs with transmission type 0-240 take effect at the next SYNC (CSP), 254/255 at once; TPDOs go
-  out every n-th SYNC (type n) with the state sampled at that SYNC, or ``feedback_delay_cycles``
-  SYNCs earlier (the IMU frame too).
-- Position loop in operation enabled on the CSP targets (0x607A, 0x60B1, 0x60B2); in quick stop
-  active it holds the position where the stop began (option 5-8 stays there, 1-4 disables after
-  ``quick_stop_time_s``); in another mode of operation than CSP it holds the position it was enabled
-  at (this firmware emulates CSP only). No torque in the other states (the current decays).
-- Deadline: in operation enabled, an RPDO whose event timer (ms) passes without a frame → quick stop,
-  EMCY 0x8130. Faults (→ fault, no torque, EMCY): position beyond the limits by ``position_margin_rad``
-  (0x8612), |q̇| over ``velocity_fault_factor`` × the limit (0x8400), demand clamped for longer than
-  ``torque_fault_time_s`` (0x2310, the drive's I²t protection).
-- MIT motors: enter/exit/zero frames; a command (p, v, kp, kd, τ) is the servo's law until the next
-  (the firmware watchdog zeroes it after the RPDO deadline); every frame gets a reply with the
-  motor's encoder, filtered velocity and current. No SDO (their gains come with every command).
-- IMU: pitch and pitch rate (+ noise) on its TPDO1 after every SYNC. It takes no part in NMT.
+Each CiA 402 drive serves its EDS over SDO (`drive_od`) and runs on what the master wrote there;
+NMT, PDO timing, quick stop, deadline and faults follow CiA 301 / CiA 402 as in docs/drives.md,
+"The emulated drive's side" and "The drive model".
 
 Public API: `DriveBank(robot, can_config, settings=None, seed=0)` with `.handle(channel, msg, t) -> str`,
 `.commit(t, channel=None)`, `.feedback(t, out, channel=None)`, `.housekeeping(t, out)`,
