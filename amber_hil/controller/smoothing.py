@@ -1,38 +1,13 @@
-"""Ruckig safety filter on the drive setpoint stream (docs/design.md §3, last paragraph).
+"""Ruckig safety filter on the drive setpoint stream (docs/design.md §3, "The setpoint filter").
 
-A raw q_d that is one step within the limits from the filter's last output (its backward
-differences: velocity, acceleration and jerk as a drive sampling the stream sees them) goes out
-unchanged (`passed` counts those ticks); only a stream that breaks a limit is re-planned. Why, from
-the HIL walk over CAN: when Ruckig re-planned every tick, a stream inside the limits came out bent
-anyway. Its profile calculation fails on tiny moves with a large jerk limit (Ruckig's maintainer:
-very high jerk limits are numerically unstable), the counted rate-limit fallback then left an
-unlimited acceleration in its state, and in closed loop (q_d is built from the measured q) the
-deviation grew to 5.6 N·m-equivalent within 20 ms of a smooth swing (q̈ ≈ 2 rad/s²) and the swing
-foot landed 5.8 mrad off flat, which the plant's rigid touchdown turned into a slip.
-
-Re-planning: one 6-DoF Ruckig instance (Δt = the setpoint period) turns the q_d stream into a
-trajectory within the velocity, acceleration and jerk limits: each tick its target is the raw q_d with, as target
-velocity and acceleration, the backward differences of the q_d stream itself (clipped to the limits),
-its current state is its own previous output, and the first step of the time-optimal trajectory to
-that target is the q_d the drives get. So the position setpoint never jumps, whatever the QP does.
-The velocity setpoint q̇_d is passed on clipped to ±max_velocity (clips counted), not replaced by
-Ruckig's velocity. Why, measured by `amber_hil.bench.setpoints` on a 1 Hz swing (mode "setpoints",
-worst joint, torque vs u*): targeting (q_d, q̇_d) as one kinematic state and sending Ruckig's
-velocity gave 6.2 N·m RMS / 22.7 N·m max; this scheme gives 0.12 / 2.0 (0.45 max once past
-the first 50 ms after reset). In mode "setpoints" q̇_d
-is not the derivative of q_d (q_d = q + (u* − …)/K_p moves with u̇*/K_p too): the pair encodes a
-torque, and forcing it to be one consistent trajectory is what cost the 22 N·m.
-
-The filter still costs torque wherever u* moves faster than the limits allow (with the defaults below
-a 10 N·m step of u* is ramped over several periods in mode "setpoints", and the walk's 24 N·m
-touchdown step over ~20 ms, which fails the walk: the robot file sets limits that admit it, see
-amber3.toml [smoothing]); in mode "feedforward" u* rides on the torque offset, which this filter
-does not touch. The bench reports both.
-
-Synchronization is off: each joint moves toward its own target in its own minimum time, so a jump on
-one joint does not slow the others down (a filter, not a coordinated point-to-point move).
-Ruckig's Python binding takes and returns lists: the inputs and outputs are reused objects and the
-results are copied into the caller's arrays, which is as allocation-free as the binding allows.
+A raw q_d that is one step within the velocity, acceleration and jerk limits from the filter's last
+output goes out unchanged (`passed` counts those ticks); a stream that breaks a limit is re-planned
+by one 6-DoF Ruckig instance (Δt = the setpoint period, unsynchronised joints) from its own previous
+output, so the position setpoint never jumps whatever the QP does. The velocity setpoint q̇_d is
+passed on clipped to ±max_velocity (clips counted), not replaced by Ruckig's velocity. The filter
+costs torque wherever u* moves faster than the limits allow (mode "setpoints"); in mode
+"feedforward" u* rides on the torque offset, which it does not touch. No allocation per tick beyond
+what Ruckig's list-based binding forces.
 """
 
 from __future__ import annotations
