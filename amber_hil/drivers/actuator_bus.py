@@ -1,35 +1,16 @@
 """The actuator bus: N drives on M channels, one cycle at a time, from the loop's own thread.
 
-A cycle is `send_sync()` → `collect(deadline)` → `send_setpoints(...)`:
+A cycle is `send_sync()` (drain what came since the last deadline, open every drive's and the IMU's
+window, SYNC on each channel that has one) → `collect(deadline)` (poll until every window is
+complete, the lockstep plant says the cycle is served, or the monotonic deadline passes; mark each
+drive fresh or stale; convert to joint units in the preallocated `JointFeedback`) →
+`send_setpoints(position, velocity, torque_offset)` (RPDOs with the controlword toward the requested
+CiA 402 goal, MIT commands whose replies are collected in the next cycle). No threads, no allocation
+per frame beyond python-can's own; a malformed or unknown frame never raises, it is counted.
 
-- `send_sync()` first drains what arrived since the last deadline (frames of a closed window count
-  as late; EMCY and heartbeat are always taken), opens every CiA 402 drive's and the IMU's window
-  and sends SYNC on each channel that has one.
-- `collect(deadline)` polls the buses until every open window is complete or the monotonic deadline
-  passes, then marks each drive fresh or stale and converts its feedback to joint units in the
-  preallocated `JointFeedback`. A lockstep plant says when it has answered this cycle's SYNC on a
-  channel (`drivers.lockstep`): once every SYNC channel is served (and no MIT reply is pending) the
-  cycle closes at once, a frame that did not come was lost, and nobody waits for it.
-- `send_setpoints(position, velocity, torque_offset)` sends each CiA 402 drive its RPDO(s), with the
-  controlword that moves it toward the requested goal (CiA 402 table in `drivers.cia402`), and each
-  MIT motor its command; an MIT command opens that motor's window (its reply is this cycle's
-  feedback, collected in the next `collect`).
-
-No threads, no allocation per frame beyond python-can's own (messages and buffers are preallocated
-and refilled). A malformed or unknown frame never raises: it is counted per channel.
-
-Feedback is checked before it is used (docs/drives.md, "Frames the master checks"); a rejected frame
-leaves the drive's window open, so the genuine frame of the cycle still counts, and a drive that only
-sends rejected frames goes stale (the loop's stale budget ends the run):
-- statusword 0x6041 whose state bits (0-3, 5, 6) code no CiA 402 state: `bad_statusword`;
-- position actual 0x6064 further from the last accepted one than PLAUSIBLE_SPEED_FACTOR x the joint
-  speed bound ([limits] velocity_rad_s) allows over the time since (cycles x period, or the wall time
-  if longer), plus POSITION_SLACK_RAD: `position_jump`;
-- a second TPDO (or IMU frame, MIT reply) in one cycle: `duplicate`; the first one is kept.
-An NMT command, SYNC or drive command (RPDO, MIT command, SDO request) that this master did not send
-(not an echo of its own frame) is counted (`foreign_nmt`, `foreign_sync`, `foreign_command`) and
-sets `intrusion`, the reason the loop faults on. Every EMCY
-(drives and IMU) is counted (`emcy`), kept in `emcy_log` and in the feedback for the loop's fault.
+Feedback is checked before it is used (docs/drives.md, "Frames the master checks": `bad_statusword`,
+`position_jump`, `duplicate`); a rejected frame leaves the window open. A frame this master did not
+send (NMT, SYNC, drive command) sets `intrusion`; every EMCY is counted and kept in `emcy_log`.
 """
 
 from __future__ import annotations
