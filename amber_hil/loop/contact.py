@@ -1,37 +1,13 @@
 """Which feet are on the ground, from what the loop measures: joint torques and kinematics.
 
-AMBER 3 has no foot force sensors, and the controller's support set follows `state.contact`
-(early/late touchdown, a trailing foot lifted by the impact), so the loop estimates contact itself.
-The drives report the torque they apply; with the model, the ground forces follow from the equation
-of motion (paper eq. 2), D q̈ + H = B τ + Σ J_iᵀ F_i: with q̈ the QP's predicted acceleration of the
-last tick (zero when there is none) the six unknowns F = (F_left, F_right) are the least-squares
-solution of the nine rows [J_Lᵀ J_Rᵀ] F = D q̈ + H − B τ (the three base rows make it
-over-determined). The same forces give the measured ZMP of the telemetry.
-
-Kinematics decide most transitions; the torque estimate is weak exactly when it matters (in the tick
-after an impact the measured torques are still the swing torques). With `height` the lowest of a
-sole's heel, toe and sole point above the other sole when that one is down (flat ground: the other
-sole is the reference the kinematics know best; else above the estimated ground) and `rising` its
-vertical velocity relative to the other sole (the base columns of the two sole Jacobians cancel, so
-no base velocity estimate enters):
-- two soles flat on the ground do not move apart: when both have been believed down for
-  `settle_s` and one
-  rises relative to the other faster than `separation_mps` with its lowest point more than
-  `separation_band_m` above the other's, that one has left the ground. This is
-  what sees the trailing foot that a touchdown impulse lifts (plastic impact, docs/design.md §5: the
-  trailing sole's normal impulse can pull) `settle_s` after the landing, and a swing foot
-  lifting at the start of single support long before it is `lift_m` up. Right after a landing the
-  landing foot is the one still moving, so the rule waits; nor does it apply while a sole pitches
-  faster than `roll_radps` (a heel landing rolling flat moves its sole point down against the other
-  sole with both feet on the ground);
-- a foot on the ground comes off also when its normal force is below `off_n` AND its sole is
-  `lift_m` above the other sole (an unloaded foot still on the ground is being released, not lifted);
-- a foot in the air touches down when it is not rising and either its lowest point is back within
-  `touch_m` of the ground (the kinematics see the landing the tick it happens), or it has stopped
-  (|rising| < `rest_mps`) within `rest_band_m` of it (encoder quantisation blurs the height by
-  ~0.1 mm), or its normal force is above `on_n` (a landing the kinematics cannot see, e.g. on a
-  raised ground step);
-- never a contact while its lowest point is estimated more than `max_height_m` above the ground.
+AMBER 3 has no foot force sensors, so the loop estimates the contact the controller's support set
+follows. Ground forces F = (F_left, F_right) are the least-squares solution of the equation of
+motion (paper eq. 2) with the drives' measured torques and the QP's last predicted q̈; they also give
+the telemetry's measured ZMP. Kinematics decide most transitions (a sole's lowest point `height` and
+its vertical velocity `rising`, both relative to the other sole): a foot lifts off when it separates
+from a settled other sole or is unloaded and `lift_m` up, touches down when back within `touch_m` of
+the ground, at rest near it or loaded above `on_n`, and is never in contact above `max_height_m`.
+The rules in full: docs/design.md §6, "The contact estimate".
 """
 
 from __future__ import annotations
