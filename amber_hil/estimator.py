@@ -1,30 +1,13 @@
-"""The loop's state estimate: base x, z and their rates from stance-foot kinematics (docs/design.md §5, §6).
+"""The loop's state estimate: base x, z and their rates from stance-foot kinematics.
 
-The robot measures its six joints (encoders) and the torso pitch and pitch rate (the IMU); nothing
-measures where the base is. A stance sole is at rest, flat on the ground, at a point it reached at
-touchdown (its anchor), so the base follows from the joints: with the planar base PX → PZ → RY, the
-sole point's world position is (x, z) + s(pitch, joints), exactly linear in (x, z). One forward
-kinematics at x = z = 0 gives s, and x, z = anchor − s (least squares over both feet in double
-support: the mean). Velocities from the holonomic constraint of eq. (11), J_stance q̇ = 0: the base
-columns of J are the identity, so (ẋ, ż) = −J_rest q̇_rest, the mean over the stance feet.
-
-Anchors. `reset` anchors both feet where the start squat puts them. When the stance set changes, the
-estimate is first formed with the old stance feet at the current joint angles, then:
-- a foot that touches down is anchored at its sole x under that estimate and at the ground, z = 0
-  (flat ground: re-anchoring z from the estimate would let each early touchdown add up as drift);
-- a foot that stays in stance is re-anchored where that estimate puts it, so a lift-off never makes
-  the estimate jump when the two feet disagreed (slip, ground step, IMU bias): the disagreement is
-  kept, not split anew.
-With no foot in stance the base is unobservable here: position is held, base velocity is zero and
-`contact` is all False, which the loop's fall detection treats as such.
-
-The stance set comes from the caller (gait schedule or contact belief), not from a simulator.
-IMU bias. Standing on both feet, the soles are flat: the mean signed sole pitch the kinematics give
-over the first 0.5 s of standing is the IMU's pitch error (mounting, offset), and from then on it is
-subtracted from every IMU pitch (`imu_bias`; a mean beyond 0.05 rad is not taken for a bias).
-
-`stance_pitch_residual` is the largest |sole pitch| of the stance feet: ~0 when the IMU, the joints
-and "flat on the ground" agree; the loop can watch it as a tip-over or IMU fault sign.
+Nothing measures where the base is; a stance sole is at rest, flat on the ground at its touchdown
+anchor, so x, z = anchor − s(pitch, joints) (the mean over both feet in double support) and
+(ẋ, ż) = −J_rest q̇_rest from the holonomic constraint of eq. (11). The stance set comes from the
+caller (gait schedule or contact belief). A touchdown anchors the foot at z = 0; a foot staying in
+stance is re-anchored so the estimate never jumps. With no foot in stance the position is held and
+the velocity is zero. `imu_bias` is the IMU pitch error learnt over the first 0.5 s standing on both
+feet; `stance_pitch_residual` (largest |sole pitch| in stance) is a tip-over or IMU fault sign.
+Anchors and bias in detail: docs/design.md §6, "The state estimate".
 """
 
 from __future__ import annotations

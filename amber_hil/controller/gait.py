@@ -1,33 +1,13 @@
 """The gait clock: alternating single/double support from the squat, and the MPC's three-domain horizon.
 
-Timeline (t in seconds since the walk's start, paper TABLE I defaults):
-
-    DS0 (t_start_ds, feet side by side)  SS1  DS1  SS2  DS2 ... SSn  DSn (final, never ends: finished)
-
-SS k swings `first_swing` for odd k and the other foot for even k. Step length convention: every new
-stance foot lands `step_length` ahead of the previous stance foot, so in every DS the feet are
-`step_length` apart (the first swing, from side by side, travels one step length; later swings travel
-two). The walk STOPS in DS with the feet left `step_length` apart (not brought together): every step
-is then the same step and the final DS is an ordinary DS that never ends. With n_steps = 0 the robot
-just stands in DS0.
-
-Horizon (paper §III-D.2): sample k = 0..N-1 covers time t + (k+1)·ΔT. Each sample takes the support
-of the phase in force at its time, so the samples split into the three domains of the paper: the rest
-of the current phase (N1), the whole next phase (N2) and the remainder (N3), N1 + N2 + N3 = N at every
-t. In a steady walk this is the paper's N1 = (T − t_in_phase)/ΔT, N2 = T_next/ΔT, N3 = t_in_phase/ΔT,
-up to the convention that a sample falling exactly on a phase boundary belongs to the later phase.
-Near the start (DS0 may differ from T_DS) and the end (the final DS lasts for ever) the same rule
-stays right with no special cases. ZMP bounds are in WORLD x (sole points under the ankles):
-SS = stance sole + [−heel, +toe]; DS = rear heel to front toe; each shrunk by `zmp_margin`. The next
-stance is thus shifted by the step length (the paper's eq. 18 text writes "a_SS + 0.5 L_step": its
-L_step is then the swing travel of a steady step, i.e. twice our per-foot advance; here L_step is what
-TABLE I calls the step length, the advance per step).
-
-ZMP goal (what the MPC's eq. 19 tracks; chosen to keep the plan capturable, see lip_mpc): in SS the
-centre of the stance sole's support interval; in DS a linear ramp over T_DS from the centre of the rear
-(last stance) sole to the centre of the front (next stance) sole, so the goal is continuous; in DS0
-from `zmp_x0` (default: the centre of the first stance sole) to the first stance sole's centre; in the
-final DS from the rear sole's centre to the midpoint of the two soles' centres, then held.
+Timeline (t in s since the walk's start, paper TABLE I defaults): DS0 (feet side by side) → SS1 →
+DS1 → … → SSn → DSn, the final DS that never ends. Every new stance foot lands `step_length` ahead of
+the previous one; the walk stops with the feet `step_length` apart; n_steps = 0 stands in DS0.
+Horizon (paper §III-D.2): sample k covers t + (k+1)·ΔT and takes the support of the phase in force
+then, which gives the paper's three domains N1 + N2 + N3 = N at every t. ZMP bounds (eq. 18) in world
+x: SS = stance sole, DS = rear heel to front toe, shrunk by `zmp_margin`. ZMP goal (eq. 19): the
+stance sole's centre in SS, a continuous ramp between sole centres in DS. In detail (and how L_step
+relates to the paper's eq. 18 text): docs/design.md §3, "The gait clock".
 """
 
 from __future__ import annotations
