@@ -1,25 +1,13 @@
-"""Benchmarks: measurements, not tests (the project's rule: speed and quality targets are measured
-here and quoted with the machine, never asserted in the test suite).
+"""Benchmarks: measurements, not tests (speed and quality targets are measured here and quoted with
+the machine, never asserted in the test suite).
 
-Contract of a benchmark module `amber_hil/bench/<name>.py` (found by `amber-hil bench` with
-pkgutil, so a new module needs no registration):
-
-- ``NAME``: str, the name on the command line (by convention the module name).
-- ``DESCRIPTION``: str, one line for ``amber-hil bench --help``.
-- ``run(args) -> dict``: runs the measurement and returns a *flat* dict of named numbers (int or
-  float; no nesting, no strings). Name timings ``<what>_us_p50`` / ``<what>_us_p99`` (also
-  ``_median``, ``_max``, ``_mean`` suffixes are grouped by the table), other numbers with their unit
-  in the name (``..._nm``, ``..._pct``, ``..._count``). `args` is an argparse namespace holding at
-  least ``quick`` (bool: a short run for smoke checks) and whatever `add_arguments` added.
-- ``add_arguments(parser)`` (optional): add the module's own options to an argparse group. Use
-  names prefixed with the module's name (``--setpoints-seconds``) so modules never collide.
-- ``format_result(result) -> str`` (optional): the module's own text for its result, printed
-  instead of its rows of the generic table (a campaign whose numbers are a table of their own).
-- Keep heavy work out of import time: the command imports every module to list them.
-- Runnable alone: end the module with ``if __name__ == "__main__": sys.exit(main(sys.modules[__name__]))``
-  using `main` below (``python -m amber_hil.bench.<name> [--quick] [--json PATH]``).
-
-Helpers here are stdlib-only so importing this package stays light.
+A benchmark module `amber_hil/bench/<name>.py` (found by `amber-hil bench` with pkgutil) defines
+``NAME``, ``DESCRIPTION`` and ``run(args) -> dict`` (a flat dict of named numbers, timings as
+``<what>_us_p50`` / ``_us_p99``, other numbers with their unit in the name), optionally
+``add_arguments(parser)`` (options prefixed with the module's name) and ``format_result(result)``;
+it keeps heavy work out of import time and ends with
+``if __name__ == "__main__": sys.exit(main(sys.modules[__name__]))``. The contract in full:
+docs/performance.md, "Writing a benchmark". Helpers here are stdlib-only so importing stays light.
 """
 
 from __future__ import annotations
