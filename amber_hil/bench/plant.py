@@ -1,22 +1,10 @@
 """Speed of the simulated plant in lockstep: simulated seconds per wall second, and step times.
 
-Three measurements, AMBER 3 (the default `realistic` plant file) holding its squat with every drive
-enabled (1 kHz control, the plant file's physics step, 0.5 ms by default):
-
-- ``plant``: the plant alone, one lockstep cycle as `sim_plant.process` runs it but without a bus:
-  route the master's six RPDOs and its SYNC (`DriveBank.handle`), commit them, advance one period
-  (MuJoCo + the six drives' position loops at every physics step), encode the TPDOs and the IMU
-  frame, heartbeats. Besides the wall-clock factor it reports the CPU-time factor (sim s per CPU s
-  of this process) and how many cycles took > 1 ms of wall time, and the garbage collections during
-  the run: on a shared machine the gap between the wall factor and 1 / p50 is time the process was
-  not on a CPU, not work it did.
-- ``physics``: `MujocoPlant.advance` alone with a PD hold as its torque source (no drive emulation,
-  no frames): MuJoCo plus the plant's own per-step work (support, pushes, events), per physics step,
-  and the memory blocks the step leaves allocated (sys.getallocatedblocks over the whole run:
-  0 means nothing per step outlives it).
-- ``lockstep_can``: the whole `PlantProcess` thread on python-can's virtual bus (two FD channels)
-  against a minimal master thread in this process (SYNC, wait for the 7 replies, 6 RPDOs): the
-  round trip a lockstep test sees, on 2 shared cores including the master's own Python.
+Three measurements, AMBER 3 (the default plant file) holding its squat with every drive enabled:
+``plant`` (one lockstep cycle of `sim_plant.process` without a bus; wall and CPU-time factors),
+``physics`` (`MujocoPlant.advance` alone with a PD hold, per physics step, and the memory blocks the
+steps leave allocated) and ``lockstep_can`` (the whole `PlantProcess` thread on python-can's virtual
+bus against a minimal master thread). What each covers, and the numbers: docs/plant.md, "Speed".
 """
 
 from __future__ import annotations

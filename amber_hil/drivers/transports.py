@@ -1,22 +1,14 @@
 """The simulation transports, with less Python per frame: python-can buses all the same.
 
-Measured on this stack's lockstep (docs/performance.md), most of a cycle's bus cost was python-can's
-own per-frame work, not the frames:
-
-- `virtual` copies every frame for every receiver with `copy.deepcopy` (the copy module's generic
-  machinery around `Message.__deepcopy__`). `InProcessBus` is python-can's `VirtualBus` with the
-  copy made directly (a new `Message` with its own data buffer, as deepcopy gives); it shares the
-  channel registry, so it talks to plain `VirtualBus` instances on the same channel.
-- `udp_multicast` (`drivers.bus.HostUdpMulticastBus`, python-can's bus on a host-only socket)
-  delivers every frame back to the socket that sent it (the group's loopback copy, needed for a
-  second process on the same host), and each such echo was received, unpacked (msgpack), validated
-  into a `Message` and then discarded by the actuator bus. `MulticastBus` sends from a second socket,
-  bound to 127.0.0.1 on its own ephemeral port with the receiving socket's multicast options (lo, TTL
-  0), so its echoes are known by their source port and dropped before they are decoded; and it tries
-  a non-blocking read before it waits in `select` (python-can selects first on every read). The wire
-  format is python-can's (msgpack of the message's fields), so plain python-can peers interoperate.
+- `InProcessBus`: python-can's `VirtualBus` with the per-receiver copy made directly instead of by
+  `copy.deepcopy`; it shares the channel registry, so it talks to plain `VirtualBus` instances.
+- `MulticastBus`: a `drivers.bus.HostUdpMulticastBus` that sends from a second socket (127.0.0.1, its
+  own ephemeral port, the same host-only options), so its own loopback echoes are known by their
+  source port and dropped before decoding; it reads without `select` when a datagram is queued. The
+  wire format is python-can's, so plain python-can peers interoperate.
 
 Both keep python-can's `BusABC` interface; `echoes_own_frames` says that the caller sees no echo.
+Why, and the measured per-frame costs: docs/performance.md, "Lockstep speed".
 """
 
 from __future__ import annotations

@@ -1,22 +1,12 @@
 """Where one cycle of the loop goes: timestamps at fixed points of `HilLoop._tick`, per cycle.
 
-The tick calls `mark(i)` at each point below; a mark is two clock reads (`time.perf_counter_ns`,
+The tick calls `mark(i)` at each point; a mark is two clock reads (`time.perf_counter_ns`,
 `time.thread_time_ns`) stored into preallocated int64 rows of a ring (no allocation, no logging in
-the tick). `parts()` turns the rows into per-part durations after the run, off the hot path. The
+the tick). `parts()` turns the rows into per-part durations after the run, off the hot path (wall =
+perf_counter, cpu = the loop thread's CPU time; a part is the mark after minus the mark before). The
 loop has no profile unless one is attached (`HilLoop.profile`); `amber-hil bench cycle` attaches one.
-
-Parts (the mark after minus the mark before; wall = perf_counter, cpu = the loop thread's CPU time):
-
-    sync           SYNC out (after draining what is queued)           START → SYNC
-    feedback_wait  receive until every drive and the IMU answered     SYNC → FEEDBACK (recv + per-frame decode)
-    decode         the assembled feedback to SI units, drive states   FEEDBACK → DECODED
-    estimate       drive checks, state estimate, contact, limits      DECODED → ESTIMATED
-    qp_build       the controller's tick except the QP solve          STEP_BEGIN → STEP_END, minus solve
-    solve          the QP solve as the solver times it (one C call: its CPU time is taken as its wall time)
-    setpoints      torque → setpoints, Ruckig (or the held squat)     ESTIMATED → COMMANDED, minus the step
-    ops            operator poll and state publish                    COMMANDED → OPERATOR, TELEMETRY → OPS
-    send           setpoints encoded and sent (RPDOs)                 OPERATOR → SENT
-    telemetry      snapshot to the recorder                           SENT → TELEMETRY
+The parts (sync, feedback_wait, decode, estimate, qp_build, solve, setpoints, ops, send, telemetry)
+and the marks that bound them: docs/performance.md, "The tools".
 """
 
 from __future__ import annotations
