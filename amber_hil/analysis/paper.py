@@ -1,21 +1,13 @@
 """The paper's comparisons (Chao et al. 2016, §IV, Figs. 3-5) on one walk, measured: `amber-hil paper`.
 
-Four runs of the same gait (TABLE I) in the in-process lockstep loop (`amber_hil.closed_loop`: the
-controller sees the plant's state, its torques drive the MuJoCo plant for one control period):
-the unified QP (22) with and without the MPC's terminal equalities (17-18), and the sequential
-baseline (MPC-QP, then CLF-QP) with and without them. For each, from the run's per-tick trace:
-
-- chattering of the control input ū = (u, F) of the QP: total variation per second of the six
-  joint torques (Σ_j Σ_k |u_j,k+1 − u_j,k| / duration, N·m/s) and of the QP's six contact-force
-  components (N/s, τy in N·m/s summed in), and the RMS of the per-tick torque change (N·m);
-- ZMP tracking error: RMS of the plant's ZMP (from its floor forces) minus the plan's first ZMP
-  sample, taken at the sample's own time t + ΔT (m); the COM tracking error likewise for the COM;
-- minimum ZMP margin: the smallest distance of a loaded sole's centre of pressure to its heel or toe
-  edge over the run (m; negative: the foot rotated about an edge);
-- QP failures (primary QP not solved), fallbacks, max |u| against the limit, steps landed, fall.
-
-Measures run over the walk (from the first lift-off of the gait to its last touchdown + settle) and
-stop at a fall. `claims(results)` states per claim of §IV whether it reproduces, with the numbers.
+Runs of the same gait (TABLE I) in the in-process lockstep loop (`amber_hil.closed_loop`): the
+unified QP (22) and the sequential baseline (MPC-QP, then CLF-QP), each with and without the MPC's
+terminal equalities (17-18), and the unified QP with the post-impact COM velocity fed back. From each
+run's per-tick trace, over the walk and up to a fall: chattering of ū (N·m/s, N/s, RMS per-tick
+torque change in N·m), ZMP and COM tracking errors (m), the minimum ZMP margin (m), QP failures,
+fallbacks, max |u|, steps landed, fall. `claims(results)` states per claim of §IV whether it
+reproduces, with the numbers. The measures and claims in full: docs/paper.md, "The reproduction of
+§IV".
 """
 
 from __future__ import annotations

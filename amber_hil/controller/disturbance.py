@@ -1,21 +1,14 @@
 """Output disturbance observer: the constant part of what the model gets wrong, in output space.
 
-The CLF-QP trusts eq. (8), ÿ − ÿ_d = A ū + L_f²y. On the robot the masses, inertias, friction and
-drives differ from the model, so the outputs accelerate by A ū + L_f²y + d with an unknown, slowly
-varying d. A RES-CLF alone leaves a steady output error of about d / (ε⁻² K_p) (with the mass 10 %
-off: COM height and swing-foot errors of millimetres that make the swing foot land late). The
-observer estimates d from what the outputs did over the last period,
+The outputs accelerate by A ū + L_f²y + d instead of eq. (8)'s A ū + L_f²y; the observer estimates d
+as a first-order low-pass (time constant τ) of the one-period prediction error,
 
     d̂ ← d̂ + (dt / τ) · ((ẏ_k − ẏ_{k−1}) / dt − μ̂_{k−1} − d̂),    μ̂_{k−1} = A ū + L_f²y of tick k−1,
 
-a first-order low-pass of the one-period prediction error (time constant τ, so encoder noise in the
-differentiated ẏ averages out), and the QP then uses L_f²y + d̂: it plans torques for the robot
-that is there, which is integral action without a second integrator in the CLF.
-
-An estimate is only as good as the rows it comes from: the controller lets the torso's rows (COM
-height and pitch) learn, and the swing foot's only while it flies (pressed on the ground it would
-learn the ground's force), a row is updated only while it was predicted in the previous tick and no contact has
-changed since (an impact's jump in ẏ is not a disturbance), and |d̂| is capped.
+and the QP uses L_f²y + d̂ (integral action without a second integrator in the CLF). Only rows that
+were predicted in the previous tick, with no contact change since, are updated; the swing foot's
+only while it flies; |d̂| is capped. Why and which rows: docs/design.md §3, "The output disturbance
+observer".
 """
 
 from __future__ import annotations

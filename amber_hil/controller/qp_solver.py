@@ -1,20 +1,13 @@
-"""One small QP interface with two backends: OSQP (default, sparse ADMM) and DAQP (dense dual active set).
+"""One small QP interface with two backends: OSQP (sparse ADMM) and DAQP (dense dual active set).
 
     minimise ½ xᵀ P x + qᵀ x   subject to   l ≤ A x ≤ u      (rows with l == u are equalities)
 
-The unified QP (paper eq. 22) and the MPC-QP (eq. 20) are set up ONCE; every 1 kHz tick only the
-values change (`update`) and the backend re-solves warm (`solve`). The sparsity pattern of P and A
-is fixed at `setup`: callers build csc matrices with explicit structural entries (value 0 allowed)
-and refill `.data` in place each tick. P is passed FULL and symmetric; the OSQP backend hands OSQP
-its upper triangle (docs/design.md §8: full-P data in `update(Px=...)` is silently wrong).
-
-Both backends share two guards that the solvers themselves lack (checked on this machine): OSQP 1.1.3
-and DAQP 0.11 both accept bounds with l > u after setup and return the *previous or an unrelated*
-point marked solved. Here such a row makes `solve` report `solved=False, status="primal infeasible
-(l > u)"` without calling the backend. Whenever `solved` is False, `x` is filled with NaN, so a
-caller that ignores the flag cannot turn garbage into torques.
-
-`QpSolution.x` is a view into solver-owned storage, overwritten by the next `solve`.
+The unified QP (paper eq. 22) and the MPC-QP (eq. 20) are set up once; every tick only the values
+change (`update`) and the backend re-solves warm (`solve`). The sparsity pattern of P and A is fixed
+at `setup` (csc with explicit structural entries, `.data` refilled in place); P is passed full and
+symmetric. A row with l > u makes `solve` report `solved=False` without calling the backend (both
+solvers would return a stale point marked solved, docs/design.md §8); whenever `solved` is False,
+`x` is NaN. `QpSolution.x` is a view into solver-owned storage, overwritten by the next `solve`.
 """
 
 from __future__ import annotations
