@@ -1,19 +1,12 @@
 """What the Ruckig filter costs in torque tracking, and what it costs in time (docs/design.md §3).
 
-Three synthetic 1 kHz u*/state streams from the model (no controller needed, nothing recorded):
-- ``hold``: the squat in double support, u* the least-norm torques (with the two feet's forces) that
-  hold it still, q̈* = 0;
-- ``swing``: single support on the left foot, flat and at rest (eq. 11), the stance leg bobbing and
-  the swing leg swinging sinusoidally (knee 0.4 rad at 1 Hz: q̈ up to ≈16 rad/s²); base motion from the
-  stance constraint, u* and F from eq. (2) with that q̈;
-- ``steps``: the hold with u* stepping by ±5 N·m every 0.25 s (what a QP does at an impact or a
-  domain switch).
-Each stream goes through `SetpointConverter` in both modes, with and without `SetpointSmoother`, and
-the drive law τ = K_p(q_d − q) + K_d(q̇_d − q̇) + τ_off is evaluated two ways against u*:
-``at_tick`` (at the state the setpoint was computed from) and ``period_mean`` (averaged over the
-period while the joints move on along the stream, as a drive running its loop faster than the
-master sees it). The filter is reset to the first setpoint it filters (see `reset_at_state` for
-what resetting it to the joint state instead costs in mode "setpoints", where q_d sits u*/K_p away).
+Three synthetic 1 kHz u*/state streams from the model (``hold``, ``swing``, ``steps``; no controller
+needed, nothing recorded) go through `SetpointConverter` in both modes, with and without
+`SetpointSmoother`; the drive law τ = K_p(q_d − q) + K_d(q̇_d − q̇) + τ_off is compared with u*
+``at_tick`` (at the state the setpoint was computed from) and as the ``period_mean`` over the period.
+`reset_at_state` measures resetting the filter to the joint state instead of the first setpoint.
+The streams and measures in full: docs/performance.md, "What `bench solvers` and `bench setpoints`
+run".
 """
 
 from __future__ import annotations

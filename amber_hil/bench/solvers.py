@@ -1,20 +1,11 @@
 """OSQP vs DAQP on the same sequences of QPs, solved as the controller solves them.
 
-Each source is a sequence of QPs ½zᵀPz + qᵀz, l ≤ Az ≤ u with one fixed sparsity pattern, as a tick
-sees them. Per backend (controller.qp_solver, default settings = what the controller runs): `setup`
-once on the first QP, then per QP `update(P, q, A, l, u)` + `solve`, timed together with perf_counter
-(the cost a tick pays); iterations and unsolved counts; agreement of each solved x with clarabel
-(interior point, tight tolerances; an independent solver).
-
-Sources:
-- ``walk``: the unified controller's QPs (43 variables, 59 rows) recorded every tick of an in-process
-  walk (amber_hil.closed_loop.walk, record_qp_ticks); ``--solvers-record PATH`` reuses an npz written
-  by that function instead (e.g. from a longer walk). A walk that falls still yields the QPs up to the
-  fall; the count is reported.
-- ``mpc``: the LIP-MPC alone (30 variables, 30 rows) over a receding-horizon LIP walk of the schedule.
-- ``synthetic``: 43 variables (12 ū + 30 U + δ) × 55 rows shaped like eq. 22 (CLF row, ZMP/friction/
-  normal-force/torque rows, 6 holonomic equalities, the bridge, 30 MPC ZMP rows), values drifting
-  smoothly tick to tick, with active inequalities.
+Per backend (`controller.qp_solver`, the controller's settings): `setup` once, then per QP `update`
++ `solve` timed together (the cost a tick pays); iterations, unsolved counts, and the agreement of
+each solved x with clarabel (an independent interior-point solver). Sources: ``walk`` (the unified
+controller's QPs recorded in an in-process walk, or an npz given with ``--solvers-record PATH``),
+``mpc`` (the LIP-MPC alone) and ``synthetic`` (QPs shaped like eq. 22). Sizes and details:
+docs/performance.md, "What `bench solvers` and `bench setpoints` run".
 """
 
 from __future__ import annotations

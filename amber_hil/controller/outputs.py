@@ -1,17 +1,11 @@
 """Walking outputs of paper §III-C and the affine map from ū to their accelerations, eq. (8).
 
-y = y_a(q) − y_d(t), stacked in a FIXED order so the QP never changes shape between domains:
-
-    0  x_com − x_c^d      only when the COM x is an output (sequential baseline; the unified QP drives
-                          x_com through the bridge row instead, paper §IV "first adjustment")
-    .  z_com − z0         COM height regulated to the LIP's constant height
-    .  torso pitch − 0
-    .  swing sole x − x_d(t)      single support only
-    .  swing sole z − z_d(t)      single support only
-    .  swing sole pitch − 0       single support only (the foot lands flat)
-
-Inactive rows (the swing rows in double support) are zero in y, ẏ, J_y and the drift, so they add
-nothing to V, to the CLF row or to the cost (the CLF's P is output-decoupled, see `clf`).
+y = y_a(q) − y_d(t), stacked in a fixed order so the QP never changes shape between domains:
+x_com − x_c^d (only when the COM x is an output: the sequential baseline; the unified QP drives x_com
+through the bridge row, paper §IV "first adjustment"), z_com − z0 (the LIP's constant height), torso
+pitch − 0, then, in single support only, the swing sole's x − x_d(t), z − z_d(t) and pitch − 0 (it
+lands flat). Inactive rows are zero in y, ẏ, J_y and the drift, so they add nothing to V, the CLF
+row or the cost (the CLF's P is output-decoupled, see `clf`).
 
 With q̈ = D⁻¹(B̄ū − H) (eq. 2): ÿ_a = J_y q̈ + J̇_y q̇ = A ū + L_f²y_a with A = J_y D⁻¹ B̄ and
 L_f²y_a = J̇_y q̇ − J_y D⁻¹ H. All buffers are preallocated and filled in place each tick.
