@@ -220,7 +220,7 @@ def setup_steps(p: DriveParameters) -> tuple[SetupStep, ...]:
         for k in range(N_PDO):
             frame = frames[k] if k < len(frames) else None
             c, m = comm + k, mapping + k
-            src = f"the {'FD' if p.fd else 'classic'} PDO layout (drivers/__init__.py)"
+            src = f"the {'FD' if p.fd else 'classic'} PDO layout (docs/drives.md, PDO mapping)"
             cob = (0x200 if rx else 0x180) + 0x100 * k + p.node_id  # CiA 301 predefined connection set
             if frame is None:
                 steps.append(

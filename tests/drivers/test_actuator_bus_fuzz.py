@@ -4,7 +4,7 @@ Each example runs a few cycles on python-can's virtual bus: the test plays every
 (their genuine TPDOs, a position walking within the speed bound) and a stranger who sends random
 frames, corrupted copies of the genuine ones, out-of-range positions, impossible statuswords,
 duplicates, NMT / SYNC / commands, EMCYs and heartbeats, before, between and after the drives'
-frames. An oracle written from the documented rules (drivers/__init__.py mapping, CiA 402 state
+frames. An oracle written from the documented rules (the PDO mapping of docs/drives.md, CiA 402 state
 coding, the speed-bound rule of drivers.actuator_bus) says which counter every frame belongs to; the
 master's counters must equal it exactly, and the feedback must be the frames the oracle accepted.
 The clock is the test's (one period per cycle), so the position rule is deterministic.
