@@ -46,8 +46,11 @@ def stance_flags(stance: Sequence[str] | Sequence[bool] | np.ndarray) -> tuple[b
     return bool(stance[0]), bool(stance[1])
 
 
-# Standing time over which the IMU's pitch bias is measured, and the largest bias taken as one.
+# Standing time over which the IMU's pitch bias is measured, and the largest bias taken as one. Below
+# MIN_IMU_BIAS_RAD the soles' own tilt on their compliant pads explains it (0.4-0.9 mrad measured
+# standing in the squat on the realistic plant): that is not an IMU error and is not removed.
 LEVEL_CALIBRATION_S = 0.5
+MIN_IMU_BIAS_RAD = 0.002
 MAX_IMU_BIAS_RAD = 0.05
 
 
@@ -173,7 +176,7 @@ class StateEstimator:
         if t - self._level_t0 >= LEVEL_CALIBRATION_S:
             bias = self._level_sum / self._level_n
             self._levelled = True
-            if abs(bias) <= MAX_IMU_BIAS_RAD:
+            if MIN_IMU_BIAS_RAD <= abs(bias) <= MAX_IMU_BIAS_RAD:
                 self.imu_bias = bias
                 self._imu_offset = self._imu_mount + bias
 

@@ -240,3 +240,16 @@ def test_standing_on_one_foot_or_far_from_level_measures_no_bias():
     for k in range(700):  # 0.2 rad: not a bias, a robot that is not standing level
         est.update(k * 1e-3, q[3:], v[3:], float(q[2]) + 0.2, 0.0, ("left", "right"), out)
     assert est.imu_bias == 0.0
+
+
+def test_a_tilt_the_compliant_soles_explain_is_not_taken_for_a_bias():
+    """Soles standing on rubber pads tilt by a fraction of a milliradian: below 2 mrad nothing is removed."""
+    rng = np.random.default_rng(13)
+    q, v = double_support_state(rng, 0.1)
+    v[:] = 0.0
+    est = StateEstimator(ROBOT)
+    est.reset(q)
+    out = RobotState()
+    for k in range(700):
+        est.update(k * 1e-3, q[3:], v[3:], float(q[2]) + 0.0009, 0.0, ("left", "right"), out)
+    assert est.imu_bias == 0.0 and out.q[2] == pytest.approx(q[2] + 0.0009, abs=1e-9)
