@@ -256,6 +256,9 @@ class ActuatorBus:
                 )
             )
         self._pending = 0
+        # At the deadline: at most this many non-blocking polls for frames already queued (two TPDOs
+        # per drive on classic CAN, the IMU, and every frame the other nodes may have sent besides).
+        self._drain_polls = 4 * (len(self._drives) + 1)
         self._mit_pending = 0  # open MIT reply windows (the served frames do not cover them)
         self._syncs = 0  # SYNCs sent (cycles): the served frame of this cycle carries this count
         self._sync_channels = tuple(k for k in range(len(self.channel_names)) if self._has_sync[k])
@@ -377,7 +380,16 @@ class ActuatorBus:
                 break
             remaining = deadline - clock()
             if remaining <= 0.0:
-                self.cycles.deadline += 1
+                # Frames that came in before the deadline may still sit in the sockets (the loop was
+                # descheduled while they arrived): take what is queued, without waiting, then close.
+                for _ in range(self._drain_polls):
+                    if self._pending <= 0:
+                        break
+                    self._poll(0.0)
+                if self._pending > 0:
+                    self.cycles.deadline += 1
+                else:
+                    self.cycles.complete += 1
                 break
             self._poll(remaining)
         else:

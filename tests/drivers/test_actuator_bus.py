@@ -474,3 +474,20 @@ def test_a_served_frame_of_an_older_cycle_does_not_close_this_one(rig):
     fb = master.collect(time.monotonic() + 0.05)
     assert not fb.fresh.any() and master.cycles.deadline == 1
     assert sum(c.served_stale for c in master.counters.values()) == 2
+
+
+def test_frames_queued_before_the_deadline_are_taken_even_when_the_master_looks_after_it(rig):
+    """A loop descheduled past its deadline finds the cycle's answers already in the sockets: they
+    arrived in time and are this cycle's feedback, not stale drives and late frames next cycle."""
+    cfg, master, dev = _enabled(rig)
+    master.send_sync()
+    dev.service()  # every drive and the IMU answer now ...
+    time.sleep(0.01)  # ... and the master comes back only after the deadline has passed
+    late_before = sum(c.late for c in master.counters.values())
+    fb = master.collect(time.monotonic() - 0.001)
+    assert fb.fresh.all() and fb.imu_fresh
+    assert master.cycles.deadline == 0
+    master.send_setpoints(fb.position.copy(), np.zeros(6), np.zeros(6))
+    dev.service()
+    cycle(master, dev)
+    assert sum(c.late for c in master.counters.values()) == late_before
