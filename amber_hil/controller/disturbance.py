@@ -55,7 +55,7 @@ class OutputDisturbanceObserver:
         e += self.estimate
         np.copyto(self.estimate, e, where=v)
         np.logical_not(rows, out=off)
-        self.estimate[off] = 0.0
+        np.copyto(self.estimate, 0.0, where=off)
         np.clip(self.estimate, -self.limit, self.limit, out=self.estimate)
         self._dy_prev[:] = dy
 

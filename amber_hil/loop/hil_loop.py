@@ -32,7 +32,7 @@ from amber_hil.loop.clock import LoopClock
 from amber_hil.loop.contact import ContactEstimator
 from amber_hil.loop.drive_lifecycle import DriveLifecycle
 from amber_hil.loop.fall import FallDetector
-from amber_hil.loop.gait_sets import GaitSet
+from amber_hil.loop.gait_sets import GaitSet, GaitSetStatus
 from amber_hil.loop.modes import Mode, ModeMachine
 from amber_hil.loop.observer import MODE_NAMES, Observer
 from amber_hil.loop.rt import RtSettings, apply_realtime, release_realtime
@@ -365,26 +365,21 @@ class HilLoop:
         self.gait_sets.append(entry)
         mode = self.modes.mode
         if self.modes.terminal:
-            self._gait_outcome(entry, "refused", t, f"the loop is in {mode.value}: no walk will follow")
+            entry.refuse(f"the loop is in {mode.value}: no walk will follow")
         elif not self.behaviour.accepts_gait:
-            self._gait_outcome(entry, "refused", t, f"the {self.behaviour.name} controller has no gait")
+            entry.refuse(f"the {self.behaviour.name} controller has no gait")
         elif mode is Mode.STOPPING:
-            self._gait_outcome(entry, "refused", t, "the run is stopping: no walk will follow")
+            entry.refuse("the run is stopping: no walk will follow")
         elif mode is Mode.STANDING and self.behaviour.plan() is None:
-            self._gait_outcome(entry, "held", t, "standing: applied at the next tick, before the walk starts")
+            entry.hold("standing: applied at the next tick, before the walk starts")
         else:
             where = "STANDING after the walk" if mode is Mode.STANDING else mode.value
-            self._gait_outcome(
-                entry, "held", t, f"received in {where}: applied when the robot next stands before a walk"
-            )
+            entry.hold(f"received in {where}: applied when the robot next stands before a walk")
+        self._announce_gait_set(entry, t)
 
-    def _gait_outcome(self, entry: GaitSet, status: str, t: float, reason: str) -> None:
-        if status == "refused":
-            entry.refuse(reason)
-        elif status == "held":
-            entry.hold(reason)
-        level = "WARN" if status == "refused" else "INFO"
-        self._announce(t, f"gait set {entry.id} {entry.params} {entry.status.value}: {reason}", level)
+    def _announce_gait_set(self, entry: GaitSet, t: float) -> None:
+        level = "WARN" if entry.status is GaitSetStatus.REFUSED else "INFO"
+        self._announce(t, f"gait set {entry.id} {entry.params} {entry.status.value}: {entry.reason}", level)
 
     def apply_held_gait_sets(self, t: float) -> bool:
         """Apply every held set, merged in arrival order (a later value wins), by building a new
@@ -402,7 +397,8 @@ class HilLoop:
             n_steps, gait = self.behaviour.rebuild(params)
         except ValueError as exc:  # the schema's [gait] ranges or the controller's own checks
             for e in held:
-                self._gait_outcome(e, "refused", t, f"the controller refused {params}: {exc}")
+                e.refuse(f"the controller refused {params}: {exc}")
+                self._announce_gait_set(e, t)
             return True
         rebuild_ms = (time.perf_counter() - t0) * 1e3
         self.summary.steps_requested = n_steps
@@ -418,6 +414,6 @@ class HilLoop:
         for e in held:
             reason = f"new {self.behaviour.name} controller with gait {params} built in {rebuild_ms:.1f} ms{note}"
             e.apply(t, rebuild_ms, overran, reason)
-            self._gait_outcome(e, "applied", t, reason)
+            self._announce_gait_set(e, t)
         self.summary.extra["gait"] = gait
         return True

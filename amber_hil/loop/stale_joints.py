@@ -44,8 +44,7 @@ class StaleJointPredictor:
             return
         np.logical_not(fresh, out=self.predicted)
         np.multiply(self.velocity, self.dt, out=self._step)
-        self._step[fresh] = 0.0
-        self.position += self._step  # stale: last position + v dt
+        self.position += self._step  # every joint carried forward at v dt; the fresh ones then measured
         np.copyto(self.position, position, where=fresh)
         np.copyto(self.velocity, velocity, where=fresh)
         self.predicted_count += int(np.count_nonzero(self.predicted))
