@@ -24,7 +24,7 @@ from pydantic import ValidationError
 
 from amber_hil.robot.description import DEFAULT_ROBOT_FILE, JOINT_KINDS, ConfigError, RobotDescription, build_robot
 from amber_hil.schema import RobotFile
-from amber_hil.schema.controller import SetpointConfig, SmoothingConfig
+from amber_hil.schema.controller import MovesConfig, SetpointConfig, SmoothingConfig
 from amber_hil.schema.errors import Location, at, format_errors, toml_value
 from amber_hil.schema.loop import LoopSettings
 
@@ -248,9 +248,13 @@ class AppConfig:
     def smoothing(self) -> SmoothingConfig:
         return self.file.smoothing
 
+    @property
+    def moves(self) -> MovesConfig:
+        return self.file.moves
+
     def with_tables(self, **tables: Any) -> AppConfig:
         """The same run with tables that build nothing else replaced (e.g. loop=...), validated again."""
-        unknown = sorted(set(tables) - {"loop", "setpoints", "smoothing", "controller", "clf", "gait", "mpc"})
+        unknown = sorted(set(tables) - {"loop", "setpoints", "smoothing", "moves", "controller", "clf", "gait", "mpc"})
         if unknown:
             raise ValueError(f"with_tables cannot replace {unknown}: they shape the robot or the buses")
         return dataclasses.replace(self, file=self.file.updated(**tables))

@@ -84,6 +84,14 @@ class StateEstimator:
         self._level_n = 0
         self._level_t0: float | None = None
         self._levelled = False
+        # False while the feet do not carry the weight (the loop's estimate, `level_gate`): hanging
+        # in the lab's support the stance flags say "both feet" but the soles are not on the floor.
+        self.level_gate = True
+
+    @property
+    def levelled(self) -> bool:
+        """The level calibration is over (applied or found below MIN_IMU_BIAS_RAD)."""
+        return self._levelled
 
     def reset(self, q0: np.ndarray) -> None:
         """Start from the full configuration `q0` (the initial squat), both feet in stance where q0 puts them."""
@@ -166,7 +174,7 @@ class StateEstimator:
         Both soles flat on flat ground have pitch 0; what the kinematics with the IMU's pitch give
         instead is the IMU's error. The window restarts whenever a foot leaves stance; a mean beyond
         MAX_IMU_BIAS_RAD is not a bias (the robot is not standing level) and is not applied."""
-        if not (flags[0] and flags[1]):
+        if not (flags[0] and flags[1] and self.level_gate):
             self._level_sum, self._level_n, self._level_t0 = 0.0, 0, None
             return
         if self._level_t0 is None:

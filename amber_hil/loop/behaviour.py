@@ -1,9 +1,12 @@
 """What the loop commands in STANDING and WALKING: one `Behaviour` per `--controller` (docs/design.md §6).
 
-- `HoldBehaviour` (hold): the squat as the drives' target until the run's duration is over;
+- `HoldBehaviour` (hold): stand up to the squat (a Ruckig move from the pose the drives enabled
+  at), hold it until the run's duration is over;
 - `LimpBehaviour` (limp): the nodes report (NMT start) but the drives are never enabled;
-- `WalkBehaviour` (unified, sequential): stand `stand_s` in the squat, walk the gait with the
-  controller (torques → setpoints → Ruckig), stand `settle_s` in the final double support.
+- `WalkBehaviour` (unified, sequential): stand up, stand `stand_s` in the squat with the feet
+  carrying the weight, blend into the walk, walk the gait with the controller (torques → setpoints
+  → Ruckig filter), stand `settle_s` in the final double support.
+An operator stop crouches (`Moves.crouch`: in double support during a walk) and holds the crouch.
 The loop never asks which one it has: it calls the Protocol's methods, and a behaviour asks for mode
 changes through `ModeRequests` (the loop's own methods). Each call does a fixed amount of work on
 preallocated arrays; strings are built only on a transition.
@@ -15,6 +18,7 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
+from amber_hil.controller.moves import JointMove, crouch_pose
 from amber_hil.controller.types import ControlResult, RobotState, Setpoints
 from amber_hil.loop import cycle_profile
 from amber_hil.loop.modes import Mode
@@ -32,6 +36,7 @@ if TYPE_CHECKING:
     from amber_hil.loop.settings import LoopSettings
     from amber_hil.loop.summary import RunSummary
     from amber_hil.robot.description import RobotDescription
+    from amber_hil.schema.controller import MovesConfig
 
 
 class ModeRequests(Protocol):
@@ -52,10 +57,19 @@ class ModeRequests(Protocol):
 
     def stop(self, stopped_by: str, reason: str, t: float) -> None: ...
 
+    def event(self, t: float, text: str) -> None:
+        """Log and announce `text` (a transition within a mode; strings only then)."""
+        ...
+
     def fault(self, source: str, reason: str, stopped_by: str, t: float) -> None: ...
 
     def apply_held_gait_sets(self, t: float) -> bool:
         """Apply the operator's held gait sets now (the safe point); True if there were any."""
+        ...
+
+    @property
+    def ground_load(self) -> float:
+        """The share of the robot's weight the legs carry (loop.contact `legs_normal_force`)."""
         ...
 
 
@@ -93,13 +107,116 @@ class Behaviour(Protocol):
     def report(self, summary: RunSummary) -> None:
         """At the end of the run: the behaviour's own counters into the summary."""
 
+    def crouch(self, t: float, state: RobotState, setpoints: Setpoints, loop: ModeRequests) -> bool:
+        """An operator stop: crouch and hold the crouch, drives enabled (`setpoints`: the last sent).
+        False if the behaviour cannot (no moves, drives not enabled, already crouching): the loop
+        then stops the run its usual way."""
+
 
 def _done(duration_s: float | None, t: float) -> bool:
     return duration_s is not None and t >= duration_s
 
 
+class Moves:
+    """The behaviours' Ruckig joint moves (controller.moves) and what they did, for the summary.
+
+    One move at a time: `start` plans it (a transition: the only allocation is the plan's), `command`
+    samples it each tick into the setpoints (velocity set-point = the trajectory's velocity, no
+    torque offset) and then holds its target. The setpoint filter sees every sample, so its state is
+    the stream's when the walk takes over."""
+
+    def __init__(self, config: MovesConfig, robot: RobotDescription) -> None:
+        self.config = config
+        self.robot = robot
+        self.move = JointMove.from_config(config)
+        self.lower = robot.limits.position_rad[:, 0].copy()
+        self.upper = robot.limits.position_rad[:, 1].copy()
+        self.joint_names = robot.joint_names
+        self.kind: str | None = None
+        self.t0: float | None = None  # None: planned, starts at the next command
+        self.done = True
+        self.log: list[dict] = []  # one entry per move: kind, times, duration, scale, slowest joint
+        self._target = np.zeros(robot.n_joints)
+        self._zero = np.zeros(robot.n_joints)
+
+    def start(
+        self, kind: str, t: float | None, position: np.ndarray, velocity: np.ndarray, target: np.ndarray, scale: float
+    ) -> float:
+        np.clip(target, self.lower, self.upper, out=self._target)
+        duration = self.move.plan(position, velocity, self._target, scale)
+        mins = self.move.independent_min_durations()
+        self.kind, self.t0, self.done = kind, t, False
+        self.log.append(
+            {
+                "kind": kind,
+                "t_start": None if t is None else round(t, 6),
+                "duration_s": round(duration, 6),
+                "scale": scale,
+                "slowest_joint": self.joint_names[int(np.argmax(mins))],
+                "max_distance_rad": round(float(np.abs(self._target - position).max()), 6),
+                "t_end": None,
+            }
+        )
+        return duration
+
+    def stand_up(self, position: np.ndarray, pose: np.ndarray) -> None:
+        """From the pose the drives enabled at (their own target then: no torque step) to `pose`."""
+        self.start("stand_up", None, position, self._zero, pose, self.config.stand_up_scale)
+
+    def crouch(self, t: float, setpoints: Setpoints, state: RobotState) -> None:
+        """From the last set-point sent (so the torque it held does not step) moving at the measured
+        joint velocity, to the crouch below the measured pose (controller.moves.crouch_pose) plus the
+        set-point's offset from it: the drives keep the torque they held, the pose goes down."""
+        q = state.q[3:]
+        target = crouch_pose(self.robot, q, float(state.q[2]), self.config.crouch_drop_m, np.empty_like(self._zero))
+        target += setpoints.position
+        target -= q
+        self.start("crouch", t, setpoints.position, state.v[3:], target, self.config.crouch_scale)
+
+    def command(self, t: float, setpoints: Setpoints, smoother: SetpointSmoother) -> bool:
+        """Sample the move at `t` into `setpoints` (filtered); True once it is over (holding its target)."""
+        if self.t0 is None:
+            self.t0 = t
+            self.log[-1]["t_start"] = round(t, 6)
+        finished = self.move.sample(t - self.t0, setpoints.position, setpoints.velocity)
+        setpoints.torque_offset[:] = 0.0
+        smoother.filter(setpoints)
+        if finished and not self.done:
+            self.done = True
+            self.log[-1]["t_end"] = round(t, 6)
+        return finished
+
+    def report(self) -> dict:
+        return {
+            "limits": {
+                "max_velocity": list(self.config.max_velocity),
+                "max_acceleration": list(self.config.max_acceleration),
+                "max_jerk": list(self.config.max_jerk),
+            },
+            "plans": self.move.plans,
+            "moves": list(self.log),
+        }
+
+
+def filter_report(smoother: SetpointSmoother, joint_names: tuple[str, ...]) -> dict:
+    """What the Ruckig setpoint filter did: ticks passed unchanged, re-planned, rate-limited."""
+    return {
+        "updates": smoother.updates,
+        "passed": smoother.passed,
+        "replanned": smoother.updates - smoother.passed - smoother.failures,
+        "failures": smoother.failures,
+        "velocity_clips": dict(zip(joint_names, smoother.velocity_clip_counts.tolist())),
+        "limits": {
+            "max_velocity": list(smoother.config.max_velocity),
+            "max_acceleration": list(smoother.config.max_acceleration),
+            "max_jerk": list(smoother.config.max_jerk),
+        },
+    }
+
+
 class HoldBehaviour:
-    """The squat as the drives' target (their own PD law holds it) until `duration_s`."""
+    """Stand up to the squat (with `moves`), the squat as the drives' target (their own PD law holds
+    it) until `duration_s`; an operator stop crouches and holds the crouch."""
 
     name = "hold"
     enables_drives = True
@@ -107,13 +224,19 @@ class HoldBehaviour:
     steps_completed = 0
     profile: CycleProfile | None = None
 
-    def __init__(self, pose: np.ndarray, smoother: SetpointSmoother, duration_s: float | None) -> None:
+    def __init__(
+        self, pose: np.ndarray, smoother: SetpointSmoother, duration_s: float | None, moves: Moves | None = None
+    ) -> None:
         self.pose = pose.copy()
         self.smoother = smoother
         self.duration_s = duration_s
+        self.moves = moves
+        self.crouching = False
 
     def enabled(self, position: np.ndarray) -> None:
         self.smoother.reset(position, np.zeros_like(position))
+        if self.moves is not None:
+            self.moves.stand_up(position, self.pose)
 
     def advance(self, t: float) -> None:
         pass
@@ -125,9 +248,19 @@ class HoldBehaviour:
         pass
 
     def command(self, t: float, elapsed: float, state: RobotState, setpoints: Setpoints, loop: ModeRequests) -> None:
-        hold_squat(setpoints, self.pose, self.smoother)
+        if self.moves is not None and (self.crouching or not self.moves.done):
+            self.moves.command(t, setpoints, self.smoother)
+        else:
+            hold_squat(setpoints, self.pose, self.smoother)
         if _done(self.duration_s, t):
             loop.stop("completed", f"{self.name}: {t:.3f} s done", t)
+
+    def crouch(self, t: float, state: RobotState, setpoints: Setpoints, loop: ModeRequests) -> bool:
+        if self.moves is None or self.crouching or not self.enables_drives:
+            return False
+        self.crouching = True
+        self.moves.crouch(t, setpoints, state)
+        return True
 
     def plan(self) -> ControlResult | None:
         return None
@@ -139,7 +272,11 @@ class HoldBehaviour:
         raise ValueError(f"the {self.name} controller has no gait")
 
     def report(self, summary: RunSummary) -> None:
-        pass
+        if self.moves is not None:
+            summary.extra["ruckig"] = {
+                "filter": filter_report(self.smoother, self.moves.joint_names),
+                **self.moves.report(),
+            }
 
 
 class LimpBehaviour(HoldBehaviour):
@@ -174,8 +311,22 @@ class WalkingController(Protocol):
     def step(self, state: RobotState, out: ControlResult) -> ControlResult: ...
 
 
+# An operator stop during the walk crouches in double support, once the plan's COM is between the
+# feet: from the middle of a DS after a step (the ZMP transfer of eq. 18 is half done), at once in
+# DS0 and the final DS. In single support the swing foot is in the air: it lands first.
+CROUCH_DS_PROGRESS = 0.5
+
+
+def blend_move(blend_s: float) -> JointMove:
+    """A 1-DoF move of the blend weight 0 → 1 taking exactly `blend_s`: only the jerk limit binds
+    (distance 1 = j T³ / 32 for the four equal jerk phases), velocity and acceleration limits are
+    set twice above the profile's peaks (2 / T, 8 / T²)."""
+    return JointMove([4.0 / blend_s], [16.0 / blend_s**2], [32.0 / blend_s**3])
+
+
 class WalkBehaviour:
-    """Stand `stand_s`, walk the gait, stand `settle_s`: the walking controllers (unified, sequential)."""
+    """Stand up and stand `stand_s` on the feet, blend into the walk, walk the gait, stand `settle_s`:
+    the walking controllers (unified, sequential)."""
 
     enables_drives = True
     accepts_gait = True
@@ -191,6 +342,7 @@ class WalkBehaviour:
         summary: RunSummary,
         steps: int,
         duration_s: float | None,
+        moves: Moves | None = None,
     ) -> None:
         from amber_hil.loop.safety import SafetyMonitor
 
@@ -214,17 +366,51 @@ class WalkBehaviour:
         self.profile: CycleProfile | None = None
         self.safety = SafetyMonitor(robot, settings)  # the commanded torques' limit check
         self.summary = summary  # QP solve times and ZMP margins go straight in
+        self.moves = moves
+        self.loaded_since: float | None = None  # the feet have carried the weight since (before the walk)
+        self.load_at_walk: float | None = None
+        blend_s = moves.config.blend_s if moves is not None else 0.0
+        self.blend = blend_move(blend_s) if blend_s > 0 else None
+        self._w = np.zeros(1)
+        self._w_dot = np.zeros(1)
+        self.blend_t0: float | None = None  # the walk's blend started at (None: not blending)
+        self.crouch_requested: float | None = None  # an operator stop's time, until the crouch starts
+        self.crouching = False
 
     # ---------------------------------------------------------------- the Protocol
     def enabled(self, position: np.ndarray) -> None:
         self.smoother.reset(position, np.zeros_like(position))
+        if self.moves is not None:
+            self.moves.stand_up(position, self.pose)
 
     def advance(self, t: float) -> None:
-        if self.phase is not None:
+        if self.phase is not None and not self.crouching:
             self.phase = self.controller.schedule.phase(t - self.walk_t0)
 
     def acceleration(self) -> np.ndarray | None:
-        return self.result.acceleration if self.phase is not None else None
+        return self.result.acceleration if self.phase is not None and not self.crouching else None
+
+    def crouch(self, t: float, state: RobotState, setpoints: Setpoints, loop: ModeRequests) -> bool:
+        if self.moves is None or self.crouching or self.crouch_requested is not None:
+            return False
+        self.crouch_requested = t
+        if self.phase is None or self._may_crouch(self.phase):
+            self._start_crouch(t, state, setpoints, loop)
+        return True
+
+    def _may_crouch(self, ph: GaitPhase) -> bool:
+        return ph.domain == "DS" and (ph.step_index == 0 or ph.finished or ph.progress >= CROUCH_DS_PROGRESS)
+
+    def _start_crouch(self, t: float, state: RobotState, setpoints: Setpoints, loop: ModeRequests) -> None:
+        self.moves.crouch(t, setpoints, state)
+        self.crouching = True
+        self.blend_t0 = None
+        where = "standing" if self.phase is None else f"{self.phase.domain}{self.phase.step_index}"
+        reason = f"operator stop: crouching in {where} ({self.moves.move.duration:.3f} s), then holding the crouch"
+        if loop.mode is Mode.WALKING:
+            loop.to(Mode.STANDING, reason, t)
+        else:
+            loop.event(t, reason)
 
     def observe_contact(self, before: tuple[bool, bool], after: np.ndarray) -> None:
         ph = self.phase
@@ -240,20 +426,16 @@ class WalkBehaviour:
 
     def command(self, t: float, elapsed: float, state: RobotState, setpoints: Setpoints, loop: ModeRequests) -> None:
         mode = loop.mode
-        if mode is Mode.STANDING and self.phase is None:  # before the walk: hold the squat
-            hold_squat(setpoints, self.pose, self.smoother)
-            if loop.apply_held_gait_sets(t):
-                return  # the safe point; the walk may start from the next tick
-            if elapsed >= self.settings.stand_s and loop.start_requested:
-                self.walk_t0 = t
-                self.controller.reset(state, t)
-                self.phase = self.controller.schedule.phase(0.0)
-                loop.to(
-                    Mode.WALKING,
-                    f"stood {self.settings.stand_s} s in the squat; walking {self.steps_requested} steps",
-                    t,
-                )
-                self._control(t, state, setpoints, loop)
+        ph = self.phase
+        if self.crouch_requested is not None and not self.crouching and ph is not None and self._may_crouch(ph):
+            self._start_crouch(t, state, setpoints, loop)
+        if self.crouching:  # the operator's stop: crouch, then hold the crouch with the drives enabled
+            self.moves.command(t, setpoints, self.smoother)
+            if _done(self.duration_s, t):
+                loop.stop("duration", f"--duration {self.duration_s} s reached holding the crouch", t)
+            return
+        if mode is Mode.STANDING and self.phase is None:  # before the walk: stand up, hold the squat
+            self._stand(t, elapsed, state, setpoints, loop)
             return
         self._control(t, state, setpoints, loop)
         if loop.terminal:
@@ -271,6 +453,39 @@ class WalkBehaviour:
             loop.stop("completed", f"walked {completed} steps and stood {self.settings.settle_s} s", t)
         elif _done(self.duration_s, t):
             loop.stop("duration", f"--duration {self.duration_s} s reached after {completed} steps", t)
+
+    def _stand(self, t: float, elapsed: float, state: RobotState, setpoints: Setpoints, loop: ModeRequests) -> None:
+        """Before the walk: the stand-up move, then the squat hold; the walk starts once the robot has
+        stood `stand_s` with its legs carrying [loop] `stand_load_fraction` of its weight (on a support
+        start the harness carries it until it has lowered the robot onto its feet)."""
+        moving = self.moves is not None and not self.moves.done
+        if moving:
+            self.moves.command(t, setpoints, self.smoother)
+        else:
+            hold_squat(setpoints, self.pose, self.smoother)
+        if loop.ground_load >= self.settings.stand_load_fraction:
+            if self.loaded_since is None:
+                self.loaded_since = t
+        else:
+            self.loaded_since = None
+        if loop.apply_held_gait_sets(t):
+            return  # the safe point; the walk may start from the next tick
+        stand_s = self.settings.stand_s
+        on_feet = self.loaded_since is not None and t - self.loaded_since >= stand_s
+        if not moving and elapsed >= stand_s and on_feet and loop.start_requested:
+            self.walk_t0 = t
+            self.load_at_walk = loop.ground_load
+            self.controller.reset(state, t)
+            self.phase = self.controller.schedule.phase(0.0)
+            if self.blend is not None:
+                self.blend.plan(self._w, self._w, np.ones(1))
+                self.blend_t0 = t
+            loop.to(
+                Mode.WALKING,
+                f"stood {t - self.loaded_since:.3f} s on the feet in the squat; walking {self.steps_requested} steps",
+                t,
+            )
+            self._control(t, state, setpoints, loop)
 
     def plan(self) -> ControlResult | None:
         return self.result if self.phase is not None else None
@@ -297,6 +512,12 @@ class WalkBehaviour:
         summary.extra["qp_counters"] = c.as_dict()
         summary.extra["touchdowns_seen"] = self.touchdowns
         summary.extra["setpoint_clamps"] = dict(zip(self.robot.joint_names, self.converter.clamp_counts.tolist()))
+        ruckig_report: dict = {"filter": filter_report(self.smoother, self.robot.joint_names)}
+        if self.moves is not None:
+            ruckig_report |= self.moves.report()
+            ruckig_report["blend_s"] = self.moves.config.blend_s if self.blend is not None else 0.0
+            ruckig_report["load_at_walk"] = None if self.load_at_walk is None else round(self.load_at_walk, 4)
+        summary.extra["ruckig"] = ruckig_report
 
     # ---------------------------------------------------------------- the controller's tick
     def _control(self, t: float, state: RobotState, setpoints: Setpoints, loop: ModeRequests) -> None:
@@ -326,7 +547,24 @@ class WalkBehaviour:
         if hi > lo:
             s.record_zmp_margin(min(r.zmp - lo, hi - r.zmp))
         self.converter.convert(state, r, setpoints)
+        if self.blend_t0 is not None:
+            self._blend(t, setpoints)
         self.smoother.filter(setpoints)
+
+    def _blend(self, t: float, setpoints: Setpoints) -> None:
+        """The walk's first `blend_s`: the drives' law is linear in (q_d, q̇_d, τ_off), so the stream
+        hold + w (walk − hold) gives them (1 − w) × the hold's torque + w × the controller's, w a
+        jerk-limited 0 → 1 (`blend_move`); the hold is the squat at rest (`hold_squat`)."""
+        if self.blend.sample(t - self.blend_t0, self._w, self._w_dot):
+            self.blend_t0 = None
+            return
+        w = float(self._w[0])
+        p = setpoints.position
+        np.subtract(p, self.pose, out=p)
+        p *= w
+        p += self.pose
+        setpoints.velocity *= w
+        setpoints.torque_offset *= w
 
 
 def gait_dict(gait: GaitParams) -> GaitValues:

@@ -77,6 +77,8 @@ class ContactEstimator:
         self._rhs_f = np.zeros((nv, 1), order="F")
         self._btau = np.zeros(nv)
         self.force = np.zeros(6)  # (Fx, Fz, τy) left, right, world axes at the sole points
+        self._legs_f = np.zeros((6, 6), order="F")
+        self._legs_rhs = np.zeros((6, 1), order="F")
         self.contact = np.ones(2, dtype=bool)
         self.sole_height = np.zeros(2)  # sole points, world z (estimated base)
         self.low_height = np.zeros(2)  # lowest of sole point, toe, heel, world z (estimated base)
@@ -90,6 +92,20 @@ class ContactEstimator:
         self.contact[:] = contact
         self.force[:] = 0.0
         self._both_down = self.settle_ticks if all(contact) else 0
+
+    def legs_normal_force(self) -> float:
+        """The feet's total normal force from the joint rows alone of the last update's equation of
+        motion, N. The base rows always put the whole weight on the feet (the model knows no
+        harness), so `force` says "standing" for a robot hanging in the lab's support; the joint rows
+        see only what the legs carry: a dangling leg's drives hold its own links (≈ 0), a standing
+        robot's carry its weight. Each foot's wrench reaches only its own leg's three joints: a
+        square system, solved in place (LAPACK dgesv); called only while standing before a walk."""
+        self._legs_f[:] = self._JT[3:]
+        self._legs_rhs[:, 0] = self._rhs[3:]
+        _, _, x, info = scipy.linalg.lapack.dgesv(self._legs_f, self._legs_rhs, overwrite_a=1, overwrite_b=1)
+        if info != 0:  # a straight leg (singular): no estimate
+            return 0.0
+        return float(x[1, 0] + x[4, 0])
 
     def update(self, q: np.ndarray, v: np.ndarray, torque: np.ndarray, qdd: np.ndarray | None) -> np.ndarray:
         model, data = self.model, self.data

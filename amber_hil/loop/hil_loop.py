@@ -96,6 +96,8 @@ class HilLoop:
         self._profile: cycle_profile.CycleProfile | None = None
         self.gait_sets: list[GaitSet] = []  # every operator `set`: held, then applied or refused
         self.estop_taken = False
+        self.controlled_stop: dict[str, Any] | None = None  # an operator stop that crouched (summary)
+        self._weight_n = robot.total_mass * 9.81
         self.stopped_by: str | None = None
         self.error: BaseException | None = None
 
@@ -227,6 +229,8 @@ class HilLoop:
         # A drive whose frame was lost this cycle is predicted, not taken at its frozen last angle.
         joints = self.stale_joints
         joints.update(fb.position, fb.velocity, fb.fresh)
+        if not self.estimator.levelled:  # level the IMU only on loaded feet (estimator._level)
+            self.estimator.level_gate = self.ground_load >= self.settings.stand_load_fraction
         self.estimator.update(t, joints.position, joints.velocity, fb.imu_pitch, fb.imu_rate, before, self.state)
         if not self.drives.seen_feedback:
             return  # nothing measured yet: the estimate is the reset pose
@@ -297,8 +301,28 @@ class HilLoop:
                 e.hold(e.reason + "; not applied: the run ended before the robot stood before another walk")
         s.extra["gait_sets"] = [e.as_dict() for e in self.gait_sets]
         self.behaviour.report(s)
+        s.extra["controlled_stop"] = self._controlled_stop_report(s)
         s.extra["emcy"] = list(self.bus.emcy_log)
         s.extra["drive_states_at_end"] = self.drives.states_at_end()
+
+    def _controlled_stop_report(self, s: RunSummary) -> dict[str, Any] | None:
+        """The operator stop's crouch: when asked, when the crouch started and ended, how long the
+        robot then held it with the drives enabled, and whether a quick stop came before the run's end."""
+        c = self.controlled_stop
+        if c is None:
+            return None
+        crouches = [m for m in (s.extra.get("ruckig") or {}).get("moves", ()) if m["kind"] == "crouch"]
+        move = crouches[-1] if crouches else {}
+        reached = move.get("t_end")
+        end = next((h.t for h in self.modes.history if h.target in (Mode.STOPPING, Mode.FAULT)), self.clock.time_s)
+        return {
+            **c,
+            "crouch_started_s": move.get("t_start"),
+            "crouch_reached_s": reached,
+            "crouch_s": move.get("duration_s"),
+            "held_s": None if reached is None else round(max(end - reached, 0.0), 6),
+            "ended_s": round(end, 6),
+        }
 
     # ------------------------------------------------------------------------------ ModeRequests
     @property
@@ -328,6 +352,14 @@ class HilLoop:
             self.mode_since = t
         self._announce(t, f"fault {source}: {reason}", "ERROR")
 
+    def event(self, t: float, text: str) -> None:
+        log.info("t=%.3f s %s", t, text)
+        self._announce(t, text, "INFO")
+
+    @property
+    def ground_load(self) -> float:
+        return self.contacts.legs_normal_force() / self._weight_n
+
     def _announce(self, t: float, text: str, level: str) -> None:
         self.observer.event(t, text, level)
         self.observer.status(self)
@@ -352,9 +384,24 @@ class HilLoop:
             self.estop_taken = True
             self.fault("ops", f"e-stop from the operator (command {command.id})", "estop", t)
         elif name == "stop":
-            self.stop("operator", f"stop from the operator (command {command.id})", t)
+            self._operator_stop(command.id, t)
         elif name == "start":
             self.start_requested = True
+
+    def _operator_stop(self, command_id: int | None, t: float) -> None:
+        """A controlled stop: the behaviour crouches and holds the crouch with the drives enabled (no
+        quick stop: that is for faults and e-stops); the run then ends when it would have (duration,
+        signal, e-stop). A behaviour that cannot crouch (limp, or a second stop while crouching)
+        stops the run the usual way: STOPPING, every drive quick-stopped."""
+        if self.modes.mode in (Mode.STANDING, Mode.WALKING) and self.behaviour.crouch(
+            t, self.state, self.setpoints, self
+        ):
+            if self.stopped_by is None:
+                self.stopped_by = "operator"
+            self.controlled_stop = {"requested_s": round(t, 6), "command": command_id, "mode": self.modes.mode.value}
+            self._announce(t, f"operator stop (command {command_id}): controlled stop, crouching", "INFO")
+            return
+        self.stop("operator", f"stop from the operator (command {command_id})", t)
 
     # ------------------------------------------------------------------------------ gait sets
     def _gait_set(self, command: Command, t: float) -> None:

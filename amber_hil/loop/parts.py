@@ -75,10 +75,11 @@ def build_parts(
     from amber_hil.controller.smoothing import SetpointSmoother
     from amber_hil.drivers.actuator_bus import ActuatorBus
     from amber_hil.drivers.bus import open_buses
-    from amber_hil.loop.behaviour import Behaviour, HoldBehaviour, LimpBehaviour, WalkBehaviour
+    from amber_hil.loop.behaviour import Behaviour, HoldBehaviour, LimpBehaviour, Moves, WalkBehaviour
 
     robot = app.robot
     smoother = SetpointSmoother(app.smoothing, app.period_s)
+    moves = Moves(app.moves, robot)
     behaviour: Behaviour
     if options.walking:
         from amber_hil.controller import make_controller
@@ -93,11 +94,12 @@ def build_parts(
             summary,
             steps=options.steps_requested,
             duration_s=options.duration_s,
+            moves=moves,
         )
     elif options.controller == "limp":
         behaviour = LimpBehaviour(robot.initial_pose_rad, smoother, options.static_duration_s)
     else:
-        behaviour = HoldBehaviour(robot.initial_pose_rad, smoother, options.static_duration_s)
+        behaviour = HoldBehaviour(robot.initial_pose_rad, smoother, options.static_duration_s, moves)
     clock = LoopClock(
         ClockSettings(
             mode=options.mode,

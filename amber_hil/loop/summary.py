@@ -267,6 +267,27 @@ def _setup_text(s: dict[str, Any]) -> str:
     )
 
 
+def _moves_text(s: dict[str, Any]) -> str:
+    """What the Ruckig moves did: each move's kind and duration, and a controlled stop's hold."""
+    r = s.get("ruckig") or {}
+    moves = [f"{m['kind'].replace('_', '-')} {m['duration_s']:.3f} s" for m in r.get("moves", ())]
+    c = s.get("controlled_stop")
+    if c and c.get("held_s") is not None:
+        moves.append(f"crouch held {c['held_s']:.2f} s (drives enabled)")
+    return ", ".join(moves) or "-"
+
+
+def _filter_text(s: dict[str, Any]) -> str:
+    f = (s.get("ruckig") or {}).get("filter")
+    if not f:
+        return "-"
+    clips = sum((f.get("velocity_clips") or {}).values())
+    return (
+        f"{_fmt(f['replanned'])} / {_fmt(f['updates'])} ticks re-planned, {_fmt(f['failures'])} rate-limited, "
+        f"{_fmt(clips)} velocity clips"
+    )
+
+
 def format_table(s: dict[str, Any]) -> str:
     """The human-readable end-of-run table (the JSON has everything; this has what one looks at).
 
@@ -300,6 +321,8 @@ def format_table(s: dict[str, Any]) -> str:
         ("overruns / late feedback", f"{_fmt(lp['overruns'])} / {_fmt(lp['late_feedback'])}"),
         ("zmp margin min", "-" if s["zmp_margin_min_m"] is None else f"{s['zmp_margin_min_m'] * 1000:.1f} mm"),
         ("torque max / limit", f"{_fmt(s['torque_max_nm'])} / {_fmt(s['torque_limit_nm'])} N·m"),
+        ("ruckig moves", _moves_text(s)),
+        ("ruckig filter", _filter_text(s)),
         ("can frames tx / rx / lost", f"{_fmt(can['frames_tx'])} / {_fmt(can['frames_rx'])} / {_fmt(can['lost'])}"),
         ("can unknown / bad length", f"{_fmt(can['unknown'])} / {_fmt(can['bad_length'])}"),
         ("can duplicate / late", f"{_fmt(can.get('duplicate'))} / {_fmt(can.get('late'))}"),

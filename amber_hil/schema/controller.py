@@ -204,3 +204,35 @@ class SmoothingConfig(Section):
     max_velocity: _joint_limit("rad/s", "Velocity limit") = (6.0,) * N_JOINTS  # type: ignore[valid-type]
     max_acceleration: _joint_limit("rad/s^2", "Acceleration limit") = (500.0,) * N_JOINTS  # type: ignore[valid-type]
     max_jerk: _joint_limit("rad/s^3", "Jerk limit") = (1.0e5,) * N_JOINTS  # type: ignore[valid-type]
+
+
+class MovesConfig(Section):
+    """[moves]: the Ruckig joint moves (controller.moves): stand-up, crouch, the blend into the walk.
+
+    The limits are the drives' own (docs/drives.md, "Limits of the moves"); a move plans a time-optimal
+    synchronised trajectory at `scale` times them."""
+
+    max_velocity: _joint_limit("rad/s", "The drives' joint velocity limit") = (6.0,) * N_JOINTS  # type: ignore[valid-type]
+    max_acceleration: _joint_limit("rad/s^2", "The drives' joint acceleration limit") = (70.0,) * N_JOINTS  # type: ignore[valid-type]
+    max_jerk: _joint_limit("rad/s^3", "The drives' joint jerk limit") = (4.5e4,) * N_JOINTS  # type: ignore[valid-type]
+    stand_up_scale: float = Field(
+        1.0, gt=0, le=1.0, description="Stand-up at enable: this share of each limit (1: the drives' own)."
+    )
+    crouch_scale: float = Field(
+        0.1,
+        gt=0,
+        le=1.0,
+        description="Crouch on an operator stop: this share of each limit (it moves the loaded robot).",
+    )
+    crouch_knee_deg: float = Field(
+        20.0,
+        ge=0,
+        le=60.0,
+        description="The crouch bends each knee this much more, hip and ankle half as much back, deg.",
+    )
+    blend_s: float = Field(
+        0.1,
+        ge=0,
+        le=2.0,
+        description="Blend from the squat hold into the walk's setpoints over this long, s (0: none).",
+    )

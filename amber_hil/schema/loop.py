@@ -40,7 +40,15 @@ class LoopSettings(Section):
     torque_limit_factor: float = Field(
         1.10, ge=1.0, le=2.0, description="A torque above this times [limits] torque_nm is a breach."
     )
-    stand_s: float = Field(0.3, ge=0, le=60, description="Hold the squat this long after enabling before the walk, s.")
+    stand_s: float = Field(
+        0.3, ge=0, le=60, description="Stand this long on loaded feet after the stand-up before the walk, s."
+    )
+    stand_load_fraction: float = Field(
+        0.8,
+        ge=0,
+        le=1.0,
+        description="Loaded feet: the legs carry this share of the weight (walk start, IMU levelling), 0..1.",
+    )
     settle_s: float = Field(
         0.5, ge=0, le=60, description="Stand this long after the gait's final double support before disabling, s."
     )

@@ -11,7 +11,15 @@ from __future__ import annotations
 from pydantic import Field, model_validator
 
 from amber_hil.schema.can import CanBus, Drive, Imu
-from amber_hil.schema.controller import ClfParams, GaitParams, MpcParams, QpParams, SetpointConfig, SmoothingConfig
+from amber_hil.schema.controller import (
+    ClfParams,
+    GaitParams,
+    MovesConfig,
+    MpcParams,
+    QpParams,
+    SetpointConfig,
+    SmoothingConfig,
+)
 from amber_hil.schema.errors import Problem, raise_problems
 from amber_hil.schema.loop import LoopSettings
 from amber_hil.schema.ops import OpsSection
@@ -38,6 +46,7 @@ class RobotFile(Section):
         default_factory=SetpointConfig, description="[setpoints]: torque to drive setpoints."
     )
     smoothing: SmoothingConfig = Field(default_factory=SmoothingConfig, description="[smoothing]: the Ruckig filter.")
+    moves: MovesConfig = Field(default_factory=MovesConfig, description="[moves]: stand-up, crouch, blend (Ruckig).")
     loop: LoopSettings = Field(default_factory=LoopSettings, description="[loop]: budgets and real-time set-up.")
     ops: OpsSection = Field(
         default_factory=OpsSection, description="[ops]: the operator channel's certificates and who may command."
@@ -51,6 +60,7 @@ class RobotFile(Section):
         problems += self._node_ids_unique()
         problems += self._limits_within_ratings()
         problems += self._pose_within_limits()
+        problems += self._moves_within_speed_limit()
         raise_problems("RobotFile", problems)
         return self
 
@@ -110,6 +120,15 @@ class RobotFile(Section):
                 self.limits.torque_nm,
                 f"must be <= {rating:g} N*m, the smallest drive rating ([[drives]] {weakest.joint})",
             )
+        ]
+
+    def _moves_within_speed_limit(self) -> list[Problem]:
+        """A move planned faster than [limits] velocity_rad_s would trip the drives' speed fault."""
+        bound = self.limits.velocity_rad_s
+        return [
+            (("moves", "max_velocity", i), v, f"must be <= [limits] velocity_rad_s = {bound:g} rad/s")
+            for i, v in enumerate(self.moves.max_velocity)
+            if v > bound
         ]
 
     def _pose_within_limits(self) -> list[Problem]:

@@ -35,6 +35,7 @@ def test_the_packaged_file_is_valid_and_frozen(doc):
         ("mpc",),
         ("setpoints",),
         ("smoothing",),
+        ("moves",),
         ("loop",),
     ],
 )
@@ -53,7 +54,7 @@ def test_unknown_table_is_refused_naming_the_tables():
     lines = problems({**load_robot_file().model_dump(), "limts": {"torque_nm": 20.0}})
     assert lines == [
         "robot.toml: [limts]: unknown table; allowed: [robot], [limits], [initial_pose], [can], [imu], "
-        "[drives], [controller], [clf], [gait], [mpc], [setpoints], [smoothing], [loop], [ops]"
+        "[drives], [controller], [clf], [gait], [mpc], [setpoints], [smoothing], [moves], [loop], [ops]"
     ]
 
 
