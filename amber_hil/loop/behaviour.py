@@ -121,9 +121,10 @@ class Moves:
     """The behaviours' Ruckig joint moves (controller.moves) and what they did, for the summary.
 
     One move at a time: `start` plans it (a transition: the only allocation is the plan's), `command`
-    samples it each tick into the setpoints (velocity set-point = the trajectory's velocity, no
-    torque offset) and then holds its target. The setpoint filter sees every sample, so its state is
-    the stream's when the walk takes over."""
+    samples it each tick into the setpoints (velocity set-point = the trajectory's velocity) and then
+    holds its target. The torque offset is left as it was: zero at enable and in mode "setpoints";
+    in mode "feedforward" a crouch keeps the walk's last u*, so the torque it held does not step.
+    The setpoint filter sees every sample, so its state is the stream's when the walk takes over."""
 
     def __init__(self, config: MovesConfig, robot: RobotDescription) -> None:
         self.config = config
@@ -179,7 +180,6 @@ class Moves:
             self.t0 = t
             self.log[-1]["t_start"] = round(t, 6)
         finished = self.move.sample(t - self.t0, setpoints.position, setpoints.velocity)
-        setpoints.torque_offset[:] = 0.0
         smoother.filter(setpoints)
         if finished and not self.done:
             self.done = True
@@ -456,8 +456,9 @@ class WalkBehaviour:
 
     def _stand(self, t: float, elapsed: float, state: RobotState, setpoints: Setpoints, loop: ModeRequests) -> None:
         """Before the walk: the stand-up move, then the squat hold; the walk starts once the robot has
-        stood `stand_s` with its legs carrying [loop] `stand_load_fraction` of its weight (on a support
-        start the harness carries it until it has lowered the robot onto its feet)."""
+        stood [loop] `stand_s` and its legs have carried `stand_load_fraction` of its weight for the
+        last `stand_load_s` (on a support start the harness carries it until it has lowered the robot
+        onto its feet; on the floor the legs take it within ~60 ms, so `stand_s` alone sets the start)."""
         moving = self.moves is not None and not self.moves.done
         if moving:
             self.moves.command(t, setpoints, self.smoother)
@@ -470,9 +471,8 @@ class WalkBehaviour:
             self.loaded_since = None
         if loop.apply_held_gait_sets(t):
             return  # the safe point; the walk may start from the next tick
-        stand_s = self.settings.stand_s
-        on_feet = self.loaded_since is not None and t - self.loaded_since >= stand_s
-        if not moving and elapsed >= stand_s and on_feet and loop.start_requested:
+        on_feet = self.loaded_since is not None and t - self.loaded_since >= self.settings.stand_load_s
+        if not moving and elapsed >= self.settings.stand_s and on_feet and loop.start_requested:
             self.walk_t0 = t
             self.load_at_walk = loop.ground_load
             self.controller.reset(state, t)
@@ -482,7 +482,8 @@ class WalkBehaviour:
                 self.blend_t0 = t
             loop.to(
                 Mode.WALKING,
-                f"stood {t - self.loaded_since:.3f} s on the feet in the squat; walking {self.steps_requested} steps",
+                f"stood {elapsed:.3f} s in the squat, {t - self.loaded_since:.3f} s on loaded feet; "
+                f"walking {self.steps_requested} steps",
                 t,
             )
             self._control(t, state, setpoints, loop)

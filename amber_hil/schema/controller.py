@@ -224,11 +224,8 @@ class MovesConfig(Section):
         le=1.0,
         description="Crouch on an operator stop: this share of each limit (it moves the loaded robot).",
     )
-    crouch_knee_deg: float = Field(
-        20.0,
-        ge=0,
-        le=60.0,
-        description="The crouch bends each knee this much more, hip and ankle half as much back, deg.",
+    crouch_drop_m: float = Field(
+        0.04, ge=0, le=0.2, description="The crouch lowers the hip this much, feet and soles' pitch kept, m."
     )
     blend_s: float = Field(
         0.1,

@@ -41,7 +41,10 @@ class LoopSettings(Section):
         1.10, ge=1.0, le=2.0, description="A torque above this times [limits] torque_nm is a breach."
     )
     stand_s: float = Field(
-        0.3, ge=0, le=60, description="Stand this long on loaded feet after the stand-up before the walk, s."
+        0.3, ge=0, le=60, description="Stand this long after enabling (and the stand-up move) before the walk, s."
+    )
+    stand_load_s: float = Field(
+        0.2, ge=0, le=60, description="... of which at least this long with the legs carrying the weight, s."
     )
     stand_load_fraction: float = Field(
         0.8,

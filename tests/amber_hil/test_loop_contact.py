@@ -174,3 +174,29 @@ def test_a_landed_foot_rolling_flat_does_not_lift_the_trailing_foot():
     # The same relative motion without the roll is the trailing sole rising off the floor.
     sinking = leg_rates(q, "left", [0.0, -0.0508 * 0.7, 0.0])
     assert belief(est, (True, True), q, sinking, tau, ticks=5) == (True, False)
+
+
+def test_the_legs_carry_the_weight_standing_and_nothing_hanging_in_the_support():
+    """legs_normal_force: the joint rows of the equation of motion alone. Standing in the squat with the
+    torques that hold it (a static balance with equal vertical forces), the feet carry the weight;
+    hanging in the harness with the drives holding only their own legs (τ = the joint rows of h), they
+    carry nothing, although the base rows would still put the weight on them (`force`)."""
+    q = ROBOT.squat_configuration()
+    data = ROBOT.new_data()
+    v = np.zeros(ROBOT.nv)
+    h = pin.nonLinearEffects(ROBOT.model, data, q, v)
+    weight = ROBOT.total_mass * 9.81
+    JT = np.hstack([sole_jacobian(q, s).T for s in SIDES])  # (9, 6)
+    # h = B τ + Jᵀ F: the base rows fix F (with Fz split equally and no foot torque), the joint rows τ.
+    base = JT[:3]
+    f = np.zeros(6)
+    f[1] = f[4] = weight / 2
+    free = [0, 3]  # the Fx of each foot balance the base's x row (a squat needs none)
+    f[free] = np.linalg.lstsq(base[:, free], h[:3] - base @ f, rcond=None)[0]
+    tau = h[3:] - (JT @ f)[3:]
+    est = ContactEstimator(ROBOT)
+    est.update(q, v, tau, None)
+    assert abs(est.legs_normal_force() - weight) < 1e-6 * weight
+    est.update(q, v, h[3:].copy(), None)  # hanging: the drives hold the legs' own weight only
+    assert abs(est.legs_normal_force()) < 1e-6 * weight
+    assert est.force[1] + est.force[4] > 0.9 * weight  # what the base rows say meanwhile

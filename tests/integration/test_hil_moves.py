@@ -91,8 +91,9 @@ def test_an_operator_stop_mid_step_crouches_in_double_support_and_holds_it():
     # No STOPPING (the quick stop) before the run's end; the one at the end is the duration's.
     assert mode_time(s, "STOPPING") == pytest.approx(duration, abs=2e-3)
     assert s["steps_completed"] == 1
-    # The robot crouched: knees about 20° more bent than the squat's 28°, the hip lower (plant truth).
-    knees = np.degrees(np.array(s["plant"]["state"]["joints_rad"])[[1, 4]])
-    assert np.all(knees > 28.0 + 12.0), knees
-    assert s["plant"]["state"]["z_m"] < 0.839 - 0.02
-    assert all(s["plant"]["state"]["feet_loaded"])
+    # The robot crouched (plant truth): the hip 4 cm below the double support's 0.843 m (the walk's
+    # final DS, measured), the trailing leg's nearly straight knee bent too, both feet still loaded.
+    state = s["plant"]["state"]
+    assert state["z_m"] < 0.843 - 0.03, state
+    assert np.all(np.degrees(np.array(state["joints_rad"])[[1, 4]]) > 25.0), state
+    assert all(state["feet_loaded"])
