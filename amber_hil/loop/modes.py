@@ -1,10 +1,11 @@
 """The loop's operating modes and their transitions, as data (docs/design.md §6).
 
 INIT → ENABLING (NMT start, CiA 402 shutdown / switch on / enable with the current position as the
-target) → STANDING (hold the squat) → WALKING → STANDING (gait finished, double support) →
-STOPPING → DISABLED, and FAULT from anywhere (drive fault/EMCY, stale feedback, QP fault, limit
-breach, fall, e-stop). `limp` runs never enable the drives: INIT → STANDING directly, with that as the
-logged reason. FAULT is terminal: the loop quick-stops every drive and ends the run.
+target) → STANDING (stand up to the squat, hold it) → WALKING → STANDING (gait finished, double
+support; or an operator stop's crouch, held) → STOPPING → DISABLED, and FAULT from anywhere
+(drive fault/EMCY, stale feedback, QP fault, limit breach, fall, e-stop). `limp` runs never
+enable the drives: INIT → STANDING directly, with that as the logged reason. FAULT is terminal: the loop quick-stops
+every drive and ends the run.
 
 Every transition is kept (time, from, to, reason) and logged; they are rare, so logging them from
 the tick costs nothing per sample.
