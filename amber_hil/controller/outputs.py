@@ -38,12 +38,15 @@ class SwingProfile:
     z: stride_height · 64 s³(1 − s)³ (peak stride_height at s = ½, zero vel/acc at both ends), plus a
        quintic blend to −touchdown_depth, with s = t / T_SS: the sole reaches the ground slightly
        before the end of single support, so contact is made by a touchdown, not by the clock.
-    s is clipped to [0, 1].
+    s is clipped to [0, 1]. After T_SS (a late landing: the ground lower than planned) z goes on down
+    at `search_velocity` to at most `search_depth` below the ground, until the foot finds it.
     """
 
     stride_height: float = 0.05
     touchdown_depth: float = 0.003
     x_fraction: float = 0.85
+    search_velocity: float = 0.0
+    search_depth: float = 0.0
 
 
 def _blend(s: float) -> tuple[float, float, float]:
@@ -107,6 +110,19 @@ class SwingTrajectory:
         self.pos[1] = self.z_start + dz * b + H * h
         self.vel[1] = (dz * db + H * dh) / T
         self.acc[1] = (dz * ddb + H * ddh) / (T * T)
+        p = self.profile
+        if t_in_phase > T and p.search_velocity > 0.0:
+            # The polynomial ended with the foot not down: lower it at a constant, landing-sized
+            # velocity (the ground step down: docs/robustness.md) until search_depth below the ground.
+            room = max(p.search_depth - p.touchdown_depth, 0.0)
+            below = p.search_velocity * (t_in_phase - T)
+            if below < room:
+                self.pos[1] -= below
+                self.vel[1] = -p.search_velocity
+            else:
+                self.pos[1] -= room
+                self.vel[1] = 0.0
+            self.acc[1] = 0.0
         # pitch target 0, already in pos/vel/acc[2]
 
 

@@ -90,7 +90,15 @@ class ClfQpController:
         self._dob_eligible[[self.outputs.row_com_z, self.outputs.row_pitch]] = True
         self._dob_rows = np.zeros(self.outputs.n, dtype=bool)
         self._Lf2_model = np.zeros(self.outputs.n)
-        self.swing = SwingTrajectory(SwingProfile(config.gait.stride_height, qp.touchdown_depth, qp.swing_x_fraction))
+        self.swing = SwingTrajectory(
+            SwingProfile(
+                config.gait.stride_height,
+                qp.touchdown_depth,
+                qp.swing_x_fraction,
+                qp.touchdown_search_velocity,
+                qp.touchdown_search_depth,
+            )
+        )
         self.mpc = LipMpc(config.mpc, solver=qp.solver)  # its own QP is used by the sequential baseline
         self.N = config.mpc.n
         n_block = self.N if self.with_mpc_block else 0
@@ -265,8 +273,9 @@ class ClfQpController:
           `hover_height` above the ground where it is (x held, flat) rather than pressed down; with
           `trailing_foot_unloaded` the plan's double support lies on the front sole alone (see
           `_trailing_foot_bounds`).
-        - A foot the clock wants down that has not reached the ground yet (late landing) keeps its
-          swing outputs at the end of the polynomial, `touchdown_depth` below the ground.
+        - A foot the clock wants down that has not reached the ground yet (late landing) goes on down
+          from the end of the polynomial at `touchdown_search_velocity`, to at most
+          `touchdown_search_depth` below the planned ground (SwingProfile).
         """
         contact = state.contact
         support = self._support
@@ -282,13 +291,27 @@ class ClfQpController:
             k = SIDES.index(self._swing_side)
             if not contact[k]:
                 self._lifted = True
-            elif self._lifted:
-                self._landed = True
+            elif self._lifted and not self._landed:
+                # Before the swing's apex (`touchdown_after_fraction` of T_SS) the polynomial lifts the
+                # foot: one seen on the ground again is dragging a toe or heel, or was seen off for a
+                # tick, and is still lifting (force held at zero). Taken for a landing, it ended the
+                # step 0.05-0.17 s into a 2 s swing (joint friction, -2 cm step: docs/robustness.md).
+                in_ss = phase.domain == "SS" and not phase.finished
+                early = in_ss and phase.t_in_phase < self.config.qp.touchdown_after_fraction * phase.duration
+                if early:
+                    self._lifted = False
+                else:
+                    self._landed = True
             if not self._lifted:
                 support[k] = False  # lifting: force held at zero until the ground lets go
             if not self._landed and not support[k]:
                 in_ss = phase.domain == "SS" and not phase.finished
-                self.swing.evaluate(phase.t_in_phase if in_ss else math.inf)
+                if in_ss:
+                    self.swing.evaluate(phase.t_in_phase)
+                elif phase.step_index == self._swing_started:  # late: the DS after this swing began
+                    self.swing.evaluate(self.swing.duration + phase.t_in_phase)
+                else:
+                    self.swing.evaluate(math.inf)
                 self._free_side = None
                 return self._swing_side
         if support[0] and support[1]:

@@ -152,8 +152,11 @@ class ContactEstimator:
                 self.contact[i] = False
             elif was[i]:
                 # Lift-off needs the foot unloaded AND off the ground: an unloaded foot that is still
-                # down (the controller is releasing it) stays a contact.
-                self.contact[i] = not (fz < self.off_n and self.sole_height[i] - ref > self.lift_m)
+                # down (the controller is releasing it) stays a contact. Off the ground means its lowest
+                # point, as for a touchdown: a foot pitched on its toe or heel is still on the ground
+                # (with the sole point 2 mm up and the toe down, the sole-point test saw a lift and the
+                # touchdown test a landing in the next tick; docs/robustness.md, joint friction).
+                self.contact[i] = not (fz < self.off_n and height > self.lift_m)
             else:
                 # Touchdown: back at the ground (kinematics see the landing the tick it happens;
                 # the torques only once the controller has reacted to it) or loaded, and not leaving.

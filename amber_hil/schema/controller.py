@@ -67,6 +67,21 @@ class QpParams(Section):
     hover_height: float = Field(
         0.002, ge=0, le=0.05, description="A support foot the touchdown impulse lifted is held this high, m."
     )
+    touchdown_search_velocity: float = Field(
+        0.05,
+        ge=0,
+        le=1.0,
+        description="A swing foot not down at the end of SS goes on down at this speed, m/s (0: it waits).",
+    )
+    touchdown_search_depth: float = Field(
+        0.04, ge=0, le=0.2, description="... to at most this far below the planned ground, m."
+    )
+    touchdown_after_fraction: float = Field(
+        0.5,
+        ge=0,
+        le=1.0,
+        description="A swing foot back on the ground before this share of T_SS is still lifting, not landed.",
+    )
     trailing_foot_unloaded: bool = Field(
         False, description="Plan DS on the front sole only (false: rear heel to front toe, eq. 18)."
     )

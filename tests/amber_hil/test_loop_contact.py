@@ -200,3 +200,22 @@ def test_the_legs_carry_the_weight_standing_and_nothing_hanging_in_the_support()
     est.update(q, v, h[3:].copy(), None)  # hanging: the drives hold the legs' own weight only
     assert abs(est.legs_normal_force()) < 1e-6 * weight
     assert est.force[1] + est.force[4] > 0.9 * weight  # what the base rows say meanwhile
+
+
+def test_an_unloaded_foot_pitched_onto_its_toe_has_not_lifted_off():
+    """Lift-off and touchdown judge the same point, the sole's lowest: a foot released by the
+    controller whose ankle (sole point) is already 2.5 mm up while its toe is still on the floor is on
+    the ground. Judged by the sole point it lifted, and the touchdown rule (lowest point, at rest
+    within `rest_band_m`) landed it again the next tick: a step ended 0.17 s into its swing (joint
+    friction case, docs/robustness.md)."""
+    est = ContactEstimator(ROBOT)
+    toe = 0.1524
+    dz = 2.5e-3
+    q = place_foot(Q0, "right", dz, np.arcsin((dz - 1e-5) / toe))  # toe down, 0.01 mm above the floor
+    assert sole_pose(q, "right")[1] - sole_pose(Q0, "right")[1] > est.lift_m
+    unloaded = hold_torque(q, ("left",))
+    assert belief(est, (True, True), q, V0, unloaded) == (True, True)
+    assert est.force[4] < est.off_n  # unloaded: only the kinematics keep it down
+    # the same foot flat, its lowest point 2.5 mm up: it has left the ground
+    q = place_foot(Q0, "right", dz, 0.0)
+    assert belief(est, (True, True), q, V0, hold_torque(q, ("left",))) == (True, False)

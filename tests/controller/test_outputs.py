@@ -1,5 +1,7 @@
 """Outputs of §III-C: Jacobians and drifts against finite differences, the swing polynomials, eq. (8)."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -102,6 +104,27 @@ def test_swing_polynomial_boundaries_and_peak():
         swing.evaluate(t)
         np.testing.assert_allclose(swing.vel, (p1 - p0) / (2 * h), atol=1e-7)
         np.testing.assert_allclose(swing.acc, (v1 - v0) / (2 * h), atol=1e-5)
+
+
+def test_a_late_swing_foot_goes_on_down_to_find_the_ground():
+    """Past T_SS the foot is not down (the ground is lower than planned): z goes on down from the
+    polynomial's end at search_velocity, to search_depth below the ground, then holds. Without a search
+    velocity it holds at the end (the behaviour that left the foot 19 mm above a -2 cm step)."""
+    profile = SwingProfile(
+        stride_height=0.05, touchdown_depth=0.003, x_fraction=0.8, search_velocity=0.05, search_depth=0.04
+    )
+    swing = SwingTrajectory(profile)
+    swing.start(-0.1, 0.0, 0.1, 2.0)
+    swing.evaluate(2.2)  # 0.2 s late: 10 mm further down, still descending
+    np.testing.assert_allclose(swing.pos, [0.1, -0.013, 0.0], atol=1e-12)
+    assert swing.vel[1] == pytest.approx(-0.05) and swing.acc[1] == 0.0
+    for t in (2.0 + 0.037 / 0.05 + 0.01, math.inf):  # past the depth: held 40 mm below the ground
+        swing.evaluate(t)
+        assert swing.pos[1] == pytest.approx(-0.04) and swing.vel[1] == 0.0
+    waiting = SwingTrajectory(SwingProfile(touchdown_depth=0.003))
+    waiting.start(-0.1, 0.0, 0.1, 2.0)
+    waiting.evaluate(2.5)
+    assert waiting.pos[1] == pytest.approx(-0.003) and waiting.vel[1] == pytest.approx(0.0, abs=1e-12)
 
 
 def test_output_acceleration_is_affine_in_ubar():

@@ -243,3 +243,33 @@ def test_post_impact_velocity_zeroing_removes_the_jump_from_the_planner_state():
     off._impact_dv, off._impact_t = 0.02, 1.0
     off._planner_state(1.05)
     assert off.x0[1] == pytest.approx(0.05)
+
+
+def _swing_domain(ctrl, t, left_down):
+    """The controller's support decision at gait time t with the estimator seeing the left (first
+    swing) foot down or not and the right foot down."""
+    state = RobotState(t=t, q=ROBOT.squat_configuration(), contact=np.array([left_down, True]))
+    return ctrl._domain(ctrl.schedule.phase(t), state)
+
+
+def test_a_swing_foot_back_on_the_ground_before_the_apex_is_still_lifting():
+    """SS1 runs from 1 s to 3 s. A swing foot seen off the ground and then on it again in the first half
+    of the swing (`touchdown_after_fraction` 0.5) is still being lifted: a dragging toe, or a contact
+    belief that flickered (the joint friction and -2 cm step cases ended their second step 0.05-0.17 s
+    into the swing that way). After the apex the same sequence is a touchdown."""
+    ctrl = make_controller("unified", ROBOT, config())
+    ctrl.reset(RobotState(q=ROBOT.squat_configuration()), 0.0)
+    assert _swing_domain(ctrl, 1.05, True) == "left"  # lifting: the foot's force held at zero
+    assert not ctrl._support[0]
+    assert _swing_domain(ctrl, 1.10, False) == "left" and ctrl._lifted
+    assert _swing_domain(ctrl, 1.17, True) == "left"  # back down 0.17 s in: still lifting
+    assert not ctrl._landed and not ctrl._lifted and not ctrl._support[0]
+    assert _swing_domain(ctrl, 1.30, False) == "left" and ctrl._lifted
+    assert _swing_domain(ctrl, 2.50, True) is None  # after the apex: landed, double support
+    assert ctrl._landed and ctrl._support[0] and ctrl._support[1]
+    # with the fraction 0 every return to the ground is a landing (the behaviour before)
+    eager = make_controller("unified", ROBOT, config(touchdown_after_fraction=0.0))
+    eager.reset(RobotState(q=ROBOT.squat_configuration()), 0.0)
+    _swing_domain(eager, 1.05, True)
+    _swing_domain(eager, 1.10, False)
+    assert _swing_domain(eager, 1.17, True) is None and eager._landed
