@@ -83,10 +83,25 @@ def test_package_keeps_its_import_rules(package: str) -> None:
     assert not bad, "\n".join(bad)
 
 
-def test_the_rule_catches_a_forbidden_import(tmp_path: Path) -> None:
-    fake = PACKAGE / "controller" / "_layer_probe.py"
+@pytest.mark.parametrize(
+    ("package", "source", "forbidden"),
+    [
+        ("controller", "def f():\n    from amber_hil.drivers import cia402\n", "drivers"),
+        # the bus layer programs against its own Protocols (drivers.seams), never the loop's types,
+        # not even for type checking
+        (
+            "drivers",
+            "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from ..loop.clock import LoopClock\n",
+            "loop",
+        ),
+        ("drivers", "import amber_hil.sim_plant.drives\n", "sim_plant"),
+        ("drivers", "def f():\n    from amber_hil.controller import types\n", "controller"),
+    ],
+)
+def test_the_rule_catches_a_forbidden_import(package: str, source: str, forbidden: str) -> None:
+    fake = PACKAGE / package / "_layer_probe.py"
     try:
-        fake.write_text("def f():\n    from amber_hil.drivers import cia402\n")
-        assert "drivers" in _project_imports(fake)
+        fake.write_text(source)
+        assert forbidden in _project_imports(fake) and forbidden in FORBIDDEN[package]
     finally:
         fake.unlink()

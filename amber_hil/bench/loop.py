@@ -86,11 +86,12 @@ class _InstantBus:
 def run(args: argparse.Namespace) -> dict[str, float]:
     from amber_hil.config import load_app_config
     from amber_hil.controller.smoothing import SetpointSmoother
+    from amber_hil.drivers.drive_lifecycle import DriveLifecycle
     from amber_hil.loop.behaviour import HoldBehaviour
     from amber_hil.loop.clock import ClockSettings, LoopClock
-    from amber_hil.loop.drive_lifecycle import DriveLifecycle
     from amber_hil.loop.hil_loop import HilLoop
     from amber_hil.loop.observer import Observer
+    from amber_hil.loop.settings import lifecycle_limits
     from amber_hil.loop.summary import RunSummary
 
     app = load_app_config(None)
@@ -104,7 +105,8 @@ def run(args: argparse.Namespace) -> dict[str, float]:
         robot,
         app.loop,
         clock,
-        DriveLifecycle(bus, robot.joint_names, app.loop, clock, summary),
+        DriveLifecycle(bus, robot.joint_names, lifecycle_limits(app.loop), clock, summary),
+        summary,
         HoldBehaviour(robot.initial_pose_rad, smoother, ticks * app.period_s),
         Observer(None, None, app.period_s, np.zeros(len(bus.channel_names))),
         threading.Event(),

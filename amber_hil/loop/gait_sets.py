@@ -24,7 +24,7 @@ class GaitSet:
 
     id: int | None
     t_received: float
-    params: dict[str, Any]
+    params: dict[str, float | int]  # validated gait parameters (loop.behaviour.GaitValues)
     mode_received: str
     status: GaitSetStatus = GaitSetStatus.HELD
     reason: str = ""

@@ -1,7 +1,7 @@
 """The HIL loop (docs/design.md §6): one thread owns the period.
 
 Each tick reads top to bottom as the data flows:
-frames in (SYNC, feedback by the deadline) → drive checks (loop.drive_lifecycle: EMCY, stale budget,
+frames in (SYNC, feedback by the deadline) → drive checks (drivers.drive_lifecycle: EMCY, stale budget,
 CiA 402 states) → state (encoders + IMU pitch + stance-foot kinematics, contact estimate; never
 simulator truth) → fall and limit checks → command (the `Behaviour`: hold, limp or a walking
 controller) → frames out (RPDOs) → the observer (telemetry, ops; never blocks) → next deadline.
@@ -19,18 +19,19 @@ import logging
 import threading
 import time
 import traceback
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from amber_hil.controller.types import RobotState, Setpoints
+from amber_hil.drivers.drive_lifecycle import DriveLifecycle, Expect
 from amber_hil.drivers.feedback import JointFeedback
+from amber_hil.drivers.seams import DriveBus
 from amber_hil.estimator import StateEstimator
 from amber_hil.loop import cycle_profile
-from amber_hil.loop.behaviour import Behaviour
+from amber_hil.loop.behaviour import Behaviour, GaitValues
 from amber_hil.loop.clock import LoopClock
 from amber_hil.loop.contact import ContactEstimator
-from amber_hil.loop.drive_lifecycle import DriveLifecycle
 from amber_hil.loop.fall import FallDetector
 from amber_hil.loop.gait_sets import GaitSet, GaitSetStatus
 from amber_hil.loop.modes import Mode, ModeMachine
@@ -60,6 +61,7 @@ class HilLoop:
         settings: LoopSettings,
         clock: LoopClock,
         drives: DriveLifecycle,
+        summary: RunSummary,  # also the lifecycle's record
         behaviour: Behaviour,
         observer: Observer,
         stop_request: threading.Event,
@@ -70,8 +72,8 @@ class HilLoop:
         self.settings = settings
         self.clock = clock
         self.drives = drives
-        self.bus = drives.bus
-        self.summary: RunSummary = drives.summary
+        self.bus: DriveBus = drives.bus
+        self.summary = summary
         self.behaviour = behaviour
         self.observer = observer
         self.ops: OpsServer | None = observer.ops
@@ -212,10 +214,17 @@ class HilLoop:
             self.fault(f.source, f.reason, "fault", t)
         if emcy:
             return
-        f = d.check(fb, self.modes.mode, t, self.mode_since, self.behaviour.enables_drives)
+        mode = self.modes.mode
+        if mode is Mode.ENABLING:
+            expect = Expect.ENABLING
+        elif mode in (Mode.STANDING, Mode.WALKING) and self.behaviour.enables_drives:
+            expect = Expect.ENABLED
+        else:
+            expect = Expect.NOTHING  # limp, or no drive is commanded in this mode
+        f = d.check(fb, expect, t, self.mode_since)
         if f is not None:
             self.fault(f.source, f.reason, "fault", t)
-        elif self.modes.mode is Mode.ENABLING and d.all_enabled:
+        elif mode is Mode.ENABLING and d.all_enabled:
             self.behaviour.enabled(fb.position)
             self.to(Mode.STANDING, "all drives in operation enabled", t)
 
@@ -436,7 +445,7 @@ class HilLoop:
         held = [e for e in self.gait_sets if e.held]
         if not held:
             return False
-        params: dict[str, Any] = {}
+        params: GaitValues = {}
         for e in held:
             params.update(e.params)
         t0 = time.perf_counter()

@@ -17,7 +17,7 @@ from amber_hil.config import AppConfig
 from amber_hil.loop.clock import ClockSettings, LoopClock
 from amber_hil.loop.hil_loop import HilLoop
 from amber_hil.loop.options import RunOptions
-from amber_hil.loop.settings import rt_settings
+from amber_hil.loop.settings import lifecycle_limits, rt_settings
 from amber_hil.loop.summary import RunSummary
 
 
@@ -136,18 +136,20 @@ def build_parts(
             candump = CandumpWriter(options.candump, max_bytes=0 if max_mb is None else int(max_mb * 1e6))
             io_buses = candump.wrap(buses)
         bus = ActuatorBus(app.can, io_buses)
+        from amber_hil.drivers.drive_lifecycle import DriveLifecycle
         from amber_hil.drivers.drive_objects import drive_parameters
-        from amber_hil.loop.drive_lifecycle import DriveLifecycle
         from amber_hil.loop.observer import Observer
 
+        limits = lifecycle_limits(app.loop)
         drives = DriveLifecycle(
-            bus, robot.joint_names, app.loop, clock, summary, drive_parameters(app.can, robot.limits.torque_nm)
+            bus, robot.joint_names, limits, clock, summary, drive_parameters(app.can, robot.limits.torque_nm)
         )
         loop = HilLoop(
             robot,
             app.loop,
             clock,
             drives,
+            summary,
             behaviour,
             Observer(telemetry, ops, app.period_s, _bus_load(app)),
             stop_request,

@@ -124,6 +124,10 @@ class RunSummary:
     def add_fault(self, time: float, source: str, reason: str) -> None:
         self.faults.append(Fault(time, source, reason))
 
+    def note(self, key: str, value: object) -> None:
+        """A named result of a part of the run (the drives' lifecycle: `drivers.seams.LifecycleRecord`)."""
+        self.extra[key] = value
+
     @property
     def verdict(self) -> Verdict:
         return verdict(

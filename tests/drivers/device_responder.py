@@ -37,6 +37,7 @@ class Responder:
         self.silent: set[int] = set()  # drives that do not answer
         self.targets: dict[int, tuple] = {}
         self.controlwords: dict[int, list[int]] = {}
+        self.nmt_log: list[tuple[str, int, int]] = []  # (channel, command, node) as received
 
     def send(self, channel, msg):
         self.buses[channel].send(msg)
@@ -56,9 +57,12 @@ class Responder:
         aid, data = msg.arbitration_id, bytes(msg.data)
         if aid == cia402.NMT_ID:
             cmd, node = cia402.decode_nmt(data)
+            self.nmt_log.append((channel, int(cmd), int(node)))
+            # CiA 301: start -> operational; stop -> stopped (no PDO, no SYNC answer)
+            to = {cia402.NmtCommand.START: cia402.NmtState.OPERATIONAL, cia402.NmtCommand.STOP: cia402.NmtState.STOPPED}
             for e in self.drives:
-                if e["channel"] == channel and node in (0, e["cfg"].node_id) and cmd == cia402.NmtCommand.START:
-                    e["nmt"] = cia402.NmtState.OPERATIONAL
+                if e["channel"] == channel and node in (0, e["cfg"].node_id) and cmd in to:
+                    e["nmt"] = to[cmd]
             return
         if aid == cia402.SYNC_ID:
             for i, e in enumerate(self.drives):

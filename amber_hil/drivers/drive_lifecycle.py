@@ -1,5 +1,5 @@
-"""The drives' lifecycle as the loop runs it: SDO set-up, NMT start and enable, the checks of every
-tick, and the safe stop (docs/drives.md, CiA 402 / CiA 301).
+"""The drives' lifecycle, run by the loop through the seams of `drivers.seams`: SDO set-up, NMT start
+and enable, the checks of every tick, and the safe stop (docs/drives.md, CiA 402 / CiA 301).
 
 - `configure`: before NMT start, the SDO set-up of every CiA 402 drive (`drivers.drive_setup`); a drive
   that does not hold what the robot file says refuses the start, and nothing is ever enabled.
@@ -7,7 +7,8 @@ tick, and the safe stop (docs/drives.md, CiA 402 / CiA 301).
   sequence shutdown → switch on → enable with the actual position as the target, or for a behaviour
   that never enables (limp) the drives are left disabled.
 - `check`: EMCYs since the last look, feedback older than the stale budget, a drive in FAULT while
-  enabling or one that left operation enabled; each a `DriveFault` the loop turns into FAULT.
+  enabling or one that left operation enabled (what the caller `Expect`s of the drives this tick);
+  each a `DriveFault` the loop turns into FAULT.
 - `safe_stop`: quick stop every drive, then keep cycling (SYNC, feedback, quick-stop controlword)
   until each has reported, in a fresh frame, quick stop active or a state without torque, or the
   bound passed; a drive still unconfirmed gets NMT stop (CiA 301: a node that leaves operational
@@ -16,6 +17,7 @@ tick, and the safe stop (docs/drives.md, CiA 402 / CiA 301).
 
 from __future__ import annotations
 
+import enum
 import gc
 import time
 from collections.abc import Callable
@@ -23,14 +25,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from amber_hil.drivers.actuator_bus import ActuatorBus
 from amber_hil.drivers.cia402 import NmtCommand, State
 from amber_hil.drivers.drive_objects import DriveParameters
 from amber_hil.drivers.feedback import JointFeedback
-from amber_hil.loop.clock import LoopClock
-from amber_hil.loop.modes import Mode
-from amber_hil.loop.settings import LoopSettings
-from amber_hil.loop.summary import RunSummary
+from amber_hil.drivers.seams import CyclePacer, DriveBus, LifecycleRecord
 
 # After the safe stop is requested: how long to keep asking every drive to report quick stop /
 # disabled before NMT stop: SAFE_STOP_S of loop time and at least SAFE_STOP_CYCLES cycles, at most
@@ -50,6 +48,23 @@ _ENABLED = int(State.OPERATION_ENABLED)
 
 
 @dataclass(frozen=True)
+class LifecycleLimits:
+    """The lifecycle's bounds as plain numbers (the robot file's [loop] table, docs/drives.md)."""
+
+    stale_budget_cycles: int  # a drive or the IMU without fresh feedback this many cycles in a row: fault
+    enable_timeout_s: float  # every drive in operation enabled within this after NMT start
+    lockstep_timeout_s: float  # lockstep: the wait for the plant's replies (the safe stop waits at most 0.1 s)
+
+
+class Expect(enum.Enum):
+    """What the caller expects of the drives' CiA 402 states this tick (`DriveLifecycle.check`)."""
+
+    NOTHING = "nothing"  # before start, limp, stopping, fault: only EMCY and stale feedback count
+    ENABLING = "enabling"  # the enable sequence runs: a drive in FAULT, or the timeout, is a fault
+    ENABLED = "enabled"  # commanding: a drive that left operation enabled is a fault
+
+
+@dataclass(frozen=True)
 class DriveFault:
     source: str  # "drive left_knee", "feedback", "drives"
     reason: str
@@ -62,20 +77,21 @@ FaultSink = Callable[[str, str, float], None]
 class DriveLifecycle:
     def __init__(
         self,
-        bus: ActuatorBus,
+        bus: DriveBus,
         names: tuple[str, ...],
-        settings: LoopSettings,
-        clock: LoopClock,
-        summary: RunSummary,
+        limits: LifecycleLimits,
+        clock: CyclePacer,
+        record: LifecycleRecord,
         parameters: tuple[DriveParameters, ...] = (),
     ) -> None:
         self.bus = bus
         self.names = names
-        self.settings = settings
+        self.limits = limits
         self.clock = clock
-        self.summary = summary
+        self.record = record
         self.parameters = parameters
         self.nmt_started = False
+        self.setup_line = ""  # the SDO set-up in one line, once `configure` succeeded
         n = len(names)
         self._emcy_seen = np.zeros(n, dtype=np.int64)
         self._imu_emcy_seen = 0
@@ -92,9 +108,9 @@ class DriveLifecycle:
         try:
             report = self.bus.configure_drives(self.parameters)
         except DriveSetupError as exc:
-            self.summary.extra["drive_setup"] = {"refused": str(exc)}
+            self.record.note("drive_setup", {"refused": str(exc)})
             return f"start refused: {exc}"
-        self.summary.extra["drive_setup"] = report.as_dict()
+        self.record.note("drive_setup", report.as_dict())
         self.setup_line = report.line()
         # The set-up's objects (object dictionaries, canopen's network) are garbage now: collect them
         # before the clock starts, not in a pause of the hard-period loop.
@@ -111,10 +127,10 @@ class DriveLifecycle:
             self.bus.disable()
 
     # ------------------------------------------------------------------------------ every tick
-    def check(self, fb: JointFeedback, mode: Mode, t: float, since: float, enabled_expected: bool) -> DriveFault | None:
+    def check(self, fb: JointFeedback, expect: Expect, t: float, since: float) -> DriveFault | None:
         """The drives' part of the tick's checks after `new_emcy`: the first fault found, or None.
-        `since`: when the current mode began; `enabled_expected`: the behaviour enables the drives."""
-        budget = self.settings.stale_budget_cycles
+        `since`: when the caller began expecting `expect` (the enable timeout counts from it)."""
+        budget = self.limits.stale_budget_cycles
         stale = fb.stale_cycles
         if int(stale.max()) >= budget:
             i = int(np.argmax(stale))
@@ -130,7 +146,7 @@ class DriveLifecycle:
         if fb.fresh.all():
             self.seen_feedback = True
         states = fb.state
-        if mode is Mode.ENABLING:
+        if expect is Expect.ENABLING:
             if (states == int(State.FAULT)).any():
                 i = int(np.argmax(states == int(State.FAULT)))
                 name = self.names[i]
@@ -138,10 +154,11 @@ class DriveLifecycle:
                     f"drive {name}",
                     f"drive {name} in FAULT while enabling (statusword 0x{int(fb.statusword[i]):04X})",
                 )
-            if not self.bus.all_enabled and t - since > self.settings.enable_timeout_s:
+            timeout = self.limits.enable_timeout_s
+            if not self.bus.all_enabled and t - since > timeout:
                 late = [f"{n} {State(int(v)).name}" for n, v in zip(self.names, states) if v != _ENABLED]
-                return DriveFault("drives", f"not enabled within {self.settings.enable_timeout_s} s: {', '.join(late)}")
-        elif mode in (Mode.STANDING, Mode.WALKING) and enabled_expected:
+                return DriveFault("drives", f"not enabled within {timeout} s: {', '.join(late)}")
+        elif expect is Expect.ENABLED:
             off = states != _ENABLED
             if off.any():
                 i = int(np.argmax(off))
@@ -178,19 +195,20 @@ class DriveLifecycle:
     # ------------------------------------------------------------------------------ safe stop
     def safe_stop(self, on_fault: FaultSink) -> bool:
         """Quick stop until confirmed (see the module's docstring); True if every drive confirmed.
-        The summary names what was confirmed, per drive."""
-        bus, s, names = self.bus, self.summary, self.names
+        The record names what was confirmed, per drive."""
+        bus, s, names = self.bus, self.record, self.names
         if not self.nmt_started:
             # NMT start was never sent: every node is pre-operational, no PDO, no torque (CiA 301).
-            s.extra["quick_stop_confirmed"] = True
-            s.extra["quick_stop_drives"] = {j: "confirmed never started (pre-operational)" for j in names}
+            s.note("quick_stop_confirmed", True)
+            s.note("quick_stop_drives", {j: "confirmed never started (pre-operational)" for j in names})
             return True
         # Lockstep: the plant answers as soon as it has stepped; do not wait the long start-up timeout.
-        wait_s = min(self.settings.lockstep_timeout_s, 0.1)
+        wait_s = min(self.limits.lockstep_timeout_s, 0.1)
         clock = self.clock
         cycles = max(SAFE_STOP_CYCLES, int(round(SAFE_STOP_S / clock.period_s)))
         n = len(names)
         confirmed = np.zeros(n, dtype=bool)
+        every = False
         try:
             bus.quick_stop()
             fb = bus.feedback
@@ -209,12 +227,17 @@ class DriveLifecycle:
                     break
                 clock.wait_next()
             unconfirmed = np.flatnonzero(~confirmed)
-            s.extra["quick_stop_confirmed"] = not len(unconfirmed)
-            s.extra["quick_stop_unconfirmed_drives"] = [names[i] for i in unconfirmed]
-            s.extra["quick_stop_drives"] = {
-                names[i]: ("confirmed " if confirmed[i] else "NOT confirmed, last seen ") + State(int(fb.state[i])).name
-                for i in range(n)
-            }
+            every = not len(unconfirmed)
+            s.note("quick_stop_confirmed", every)
+            s.note("quick_stop_unconfirmed_drives", [names[i] for i in unconfirmed])
+            s.note(
+                "quick_stop_drives",
+                {
+                    names[i]: ("confirmed " if confirmed[i] else "NOT confirmed, last seen ")
+                    + State(int(fb.state[i])).name
+                    for i in range(n)
+                },
+            )
             if len(unconfirmed):
                 s.add_fault(
                     clock.time_s,
@@ -225,9 +248,10 @@ class DriveLifecycle:
                 )
                 self._nmt_stop(unconfirmed)
         except BaseException as exc:  # noqa: BLE001 (the bus itself failed: report, do not mask the first error)
-            s.extra["quick_stop_confirmed"] = False
+            every = False
+            s.note("quick_stop_confirmed", False)
             s.add_fault(clock.time_s, "bus", f"quick stop could not be sent: {exc!r}")
-        return bool(s.extra.get("quick_stop_confirmed"))
+        return every
 
     def _nmt_stop(self, indices: np.ndarray) -> None:
         """NMT stop to the nodes of the drives at `indices` (the bus sends it on every channel with
@@ -236,7 +260,7 @@ class DriveLifecycle:
         nodes = sorted({int(drives[i].node_id) for i in indices})
         for node in nodes:
             self.bus.nmt(NmtCommand.STOP, node)
-        self.summary.extra["nmt_stop_sent"] = {self.names[i]: int(drives[i].node_id) for i in indices}
+        self.record.note("nmt_stop_sent", {self.names[i]: int(drives[i].node_id) for i in indices})
 
     def states_at_end(self) -> dict[str, str]:
         return {j: State(int(v)).name for j, v in zip(self.names, self.bus.feedback.state)}
