@@ -51,6 +51,8 @@ __all__ = ["MODE_NAMES", "HilLoop", "ModeMachine"]
 
 log = logging.getLogger("amber_hil.loop")
 
+StopReport = dict[str, float | int | str | None]  # an operator stop's crouch, for the summary (JSON)
+
 
 class HilLoop:
     """Runs one session from INIT to DISABLED or FAULT; implements `behaviour.ModeRequests`."""
@@ -98,7 +100,7 @@ class HilLoop:
         self._profile: cycle_profile.CycleProfile | None = None
         self.gait_sets: list[GaitSet] = []  # every operator `set`: held, then applied or refused
         self.estop_taken = False
-        self.controlled_stop: dict[str, Any] | None = None  # an operator stop that crouched (summary)
+        self.controlled_stop: StopReport | None = None  # an operator stop that crouched (summary)
         self._weight_n = robot.total_mass * 9.81
         self.stopped_by: str | None = None
         self.error: BaseException | None = None
@@ -314,7 +316,7 @@ class HilLoop:
         s.extra["emcy"] = list(self.bus.emcy_log)
         s.extra["drive_states_at_end"] = self.drives.states_at_end()
 
-    def _controlled_stop_report(self, s: RunSummary) -> dict[str, Any] | None:
+    def _controlled_stop_report(self, s: RunSummary) -> StopReport | None:
         """The operator stop's crouch: when asked, when the crouch started and ended, how long the
         robot then held it with the drives enabled, and whether a quick stop came before the run's end."""
         c = self.controlled_stop
