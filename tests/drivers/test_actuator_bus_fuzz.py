@@ -23,7 +23,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from amber_hil.config import can_config, read_robot_document, validate_robot_file
-from amber_hil.drivers import cia402
+from amber_hil.drivers import cia402, lockstep
 from amber_hil.drivers.actuator_bus import PLAUSIBLE_SPEED_FACTOR, POSITION_SLACK_RAD, ActuatorBus
 from amber_hil.drivers.bus import open_buses
 
@@ -88,6 +88,11 @@ class Oracle:
         for c in cfg.channels:
             self.ids[(c.name, 0x000)] = ("nmt", None, 0)
             self.ids[(c.name, 0x080)] = ("sync", None, 0)
+        # The lockstep plant's served frame (docs/drives.md): on every channel the master sends SYNC on,
+        # counted apart from the robot's traffic (never in frames_rx), its length still checked.
+        sync_channels = {d.channel for d in cfg.drives if d.protocol == "cia402"} | {imu.channel}
+        for name in sync_channels:
+            self.ids[(name, lockstep.SERVED_ID)] = ("served", None, 0)
         n = len(cfg.drives)
         self.jump_rate = [PLAUSIBLE_SPEED_FACTOR * cfg.velocity_limit_rad_s * d.counts_per_rad for d in cfg.drives]
         self.slack = [POSITION_SLACK_RAD * d.counts_per_rad for d in cfg.drives]
@@ -118,6 +123,11 @@ class Oracle:
     def frame(self, channel: str, msg: can.Message, now: float) -> str:
         kind = self._kind(channel, msg, now)
         count = self.count[channel]
+        if kind == "served":
+            return kind  # counted by the master as served / served_stale, not in COUNTERS
+        if kind == "served_bad_length":
+            count["bad_length"] += 1
+            return kind
         count[kind] += 1
         if kind != "error_frames":
             count["frames_rx"] += 1
@@ -135,6 +145,8 @@ class Oracle:
         data = bytes(msg.data)
         if what in ("nmt", "sync", "command"):
             return "foreign_" + what
+        if what == "served":
+            return "served" if len(data) == lockstep.SERVED_LEN else "served_bad_length"
         if what == "emcy":
             return "emcy" if len(data) == 8 else "bad_length"
         if what == "heartbeat":
