@@ -36,6 +36,16 @@ class PlantChange:
 
 
 @dataclass(frozen=True)
+class RobotChange:
+    """Set `key` of the robot file's `[section]` table to `value` (merged over the packaged
+    amber3.toml): a change of what the controller knows or is set to, not of the robot as built."""
+
+    section: str
+    key: str
+    value: Any
+
+
+@dataclass(frozen=True)
 class GaitTiming:
     """The gait's timing (the robot file's [gait]), for placing pushes at phases of a step."""
 
@@ -76,6 +86,7 @@ class Case:
     push_ns: float = 0.0
     phase: str = ""  # the gait phase of the push (push cases)
     quick: bool = False  # part of the --quick subset
+    robot: tuple[RobotChange, ...] = ()  # the robot file's changes (the controller's settings and limits)
 
     def with_push(self, impulse_ns: float) -> Case:
         """This push case with another impulse (the bisection's walks)."""

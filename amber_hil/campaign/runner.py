@@ -132,6 +132,21 @@ def write_plant(table: dict[str, Any], path: Path) -> None:
     path.write_text(to_toml(table))
 
 
+def robot_table(case: Case) -> dict[str, Any]:
+    """The case's robot file (merged over the packaged amber3.toml by the loader): its controller
+    changes, e.g. `{"mpc": {"bridge_lead": 0.01}}`. Validated here, so a bad case fails before a walk."""
+    from amber_hil.config import load_app_config
+
+    table: dict[str, dict[str, Any]] = {}
+    for change in case.robot:
+        table.setdefault(change.section, {})[change.key] = change.value
+    with tempfile.TemporaryDirectory(prefix="amber-hil-case-") as tmp:
+        path = Path(tmp) / "robot.toml"
+        write_plant(table, path)
+        load_app_config(path, check_budget=False).controller_config()
+    return table
+
+
 def _walk_start(summary: dict[str, Any]) -> float | None:
     for m in summary.get("modes") or ():
         if m.get("to") == "WALKING":
@@ -177,8 +192,21 @@ def reduce_summary(summary: dict[str, Any], steps: int, push_time_s: float | Non
     }
 
 
-def walk(job: Job) -> dict[str, float]:
-    """Run the job's walk; its numbers (FIELDS). A run that could not start raises (a broken case)."""
+@dataclass
+class SessionRun:
+    """What one job's session left: its summary dict (loop.summary) and how the run went."""
+
+    summary: dict[str, Any]
+    timed_out: bool
+    wall_s: float
+    cpu_s: float
+    push_time_s: float | None
+
+
+def run_job(job: Job, on_parts=None) -> SessionRun:
+    """Run the job's whole session (no recording, output captured); `on_parts(parts)` is the
+    session's seam, called once the loop is built (the endurance bench watches the loop through it).
+    A run that could not start raises (a broken case)."""
     from amber_hil.loop.options import RunOptions, validate
     from amber_hil.loop.session import Session
 
@@ -188,6 +216,10 @@ def walk(job: Job) -> dict[str, float]:
     with tempfile.TemporaryDirectory(prefix="amber-hil-case-") as tmp:
         path = Path(tmp) / f"{case.key.replace('@', '_')}.toml"
         write_plant(table, path)
+        config = None
+        if case.robot:
+            config = Path(tmp) / f"{case.key.replace('@', '_')}-robot.toml"
+            write_plant(robot_table(case), config)
         cap_s = job.duration_s if job.duration_s is not None else walk_cap_s(job.steps, case.start, case.rate_hz)
         options = validate(
             RunOptions(
@@ -197,6 +229,7 @@ def walk(job: Job) -> dict[str, float]:
                 controller=job.controller,
                 mode=MODE,
                 rate_hz=case.rate_hz,
+                config=config,
                 seed=job.seed,
                 plant_file=str(path),
                 start=case.start,
@@ -204,7 +237,7 @@ def walk(job: Job) -> dict[str, float]:
                 progress=False,
             )
         )
-        session = Session(options)
+        session = Session(options, on_parts=on_parts)
         wall0, cpu0 = time.perf_counter(), time.process_time()
         out, err = io.StringIO(), io.StringIO()
         # The session's start-up lines and final table would interleave across parallel runs; the
@@ -228,10 +261,16 @@ def walk(job: Job) -> dict[str, float]:
         raise RuntimeError(
             f"case {case.key} ({job.controller}): the run left no summary; its output:\n{err.getvalue()}"
         )
-    result = reduce_summary(summary, job.steps, push_time)
-    result["timed_out"] = int(expired.is_set())
-    result["wall_s"] = max(result["wall_s"], time.perf_counter() - wall0)
-    result["cpu_s"] = time.process_time() - cpu0
+    return SessionRun(summary, expired.is_set(), time.perf_counter() - wall0, time.process_time() - cpu0, push_time)
+
+
+def walk(job: Job) -> dict[str, float]:
+    """Run the job's walk; its numbers (FIELDS). A run that could not start raises (a broken case)."""
+    run = run_job(job)
+    result = reduce_summary(run.summary, job.steps, run.push_time_s)
+    result["timed_out"] = int(run.timed_out)
+    result["wall_s"] = max(result["wall_s"], run.wall_s)
+    result["cpu_s"] = run.cpu_s
     return result
 
 
