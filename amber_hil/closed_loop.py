@@ -14,8 +14,10 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -125,6 +127,7 @@ def walk(
     trace: bool = False,
     record_qp_ticks: tuple[int, ...] = (),
     record_qp_path: Path | str | None = None,
+    observe: Callable[[Any, ControlResult], None] | None = None,
 ) -> WalkResult:
     """Walk `steps` steps in-process; `seed` drives the optional initial joint-velocity noise (rad/s std).
 
@@ -132,6 +135,9 @@ def walk(
 
     `record_qp_ticks`: ticks whose primary QP (P, q, A, l, u and the solution) is saved to
     `record_qp_path` (npz) for solver benchmarks and cross-checks.
+
+    `observe(controller, result)`: called after every tick's `step`, before the plant steps; a
+    diagnostic seam (analysis.bridge solves the MPC alone there), not part of the loop's cost.
     """
     robot = robot or load_robot()
     config = (config or ControllerConfig.build(robot)).with_gait(n_steps=steps)
@@ -183,6 +189,8 @@ def walk(
         t0 = time.perf_counter()
         ctrl.step(state, result)
         tick_times[k] = time.perf_counter() - t0
+        if observe is not None:
+            observe(ctrl, result)
         if k in record_set:
             for name, value in ctrl.snapshot_qp().items():
                 recorded[f"tick{k}_{name}"] = value
