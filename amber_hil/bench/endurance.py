@@ -24,6 +24,8 @@ DEFAULT_STEPS = 400
 QUICK_STEPS = 20
 # RSS is read this often (wall time) while the loop runs: a few hundred samples over a long walk.
 SAMPLE_PERIOD_S = 2.0
+# A progress line (steps, RSS) on stderr this often, so a long run says how far it got if stopped.
+REPORT_PERIOD_S = 60.0
 
 
 def add_arguments(group: argparse._ArgumentGroup) -> None:
@@ -57,8 +59,9 @@ def rss_kb() -> float:
 class MemoryWatch:
     """A thread sampling (steps completed, RSS) while the loop runs, through the session's seam."""
 
-    def __init__(self, period_s: float = SAMPLE_PERIOD_S) -> None:
+    def __init__(self, period_s: float = SAMPLE_PERIOD_S, report_s: float = REPORT_PERIOD_S) -> None:
         self.period_s = period_s
+        self.report_s = report_s
         self.samples: list[tuple[int, float]] = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -70,8 +73,19 @@ class MemoryWatch:
         self._thread.start()
 
     def _run(self) -> None:
+        t0 = last = time.perf_counter()
         while not self._stop.wait(self.period_s):
-            self.samples.append((int(self._loop.steps_completed), rss_kb()))
+            steps, rss = int(self._loop.steps_completed), rss_kb()
+            self.samples.append((steps, rss))
+            now = time.perf_counter()
+            if now - last >= self.report_s:
+                last = now
+                print(
+                    f"amber-hil bench endurance: {now - t0:.0f} s wall, {steps} steps, "
+                    f"{self._loop.clock.time_s:.1f} s simulated, RSS {rss / 1024:.1f} MB",
+                    file=sys.__stderr__,
+                    flush=True,
+                )
 
     def stop(self) -> None:
         self._stop.set()

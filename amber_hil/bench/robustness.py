@@ -8,6 +8,8 @@ processes here, or on the Dask cluster at `--cluster ADDRESS`.
 --quick: the 13 cases marked quick (cases.quick_table), 4-step walks, no bisection: 26 walks. The
 full table: every case, 10-step walks, 4 bisection walks per search (10 searches per controller).
 --robustness-cases runs the rows named, without bisection unless --robustness-bisect is given.
+--robustness-suite unification: the cases where a limit binds (cases.unification_table; docs/paper.md
+"Where unification pays"), no bisection; --quick: its torque-limit row.
 """
 
 from __future__ import annotations
@@ -80,6 +82,12 @@ def add_arguments(group: argparse._ArgumentGroup) -> None:
         help="also write each case's plant file to DIR/<case>.toml (re-run a row: amber-hil sim --plant FILE)",
     )
     group.add_argument(
+        "--robustness-suite",
+        default="robustness",
+        choices=("robustness", "unification"),
+        help="robustness: the case table (default: the robustness campaign; unification: where a limit binds)",
+    )
+    group.add_argument(
         "--robustness-controllers",
         default="unified,sequential",
         metavar="NAME,...",
@@ -92,10 +100,11 @@ class RobustnessArgumentError(ValueError):
 
 
 def _selected(args: argparse.Namespace):
-    from amber_hil.campaign.cases import quick_table, table
+    from amber_hil.campaign.cases import quick_table, table, unification_table
     from amber_hil.campaign.runner import timing
 
-    every = table(timing())
+    unification = getattr(args, "robustness_suite", "robustness") == "unification"
+    every = unification_table(timing()) if unification else table(timing())
     if args.robustness_cases:
         keys = [k.strip() for k in args.robustness_cases.split(",") if k.strip()]
         by_key = {c.key: c for c in every}
@@ -105,7 +114,9 @@ def _selected(args: argparse.Namespace):
                 f"--robustness-cases: no case {', '.join(unknown)}; cases: {', '.join(by_key)}"
             )
         return [by_key[k] for k in keys]
-    return quick_table(timing()) if args.quick else every
+    if args.quick:
+        return [c for c in every if c.quick] if unification else quick_table(timing())
+    return every
 
 
 def _write_plants(cases, folder: Path) -> None:
@@ -123,11 +134,12 @@ def run(args: argparse.Namespace) -> dict[str, float]:
     from amber_hil.campaign.runner import timing
     from amber_hil.campaign.search import searches
 
+    unification = getattr(args, "robustness_suite", "robustness") == "unification"
     steps = args.robustness_steps if args.robustness_steps is not None else (QUICK_STEPS if args.quick else FULL_STEPS)
     if args.robustness_bisect is not None:
         bisect = args.robustness_bisect
     else:  # a subset of cases (--quick, --robustness-cases) is a check of those rows: no searches
-        bisect = 0 if args.quick or args.robustness_cases else FULL_BISECT
+        bisect = 0 if args.quick or args.robustness_cases or unification else FULL_BISECT
     if not 1 <= steps <= 100:
         raise RobustnessArgumentError(f"--robustness-steps must be 1..100, got {steps}")
     if not 0 <= bisect <= 20:
@@ -160,11 +172,16 @@ def run(args: argparse.Namespace) -> dict[str, float]:
         result = run_campaign(cases, pool.executor, steps=steps, controllers=controllers, searches=found)
     finally:
         pool.close()
-    flat = flatten(result, **{"campaign/quick": int(bool(args.quick)), "campaign/workers": pool.workers})
+    info = {"campaign/quick": int(bool(args.quick)), "campaign/workers": pool.workers}
+    if unification:
+        info["campaign/suite_unification"] = 1
+    flat = flatten(result, **info)
     if args.robustness_doc is not None:
         from amber_hil.bench import machine
+        from amber_hil.campaign.report import UNIFICATION_BEGIN, UNIFICATION_END
 
-        update_doc(Path(args.robustness_doc), markdown(flat, machine(), datetime.date.today().isoformat()))
+        markers = (UNIFICATION_BEGIN, UNIFICATION_END) if unification else ()
+        update_doc(Path(args.robustness_doc), markdown(flat, machine(), datetime.date.today().isoformat()), *markers)
     for (key, controller), text in result.errors.items():
         print(f"robustness: case {key}, {controller}: {text}", file=sys.stderr)
     return flat

@@ -206,6 +206,56 @@ def table(timing: GaitTiming = PAPER_TIMING) -> list[Case]:
     ]
 
 
+# Where a limit binds (docs/paper.md, "Where unification pays"): the unified QP plans under the
+# torque and ZMP rows, the sequential MPC does not see them; these cases make a limit bind.
+UNIFICATION_TORQUE_NM = 20.0
+UNIFICATION_PUSH_NS = 6.0
+
+
+def unification_table(timing: GaitTiming = PAPER_TIMING) -> list[Case]:
+    """The unification suite: the nominal row, then cases where a limit binds. The torque limit and
+    the step length are the robot file's (the controller knows them, and the drives' 0x6072 max
+    torque follows the limit); the mass and the pushes are the plant's, as in `table`."""
+    phases = timing.phases(PUSH_STEP)
+    return [
+        Case("nominal", "nominal (realistic plant)", "nominal"),
+        Case(
+            "torque_20",
+            f"torque limit {UNIFICATION_TORQUE_NM:g} N·m",
+            "limit",
+            robot=(RobotChange("limits", "torque_nm", UNIFICATION_TORQUE_NM),),
+            quick=True,
+        ),
+        mass_case(1.2),
+        mass_case(1.3),
+        Case(
+            "torque_20_mass_x1.1",
+            f"torque limit {UNIFICATION_TORQUE_NM:g} N·m, mass ×1.1",
+            "limit",
+            (PlantChange("mass_scale", 1.1),),
+            robot=(RobotChange("limits", "torque_nm", UNIFICATION_TORQUE_NM),),
+        ),
+        Case(
+            "push_early_SS_fwd_6",
+            f"push {UNIFICATION_PUSH_NS:+g} N·s, early SS",
+            "push",
+            push_at_walk_s=phases["early SS"],
+            push_ns=UNIFICATION_PUSH_NS,
+            phase="early SS",
+        ),
+        Case(
+            "push_late_SS_back_6",
+            f"push {-UNIFICATION_PUSH_NS:+g} N·s, late SS",
+            "push",
+            push_at_walk_s=phases["late SS"],
+            push_ns=-UNIFICATION_PUSH_NS,
+            phase="late SS",
+        ),
+        Case("step_0.15", "step length 0.15 m", "gait", robot=(RobotChange("gait", "step_length", 0.15),)),
+        Case("step_0.18", "step length 0.18 m", "gait", robot=(RobotChange("gait", "step_length", 0.18),)),
+    ]
+
+
 def quick_table(timing: GaitTiming = PAPER_TIMING) -> list[Case]:
     return [c for c in table(timing) if c.quick]
 

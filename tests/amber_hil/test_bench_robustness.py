@@ -63,3 +63,29 @@ def test_a_module_with_its_own_text_is_printed_by_it_and_not_in_the_generic_tabl
     print_results({"plain": {"tick_us_p50": 3.0}, "own": {"x/y/z": 7}}, {"plain": plain, "own": own}, machine())
     out = capsys.readouterr().out
     assert "tick" in out and "OWN TABLE 7" in out and "x/y/z" not in out
+
+
+def test_the_unification_suite_selects_its_cases_and_quick_its_torque_limit_row():
+    from amber_hil.campaign.runner import robot_table
+
+    every = robustness._selected(_args("--robustness-suite", "unification"))
+    keys = [c.key for c in every]
+    assert keys[0] == "nominal" and {"torque_20", "mass_x1.2", "step_0.15"} <= set(keys)
+    assert [c.key for c in robustness._selected(_args("--robustness-suite", "unification", "--quick"))] == ["torque_20"]
+    by_key = {c.key: c for c in every}
+    assert robot_table(by_key["torque_20"]) == {"limits": {"torque_nm": 20.0}}
+    assert robot_table(by_key["step_0.18"]) == {"gait": {"step_length": 0.18}}
+    assert robot_table(by_key["nominal"]) == {}
+    with pytest.raises(robustness.RobustnessArgumentError, match="no case push_DS_fwd"):
+        robustness.run(_args("--robustness-suite", "unification", "--robustness-cases", "push_DS_fwd"))
+
+
+@pytest.mark.slow
+def test_a_robot_file_change_reaches_the_loop_and_the_drives():
+    from amber_hil.campaign.cases import unification_table
+    from amber_hil.campaign.runner import Job, run_job
+
+    case = next(c for c in unification_table() if c.key == "torque_20")
+    summary = run_job(Job(case, "unified", 1, duration_s=2.0)).summary
+    assert summary["torque_limit_nm"] == 20.0
+    assert 5.0 < summary["torque_max_nm"] <= 20.5  # the loop commanded within the new limit

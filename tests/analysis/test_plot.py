@@ -23,12 +23,12 @@ FILES = ("zmp.png", "joints.png", "torques.png", "grf.png", "com.png", "overview
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
-    """A recording folder of `amber-hil sim --steps 2 --bus virtual` (exit 0 walked, 1 fell or faulted)."""
+    """A recording folder of `amber-hil sim --steps 4 --bus virtual` (exit 0 walked, 1 fell or faulted)."""
     tmp = tmp_path_factory.mktemp("plot")
     rrd = tmp / "walk"
     env = dict(os.environ, RERUN_ANALYTICS="0")
     r = subprocess.run(
-        [*CLI, "sim", "--steps", "2", "--bus", "virtual", "--rrd", str(rrd), "--summary", str(tmp / "s.json")],
+        [*CLI, "sim", "--steps", "4", "--bus", "virtual", "--rrd", str(rrd), "--summary", str(tmp / "s.json")],
         capture_output=True,
         text=True,
         env=env,
