@@ -203,7 +203,7 @@ def rows(flat: dict[str, float]) -> tuple[list[str], list[list[str]]]:
         inproc = "-"
         if "inproc_steps" in v:
             inproc = (
-                f"fell at {v['inproc_end_s']:.2f} s, {int(v['inproc_steps'])}/{csteps}"
+                f"fell at {v['inproc_end_s']:.2f} s"
                 if v.get("inproc_fell") or v.get("inproc_faulted")
                 else f"walked {int(v['inproc_steps'])}/{csteps}"
             )

@@ -226,6 +226,12 @@ def unification_table(timing: GaitTiming = PAPER_TIMING) -> list[Case]:
             robot=(RobotChange("limits", "torque_nm", UNIFICATION_TORQUE_NM),),
             quick=True,
         ),
+        Case(
+            "torque_25",
+            "torque limit 25 N·m",
+            "limit",
+            robot=(RobotChange("limits", "torque_nm", 25.0),),
+        ),
         mass_case(1.2),
         mass_case(1.3),
         Case(

@@ -86,7 +86,7 @@ def test_the_table_has_a_row_per_variant_and_the_walks_of_each_case(tmp_path):
     assert lines[0].startswith("| τ (ms) | mpc_weight |") and "lockstep nominal" in lines[0]
     assert len(lines) == 4  # header, rule, two variants
     assert "| 1 | 1 | 0.50 / 1.00 | 3.4 | walked 4/4 | 0 | walked 10/10 | 0 | 50.0 | 28.0 |" == lines[2]
-    assert "fell at 2.83 s, 1/4" in lines[3] and "failed at 2.90 s, 0/10 | 78" in lines[3]
+    assert "| fell at 2.83 s |" in lines[3] and "failed at 2.90 s, 0/10 | 78" in lines[3]
     doc = tmp_path / "paper.md"
     doc.write_text(f"before\n{bridge.BEGIN}\nold\n{bridge.END}\nafter\n")
     saved = tmp_path / "b.json"
