@@ -52,7 +52,8 @@ def add_arguments(group: argparse._ArgumentGroup) -> None:
         "--bridge-cases",
         default="nominal",
         metavar="KEY,...",
-        help="bridge: campaign cases to walk each variant on, lockstep (default nominal; e.g. mass_x1.1)",
+        help="bridge: campaign or unification-suite cases to walk each variant on, lockstep (default nominal; "
+        "e.g. mass_x1.1)",
     )
     group.add_argument(
         "--bridge-no-coupling",
@@ -76,10 +77,10 @@ class BridgeArgumentError(ValueError):
 
 
 def _cases(text: str):
-    from amber_hil.campaign.cases import table
+    from amber_hil.campaign.cases import table, unification_table
     from amber_hil.campaign.runner import timing
 
-    by_key = {c.key: c for c in table(timing())}
+    by_key = {c.key: c for c in [*table(timing()), *unification_table(timing())]}
     keys = [k.strip() for k in text.split(",") if k.strip()]
     unknown = [k for k in keys if k not in by_key]
     if unknown or not keys:
