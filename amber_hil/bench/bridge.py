@@ -18,6 +18,7 @@ from pathlib import Path
 
 NAME = "bridge"
 DESCRIPTION = "the bridge's ZMP sample tau swept: plan coupling and 10-step lockstep walks (--quick: 2 values)"
+ON_REQUEST = True  # whole walks: run only when named
 
 FULL_VARIANTS = "1,2,5,10,20,50,100"
 QUICK_VARIANTS = "1,100"

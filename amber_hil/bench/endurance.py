@@ -19,6 +19,7 @@ import time
 
 NAME = "endurance"
 DESCRIPTION = "a long lockstep walk on the realistic plant (default 400 steps): QP times, margins, memory"
+ON_REQUEST = True  # whole walks: run only when named
 
 DEFAULT_STEPS = 400
 QUICK_STEPS = 20

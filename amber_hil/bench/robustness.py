@@ -21,6 +21,7 @@ from pathlib import Path
 
 NAME = "robustness"
 DESCRIPTION = "disturbed 10-step walks, unified vs sequential, with bisection (--quick: subset, 4 steps)"
+ON_REQUEST = True  # whole walks: run only when named
 
 QUICK_STEPS = 4
 FULL_STEPS = 10

@@ -46,7 +46,10 @@ def load(names: list[str]) -> tuple[dict[str, ModuleType], dict[str, str]]:
 
 
 def build_parser(modules: dict[str, ModuleType], broken: dict[str, str]) -> argparse.ArgumentParser:
-    lines = [f"  {n:<12} {m.DESCRIPTION}" for n, m in modules.items()]
+    lines = [
+        f"  {n:<12} {m.DESCRIPTION}" + (" [only when named]" if getattr(m, "ON_REQUEST", False) else "")
+        for n, m in modules.items()
+    ]
     lines += [f"  {n:<12} (cannot be imported: {e})" for n, e in broken.items()]
     parser = argparse.ArgumentParser(
         prog="amber-hil bench",
@@ -54,7 +57,9 @@ def build_parser(modules: dict[str, ModuleType], broken: dict[str, str]) -> argp
         epilog="available benchmarks:\n" + ("\n".join(lines) if lines else "  (none)"),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("names", nargs="*", metavar="NAME", help="benchmarks to run (default: all)")
+    parser.add_argument(
+        "names", nargs="*", metavar="NAME", help="benchmarks to run (default: all but the walks run on request)"
+    )
     add_common_arguments(parser)
     for name, module in modules.items():
         if hasattr(module, "add_arguments"):
@@ -69,7 +74,8 @@ def handle(args: argparse.Namespace) -> int:
     modules, broken = load(available())
     parser = build_parser(modules, broken)
     opts = parser.parse_args(args.bench_argv)
-    names = opts.names or list(modules)
+    # Campaigns of whole walks (minutes to hours) run only when named: `ON_REQUEST = True` in the module.
+    names = opts.names or [n for n, m in modules.items() if not getattr(m, "ON_REQUEST", False)]
     unknown = [n for n in names if n not in modules]
     if unknown:
         why = "; ".join(f"{n}: {broken[n]}" for n in unknown if n in broken)

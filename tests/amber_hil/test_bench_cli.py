@@ -25,6 +25,17 @@ def test_help_lists_the_benchmarks_and_none_is_broken():
     assert "cannot be imported" not in res.stdout
 
 
+def test_the_walk_campaigns_run_only_when_named():
+    from amber_hil.cli.bench import load
+
+    modules, broken = load(available())
+    assert not broken
+    on_request = {n for n, m in modules.items() if getattr(m, "ON_REQUEST", False)}
+    assert {"robustness", "bridge", "endurance"} <= on_request
+    assert not on_request & {"controller", "cycle", "loop", "plant", "setpoints", "solvers"}
+    assert "[only when named]" in run_cli("--help").stdout
+
+
 def test_unknown_benchmark_is_refused_with_the_available_names():
     res = run_cli("no-such-bench")
     assert res.returncode == 2
