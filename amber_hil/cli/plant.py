@@ -87,6 +87,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="start on the floor in the squat, or hanging in the lab's support (default: the plant file's)",
     )
     p.add_argument("--rate", type=float, default=None, help="control rate in Hz (default: [can] rate_hz)")
+    p.add_argument(
+        "--fifo-priority",
+        type=int,
+        default=None,
+        metavar="N",
+        help="realtime: run the plant at SCHED_FIFO priority N (1..99) with its memory locked (default: off)",
+    )
+    p.add_argument("--cpu", type=int, default=None, metavar="K", help="realtime: pin the plant to CPU K")
     p.add_argument("--seed", type=int, default=0, help="seed of noise and frame loss")
     p.add_argument("--duration", type=float, default=None, help="stop after this many simulated seconds")
     p.add_argument("--summary", type=Path, default=None, help="write the summary as JSON here")
@@ -203,7 +211,15 @@ def build(args: argparse.Namespace) -> dict[str, Any]:
     if args.duration is not None and not args.duration > 0:
         raise PlantArgumentError(f"--duration must be > 0 s, got {args.duration}")
     spec = BusSpec(args.bus, channels, args.port, args.namespace)
-    return {"robot": robot, "can": can_cfg, "plant": plant, "drives": drive_cfg, "spec": spec}
+    from amber_hil.loop.rt import RtConfigError, RtSettings
+
+    try:  # checked here, applied in `handle` by the thread that steps the physics
+        rt = RtSettings(fifo_priority=args.fifo_priority, lock_memory=args.fifo_priority is not None, cpu=args.cpu)
+    except RtConfigError as exc:
+        raise PlantArgumentError(
+            str(exc).replace("[loop] fifo_priority", "--fifo-priority").replace("[loop] cpu", "--cpu")
+        ) from None
+    return {"robot": robot, "can": can_cfg, "plant": plant, "drives": drive_cfg, "spec": spec, "rt": rt}
 
 
 def with_disturbances(plant, args: argparse.Namespace, joints: tuple[str, ...]):
@@ -295,8 +311,14 @@ def handle(args: argparse.Namespace) -> int:
             trace_path=args.trace,
         )
         on = ", ".join(f"{k}={b.channel_info}" for k, b in buses.items())
+        rt = ""
+        if args.mode == "realtime" and (args.fifo_priority is not None or args.cpu is not None):
+            from amber_hil.loop.rt import apply_realtime
+
+            # This (main) thread steps the physics; read back by apply_realtime, so the line says what holds.
+            rt = "; " + apply_realtime(built["rt"]).line()
         print(
-            f"amber-hil plant: {built['plant'].name}, {args.mode} on {args.bus} {on}; stop with Ctrl-C",
+            f"amber-hil plant: {built['plant'].name}, {args.mode} on {args.bus} {on}{rt}; stop with Ctrl-C",
             file=sys.stderr,
             flush=True,
         )

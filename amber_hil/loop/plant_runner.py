@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from amber_hil.loop.options import RunOptions
+from amber_hil.schema.loop import LoopSettings
 
 READY_PREFIX = "amber-hil plant:"
 START_TIMEOUT_S = 120.0  # importing pinocchio on a loaded 2-core machine can take a while
@@ -207,10 +208,24 @@ class PlantSubprocess:
         return summary
 
 
-def make_plant(options: RunOptions, interface: str, namespace: str, rate_hz: float, trace_path: Path | None = None):
+def make_plant(
+    options: RunOptions,
+    interface: str,
+    namespace: str,
+    rate_hz: float,
+    trace_path: Path | None = None,
+    loop: LoopSettings | None = None,
+):
     """A plant for this run: a thread on the virtual bus, a subprocess otherwise. `trace_path`: where
-    the plant writes its truth per cycle (sim_plant.trace) when it stops."""
+    the plant writes its truth per cycle (sim_plant.trace) when it stops. A realtime subprocess gets
+    `loop`'s sim_plant_fifo_priority and sim_plant_cpu: its physics step must not queue behind the
+    loop's tick or another process (the thread shares the loop's process and is left alone)."""
     argv = plant_argv(options, interface, namespace, rate_hz, trace_path=trace_path)
     if interface == "virtual":  # the thread's summary comes back as a value: no file is written
         return PlantThread(argv)
+    if options.mode == "realtime" and loop is not None:
+        if loop.sim_plant_fifo_priority:
+            argv += ["--fifo-priority", str(loop.sim_plant_fifo_priority)]
+        if loop.sim_plant_cpu >= 0:
+            argv += ["--cpu", str(loop.sim_plant_cpu)]
     return PlantSubprocess(argv)

@@ -116,3 +116,26 @@ def sim_realtime_rpdo_timeout(
         f"drive RPDO deadline {floor} ms instead of {timeout_ms} ms on {interface} "
         "(set [can] rpdo_timeout_ms to choose)"
     )
+
+
+def sim_realtime_cpus(loop_cpu: int, plant_cpu: int, allowed: set[int] | None = None) -> tuple[int, int, str | None]:
+    """The CPUs of a realtime sim's loop thread and plant process ([loop] cpu, sim_plant_cpu; -1: pick).
+
+    Two different CPUs when this process may use two: on one CPU the plant's physics step and the loop's
+    tick would queue behind each other every period (docs/performance.md, "Realtime walk"). Picked
+    from the top of the allowed set (the loop the highest). Returns (loop, plant, a note or None); -1
+    stays -1 when only one CPU is allowed (then nothing is pinned and the note says so).
+    """
+    allowed = set(os.sched_getaffinity(0)) if allowed is None else set(allowed)
+    if loop_cpu >= 0 and plant_cpu >= 0:
+        return loop_cpu, plant_cpu, None
+    free = sorted(allowed - {loop_cpu, plant_cpu}, reverse=True)
+    if loop_cpu < 0 and plant_cpu < 0 and len(free) < 2:
+        return -1, -1, f"loop and plant not pinned: this process may use only CPU {sorted(allowed)}"
+    if loop_cpu < 0:
+        loop_cpu = free.pop(0)
+    if plant_cpu < 0:
+        if not free:
+            return loop_cpu, -1, f"plant not pinned: no CPU besides the loop's {loop_cpu}"
+        plant_cpu = free.pop(0)
+    return loop_cpu, plant_cpu, f"loop on CPU {loop_cpu}, plant on CPU {plant_cpu} ([loop] cpu, sim_plant_cpu)"

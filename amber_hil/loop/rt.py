@@ -66,7 +66,14 @@ def apply_realtime(settings: RtSettings) -> RtReport:
     if settings.fifo_priority is not None:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(settings.fifo_priority))
-            applied.append(f"SCHED_FIFO {settings.fifo_priority}")
+            # Read back: what is reported as applied is what the kernel holds for this thread.
+            policy, priority = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+            if policy == os.SCHED_FIFO and priority == settings.fifo_priority:
+                applied.append(f"SCHED_FIFO {settings.fifo_priority}")
+            else:
+                refused.append(
+                    f"SCHED_FIFO {settings.fifo_priority}: the kernel reports policy {policy} priority {priority}"
+                )
         except (OSError, AttributeError) as exc:
             refused.append(f"SCHED_FIFO {settings.fifo_priority}: {exc} (needs CAP_SYS_NICE or an rtprio limit)")
     if settings.lock_memory:
@@ -82,7 +89,11 @@ def apply_realtime(settings: RtSettings) -> RtReport:
                 refused.append(f"CPU {settings.cpu}: not in this process's CPUs {sorted(allowed)}")
             else:
                 os.sched_setaffinity(0, {settings.cpu})
-                applied.append(f"CPU {settings.cpu}")
+                now = os.sched_getaffinity(0)
+                if now == {settings.cpu}:
+                    applied.append(f"CPU {settings.cpu}")
+                else:
+                    refused.append(f"CPU {settings.cpu}: the kernel reports CPUs {sorted(now)}")
         except OSError as exc:
             refused.append(f"CPU {settings.cpu}: {exc}")
     return RtReport(tuple(applied), tuple(refused))
@@ -96,3 +107,51 @@ def release_realtime() -> None:
         pass
     libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
     libc.munlockall()
+
+
+def pin_helper_threads(cpu: int | None, fifo_priority: int | None, skip: set[int]):
+    """Every other thread of this process (tids in /proc/self/task but `skip`) onto the loop's CPU at a
+    low SCHED_FIFO priority; threads started later inherit it from their creator. Returns (a line
+    saying what holds, a function that puts the threads still alive back as they were).
+
+    Why: the loop thread needs the GIL, and a helper (telemetry, candump writer, pipe readers) holding
+    it while an ordinary process or the plant preempts it stalls the loop for as long as that lasts
+    (measured: 19 % overruns at 250 Hz on a loaded host, 0.04 % with telemetry off). On the loop's
+    CPU below the loop's priority a helper runs only while the loop waits, and is never preempted by
+    anything else while it holds the GIL; the loop takes the GIL back within the switch interval.
+    """
+    saved: dict[int, tuple[int, int, set[int]]] = {}
+
+    def restore() -> None:
+        for tid, (policy, priority, cpus) in saved.items():
+            try:
+                os.sched_setscheduler(tid, policy, os.sched_param(priority))
+                os.sched_setaffinity(tid, cpus)
+            except OSError:  # ended meanwhile
+                pass
+
+    if cpu is None and fifo_priority is None:
+        return "helper threads: left alone", restore
+    done, refused = 0, []
+    for entry in os.listdir("/proc/self/task"):
+        tid = int(entry)
+        if tid in skip:
+            continue
+        try:
+            saved[tid] = (os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority, os.sched_getaffinity(tid))
+            if cpu is not None:
+                os.sched_setaffinity(tid, {cpu})
+            if fifo_priority is not None:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(fifo_priority))
+            done += 1
+        except ProcessLookupError:  # the thread ended meanwhile
+            saved.pop(tid, None)
+        except OSError as exc:
+            refused.append(f"{tid}: {exc}")
+    what = ", ".join(
+        x
+        for x in (f"SCHED_FIFO {fifo_priority}" if fifo_priority else "", f"CPU {cpu}" if cpu is not None else "")
+        if x
+    )
+    line = f"{done} helper thread(s): {what}"
+    return line + (f"; not applied to {len(refused)}: {refused[0]}" if refused else ""), restore

@@ -139,6 +139,7 @@ class Session:
         prepared, go = threading.Event(), threading.Event()
         thread = threading.Thread(target=loop.run, args=(prepared, go), name="hil-loop")
         restore_signals = self._signals(loop)
+        undo_helpers = None
         try:
             if self.on_parts is not None:
                 self.on_parts(parts)
@@ -148,11 +149,14 @@ class Session:
                 from amber_hil.loop.plant_runner import make_plant
 
                 trace = None if o.rrd is None else Path(o.rrd) / PLANT_TRACE
-                plant = make_plant(o, interface, namespace, app.rate_hz, trace)
+                plant = make_plant(o, interface, namespace, app.rate_hz, trace, app.loop)
                 if self.on_plant is not None:
                     self.on_plant(plant)
                 plant.start()
                 _say(plant.description)
+            if o.mode == "realtime":  # after the plant's spawn, which must not inherit the helpers' set-up
+                helpers, undo_helpers = self._helpers(app.loop, thread.native_id)
+                _say(f"loop thread {summary.realtime_note}; {helpers}")  # read back from the kernel (loop.rt)
             go.set()
             self._wait_loop(thread, loop)
         finally:
@@ -160,6 +164,8 @@ class Session:
                 self.stop_request.set()
                 go.set()
             thread.join()
+            if undo_helpers is not None:
+                undo_helpers()
             try:
                 if plant is not None:
                     plant_summary = plant.stop()
@@ -192,6 +198,23 @@ class Session:
         print(format_table(result))
         return 0 if result["ok"] else 1
 
+    @staticmethod
+    def _helpers(loop, loop_tid: int | None) -> str:
+        """The realtime set-up of the process's other threads and the GIL switch interval (loop.rt)."""
+        from amber_hil.loop.rt import pin_helper_threads
+
+        interval = sys.getswitchinterval()
+        sys.setswitchinterval(loop.switch_interval_us * 1e-6)
+        line, restore = pin_helper_threads(
+            loop.cpu if loop.cpu >= 0 else None, loop.helper_fifo_priority or None, {loop_tid} if loop_tid else set()
+        )
+
+        def undo() -> None:  # the process outlives the run (tests, campaigns): put it back as it was
+            restore()
+            sys.setswitchinterval(interval)
+
+        return f"{line}; GIL switch interval {loop.switch_interval_us} µs", undo
+
     def _build(self, app: AppConfig, summary: RunSummary, namespace: str, interface: str | None):
         from amber_hil.loop.parts import build_parts
 
@@ -206,6 +229,7 @@ class Session:
             check_output_path,
             check_rate_fits_substep,
             plant_substep_s,
+            sim_realtime_cpus,
             sim_realtime_rate,
             sim_realtime_rpdo_timeout,
             sim_realtime_stale_budget,
@@ -266,6 +290,11 @@ class Session:
                 cycles, note = sim_realtime_stale_budget(app.loop.stale_budget_cycles, app.rate_hz, interface, explicit)
                 if note is not None:
                     app = app.with_tables(loop=app.loop.updated(stale_budget_cycles=cycles))
+                    notes.append(note)
+                loop_cpu, plant_cpu, note = sim_realtime_cpus(app.loop.cpu, app.loop.sim_plant_cpu)
+                if (loop_cpu, plant_cpu) != (app.loop.cpu, app.loop.sim_plant_cpu):
+                    app = app.with_tables(loop=app.loop.updated(cpu=loop_cpu, sim_plant_cpu=plant_cpu))
+                if note is not None:
                     notes.append(note)
                 explicit = "rpdo_timeout_ms" in app.file.can.model_fields_set
                 timeout_ms, note = sim_realtime_rpdo_timeout(

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from amber_hil.schema.section import Section
 
@@ -62,4 +62,41 @@ class LoopSettings(Section):
         80, ge=0, le=99, description="SCHED_FIFO priority of the loop thread in realtime mode, 1..99; 0: off."
     )
     lock_memory: bool = Field(True, description="mlockall the process in realtime mode.")
-    cpu: int = Field(-1, ge=-1, le=1023, description="Pin the loop thread to this CPU; -1: leave the affinity alone.")
+    cpu: int = Field(
+        -1,
+        ge=-1,
+        le=1023,
+        description="Pin the loop thread to this CPU; -1: leave the affinity alone (a realtime sim picks one).",
+    )
+    helper_fifo_priority: int = Field(
+        1,
+        ge=0,
+        le=99,
+        description="Realtime: the process's other threads (telemetry, writers) at this SCHED_FIFO priority on "
+        "the loop's CPU, below the loop's; 0: left alone.",
+    )
+    switch_interval_us: int = Field(
+        200,
+        ge=50,
+        le=100_000,
+        description="Realtime: Python's GIL switch interval, µs: the longest a helper thread keeps the GIL "
+        "from the loop (Python's default 5000).",
+    )
+    sim_plant_fifo_priority: int = Field(
+        70, ge=0, le=99, description="Realtime sim: SCHED_FIFO priority of the plant process, 1..99; 0: off."
+    )
+    sim_plant_cpu: int = Field(
+        -1,
+        ge=-1,
+        le=1023,
+        description="Realtime sim: pin the plant process to this CPU; -1: a CPU other than the loop's.",
+    )
+
+    @model_validator(mode="after")
+    def _helpers_below_the_loop(self) -> LoopSettings:
+        # A helper at or above the loop's priority on the loop's CPU would preempt the loop.
+        if self.fifo_priority and self.helper_fifo_priority >= self.fifo_priority:
+            raise ValueError(
+                f"helper_fifo_priority ({self.helper_fifo_priority}) must be below fifo_priority ({self.fifo_priority})"
+            )
+        return self

@@ -47,3 +47,35 @@ def test_nothing_requested_says_so():
 def test_bad_settings_are_refused(kwargs):
     with pytest.raises(RtConfigError):
         RtSettings(**kwargs)
+
+
+def test_a_setting_the_kernel_does_not_hold_is_reported_as_refused(monkeypatch):
+    # sched_setscheduler "succeeds" but the thread is still SCHED_OTHER: the read-back says so.
+    monkeypatch.setattr(os, "sched_setscheduler", lambda *_: None)
+    monkeypatch.setattr(os, "sched_getscheduler", lambda _: os.SCHED_OTHER)
+    report = apply_realtime(RtSettings(fifo_priority=50, lock_memory=False, cpu=None))
+    assert report.applied == () and "the kernel reports policy" in report.refused[0]
+
+
+def test_helper_threads_are_pinned_and_put_back():
+    cpu = sorted(os.sched_getaffinity(0))[-1]
+    stop = threading.Event()
+    helper = threading.Thread(target=stop.wait)
+    helper.start()
+    before = os.sched_getaffinity(helper.native_id)
+    try:
+        line, restore = rt.pin_helper_threads(cpu, None, skip={threading.get_native_id()})
+        assert os.sched_getaffinity(helper.native_id) == {cpu}
+        assert os.sched_getaffinity(0) == before  # the caller was skipped
+        assert line.startswith(f"{len(os.listdir('/proc/self/task')) - 1} helper thread(s): CPU {cpu}")
+        restore()
+        assert os.sched_getaffinity(helper.native_id) == before
+    finally:
+        stop.set()
+        helper.join()
+
+
+def test_helpers_left_alone_when_nothing_is_asked():
+    line, restore = rt.pin_helper_threads(None, None, skip=set())
+    assert line == "helper threads: left alone"
+    restore()

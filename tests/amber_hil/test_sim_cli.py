@@ -179,6 +179,21 @@ def test_loop_table_is_validated_field_by_field():
         LoopSettings.model_validate({"fall_pitch_rad": "big"})
     assert rt_settings(LoopSettings(fifo_priority=0)).fifo_priority is None
     assert rt_settings(LoopSettings(cpu=3)).cpu == 3 and rt_settings(LoopSettings()).cpu is None
+    with pytest.raises(ValueError, match="helper_fifo_priority"):  # a helper must never preempt the loop
+        LoopSettings.model_validate({"fifo_priority": 10, "helper_fifo_priority": 10})
+    with pytest.raises(ValueError, match="switch_interval_us"):
+        LoopSettings.model_validate({"switch_interval_us": 10})
+
+
+def test_a_realtime_sim_puts_loop_and_plant_on_different_cpus():
+    from amber_hil.loop.preflight import sim_realtime_cpus
+
+    loop, plant, note = sim_realtime_cpus(-1, -1, {0, 1})
+    assert (loop, plant) == (1, 0) and "loop on CPU 1, plant on CPU 0" in note
+    assert sim_realtime_cpus(0, -1, {0, 1})[:2] == (0, 1)  # the file's loop CPU kept, the plant elsewhere
+    assert sim_realtime_cpus(3, 2, {0, 1}) == (3, 2, None)  # both chosen by the file
+    loop, plant, note = sim_realtime_cpus(-1, -1, {0})
+    assert (loop, plant) == (-1, -1) and "not pinned" in note
 
 
 @pytest.mark.parametrize(
