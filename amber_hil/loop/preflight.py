@@ -66,10 +66,12 @@ def plant_substep_s(plant: str | Path | None) -> float:
 SIM_REALTIME_STALE_FLOOR_S = 0.05
 
 
-# Realtime over a simulated transport: the plant (a Python process or thread) and the loop cannot both
-# carry 1 kHz on a shared 2-core host (lockstep hold at 1 kHz runs at ~0.8x real time there), so a
-# realtime sim without --rate runs at most this fast. On socketcan (vcan, the robot) the file's rate holds.
-SIM_REALTIME_MAX_DEFAULT_RATE_HZ = 200.0
+# Realtime over a simulated transport: the plant (a Python process or thread) and the loop share the
+# host's CPUs with whatever else runs there, so a realtime sim without --rate runs at most this fast.
+# Measured with loop and plant pinned apart at SCHED_FIFO (docs/performance.md, "Realtime walk"):
+# 250 Hz, 10-step walks at load 18-108, 0.13-1.69 % overruns; 500 Hz 0.67-1.84 %. On socketcan (vcan,
+# the robot) the file's rate holds.
+SIM_REALTIME_MAX_DEFAULT_RATE_HZ = 250.0
 
 
 def sim_realtime_rate(file_rate_hz: float, interface: str) -> tuple[float, str | None]:
@@ -79,8 +81,8 @@ def sim_realtime_rate(file_rate_hz: float, interface: str) -> tuple[float, str |
         return file_rate_hz, None
     rate = SIM_REALTIME_MAX_DEFAULT_RATE_HZ
     return rate, (
-        f"{rate:g} Hz, not the robot file's {file_rate_hz:g} Hz: a simulated {interface} bus on a shared "
-        "host cannot carry more in realtime (give --rate to choose)"
+        f"{rate:g} Hz, not the robot file's {file_rate_hz:g} Hz: the fastest rate a realtime walk on a simulated "
+        f"{interface} bus was measured to hold on a shared host (docs/performance.md; give --rate to choose)"
     )
 
 

@@ -241,7 +241,7 @@ def test_realtime_sim_on_a_simulated_bus_gets_a_rate_and_stale_budget_the_host_c
     from amber_hil.loop.preflight import sim_realtime_rate, sim_realtime_stale_budget
 
     rate, note = sim_realtime_rate(1000.0, "udp_multicast")
-    assert rate == 200.0 and "--rate" in note and "1000" in note
+    assert rate == 250.0 and "--rate" in note and "1000" in note
     assert sim_realtime_rate(1000.0, "socketcan") == (1000.0, None)  # the robot PC / vcan keep the file's rate
     assert sim_realtime_rate(100.0, "virtual") == (100.0, None)
     cycles, note = sim_realtime_stale_budget(5, 200.0, "virtual", explicit=False)

@@ -20,10 +20,12 @@ from pathlib import Path
 import pytest
 
 from amber_hil.config import read_robot_document
+from amber_hil.loop.drive_lifecycle import SAFE_STOP_CYCLES, SAFE_STOP_S
 
 CLI = [sys.executable, "-c", "import sys; from amber_hil.cli import main; sys.exit(main(sys.argv[1:]))"]
 # This host is shared and slow: give realtime feedback most of the period and a long stale budget.
-LOOP_TABLE = "[loop]\nfeedback_fraction = 0.8\nstale_budget_cycles = 100\nenable_timeout_s = 3.0\n"
+STALE_BUDGET_CYCLES = 100
+LOOP_TABLE = f"[loop]\nfeedback_fraction = 0.8\nstale_budget_cycles = {STALE_BUDGET_CYCLES}\nenable_timeout_s = 3.0\n"
 
 
 def free_port() -> int:
@@ -251,7 +253,12 @@ def test_run_drives_a_robot_on_its_own_channels(tmp_path):
     s = json.loads((tmp_path / "run.json").read_text())
     assert s["mode"] == "realtime" and s["plant"] is None and s["bus"] == "udp_multicast"
     assert r.returncode == 0, (s["faults"], r.stderr[-2000:])
-    assert s["stopped_by"] == "completed" and s["sim_time_s"] == pytest.approx(3.0, abs=0.1)  # + the safe-stop cycles
+    assert s["stopped_by"] == "completed"
+    # What the loop guarantees on a busy host: the hold ends at the first tick at or after 3 s (a stall
+    # shorter than the stale budget may delay that tick), and the safe stop takes at most its cycles.
+    stop_t = next(m["t"] for m in s["modes"] if m["to"] == "STOPPING")
+    assert 3.0 <= stop_t <= 3.0 + STALE_BUDGET_CYCLES / 200, s["modes"]
+    assert s["sim_time_s"] - stop_t <= max(SAFE_STOP_CYCLES / 200, SAFE_STOP_S) + 1e-9, s["modes"]
     plant_summary = json.loads((tmp_path / "plant.json").read_text())
     assert set(plant_summary["drive_states"].values()) == {"QUICK_STOP_ACTIVE"}
 
@@ -284,8 +291,12 @@ def test_realtime_hold_with_the_default_robot_file_completes(tmp_path):
         cwd=tmp_path,
     )
     banner = r.stderr.splitlines()[0]
-    assert "realtime at 200 Hz" in banner and "not the robot file's 1000 Hz" in banner, banner
-    assert "stale-feedback budget 10 cycles (50 ms)" in banner, banner
+    assert "realtime at 250 Hz" in banner and "not the robot file's 1000 Hz" in banner, banner
+    assert "stale-feedback budget 13 cycles (50 ms)" in banner, banner
+    # Pinning and SCHED_FIFO are read back from the kernel; as root (this machine) they must all hold.
+    if os.geteuid() == 0 and len(os.sched_getaffinity(0)) >= 2:
+        assert "loop thread real-time: SCHED_FIFO 80, mlockall, CPU " in r.stderr, r.stderr[:3000]
+        assert "real-time: SCHED_FIFO 70, mlockall, CPU " in r.stderr and "not applied" not in r.stderr, r.stderr[:3000]
     s = json.loads(summary.read_text())
     assert r.returncode == 0, (s["faults"], r.stderr[-2000:])
-    assert s["rate_hz"] == 200.0 and s["stopped_by"] == "completed" and s["quick_stop_confirmed"] is True
+    assert s["rate_hz"] == 250.0 and s["stopped_by"] == "completed" and s["quick_stop_confirmed"] is True
