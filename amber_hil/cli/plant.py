@@ -92,9 +92,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=int,
         default=None,
         metavar="N",
-        help="realtime: run the plant at SCHED_FIFO priority N (1..99) with its memory locked (default: off)",
+        help="run the plant at SCHED_FIFO priority N (1..99) with its memory locked (default: off)",
     )
-    p.add_argument("--cpu", type=int, default=None, metavar="K", help="realtime: pin the plant to CPU K")
+    p.add_argument("--cpu", type=int, default=None, metavar="K", help="pin the plant to CPU K")
     p.add_argument("--seed", type=int, default=0, help="seed of noise and frame loss")
     p.add_argument("--duration", type=float, default=None, help="stop after this many simulated seconds")
     p.add_argument("--summary", type=Path, default=None, help="write the summary as JSON here")
@@ -312,7 +312,7 @@ def handle(args: argparse.Namespace) -> int:
         )
         on = ", ".join(f"{k}={b.channel_info}" for k, b in buses.items())
         rt = ""
-        if args.mode == "realtime" and (args.fifo_priority is not None or args.cpu is not None):
+        if args.fifo_priority is not None or args.cpu is not None:
             from amber_hil.loop.rt import apply_realtime
 
             # This (main) thread steps the physics; read back by apply_realtime, so the line says what holds.

@@ -201,7 +201,12 @@ def test_run_drives_a_robot_on_its_own_channels(tmp_path):
             v = names[v] if k == "channel" else v
             lines.append(f"{k} = {json.dumps(v)}")
     robot = tmp_path / "robot.toml"
-    robot.write_text("\n".join(lines) + "\n" + LOOP_TABLE)
+    # As on the robot PC (deploy/robot.toml): the loop on a CPU of its own; the stand-in robot on another
+    # at SCHED_FIFO, as real drives are hardware that no process on the PC can starve.
+    cpus = sorted(os.sched_getaffinity(0))
+    pinned = os.geteuid() == 0 and len(cpus) >= 2
+    robot.write_text("\n".join(lines) + "\n" + LOOP_TABLE + (f"cpu = {cpus[-1]}\n" if pinned else ""))
+    plant_rt = ["--fifo-priority", "70", "--cpu", str(cpus[-2])] if pinned else []
     # The stand-in robot advances one period per SYNC (lockstep), so it cannot collapse during the
     # seconds `run` takes to start; `run` itself keeps the realtime period, as on the robot.
     plant = subprocess.Popen(
@@ -216,6 +221,7 @@ def test_run_drives_a_robot_on_its_own_channels(tmp_path):
             str(robot),
             "--summary",
             str(tmp_path / "plant.json"),
+            *plant_rt,
         ],
         cwd=tmp_path,
         env=env(),
