@@ -20,6 +20,8 @@ Sub-commands (exit status in brackets):
   run -- ARGS  boot the VM, bring up vcan0 and vcan1 (CAN FD MTU 72), run `python -m pytest ARGS`
              inside, print its output [the guest pytest's exit status; 90 the guest could not set up
              vcan; 91 the VM gave no result (crash or timeout); 2 host-side set-up error]
+  exec -- CMD  the same VM and links, but run CMD (the venv's bin first on PATH) instead of pytest,
+             e.g. `exec -- amber-hil bench budget --json /tmp/out/budget.json` [CMD's exit status]
 
 Environment: AMBER_HIL_VCAN_VM_CACHE (kernel cache, default ~/.cache/amber-hil/vcan-vm),
 AMBER_HIL_VENV (the venv whose python runs the guest tests, default: the running venv or <repo>/.venv),
@@ -279,8 +281,9 @@ def install(refresh_kernel: bool = False) -> Kernel:
 # --- run ------------------------------------------------------------------------------------------
 
 
-def guest_script(out: Path, cwd: Path, python: Path, pytest_args: list[str]) -> str:
-    """POSIX sh run as root inside the VM; everything it learns goes into files under `out`."""
+def guest_script(out: Path, cwd: Path, python: Path, command: list[str]) -> str:
+    """POSIX sh run as root inside the VM; everything it learns goes into files under `out`.
+    `command` runs with the venv's bin first on PATH; its output goes to `pytest.log`."""
     q = shlex.quote
     env = [f"{GUEST_ENV}=1", "PYTHONDONTWRITEBYTECODE=1", "PYTHONUNBUFFERED=1"]
     env += [f"{name}={q(os.environ[name])}" for name in FORWARDED_ENV if name in os.environ]
@@ -305,7 +308,7 @@ export {" ".join(env)}
 export PATH={q(str(python.parent))}:"$PATH"
 cd {q(str(cwd))} || finish {EXIT_GUEST_SETUP}
 read -r t0 _ </proc/uptime
-{q(str(python))} -m pytest -p no:cacheprovider {" ".join(q(a) for a in pytest_args)} >"$OUT/pytest.log" 2>&1
+{" ".join(q(a) for a in command)} >"$OUT/pytest.log" 2>&1
 rc=$?
 read -r t1 _ </proc/uptime
 echo "$t0 $t1" >"$OUT/pytest_window"
@@ -320,6 +323,7 @@ def _tail(path: Path, chars: int = 4000) -> str:
 def run(
     pytest_args: list[str],
     cwd: Path = REPO,
+    command: list[str] | None = None,
     out: Path | None = None,
     timeout_s: float = 1500.0,
     memory: str = "2G",
@@ -333,7 +337,9 @@ def run(
     for stale in ("status", "boot_s", "pytest_window", "pytest.log", "guest.log"):
         (out / stale).unlink(missing_ok=True)
     script = out / "guest.sh"
-    script.write_text(guest_script(out, cwd, python, pytest_args))
+    if command is None:
+        command = [str(python), "-m", "pytest", "-p", "no:cacheprovider", *pytest_args]
+    script.write_text(guest_script(out, cwd, python, command))
     cmd = [
         str(vng_path()),
         "--run",
@@ -352,7 +358,7 @@ def run(
         f"sh {shlex.quote(str(script))}",
     ]
     env = {**os.environ, "PATH": f"{vng_path().parent}{os.pathsep}{os.environ.get('PATH', '')}"}
-    print(f"vcan-vm: booting {kernel.release} (TCG) to run pytest {' '.join(pytest_args)}", file=sys.stderr)
+    print(f"vcan-vm: booting {kernel.release} (TCG) to run {' '.join(command)}", file=sys.stderr)
     start = time.monotonic()
     with open(out / "vng.log", "w") as vng_log:
         proc = subprocess.Popen(
@@ -413,13 +419,18 @@ def main(argv: list[str] | None = None) -> int:
         help="fetch the kernel the meta package names now, even if one is cached",
     )
     p_run = sub.add_parser("run", help="boot the VM and run `pytest ARGS` inside")
-    p_run.add_argument("--cwd", type=Path, default=REPO, help="guest working directory (default: the repo)")
-    p_run.add_argument("--out", type=Path, help="folder shared with the guest (default: a new temp folder)")
-    p_run.add_argument("--timeout", type=float, default=1500.0, help="seconds before the VM is ended")
-    p_run.add_argument("--memory", default="2G")
-    p_run.add_argument("--cpus", type=int, default=2)
-    p_run.add_argument("--timing", type=Path, help="also write the timing JSON here")
+    p_exec = sub.add_parser(
+        "exec", help="boot the VM and run COMMAND inside (e.g. `amber-hil bench budget`), vcan links up"
+    )
+    for p in (p_run, p_exec):
+        p.add_argument("--cwd", type=Path, default=REPO, help="guest working directory (default: the repo)")
+        p.add_argument("--out", type=Path, help="folder shared with the guest (default: a new temp folder)")
+        p.add_argument("--timeout", type=float, default=1500.0, help="seconds before the VM is ended")
+        p.add_argument("--memory", default="2G")
+        p.add_argument("--cpus", type=int, default=2)
+        p.add_argument("--timing", type=Path, help="also write the timing JSON here")
     p_run.add_argument("pytest_args", nargs=argparse.REMAINDER, help="after --: arguments for pytest")
+    p_exec.add_argument("guest_command", nargs=argparse.REMAINDER, help="after --: the command and its arguments")
     args = parser.parse_args(argv)
 
     if args.command == "probe":
@@ -431,9 +442,17 @@ def main(argv: list[str] | None = None) -> int:
             kernel = install(refresh_kernel=args.refresh_kernel)
             print(f"vcan-vm: ready: {kernel.package} {kernel.version} ({kernel.release}) at {kernel.vmlinuz}")
             return 0
-        pytest_args = args.pytest_args[1:] if args.pytest_args[:1] == ["--"] else args.pytest_args
+        if args.command == "exec":
+            command = args.guest_command[1:] if args.guest_command[:1] == ["--"] else args.guest_command
+            if not command:
+                parser.error("exec: give the command after --")
+            pytest_args = []
+        else:
+            pytest_args = args.pytest_args[1:] if args.pytest_args[:1] == ["--"] else args.pytest_args
+            command = None
         return run(
             pytest_args,
+            command=command,
             cwd=args.cwd.resolve(),
             out=args.out,
             timeout_s=args.timeout,

@@ -1,0 +1,30 @@
+"""`bench budget`: the host stage scales the guest's CAN I/O by the syscall factor and adds the
+compute measured here, cycle by cycle (docs/performance.md, "The 1 kHz budget")."""
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+
+from amber_hil.bench import budget
+
+
+def test_host_stage_scales_the_guest_io_and_adds_the_native_compute(tmp_path, monkeypatch):
+    io = np.linspace(100.0, 300.0, 200)  # the guest's CAN I/O per cycle, µs
+    guest = {
+        "calibration": {"compute_us": 3000.0, "syscall_us": 40.0},
+        "samples": {"io": io.tolist(), "compute": np.full(200, 6000.0).tolist(), "cycle": (io + 6000.0).tolist()},
+    }
+    path = tmp_path / "guest.json"
+    path.write_text(json.dumps(guest))
+    monkeypatch.setattr(budget, "calibrate", lambda ticks, roundtrips: {"compute_us": 100.0, "syscall_us": 5.0})
+    native = {"io": [50.0] * 200, "compute": [200.0] * 200, "cycle": [250.0] * 200}
+    monkeypatch.setattr(budget, "profiled_run", lambda bus, duration: (native, {}))
+    args = argparse.Namespace(budget_vm=path, budget_ticks=10, budget_roundtrips=10, budget_duration=0.1)
+    res = budget.run(args)
+    assert res["compute_factor"] == pytest.approx(30.0) and res["syscall_factor"] == pytest.approx(8.0)
+    assert res["compute_scaled_cpu_us_p50"] == pytest.approx(200.0)  # 6000 / 30: the calibration's check
+    assert res["budget_cpu_us_p99"] == pytest.approx(200.0 + np.percentile(io, 99) / 8.0)
+    assert res["budget_cpu_us_p99"] <= res["budget_cpu_us_p99_bound"]
+    assert res["budget_met_count"] == int(res["budget_cpu_us_p99"] <= 600.0) == 1
