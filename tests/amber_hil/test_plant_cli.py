@@ -17,6 +17,11 @@ def test_a_rate_that_is_not_a_whole_number_of_substeps_is_refused():
     assert "use e.g. 2000, 1000, 500" in res.stderr
 
 
+def test_a_bad_fifo_priority_is_refused_naming_the_flag():
+    res = subprocess.run(PLANT + ["--fifo-priority", "100"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and "--fifo-priority must be an integer 1..99" in res.stderr, res.stderr
+
+
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
