@@ -1,5 +1,5 @@
-"""The whole loop over SocketCAN: `amber-hil sim --bus socketcan --mode lockstep`, controller and plant
-as two processes sharing only the kernel's CAN links.
+"""The whole loop over SocketCAN: `amber-hil sim --bus socketcan --mode lockstep --steps 2`, controller
+and plant as two processes sharing only the kernel's CAN links.
 
 `--bus socketcan` opens the links named as the robot file's channels (can0, can1), as on the robot PC,
 so this test makes vcan links with those names (deploy/can-setup.sh --vcan) and deletes them after.
@@ -25,6 +25,8 @@ pytestmark = pytest.mark.vcan
 PATIENT_LOOP = "[loop]\nlockstep_timeout_s = 5.0\nenable_timeout_s = 1.0\n"
 CAN_SETUP = Path(__file__).resolve().parents[2] / "deploy" / "can-setup.sh"
 ROBOT_LINKS = ("can0", "can1")
+WALK_STEPS = 2
+WALK_RATE_HZ = 250.0
 
 
 @pytest.fixture
@@ -37,30 +39,43 @@ def robot_named_links(vcan_links):
     subprocess.run(["bash", str(CAN_SETUP), "--down", "--vcan", *ROBOT_LINKS], capture_output=True, check=False)
 
 
-def test_hold_stands_over_socketcan_between_two_processes(robot_named_links, tmp_path):
+def test_walk_over_socketcan_between_two_processes(robot_named_links, tmp_path):
+    """`amber-hil sim --bus socketcan --mode lockstep --steps 2` judged by the verdict `sim` prints
+    (loop.verdict: completed, no fall, no fault, every requested step seen landing), plus what the
+    kernel path must show: no lost, unknown or malformed frames either way, the quick stop confirmed,
+    one SYNC per cycle on each channel in the candump. The walk passes through ENABLING and STANDING,
+    so it also covers what the hold this test replaces did (a second run would add a second plant
+    start-up in the TCG guest). 250 Hz: a 2-step walk is 6.8 s of robot time, 1,700 cycles at 250 Hz instead
+    of 6,800 at 1 kHz (250 Hz walks in lockstep: docs/robustness.md "Rates below 1 kHz"); no Rerun
+    recording (the telemetry thread is the loop process's largest CPU cost after the tick)."""
     config = tmp_path / "patient.toml"
     config.write_text(PATIENT_LOOP)
     candump = tmp_path / "frames.log"
     options = validate(
         RunOptions(
             bus="socketcan",
-            controller="hold",
-            duration_s=0.3,
+            controller="unified",
+            steps=WALK_STEPS,
+            rate_hz=WALK_RATE_HZ,
             mode="lockstep",
             config=config,
-            rrd=tmp_path / "hold.rrd",
             candump=candump,
+            record=False,
         )
     )
     session = Session(options)
     code = session.run()
     s = session.summary_dict
-    assert code == 0, (s["faults"], s.get("plant", {}).get("error"))
-    assert s["bus"] == "socketcan" and s["stopped_by"] == "completed" and not s["fell"]
-    assert s["sim_time_s"] == pytest.approx(0.3, abs=0.01)
-    assert [m["to"] for m in s["modes"]] == ["ENABLING", "STANDING", "STOPPING", "DISABLED"]
+    assert s["verdict"].startswith("completed"), (s["verdict"], s["faults"], s.get("plant", {}).get("error"))
+    assert code == 0 and s["ok"] is True
+    assert s["bus"] == "socketcan" and s["mode"] == "lockstep" and s["rate_hz"] == WALK_RATE_HZ
+    assert s["stopped_by"] == "completed" and not s["fell"] and s["faults"] == []
+    assert s["steps_completed"] == WALK_STEPS and s["touchdowns_seen"] == WALK_STEPS
+    modes = [m["to"] for m in s["modes"]]
+    assert modes[:3] == ["ENABLING", "STANDING", "WALKING"] and modes[-2:] == ["STOPPING", "DISABLED"], modes
     plant = s["plant"]
     assert plant["exit_status"] == 0 and plant["fell"] is False
+    assert plant["events"]["touchdown"] >= WALK_STEPS
     assert set(plant["drive_states"].values()) == {"QUICK_STOP_ACTIVE"} and s["quick_stop_confirmed"] is True
     assert s["loop"]["late_feedback"] == 0 and s["can"]["lost"] == 0
     assert s["can"]["unknown"] == 0 and s["can"]["bad_length"] == 0
