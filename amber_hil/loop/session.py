@@ -292,6 +292,9 @@ class Session:
                     app = app.with_tables(loop=app.loop.updated(stale_budget_cycles=cycles))
                     notes.append(note)
                 loop_cpu, plant_cpu, note = sim_realtime_cpus(app.loop.cpu, app.loop.sim_plant_cpu)
+                if choice is not None and not choice.separate_process:  # the plant is a thread: a helper
+                    plant_cpu = app.loop.sim_plant_cpu
+                    note = None if loop_cpu == app.loop.cpu else f"loop on CPU {loop_cpu}, the plant thread beside it"
                 if (loop_cpu, plant_cpu) != (app.loop.cpu, app.loop.sim_plant_cpu):
                     app = app.with_tables(loop=app.loop.updated(cpu=loop_cpu, sim_plant_cpu=plant_cpu))
                 if note is not None:
