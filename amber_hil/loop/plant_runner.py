@@ -122,8 +122,9 @@ class PlantThread:
 class PlantSubprocess:
     """`amber-hil plant ...` as its own process: the controller and the plant share only CAN."""
 
-    def __init__(self, argv: list[str]) -> None:
+    def __init__(self, argv: list[str], start_timeout_s: float = START_TIMEOUT_S) -> None:
         self.argv = argv
+        self.start_timeout_s = start_timeout_s
         self.proc: subprocess.Popen | None = None
         self._lines: deque[str] = deque(maxlen=40)
         self._ready = threading.Event()
@@ -165,10 +166,13 @@ class PlantSubprocess:
         self._summary_reader.start()
         self._reader = threading.Thread(target=self._read, name="plant-stderr", daemon=True)
         self._reader.start()
-        if not self._ready.wait(START_TIMEOUT_S) or self.proc.poll() is not None or self._ready_line is None:
+        if not self._ready.wait(self.start_timeout_s) or self.proc.poll() is not None or self._ready_line is None:
+            came_up = self._ready.is_set()
             self.stop()
+            why = "" if came_up else f", not ready within {self.start_timeout_s:g} s ([loop] sim_plant_start_timeout_s)"
             raise PlantStartError(
-                f"the plant process did not start (exit {self.proc.returncode}); its output:\n" + "\n".join(self._lines)
+                f"the plant process did not start (exit {self.proc.returncode}{why}); its output:\n"
+                + "\n".join(self._lines)
             )
         self.description = f"plant process pid {self.proc.pid}: {self._ready_line}"
 
@@ -228,4 +232,4 @@ def make_plant(
             argv += ["--fifo-priority", str(loop.sim_plant_fifo_priority)]
         if loop.sim_plant_cpu >= 0:
             argv += ["--cpu", str(loop.sim_plant_cpu)]
-    return PlantSubprocess(argv)
+    return PlantSubprocess(argv, loop.sim_plant_start_timeout_s if loop is not None else START_TIMEOUT_S)

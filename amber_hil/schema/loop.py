@@ -82,6 +82,12 @@ class LoopSettings(Section):
         description="Realtime: Python's GIL switch interval, µs: the longest a helper thread keeps the GIL "
         "from the loop (Python's default 5000).",
     )
+    sim_plant_start_timeout_s: float = Field(
+        120.0,
+        gt=0,
+        le=3600,
+        description="Sim: wall seconds the plant process may take to come up (its imports), s.",
+    )
     sim_plant_fifo_priority: int = Field(
         70, ge=0, le=99, description="Realtime sim: SCHED_FIFO priority of the plant process, 1..99; 0: off."
     )

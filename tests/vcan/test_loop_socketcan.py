@@ -22,7 +22,9 @@ pytestmark = pytest.mark.vcan
 
 # Lockstep does not depend on wall time; these only bound a lost frame and a slow start in a TCG guest
 # (about 30x slower than native), where the default 0.5 s could pass while the plant still computes.
-PATIENT_LOOP = "[loop]\nlockstep_timeout_s = 5.0\nenable_timeout_s = 1.0\n"
+# The plant process imports pinocchio and MuJoCo through 9p: 43 s in an idle guest, over the default
+# 120 s start timeout on a loaded host (seen: the walk refused at load ~200).
+PATIENT_LOOP = "[loop]\nlockstep_timeout_s = 5.0\nenable_timeout_s = 1.0\nsim_plant_start_timeout_s = 900.0\n"
 CAN_SETUP = Path(__file__).resolve().parents[2] / "deploy" / "can-setup.sh"
 ROBOT_LINKS = ("can0", "can1")
 WALK_STEPS = 2
