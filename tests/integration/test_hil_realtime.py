@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 from amber_hil.config import read_robot_document
-from amber_hil.loop.drive_lifecycle import SAFE_STOP_CYCLES, SAFE_STOP_S
+from amber_hil.drivers.drive_lifecycle import SAFE_STOP_CYCLES, SAFE_STOP_S
 
 CLI = [sys.executable, "-c", "import sys; from amber_hil.cli import main; sys.exit(main(sys.argv[1:]))"]
 # This host is shared and slow: give realtime feedback most of the period and a long stale budget.
