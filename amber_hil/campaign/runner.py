@@ -105,7 +105,9 @@ def walk_cap_s(steps: int, start: str | None, rate_hz: float | None = None) -> f
 
     app = load_app_config(None, rate_hz=rate_hz, check_budget=False)
     g = timing()
-    length = walk_start_s(rate_hz) + g.t_start_ds + steps * (g.t_ss + g.t_ds) + app.loop.settle_s
+    # ... + the final DS's transfer before the walk-out (its move, a fraction of a second, is in the
+    # factor) + the hold after it (docs/design.md §3 "Moves")
+    length = walk_start_s(rate_hz) + g.t_start_ds + steps * (g.t_ss + g.t_ds) + g.t_ds + app.loop.settle_s
     return round(CAP_FACTOR * length + (SUPPORT_START_S if start == "support" else 0.0), 3)
 
 

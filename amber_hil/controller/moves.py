@@ -5,8 +5,9 @@ planned once with Ruckig's offline `calculate` (one `Trajectory`, every joint ar
 slowest joint's minimum time: `Synchronization.Time`) and then sampled at the time since its start,
 one `at_time` per tick: no allocation per tick beyond the lists the binding returns. The limits are
 the drives' own ([moves], docs/drives.md "Limits of the moves") times a per-move scale. Used by the
-loop's stand-up at enable, the crouch on an operator stop and the blend into the walk
-(loop/behaviour.py, docs/design.md §3 "Moves").
+loop's stand-up at enable, the blend into the walk, the move out of it to the squat's height and the
+crouch on an operator stop (loop/behaviour.py, docs/design.md §3 "Moves"); `crouch_pose` and
+`hip_height` are the leg IK of the last two (the feet stay where they are).
 """
 
 from __future__ import annotations
@@ -106,20 +107,64 @@ def crouch_pose(
 ) -> np.ndarray:
     """The crouch from `joints` (model order) with the torso at `pitch`: the hip `drop_m` lower, both
     ankles where they are (the feet do not slide, whether side by side or a step apart), the soles'
-    pitch kept (ankle = the old hip + knee + ankle minus the new hip + knee: the chain's angles add
-    up in the sagittal plane, docs/design.md §2). Per leg, Newton on the ankle joint's position
-    relative to the hip over (hip, knee), Pinocchio forward kinematics: a transition, not the tick.
-    Newton starts with the knee bent at least 0.3 rad and takes steps of at most 0.2 rad, so a leg
-    near straight (the trailing leg of a double support) converges on the bent branch, knee >= 0."""
-    model, data = robot.model, robot.new_data()
+    pitch kept (`move_hip`)."""
+    return move_hip(robot, joints, pitch, 0.0, -drop_m, out)
+
+
+def squat_height_pose(robot: RobotDescription, joints: np.ndarray, pitch: float, out: np.ndarray) -> np.ndarray:
+    """The move out of the walk's final double support: the hip at the squat's height above the
+    ankles (the robot file's [initial_pose], their mean) and the torso upright as in the squat, the
+    hip's x kept (the COM stays where the walk's final double support put it: a horizontal shift
+    would rock the robot on the drives' PD, a mode they barely damp), both feet where they landed,
+    the soles' pitch in the world kept (`move_hip`)."""
+    dz = _ankles(robot, joints, pitch)[:, 1].mean() - _ankles(robot, robot.initial_pose_rad, 0.0)[:, 1].mean()
+    return move_hip(robot, joints, pitch, 0.0, float(dz), out, pitch_to=0.0)
+
+
+def hip_height(robot: RobotDescription, joints: np.ndarray, pitch: float) -> float:
+    """The hip's height above the two ankle joints (their mean), torso at `pitch`, m."""
+    return -float(_ankles(robot, joints, pitch)[:, 1].mean())
+
+
+def _ankles(robot: RobotDescription, joints: np.ndarray, pitch: float) -> np.ndarray:
+    """(x, z) of the left and right ankle joints relative to the hip, world axes, torso at `pitch`."""
+    data = robot.new_data()
     q = np.zeros(robot.nq)
     q[2] = pitch
     q[3:] = joints
+    pin.forwardKinematics(robot.model, data, q)
+    ids = [robot.model.getJointId(robot.joint_names[i]) for i in (2, 5)]
+    return np.array([data.oMi[i].translation[[0, 2]] for i in ids])
+
+
+def move_hip(
+    robot: RobotDescription,
+    joints: np.ndarray,
+    pitch: float,
+    dx_m: float,
+    dz_m: float,
+    out: np.ndarray,
+    pitch_to: float | None = None,
+) -> np.ndarray:
+    """The joints with the hip moved by (dx_m, dz_m) (world axes, torso at `pitch`, then at `pitch_to`,
+    default the same) and both ankles where they are: in the hip's frame each ankle moves by
+    (−dx_m, −dz_m). The soles' pitch in the world is kept: it is the torso's plus the leg's hip + knee
+    + ankle (the chain's angles add up in the sagittal plane, docs/design.md §2), so the new ankle is
+    the old sum + pitch − pitch_to minus the new hip + knee, and flat feet stay flat. Per leg, Newton
+    on the ankle joint's position relative to the hip over (hip, knee), Pinocchio forward kinematics:
+    a transition, not the tick. Newton starts with the knee bent at least 0.3 rad and takes steps of
+    at most 0.2 rad, so a leg near straight (the trailing leg of a double support) converges on the
+    bent branch, knee >= 0."""
+    model, data = robot.model, robot.new_data()
+    pitch_to = pitch if pitch_to is None else pitch_to
+    targets = _ankles(robot, joints, pitch) - (dx_m, dz_m)
+    q = np.zeros(robot.nq)
+    q[2] = pitch_to
+    q[3:] = joints
     np.copyto(out, joints)
-    for leg in (0, 3):
+    what = f"the hip moved by ({dx_m:.4f}, {dz_m:.4f}) m from {np.round(joints, 4)}"
+    for leg, target in zip((0, 3), targets):
         ankle = model.getJointId(robot.joint_names[leg + 2])
-        pin.forwardKinematics(model, data, q)
-        target = data.oMi[ankle].translation[[0, 2]] + (0.0, drop_m)  # the hip down = the ankle up, hip frame
         q[4 + leg] = max(q[4 + leg], 0.3)
         for _ in range(50):
             pin.computeJointJacobians(model, data, q)
@@ -131,9 +176,9 @@ def crouch_pose(
             step = np.linalg.solve(jac[[0, 2], 3 + leg : 5 + leg], err)
             q[3 + leg : 5 + leg] += step * min(1.0, 0.2 / max(np.abs(step).max(), 1e-12))
         else:
-            raise MoveError(f"no crouch {drop_m} m below {np.round(joints, 4)}: the leg cannot reach")
+            raise MoveError(f"no pose with {what}: the leg cannot reach")
         if not robot.limits.position_rad[leg + 1, 0] <= q[4 + leg] <= robot.limits.position_rad[leg + 1, 1]:
-            raise MoveError(f"the crouch {drop_m} m below {np.round(joints, 4)} puts a knee at {q[4 + leg]:.3f} rad")
+            raise MoveError(f"{what} puts a knee at {q[4 + leg]:.3f} rad")
         out[leg : leg + 2] = q[3 + leg : 5 + leg]
-        out[leg + 2] = joints[leg : leg + 3].sum() - out[leg : leg + 2].sum()
+        out[leg + 2] = joints[leg : leg + 3].sum() + pitch - pitch_to - out[leg : leg + 2].sum()
     return out

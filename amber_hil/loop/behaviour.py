@@ -5,7 +5,8 @@
 - `LimpBehaviour` (limp): the nodes report (NMT start) but the drives are never enabled;
 - `WalkBehaviour` (unified, sequential): stand up, stand `stand_s` in the squat with the feet
   carrying the weight, blend into the walk, walk the gait with the controller (torques → setpoints
-  → Ruckig filter), stand `settle_s` in the final double support.
+  → Ruckig filter), at the end of the final double support's transfer move to the squat's height
+  with the feet where they landed (`Moves.walk_out`) and hold it `settle_s`.
 An operator stop crouches (`Moves.crouch`: in double support during a walk) and holds the crouch.
 The loop never asks which one it has: it calls the Protocol's methods, and a behaviour asks for mode
 changes through `ModeRequests` (the loop's own methods). Each call does a fixed amount of work on
@@ -18,7 +19,7 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from amber_hil.controller.moves import JointMove, crouch_pose
+from amber_hil.controller.moves import JointMove, crouch_pose, squat_height_pose
 from amber_hil.controller.types import ControlResult, RobotState, Setpoints
 from amber_hil.loop import cycle_profile
 from amber_hil.loop.modes import Mode
@@ -123,8 +124,10 @@ class Moves:
     One move at a time: `start` plans it (a transition: the only allocation is the plan's), `command`
     samples it each tick into the setpoints (velocity set-point = the trajectory's velocity) and then
     holds its target. The torque offset is left as it was: zero at enable and in mode "setpoints";
-    in mode "feedforward" a crouch keeps the walk's last u*, so the torque it held does not step.
-    The setpoint filter sees every sample, so its state is the stream's when the walk takes over."""
+    in mode "feedforward" a crouch or the walk-out keeps the walk's last u*, so the torque it held
+    does not step. The setpoint filter sees every sample, so its state is the stream's when the walk
+    takes over. The stand-up is planned only after `stand_up_probe_s` holding the pose the drives
+    enabled at: before the drives carry anything the load estimate cannot tell hanging from standing."""
 
     def __init__(self, config: MovesConfig, robot: RobotDescription) -> None:
         self.config = config
@@ -136,9 +139,13 @@ class Moves:
         self.kind: str | None = None
         self.t0: float | None = None  # None: planned, starts at the next command
         self.done = True
+        self.probing = False  # the stand-up's probe: holding the enable pose, the move not planned yet
+        self.probe_t0: float | None = None
         self.log: list[dict] = []  # one entry per move: kind, times, duration, scale, slowest joint
         self._target = np.zeros(robot.n_joints)
         self._zero = np.zeros(robot.n_joints)
+        self._enabled_at = np.zeros(robot.n_joints)
+        self._stand_pose = np.zeros(robot.n_joints)
 
     def start(
         self, kind: str, t: float | None, position: np.ndarray, velocity: np.ndarray, target: np.ndarray, scale: float
@@ -146,7 +153,7 @@ class Moves:
         np.clip(target, self.lower, self.upper, out=self._target)
         duration = self.move.plan(position, velocity, self._target, scale)
         mins = self.move.independent_min_durations()
-        self.kind, self.t0, self.done = kind, t, False
+        self.kind, self.t0, self.done, self.probing = kind, t, False, False
         self.log.append(
             {
                 "kind": kind,
@@ -161,21 +168,51 @@ class Moves:
         return duration
 
     def stand_up(self, position: np.ndarray, pose: np.ndarray) -> None:
-        """From the pose the drives enabled at (their own target then: no torque step) to `pose`."""
-        self.start("stand_up", None, position, self._zero, pose, self.config.stand_up_scale)
+        """From the pose the drives enabled at (their own target then: no torque step) to `pose`: first
+        the probe (`command` holds `position` for `stand_up_probe_s`), then the move at
+        `stand_up_loaded_scale` if the legs carry `stand_up_load_fraction` of the weight (a robot
+        enabled standing on the floor: the move lifts or lowers all of it), else `stand_up_scale`."""
+        np.copyto(self._enabled_at, position)
+        np.copyto(self._stand_pose, pose)
+        self.kind, self.t0, self.done, self.probing, self.probe_t0 = "stand_up", None, False, True, None
 
     def crouch(self, t: float, setpoints: Setpoints, state: RobotState) -> None:
         """From the last set-point sent (so the torque it held does not step) moving at the measured
         joint velocity, to the crouch below the measured pose (controller.moves.crouch_pose) plus the
         set-point's offset from it: the drives keep the torque they held, the pose goes down."""
-        q = state.q[3:]
-        target = crouch_pose(self.robot, q, float(state.q[2]), self.config.crouch_drop_m, np.empty_like(self._zero))
-        target += setpoints.position
-        target -= q
-        self.start("crouch", t, setpoints.position, state.v[3:], target, self.config.crouch_scale)
+        target = crouch_pose(
+            self.robot, state.q[3:], float(state.q[2]), self.config.crouch_drop_m, np.empty_like(self._zero)
+        )
+        self._from_sent("crouch", t, setpoints, state, target, self.config.crouch_scale)
 
-    def command(self, t: float, setpoints: Setpoints, smoother: SetpointSmoother) -> bool:
-        """Sample the move at `t` into `setpoints` (filtered); True once it is over (holding its target)."""
+    def walk_out(self, t: float, setpoints: Setpoints, state: RobotState) -> None:
+        """Out of the walk's final double support, like the crouch (from the last set-point sent, at the
+        measured joint velocity, keeping its offset from the measured pose) to the squat's height and
+        upright torso, the feet where they landed (controller.moves.squat_height_pose)."""
+        target = squat_height_pose(self.robot, state.q[3:], float(state.q[2]), np.empty_like(self._zero))
+        self._from_sent("walk_out", t, setpoints, state, target, self.config.walk_out_scale)
+
+    def _from_sent(
+        self, kind: str, t: float, setpoints: Setpoints, state: RobotState, pose: np.ndarray, scale: float
+    ) -> None:
+        pose += setpoints.position
+        pose -= state.q[3:]
+        self.start(kind, t, setpoints.position, state.v[3:], pose, scale)
+
+    def command(
+        self, t: float, setpoints: Setpoints, smoother: SetpointSmoother, loop: ModeRequests | None = None
+    ) -> bool:
+        """Sample the move at `t` into `setpoints` (filtered); True once it is over (holding its target).
+        During the stand-up's probe `loop` gives the legs' load (`ModeRequests.ground_load`)."""
+        if self.probing:
+            if self.probe_t0 is None:
+                self.probe_t0 = t
+            if t - self.probe_t0 < self.config.stand_up_probe_s - 1e-9:  # tick times are float sums
+                hold_squat(setpoints, self._enabled_at, smoother)
+                return False
+            if loop is None:
+                raise ValueError("the stand-up's probe needs the loop's load estimate")
+            self._plan_stand_up(t, loop.ground_load)
         if self.t0 is None:
             self.t0 = t
             self.log[-1]["t_start"] = round(t, 6)
@@ -185,6 +222,13 @@ class Moves:
             self.done = True
             self.log[-1]["t_end"] = round(t, 6)
         return finished
+
+    def _plan_stand_up(self, t: float, load: float) -> None:
+        c = self.config
+        loaded = load >= c.stand_up_load_fraction
+        scale = c.stand_up_loaded_scale if loaded else c.stand_up_scale
+        self.start("stand_up", t, self._enabled_at, self._zero, self._stand_pose, scale)
+        self.log[-1] |= {"probe_s": round(t - self.probe_t0, 6), "load": round(load, 4), "loaded": loaded}
 
     def report(self) -> dict:
         return {
@@ -249,7 +293,7 @@ class HoldBehaviour:
 
     def command(self, t: float, elapsed: float, state: RobotState, setpoints: Setpoints, loop: ModeRequests) -> None:
         if self.moves is not None and (self.crouching or not self.moves.done):
-            self.moves.command(t, setpoints, self.smoother)
+            self.moves.command(t, setpoints, self.smoother, loop)
         else:
             hold_squat(setpoints, self.pose, self.smoother)
         if _done(self.duration_s, t):
@@ -325,8 +369,9 @@ def blend_move(blend_s: float) -> JointMove:
 
 
 class WalkBehaviour:
-    """Stand up and stand `stand_s` on the feet, blend into the walk, walk the gait, stand `settle_s`:
-    the walking controllers (unified, sequential)."""
+    """Stand up and stand `stand_s` on the feet, blend into the walk, walk the gait, move out of its
+    final double support to the squat's height and hold that `settle_s`: the walking controllers
+    (unified, sequential)."""
 
     enables_drives = True
     accepts_gait = True
@@ -376,6 +421,7 @@ class WalkBehaviour:
         self.blend_t0: float | None = None  # the walk's blend started at (None: not blending)
         self.crouch_requested: float | None = None  # an operator stop's time, until the crouch starts
         self.crouching = False
+        self.walking_out = False  # the move out of the final double support, then its hold
 
     # ---------------------------------------------------------------- the Protocol
     def enabled(self, position: np.ndarray) -> None:
@@ -388,7 +434,8 @@ class WalkBehaviour:
             self.phase = self.controller.schedule.phase(t - self.walk_t0)
 
     def acceleration(self) -> np.ndarray | None:
-        return self.result.acceleration if self.phase is not None and not self.crouching else None
+        controlled = self.phase is not None and not (self.crouching or self.walking_out)
+        return self.result.acceleration if controlled else None
 
     def crouch(self, t: float, state: RobotState, setpoints: Setpoints, loop: ModeRequests) -> bool:
         if self.moves is None or self.crouching or self.crouch_requested is not None:
@@ -404,6 +451,7 @@ class WalkBehaviour:
     def _start_crouch(self, t: float, state: RobotState, setpoints: Setpoints, loop: ModeRequests) -> None:
         self.moves.crouch(t, setpoints, state)
         self.crouching = True
+        self.walking_out = False
         self.blend_t0 = None
         where = "standing" if self.phase is None else f"{self.phase.domain}{self.phase.step_index}"
         reason = f"operator stop: crouching in {where} ({self.moves.move.duration:.3f} s), then holding the crouch"
@@ -430,27 +478,67 @@ class WalkBehaviour:
         if self.crouch_requested is not None and not self.crouching and ph is not None and self._may_crouch(ph):
             self._start_crouch(t, state, setpoints, loop)
         if self.crouching:  # the operator's stop: crouch, then hold the crouch with the drives enabled
-            self.moves.command(t, setpoints, self.smoother)
+            self.moves.command(t, setpoints, self.smoother, loop)
             if _done(self.duration_s, t):
                 loop.stop("duration", f"--duration {self.duration_s} s reached holding the crouch", t)
             return
         if mode is Mode.STANDING and self.phase is None:  # before the walk: stand up, hold the squat
             self._stand(t, elapsed, state, setpoints, loop)
             return
+        if not self.walking_out and self.moves is not None and self._may_walk_out(ph):
+            self._start_walk_out(t, state, setpoints, loop)
+        if self.walking_out:
+            self._walk_out(t, setpoints, loop)
+            return
         self._control(t, state, setpoints, loop)
         if loop.terminal:
             return
-        ph = self.phase
-        # A step is planned when the gait has moved past its swing, seen when the swing foot was
-        # seen landing (contact estimate); the verdict wants every requested step seen.
+        completed = self._count_steps(self.phase)
+        if mode is Mode.WALKING and self.phase.finished:
+            loop.to(Mode.STANDING, f"gait finished: {completed} steps, standing in double support", t)
+        elif self.moves is None and mode is Mode.STANDING and elapsed >= self.settings.settle_s:
+            loop.stop("completed", f"walked {completed} steps and stood {self.settings.settle_s} s", t)
+        elif _done(self.duration_s, t):
+            loop.stop("duration", f"--duration {self.duration_s} s reached after {completed} steps", t)
+
+    def _count_steps(self, ph: GaitPhase) -> int:
+        """A step is planned when the gait has moved past its swing, seen when the swing foot was seen
+        landing (contact estimate); the verdict wants every requested step seen. Returns completed."""
         done = ph.step_index if ph.domain == "DS" else ph.step_index - 1
         self.steps_planned = max(self.steps_planned, min(max(done, 0), self.steps_requested))
         self.steps_seen = min(self.touchdowns, self.steps_requested)
-        completed = self.steps_completed = min(self.steps_planned, self.steps_seen)
-        if mode is Mode.WALKING and ph.finished:
-            loop.to(Mode.STANDING, f"gait finished: {completed} steps, standing in double support", t)
-        elif mode is Mode.STANDING and elapsed >= self.settings.settle_s:
-            loop.stop("completed", f"walked {completed} steps and stood {self.settings.settle_s} s", t)
+        self.steps_completed = min(self.steps_planned, self.steps_seen)
+        return self.steps_completed
+
+    def _may_walk_out(self, ph: GaitPhase | None) -> bool:
+        """The walk-out starts once the final double support's ZMP transfer (eq. 18, a ramp over t_ds
+        to the middle of the feet) is over: the COM stands where the plan's last goal has it, and the
+        move then keeps it there (`squat_height_pose`)."""
+        return ph is not None and ph.finished and ph.t_in_phase >= self.controller.config.gait.t_ds
+
+    def _start_walk_out(self, t: float, state: RobotState, setpoints: Setpoints, loop: ModeRequests) -> None:
+        self.moves.walk_out(t, setpoints, state)
+        self.walking_out = True
+        self.blend_t0 = None
+        loop.event(
+            t,
+            f"final double support: moving to the squat's height ({self.moves.move.duration:.3f} s), "
+            f"then holding it {self.settings.settle_s} s",
+        )
+
+    def _walk_out(self, t: float, setpoints: Setpoints, loop: ModeRequests) -> None:
+        """The walk-out move, then its target held `settle_s`; the steps go on being counted (a last
+        landing seen late still counts)."""
+        self.moves.command(t, setpoints, self.smoother, loop)
+        completed = self._count_steps(self.phase)
+        end = self.moves.log[-1]["t_end"]
+        if end is not None and t - end >= self.settings.settle_s - 1e-9:
+            loop.stop(
+                "completed",
+                f"walked {completed} steps, moved to the squat ({self.moves.move.duration:.3f} s) "
+                f"and held it {self.settings.settle_s} s",
+                t,
+            )
         elif _done(self.duration_s, t):
             loop.stop("duration", f"--duration {self.duration_s} s reached after {completed} steps", t)
 
@@ -461,7 +549,7 @@ class WalkBehaviour:
         onto its feet; on the floor the legs take it within ~60 ms, so `stand_s` alone sets the start)."""
         moving = self.moves is not None and not self.moves.done
         if moving:
-            self.moves.command(t, setpoints, self.smoother)
+            self.moves.command(t, setpoints, self.smoother, loop)
         else:
             hold_squat(setpoints, self.pose, self.smoother)
         if loop.ground_load >= self.settings.stand_load_fraction:

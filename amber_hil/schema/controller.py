@@ -231,7 +231,28 @@ class MovesConfig(Section):
     max_acceleration: _joint_limit("rad/s^2", "The drives' joint acceleration limit") = (70.0,) * N_JOINTS  # type: ignore[valid-type]
     max_jerk: _joint_limit("rad/s^3", "The drives' joint jerk limit") = (4.5e4,) * N_JOINTS  # type: ignore[valid-type]
     stand_up_scale: float = Field(
-        1.0, gt=0, le=1.0, description="Stand-up at enable: this share of each limit (1: the drives' own)."
+        1.0,
+        gt=0,
+        le=1.0,
+        description="Stand-up at enable, legs unloaded: this share of each limit (1: the drives' own).",
+    )
+    stand_up_loaded_scale: float = Field(
+        0.1,
+        gt=0,
+        le=1.0,
+        description="Stand-up at enable with the legs carrying the weight: this share of each limit.",
+    )
+    stand_up_probe_s: float = Field(
+        0.08,
+        ge=0.005,
+        le=1.0,
+        description="The drives hold the pose they enabled at this long, then its load picks the stand-up's scale, s.",
+    )
+    stand_up_load_fraction: float = Field(
+        0.6,
+        gt=0,
+        le=1.0,
+        description="Loaded legs at the stand-up: they carry at least this share of the weight at the probe's end.",
     )
     crouch_scale: float = Field(
         0.1,
@@ -241,6 +262,12 @@ class MovesConfig(Section):
     )
     crouch_drop_m: float = Field(
         0.04, ge=0, le=0.2, description="The crouch lowers the hip this much, feet and soles' pitch kept, m."
+    )
+    walk_out_scale: float = Field(
+        0.1,
+        gt=0,
+        le=1.0,
+        description="Out of the walk, the final double support to the squat's height: this share of each limit.",
     )
     blend_s: float = Field(
         0.1,

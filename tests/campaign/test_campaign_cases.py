@@ -148,6 +148,7 @@ def test_apply_changes_adds_pairs_sets_every_joint_and_names_a_bad_path():
 def test_a_walk_is_capped_at_one_and_a_half_times_its_length():
     from amber_hil.campaign.runner import walk_cap_s
 
-    length = walk_start_s(None) + 1.0 + 10 * 3.0 + 0.5  # stand, first DS, 10 steps of SS + DS, settle
+    # stand, first DS, 10 steps of SS + DS, the final DS's transfer before the walk-out, its hold
+    length = walk_start_s(None) + 1.0 + 10 * 3.0 + 1.0 + 0.5
     assert walk_cap_s(10, None) == pytest.approx(1.5 * length, abs=1e-3)
     assert walk_cap_s(10, "support") > walk_cap_s(10, None) > 45.0

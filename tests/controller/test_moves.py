@@ -148,3 +148,38 @@ def test_the_robot_file_moves_are_the_drives_limits():
         from amber_hil.schema.robot_file import RobotFile
 
         RobotFile.model_validate(app.file.model_dump() | {"moves": MovesConfig(max_velocity=7.0).model_dump()})
+
+
+@pytest.mark.parametrize("pitch", [0.0, 0.08])
+def test_the_walk_out_sets_the_hip_at_the_squat_height_with_the_feet_and_the_hip_x_kept_the_torso_upright(pitch):
+    """From a double support a step apart (and a torso pitched by `pitch`): the ankles end as far
+    below the hip as the squat's (their mean), the hip keeps its x over the feet, the feet do not
+    move relative to each other, the soles keep their pitch in the world while the torso goes upright."""
+    import pinocchio as pin
+
+    from amber_hil.config import load_robot
+    from amber_hil.controller.moves import hip_height, squat_height_pose
+
+    robot = load_robot()
+    pose = np.radians([-15.2, 29.3, -14.2, -20.2, 25.0, -4.8])  # the 2-step walk's final DS, measured
+    pose[[1, 4]] += 0.2  # knees bent 11° more: the hip a few cm lower than the squat's
+    out = squat_height_pose(robot, pose, pitch, np.zeros(6))
+
+    def frames(joints, torso_pitch):
+        q = np.zeros(robot.nq)
+        q[2], q[3:] = torso_pitch, joints
+        data = robot.new_data()
+        pin.framesForwardKinematics(robot.model, data, q)
+        ankles = [data.oMi[robot.model.getJointId(robot.joint_names[i])].translation[[0, 2]] for i in (2, 5)]
+        soles = [data.oMf[robot.sole_frame[s]].rotation for s in ("left", "right")]
+        return np.array(ankles), [np.arctan2(r[0, 2], r[0, 0]) for r in soles]
+
+    squat = hip_height(robot, robot.initial_pose_rad, 0.0)
+    before, pitch_before = frames(pose, pitch)
+    after, pitch_after = frames(out, 0.0)
+    assert squat - hip_height(robot, pose, pitch) > 0.01  # the case starts below the squat's height
+    assert hip_height(robot, out, 0.0) == pytest.approx(squat, abs=1e-8)
+    assert np.allclose(after - before, (after - before)[0], atol=1e-8)  # both feet by the same (the hip's) move
+    assert np.allclose((after - before)[:, 0], 0.0, atol=1e-8)  # ... which is vertical: the hip keeps its x
+    assert np.allclose(pitch_after, pitch_before, atol=1e-9)  # flat soles stay flat
+    assert abs(before[0, 0] - before[1, 0]) > 0.05  # the case is a step apart, not the squat's feet
