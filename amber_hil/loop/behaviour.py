@@ -535,7 +535,7 @@ class WalkBehaviour:
         if end is not None and t - end >= self.settings.settle_s - 1e-9:
             loop.stop(
                 "completed",
-                f"walked {completed} steps, moved to the squat ({self.moves.move.duration:.3f} s) "
+                f"walked {completed} steps, moved to the squat's height ({self.moves.move.duration:.3f} s) "
                 f"and held it {self.settings.settle_s} s",
                 t,
             )
