@@ -3,8 +3,9 @@
 Nothing measures where the base is; a stance sole is at rest, flat on the ground at its touchdown
 anchor, so x, z = anchor − s(pitch, joints) (the mean over both feet in double support) and
 (ẋ, ż) = −J_rest q̇_rest from the holonomic constraint of eq. (11). The stance set comes from the
-caller (gait schedule or contact belief). A touchdown anchors the foot at z = 0; a foot staying in
-stance is re-anchored so the estimate never jumps. With no foot in stance the position is held and
+caller (gait schedule or contact belief). A touchdown anchors the foot at z = 0 (one landing on a
+step: where it is, then the frame moves at a bounded rate until it is at z = 0); a foot staying in stance is
+re-anchored so the estimate never jumps. With no foot in stance the position is held and
 the velocity is zero. `imu_bias` is the IMU pitch error learnt over the first 0.5 s standing on both
 feet; `stance_pitch_residual` (largest |sole pitch| in stance) is a tip-over or IMU fault sign.
 Anchors and bias in detail: docs/design.md §6, "The state estimate".
@@ -52,6 +53,15 @@ def stance_flags(stance: Sequence[str] | Sequence[bool] | np.ndarray) -> tuple[b
 LEVEL_CALIBRATION_S = 0.5
 MIN_IMU_BIAS_RAD = 0.002
 MAX_IMU_BIAS_RAD = 0.05
+# Uneven ground (docs/robustness.md, "Stepping down"). A touchdown the kinematics put within
+# GROUND_TOLERANCE_M of z = 0 is taken as flat ground (anchored at z = 0: the soles' sinking and the
+# kinematics' error do not accumulate); one farther off, with another foot in stance, is a step and
+# is anchored where it is, so the estimate does not jump. The frame is then shifted (all stance
+# anchors together, so the feet keep agreeing) at RELEVEL_RATE_M_S until that foot's ground is z = 0:
+# the COM height output (z0 above z = 0) and the next swing's planned ground follow the new ground
+# without a jump. 0.05 m/s takes a 2 cm step in 0.4 s, a third of the double support.
+GROUND_TOLERANCE_M = 0.005
+RELEVEL_RATE_M_S = 0.05
 
 
 class StateEstimator:
@@ -72,6 +82,8 @@ class StateEstimator:
         self.base_velocity = np.zeros(2)
         self.stance = (True, True)
         self.stance_pitch_residual = 0.0
+        self._t_prev: float | None = None
+        self._stepped = [False, False]  # per side: anchored off z = 0 at its touchdown, being relevelled
         # The IMU is fixed on the torso: its pitch is the base pitch q[2] plus a mounting constant.
         q0 = np.zeros(robot.nq)
         pin.framesForwardKinematics(self._model, self._data, q0)
@@ -103,6 +115,8 @@ class StateEstimator:
         self.anchor[:] = self.base + self._offset
         self.base_velocity[:] = 0.0
         self.stance = (True, True)
+        self._t_prev = None
+        self._stepped[:] = [False, False]
         self._level_sum, self._level_n, self._level_t0 = 0.0, 0, None
 
     def update(
@@ -119,14 +133,38 @@ class StateEstimator:
         flags = stance_flags(stance)
         pitch = imu_pitch - self._imu_offset
         self._kinematics(pitch, joint_position, joint_velocity, imu_rate, velocities=any(flags))
+        dt = 0.0 if self._t_prev is None else max(t - self._t_prev, 0.0)
+        self._t_prev = t
         if flags != self.stance:
             self._place_base(self.stance)
+            carried = self.stance[0] or self.stance[1]  # a foot stays in stance: the base is known
             for i in (0, 1):
                 if flags[i]:
                     self.anchor[i, 0] = self.base[0] + self._offset[i, 0]
-                    # Touchdown: on the (flat) ground; staying in stance: where it is now.
-                    self.anchor[i, 1] = self.base[1] + self._offset[i, 1] if self.stance[i] else 0.0
+                    # Staying in stance: where it is now. Touchdown: on the (flat) ground, unless the
+                    # kinematics put it GROUND_TOLERANCE_M off the ground the robot stands on (a step).
+                    z = self.base[1] + self._offset[i, 1]
+                    if not self.stance[i]:
+                        self._stepped[i] = carried and abs(z) > GROUND_TOLERANCE_M
+                        if not self._stepped[i]:
+                            z = 0.0
+                    self.anchor[i, 1] = z
+                else:
+                    self._stepped[i] = False
             self.stance = flags
+        for i in (0, 1):
+            if flags[i] and self._stepped[i] and dt > 0.0:
+                # A stance foot that landed on a step: shift the whole frame (both stance anchors, so
+                # the feet keep agreeing) until its ground is z = 0, at a bounded rate.
+                z = self.anchor[i, 1]
+                shift = math.copysign(min(abs(z), RELEVEL_RATE_M_S * dt), z)
+                for j in (0, 1):
+                    if flags[j]:
+                        self.anchor[j, 1] -= shift
+                self._stepped[i] = abs(z) > abs(shift)
+                if not self._stepped[i]:
+                    self.anchor[i, 1] = 0.0
+                break
         self._place_base(flags)
         if not self._levelled:
             self._level(t, flags)

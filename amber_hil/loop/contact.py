@@ -34,6 +34,7 @@ class ContactEstimator:
         touch_m: float = 2.0e-5,
         separation_mps: float = 0.008,
         settle_s: float = 0.03,
+        landing_s: float = 0.1,
         period_s: float = 1.0e-3,
         rest_band_m: float = 1.0e-3,
         rest_mps: float = 0.005,
@@ -54,6 +55,9 @@ class ContactEstimator:
         # the contact's time constant (the realistic plant: ~20 ms; 2 ms after its touchdown the soles
         # still moved apart at > 8 mm/s), so the soles-apart rule waits this long after a landing.
         self.settle_ticks = max(1, math.ceil(settle_s / period_s - 1e-9))
+        # landing_s: for this long after a landing the soles-apart rule measures the rising (trailing)
+        # foot against the other sole's sole point or heel, not its toe (below: the ledge's edge).
+        self.landing_ticks = max(self.settle_ticks, math.ceil(landing_s / period_s - 1e-9))
         # rest_band_m, rest_mps: a sole that stopped this close to the ground is on it. The floor and
         # the sole pads are compliant: the stance sole, the height reference, sinks 0.1-0.4 mm under
         # load while a foot that just landed carries little yet (measured on the realistic plant with
@@ -82,6 +86,7 @@ class ContactEstimator:
         self.contact = np.ones(2, dtype=bool)
         self.sole_height = np.zeros(2)  # sole points, world z (estimated base)
         self.low_height = np.zeros(2)  # lowest of sole point, toe, heel, world z (estimated base)
+        self.heel_height = np.zeros(2)  # lower of sole point and heel: the soles-apart rule's reference
         self.sole_rate = np.zeros(2)  # sole points' vertical velocity, world (estimated base velocity)
         self.sole_x = np.zeros(2)
         self._was = np.ones(2, dtype=bool)
@@ -120,6 +125,7 @@ class ContactEstimator:
             z_toe = pin.updateFramePlacement(model, data, toe).homogeneous[2, 3]
             z_heel = pin.updateFramePlacement(model, data, heel).homogeneous[2, 3]
             self.low_height[i] = min(p[2, 3], z_toe, z_heel)
+            self.heel_height[i] = min(p[2, 3], z_heel)
             self.sole_rate[i] = self._J6[2] @ v
             self.sole_roll_rate[i] = self._J6[4] @ v
         h = pin.nonLinearEffects(model, data, q, v)
@@ -171,7 +177,15 @@ class ContactEstimator:
             # right after a landing: then the landing foot is the one still moving.
             rising = self.sole_rate[0] - self.sole_rate[1]
             riser = 0 if rising > 0 else 1
-            above = self.low_height[riser] - self.low_height[1 - riser]
+            # Right after a landing: the rising foot's lowest point against the other (landed) sole's
+            # sole point or heel, not its toe. A foot landing on its heel stands on its heel, but one
+            # whose toe is over a ledge's edge tips toe-down past the ground (the -2 cm step: 10.7 mrad,
+            # toe 2.2 mm below the ground 54 ms after the landing) and made the loaded trailing foot
+            # look 2.2 mm up (docs/robustness.md, "Stepping down"). Later in the double support the
+            # lowest point, as before: that is when a swing foot lifts.
+            other = 1 - riser
+            ref = self.heel_height[other] if self._both_down < self.landing_ticks else self.low_height[other]
+            above = self.low_height[riser] - ref
             if abs(rising) > self.separation_mps and above > self.separation_band_m:
                 self.contact[riser] = False
         self._both_down = self._both_down + 1 if self.contact[0] and self.contact[1] else 0

@@ -152,19 +152,51 @@ def test_liftoff_does_not_jump_when_the_feet_disagree():
     assert np.allclose(ss.q, ds.q, atol=1e-12)
 
 
-def test_touchdown_above_the_ground_is_reported_not_hidden():
-    """A foot declared in stance 10 mm above the ground is anchored at z = 0 (flat ground): the base
-    height estimate moves by half of it in double support, visibly."""
+def test_a_touchdown_near_the_ground_is_anchored_on_it_and_the_error_shows():
+    """A foot landing within GROUND_TOLERANCE_M of the ground the robot stands on is anchored at
+    z = 0 (flat ground: kinematic errors do not accumulate): with the left foot believed 3 mm up the
+    base height estimate moves by half of it in double support, visibly."""
     rng = np.random.default_rng(8)
     q, v = double_support_state(rng, 0.1)
     est = StateEstimator(ROBOT)
     est.reset(ROBOT.squat_configuration())
-    est.anchor[0] = sole_pose(q, "left")[:2] + [0.0, 0.010]  # the left foot believed 10 mm up
+    est.anchor[0] = sole_pose(q, "left")[:2] + [0.0, 0.003]
     est.stance = (True, False)
     before = measure(est, 0.0, q, v, ("left",)).copy()
-    assert before.q[1] == pytest.approx(q[1] + 0.010, abs=1e-9)
+    assert before.q[1] == pytest.approx(q[1] + 0.003, abs=1e-9)
     after = measure(est, 0.001, q, v, ("left", "right"))
-    assert after.q[1] == pytest.approx(before.q[1] - 0.005, abs=1e-9)
+    assert est.anchor[1, 1] == 0.0
+    assert after.q[1] == pytest.approx(before.q[1] - 0.0015, abs=1e-9)
+
+
+def test_a_touchdown_on_a_step_keeps_the_estimate_and_relevels_the_ground():
+    """Stepping 20 mm down (docs/robustness.md, the -2 cm step): anchored at z = 0 the landed foot
+    had made the base height jump by half the step and the robot walked on 10 mm taller than
+    planned. Now it is anchored where the kinematics put it (no jump), and the frame then moves
+    at RELEVEL_RATE_M_S, both anchors together, until the new ground is z = 0."""
+    from amber_hil.estimator import RELEVEL_RATE_M_S
+
+    rng = np.random.default_rng(8)
+    q, v = double_support_state(rng, 0.1)
+    est = StateEstimator(ROBOT)
+    est.reset(ROBOT.squat_configuration())
+    est.anchor[0] = sole_pose(q, "left")[:2] + [0.0, -0.020]  # the right foot lands 20 mm below the left's ground
+    est.stance = (True, False)
+    before = measure(est, 0.0, q, v, ("left",)).copy()
+    assert before.q[1] == pytest.approx(q[1] - 0.020, abs=1e-9)
+    after = measure(est, 0.001, q, v, ("left", "right")).copy()
+    assert after.q[1] == pytest.approx(before.q[1] + 0.001 * RELEVEL_RATE_M_S, abs=1e-9)  # moved by the rate only
+    assert est.anchor[1, 1] == pytest.approx(-0.020 + 0.001 * RELEVEL_RATE_M_S, abs=1e-9)
+    assert est.anchor[0, 1] == pytest.approx(
+        est.anchor[1, 1], abs=1e-9
+    )  # the feet still agree (both soles at z = 0 in q)
+    for k in range(2, 202):
+        out = measure(est, 0.001 * k, q, v, ("left", "right"))
+    assert out.q[1] == pytest.approx(before.q[1] + 0.201 * RELEVEL_RATE_M_S, abs=1e-9)
+    for k in range(202, 1000):  # done after 0.02 / RELEVEL_RATE_M_S s: the new ground is z = 0
+        out = measure(est, 0.001 * k, q, v, ("left", "right"))
+    assert est.anchor[1, 1] == 0.0 and est.anchor[0, 1] == pytest.approx(0.0, abs=1e-9)
+    assert out.q[1] == pytest.approx(q[1], abs=1e-9)
 
 
 def test_flight_holds_position_and_reports_no_contact():

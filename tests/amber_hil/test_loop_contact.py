@@ -219,3 +219,23 @@ def test_an_unloaded_foot_pitched_onto_its_toe_has_not_lifted_off():
     # the same foot flat, its lowest point 2.5 mm up: it has left the ground
     q = place_foot(Q0, "right", dz, 0.0)
     assert belief(est, (True, True), q, V0, hold_torque(q, ("left",))) == (True, False)
+
+
+def test_a_landed_sole_tipping_toe_down_over_a_ledge_does_not_lift_the_trailing_foot():
+    """The -2 cm step (docs/robustness.md): the landed sole, its toe over the ledge's edge, tipped
+    10.7 mrad toe-down with its toe 2.2 mm below the ground while its sole point and heel stayed on
+    it. Compared with that toe, the loaded trailing foot looked 2.2 mm up and the soles-apart rule
+    took it off the ground (the sequential baseline then lifted it and fell backwards, 4.13 s). The
+    rule now compares with the other sole's sole point or heel."""
+    est = ContactEstimator(ROBOT)
+    q = place_foot(Q0, "left", -0.6e-3, 0.0107)  # sole point sunk 0.6 mm, toe down
+    sinking = leg_rates(q, "left", [0.0, -0.02, 0.0])  # going on down, not rolling
+    tau = hold_torque(q)
+    assert belief(est, (True, True), q, sinking, tau, ticks=est.settle_ticks + 5) == (True, True)
+    assert est.low_height[0] < est.heel_height[0] - 1.0e-3  # the toe is the lowest point, > 1 mm down
+    # A trailing foot that really rises clear of a flat front sole still leaves.
+    q_up = place_foot(Q0, "right", 1.5e-3, 0.0)
+    assert belief(est, (True, True), q_up, leg_rates(q_up, "right", [0.0, 0.017, 0.0]), TAU0, ticks=35) == (
+        True,
+        False,
+    )
