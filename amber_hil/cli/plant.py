@@ -313,10 +313,17 @@ def handle(args: argparse.Namespace) -> int:
         on = ", ".join(f"{k}={b.channel_info}" for k, b in buses.items())
         rt = ""
         if args.fifo_priority is not None or args.cpu is not None:
-            from amber_hil.loop.rt import apply_realtime
+            from amber_hil.loop.rt import apply_realtime, pin_helper_threads
 
             # This (main) thread steps the physics; read back by apply_realtime, so the line says what holds.
             rt = "; " + apply_realtime(built["rt"]).line()
+            # Any other thread (numpy's BLAS worker, unless OPENBLAS_NUM_THREADS=1) onto the plant's CPU
+            # below it: left on the loop's CPU it would be starved there, and block this thread on the GIL
+            # or a BLAS barrier for as long as the loop runs (the loop's own helpers get the same rule).
+            helpers, _ = pin_helper_threads(
+                built["rt"].cpu, 1 if args.fifo_priority is not None else None, {threading.get_native_id()}
+            )
+            rt += "; " + helpers
         print(
             f"amber-hil plant: {built['plant'].name}, {args.mode} on {args.bus} {on}{rt}; stop with Ctrl-C",
             file=sys.stderr,

@@ -94,7 +94,12 @@ class LoopClock:
 
     def feedback_deadline(self) -> float:
         if self.realtime:
-            return self._t0 + (self.index + self.settings.feedback_fraction) * self.period_s
+            # From the tick's actual start (when its SYNC goes out), not from the grid: a tick that
+            # woke late (a stolen vCPU, the GIL held by a helper in native code) still gives the
+            # drives their window, instead of closing it on answers that could not have come yet.
+            # Not past the end of the period, where the next SYNC is due.
+            start = self.tick_start + self.settings.feedback_fraction * self.period_s
+            return min(start, self.deadline())
         return self._now() + self.settings.lockstep_timeout_s
 
     def wait_next(self) -> bool:

@@ -145,7 +145,9 @@ class PlantSubprocess:
             "--summary",
             f"/dev/fd/{write_end}",
         ]
-        env = dict(os.environ, RERUN_ANALYTICS="0")
+        # One BLAS thread: the plant's matrices are small, and a worker thread is one more thread to
+        # keep off the loop's CPU (cli.plant pins whatever threads there are to the plant's CPU).
+        env = dict(os.environ, RERUN_ANALYTICS="0", OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
         try:
             self.proc = subprocess.Popen(
                 cmd,

@@ -16,6 +16,7 @@ ended), `.error`. With `trace_path` the plant writes its per-cycle truth as .npz
 from __future__ import annotations
 
 import dataclasses
+import select
 import threading
 import time
 from collections.abc import Mapping
@@ -39,7 +40,9 @@ from amber_hil.sim_plant.trace import PlantTrace
 
 MODES = ("lockstep", "realtime")
 INTERFACES = ("socketcan", "virtual", "udp_multicast")
+_IDLE_WAIT_S = 0.002  # realtime: longest wait for a frame before the period's deadline is looked at again
 _POLL_S = 0.005  # how long one blocking receive waits before the stop flag is looked at again
+SYNC_TO_STEP = 0.5  # realtime: where in the period, after the master's SYNC grid, the plant steps
 _STEP_TIMES_KEPT = 1 << 16  # the step-time percentiles are over the latest 65536 cycles (fixed memory)
 
 
@@ -151,6 +154,13 @@ class PlantProcess:
         self._out: list[tuple[str, can.Message]] = []
         fd = {c.name: c.fd for c in can_config.channels}
         self._served = {c: lockstep_frame.served_message(fd[c]) for c in self.bank.sync_channels}
+        self._fds: list[int] = []
+        try:
+            self._fds = [b.fileno() for b in self.buses.values()]
+        except (NotImplementedError, AttributeError, OSError):
+            pass
+        if any(fd < 0 for fd in self._fds):  # python-can's -1: no descriptor to wait on
+            self._fds = []
         self._step_times = np.zeros(_STEP_TIMES_KEPT)  # ring buffer, written in place every cycle
         # The robot's truth per cycle for `amber-hil plot` (sim_plant.trace), written when the run ends.
         self.trace_path = None if trace_path is None else Path(trace_path)
@@ -316,6 +326,17 @@ class PlantProcess:
                 msg = bus.recv(timeout=0.0)
         return got, clocked
 
+    def _wait_for_frames(self, timeout: float) -> None:
+        """Block until a frame is queued on a bus or `timeout` passed: a SYNC is answered when it
+        comes, not at the end of a polling sleep. Buses without a descriptor are polled every 0.2 ms."""
+        if self._fds:
+            try:
+                select.select(self._fds, [], [], timeout)
+                return
+            except (OSError, ValueError):  # a bus shut down under us: the serve loop will say so
+                pass
+        time.sleep(min(timeout, 0.0002))
+
     def _hold_until_first_sync(self, stop: threading.Event) -> bool:
         """Serve frames without advancing time until the first SYNC (or MIT command). False if stopped first."""
         while not stop.is_set():
@@ -333,7 +354,10 @@ class PlantProcess:
             return
         now = time.perf_counter()
         self.held_wall_s = now - start
-        deadline = now + self.period
+        # The period from SYNC k to k+1 is simulated half a period after SYNC k, so a SYNC never
+        # waits behind a physics step: its answer (the state at SYNC k) is ready when it comes, and
+        # the setpoints it commits act from SYNC k on, as a CiA 402 drive's synchronous RPDOs do.
+        deadline = now + SYNC_TO_STEP * self.period
         while not stop.is_set():
             # Serve frames until this period's deadline, then simulate the period.
             while True:
@@ -342,7 +366,7 @@ class PlantProcess:
                     break
                 got, _ = self._serve_waiting(until_first=False)
                 if not got:
-                    time.sleep(min(remaining, 0.0002))
+                    self._wait_for_frames(min(remaining, _IDLE_WAIT_S))
             self._advance()
             self._housekeeping()
             deadline += self.period

@@ -45,6 +45,27 @@ def test_feedback_deadline_is_a_fraction_of_the_period_after_the_tick_start():
     assert clock.feedback_deadline() == pytest.approx(100.0 + 0.002 + 0.4 * 0.002)
 
 
+def test_a_tick_that_wakes_late_keeps_its_feedback_window_up_to_the_next_sync():
+    ft = FakeTime()
+    late = [0.0015, 0.003]  # the next two wake-ups come 1.5 ms and 3 ms after the deadline asked for
+
+    def sleep(dt: float) -> None:
+        ft.t += dt + (late.pop(0) if late else 0.0)
+
+    clock = LoopClock(ClockSettings("realtime", 250.0, feedback_fraction=0.5), now=ft.now, sleep=sleep)
+    clock.start()
+    ft.t += 0.001
+    assert clock.wait_next() is False  # the tick ended in time; waking late is not an overrun
+    assert clock.tick_start == pytest.approx(100.0055)
+    # Its SYNC goes out 1.5 ms into the period; the drives still get half a period to answer.
+    assert clock.feedback_deadline() == pytest.approx(100.0055 + 0.002)
+    ft.t += 0.001
+    assert clock.wait_next() is False
+    assert clock.tick_start == pytest.approx(100.011)
+    # 3 ms into a 4 ms period: the window ends where the next SYNC is due.
+    assert clock.feedback_deadline() == pytest.approx(100.012)
+
+
 def test_overrun_starts_next_tick_at_once_and_skips_whole_missed_periods():
     clock, ft = realtime()
     ft.t += 0.0015  # half a period late

@@ -22,6 +22,7 @@ from amber_hil.drivers.cia402 import State
 from amber_hil.drivers.drive_objects import drive_parameters
 from amber_hil.schema.plant_drives import PlantDrives
 from amber_hil.sim_plant.drives import EMCY_REFERENCE_LIMIT, DriveBank
+from amber_hil.sim_plant.process import SYNC_TO_STEP
 
 sys.path.insert(0, str(Path(__file__).parent))
 from can_master import Rig  # noqa: E402
@@ -308,8 +309,9 @@ def test_realtime_holds_still_until_the_first_sync_then_keeps_simulating_when_th
         can_config.channels
     )  # one SYNC per channel only, and still the robot fell and the plant's time went on
     assert 0.0 < fall.t < t_quiet
-    # Realtime follows the wall clock from the first SYNC: on a loaded machine it lags, it never leads.
-    assert t_quiet <= wall_quiet + 1e-6
+    # Realtime follows the wall clock from the first SYNC: on a loaded machine it lags; it leads by
+    # at most the half period it simulates ahead of the next SYNC (sim_plant.process.SYNC_TO_STEP).
+    assert t_quiet <= wall_quiet + SYNC_TO_STEP * p.period + 1e-6
     assert s["fell"] and s["fall"]["t"] == fall.t and s["sim_time_s"] >= t_quiet
     assert s["held_wall_s"] >= 0.3
     assert r.master.imu is not None  # a master that turns up late is answered
