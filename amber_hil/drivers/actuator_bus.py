@@ -180,6 +180,9 @@ class ActuatorBus:
         self.cfg = cfg
         self.clock = clock
         self.send_timeout_s = send_timeout_s
+        # Busy-poll for the feedback instead of blocking (only for a loop on a CPU of its own: it
+        # would starve whatever shares that CPU, a plant thread above all).
+        self.spin_wait = False
         self.channel_names = tuple(c.name for c in cfg.channels)
         self._buses = tuple(buses[n] for n in self.channel_names)
         self.counters = {n: ChannelCounters() for n in self.channel_names}
@@ -391,7 +394,7 @@ class ActuatorBus:
                 else:
                     self.cycles.complete += 1
                 break
-            self._poll(remaining)
+            self._poll(0.0 if self.spin_wait else remaining)
         else:
             self.cycles.complete += 1
 

@@ -140,6 +140,7 @@ class HilLoop:
             log.error("exception in the loop; drives are being quick-stopped\n%s", s.extra["traceback"])
         finally:
             self._safe_stop()
+            self.observer.loop_ended()
             s.wall_time_s = time.perf_counter() - wall0
             if self.clock.realtime and self.rt is not None:
                 release_realtime()
@@ -164,6 +165,7 @@ class HilLoop:
         if prof is not None:
             prof.mark(cycle_profile.START)
         t_start = time.perf_counter()
+        self.observer.tick_starts()
         # frames in
         bus.send_sync()
         if prof is None:

@@ -22,6 +22,7 @@ if TYPE_CHECKING:
     from amber_hil.loop.cycle_profile import CycleProfile
     from amber_hil.loop.hil_loop import HilLoop
     from amber_hil.ops.server import OpsServer
+    from amber_hil.telemetry.quiet import QuietWindow
     from amber_hil.telemetry.recorder import TelemetryRecorder
 
 MODE_CODES = {m: i for i, m in enumerate(Mode)}
@@ -29,6 +30,7 @@ MODE_NAMES = {i: m.value for m, i in MODE_CODES.items()}
 # qp_status codes of the telemetry snapshot and the ops state.
 QP_NONE, QP_SOLVED, QP_RELAXED, QP_FALLBACK, QP_FAULT = -1, 0, 1, 2, 3
 OPS_STATE_STRIDE_HZ = 100.0  # the ops state is filled at ~100 Hz (the publisher sends the latest)
+QUIET_MARGIN_FRACTION = 0.25  # of the period: telemetry's window ends this long before the next SYNC
 
 
 def qp_code(r: ControlResult) -> int:
@@ -46,8 +48,12 @@ class Observer:
         ops: OpsServer | None,
         period_s: float,
         bus_load_pct: np.ndarray,
+        quiet: QuietWindow | None = None,
     ) -> None:
         self.telemetry = telemetry
+        self.quiet = quiet
+        # The window closes this long before the next SYNC: room for a Rerun call begun at its end.
+        self._quiet_margin_s = QUIET_MARGIN_FRACTION * period_s
         self.ops = ops
         self.snap = telemetry.new_snapshot() if telemetry is not None else None
         self._bus_load = bus_load_pct
@@ -61,6 +67,16 @@ class Observer:
         if self.telemetry is not None:
             self.telemetry.event(t, text, level)
 
+    def tick_starts(self) -> None:
+        """Before the SYNC: from here to `observe`, telemetry keeps off the GIL (telemetry.quiet)."""
+        if self.quiet is not None:
+            self.quiet.close()
+
+    def loop_ended(self) -> None:
+        """No more ticks: telemetry may drain at its own pace."""
+        if self.quiet is not None:
+            self.quiet.release()
+
     def observe(self, loop: HilLoop, t: float, fb: JointFeedback, prof: CycleProfile | None = None) -> None:
         """After the setpoints of tick `loop.tick` went out (`prof`: marks TELEMETRY and OPS)."""
         plan = loop.behaviour.plan()
@@ -72,6 +88,8 @@ class Observer:
             self._publish(loop, t, fb, plan)
         if prof is not None:
             prof.mark(cycle_profile.OPS)
+        if self.quiet is not None:
+            self.quiet.open_until(loop.clock.deadline() - self._quiet_margin_s)
 
     def status(self, loop: HilLoop) -> None:
         """The ops status (on a transition or an announcement)."""

@@ -19,6 +19,7 @@ from amber_hil.loop.hil_loop import HilLoop
 from amber_hil.loop.options import RunOptions
 from amber_hil.loop.settings import lifecycle_limits, rt_settings
 from amber_hil.loop.summary import RunSummary
+from amber_hil.telemetry.quiet import AlwaysOpen, QuietWindow, TelemetryGate
 
 
 class BusOpenError(ValueError):
@@ -119,9 +120,11 @@ def build_parts(
         ) from None
     candump = telemetry = ops = None
     rrd = None
+    # Realtime: telemetry holds the GIL only between the tick's setpoints and the next SYNC.
+    quiet = QuietWindow() if options.mode == "realtime" else None
     try:
         if options.rrd is not None or options.spawn or options.connect:
-            telemetry, rrd = _telemetry(options, app)
+            telemetry, rrd = _telemetry(options, app, AlwaysOpen() if quiet is None else quiet)
         if options.ops_endpoint is not None:
             from amber_hil.ops.security import ops_security_for
             from amber_hil.ops.server import OpsServer
@@ -136,6 +139,7 @@ def build_parts(
             candump = CandumpWriter(options.candump, max_bytes=0 if max_mb is None else int(max_mb * 1e6))
             io_buses = candump.wrap(buses)
         bus = ActuatorBus(app.can, io_buses)
+        bus.spin_wait = _spins(options, app, interface)
         from amber_hil.drivers.drive_lifecycle import DriveLifecycle
         from amber_hil.drivers.drive_objects import drive_parameters
         from amber_hil.loop.observer import Observer
@@ -151,7 +155,7 @@ def build_parts(
             drives,
             summary,
             behaviour,
-            Observer(telemetry, ops, app.period_s, _bus_load(app)),
+            Observer(telemetry, ops, app.period_s, _bus_load(app), quiet if telemetry is not None else None),
             stop_request,
             wait_for_start=ops is not None and not options.plant,
             rt=rt_settings(app.loop),
@@ -162,6 +166,18 @@ def build_parts(
     return Parts(loop=loop, bus=bus, buses=buses, candump=candump, telemetry=telemetry, ops=ops, rrd=rrd)
 
 
+def _spins(options: RunOptions, app: AppConfig, interface: str | None) -> bool:
+    """Whether the realtime loop busy-polls for its feedback: only on a CPU of its own, and never with
+    the plant as a thread of this process (it needs the GIL and maybe the CPU the loop would spin on)."""
+    loop = app.loop
+    if options.mode != "realtime" or not loop.feedback_spin or loop.cpu < 0:
+        return False
+    if not options.plant:
+        return True  # the robot: the frames come from the drives
+    kind = interface or app.can.channels[0].interface
+    return kind != "virtual" and 0 <= loop.sim_plant_cpu != loop.cpu
+
+
 def _bus_load(app: AppConfig):
     import numpy as np
 
@@ -170,7 +186,7 @@ def _bus_load(app: AppConfig):
     return np.array([load.load_pct for load in layout_load(app.can)], dtype=float)
 
 
-def _telemetry(options: RunOptions, app: AppConfig):
+def _telemetry(options: RunOptions, app: AppConfig, gate: TelemetryGate):
     """A started TelemetryRecorder on the run's sinks (.rrd file, spawned or remote viewer)."""
     import numpy as np
 
@@ -190,6 +206,7 @@ def _telemetry(options: RunOptions, app: AppConfig):
         ground=ground,
         period_s=app.period_s,
         recording_name=f"amber-hil {'sim' if options.plant else 'run'} {options.controller}",
+        gate=gate,
     )
     recorder.start()
     return recorder, None if options.rrd is None else str(options.rrd)

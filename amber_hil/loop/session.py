@@ -156,7 +156,9 @@ class Session:
                 _say(plant.description)
             if o.mode == "realtime":  # after the plant's spawn, which must not inherit the helpers' set-up
                 helpers, undo_helpers = self._helpers(app.loop, thread.native_id)
-                _say(f"loop thread {summary.realtime_note}; {helpers}")  # read back from the kernel (loop.rt)
+                wait = "busy-polled" if parts.bus is not None and parts.bus.spin_wait else "waited for in select"
+                # read back from the kernel (loop.rt)
+                _say(f"loop thread {summary.realtime_note}; {helpers}; feedback {wait}")
             go.set()
             self._wait_loop(thread, loop)
         finally:

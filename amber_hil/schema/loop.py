@@ -75,6 +75,12 @@ class LoopSettings(Section):
         description="Realtime: the process's other threads (telemetry, writers) at this SCHED_FIFO priority on "
         "the loop's CPU, below the loop's; 0: left alone.",
     )
+    feedback_spin: bool = Field(
+        False,
+        description="Realtime, with the loop pinned to a CPU of its own: busy-poll the buses for the feedback "
+        "instead of sleeping in select. Only where the kernel's softirq/IRQ threads outrank the loop "
+        "(docs/performance.md, 'Realtime walk'): else the spin starves the delivery of its own SYNC.",
+    )
     switch_interval_us: int = Field(
         200,
         ge=50,

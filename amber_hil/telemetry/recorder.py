@@ -27,6 +27,7 @@ import rerun as rr
 from amber_hil.robot.description import RobotDescription
 from amber_hil.telemetry import states
 from amber_hil.telemetry.blueprint import default_blueprint
+from amber_hil.telemetry.quiet import AlwaysOpen, TelemetryGate
 from amber_hil.telemetry.ring import TelemetryBuffer
 from amber_hil.telemetry.robot3d import WORLD_FRAME, WORLD_PATH, RobotPose
 from amber_hil.telemetry.rrd import rerun_cli
@@ -166,8 +167,11 @@ class TelemetryRecorder:
         period_s: float | None = None,
         application_id: str = "amber_hil",
         recording_name: str | None = None,
+        gate: TelemetryGate | None = None,
     ) -> None:
+        """`gate`: asked before every call into Rerun (telemetry.quiet; default never waits)."""
         self.robot = robot
+        self.gate: TelemetryGate = AlwaysOpen() if gate is None else gate
         self.sinks = sinks
         self.config = config
         self.channel_names = tuple(channel_names) if channel_names is not None else DEFAULT_CHANNEL_NAMES
@@ -241,7 +245,12 @@ class TelemetryRecorder:
             self._live = live
         if self.sinks.rrd is not None:
             self._file = SegmentedRecording(
-                self.sinks.rrd, self.application_id, self.recording_id, self.config.segment_s, self._log_static
+                self.sinks.rrd,
+                self.application_id,
+                self.recording_id,
+                self.config.segment_s,
+                self._log_static,
+                pause=self.gate.wait,
             )
             self._file.open()
         self._thread = threading.Thread(target=self._run, name="telemetry", daemon=True)
@@ -326,6 +335,7 @@ class TelemetryRecorder:
 
     def _send(self, path: str, index: list, columns) -> None:
         for rec in self._streams():
+            self.gate.wait()
             rec.send_columns(path, indexes=index, columns=columns)
 
     def _send_scalars(self, path: str, index: list, values: np.ndarray) -> None:
@@ -359,7 +369,7 @@ class TelemetryRecorder:
                     self._send_scalars(s.path, index, values * s.scale if s.scale != 1.0 else values)
             self._send_scalars(OVERRUNS_PATH, index, overruns)
             for rec in self._streams():
-                self.pose.send(rec, index, scalars["q"])
+                self.pose.send(rec, index, scalars["q"], self.gate.wait)
             self._log_bounds(scalars["t"][[0, -1]], scalars["tick"][[0, -1]])
         dropped = self.buffer.dropped
         self._send_scalars(DROPPED_PATH, self._index(t[-1:], tick[-1:]), np.array([dropped]))
@@ -460,9 +470,13 @@ class TelemetryRecorder:
             rec.send_recording_name(self.recording_name)
         if self._static is None:  # built once: a segment is opened every segment_s
             self._static = self._static_entities()
+        wait = self.gate.wait
         for path, archetypes in self._static:
+            wait()
             rec.log(path, *archetypes, static=True)
+        wait()
         self.pose.log_static(rec)
+        wait()
         rec.send_blueprint(self.blueprint, make_active=True, make_default=True)
 
     def _static_entities(self) -> list[tuple[str, tuple]]:

@@ -13,6 +13,7 @@ MPC plans) use the COM height computed here.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -78,9 +79,11 @@ class RobotPose:
         """The geometry and the fixed transforms (entity `world/amber3/...` and `/tf_static`)."""
         self.tree.log_urdf_to_recording(rec)
 
-    def send(self, rec: rr.RecordingStream, index: list, q: np.ndarray) -> None:
-        """One column of transforms per moving joint for the rows of q (n, nq)."""
+    def send(self, rec: rr.RecordingStream, index: list, q: np.ndarray, wait: Callable[[], None] | None = None) -> None:
+        """One column of transforms per moving joint for the rows of q (n, nq); `wait` before each call."""
         for j in self.joints:
+            if wait is not None:
+                wait()
             rec.send_columns(j.path, indexes=index, columns=j.columns(q[:, j.q_index]))
 
     def com(self, q: np.ndarray) -> np.ndarray:

@@ -55,8 +55,11 @@ class SegmentedRecording:
         recording_id: str,
         segment_s: float,
         on_open: Callable[[rr.RecordingStream], None],
+        pause: Callable[[], None] = lambda: None,
     ) -> None:
+        """`pause`: called before each call into Rerun (the recorder's telemetry.quiet gate)."""
         self.folder = Path(folder)
+        self._pause = pause
         self.application_id = application_id
         self.recording_id = recording_id
         self.segment_s = segment_s
@@ -75,7 +78,9 @@ class SegmentedRecording:
 
     def _open_next(self) -> None:
         part = self.folder / f"{self._index:04d}.rrd{PART_SUFFIX}"
+        self._pause()
         rec = rr.RecordingStream(self.application_id, recording_id=self.recording_id)
+        self._pause()
         rec.set_sinks(rr.FileSink(str(part)))
         self._on_open(rec)
         self.stream, self._part = rec, part
@@ -96,7 +101,9 @@ class SegmentedRecording:
         if rec is None or part is None:
             return
         self.stream = self._part = None
+        self._pause()
         rec.flush()
+        self._pause()
         rec.disconnect()  # writes the footer and closes the file
         final = part.with_name(part.name[: -len(PART_SUFFIX)])
         os.replace(part, final)

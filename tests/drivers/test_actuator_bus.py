@@ -491,3 +491,23 @@ def test_frames_queued_before_the_deadline_are_taken_even_when_the_master_looks_
     dev.service()
     cycle(master, dev)
     assert sum(c.late for c in master.counters.values()) == late_before
+
+
+def test_a_spinning_master_takes_answers_that_come_later_and_closes_at_the_deadline_without_them(rig):
+    """`spin_wait` (busy-polling instead of select) changes how the master waits, not what it sees."""
+    cfg, master, dev = _enabled(rig)
+    master.spin_wait = True
+    master.send_sync()
+    answer = threading.Timer(0.01, dev.service)  # the drives answer 10 ms after the SYNC
+    answer.start()
+    fb = master.collect(time.monotonic() + 30.0)
+    answer.join()
+    assert fb.fresh.all() and fb.imu_fresh and master.cycles.deadline == 0
+    master.send_setpoints(fb.position.copy(), np.zeros(6), np.zeros(6))
+    dev.service()
+    dev.silent = {2}
+    master.send_sync()
+    dev.service()
+    fb = master.collect(time.monotonic() + 0.02)
+    assert fb.fresh.tolist() == [True, True, False, True, True, True] and fb.stale_cycles[2] == 1
+    assert master.cycles.deadline == 1
