@@ -62,8 +62,13 @@ def plant_substep_s(plant: str | Path | None) -> float:
 
 # Realtime over a simulated transport (udp_multicast, virtual) on a shared host: the plant and the
 # loop are ordinary processes competing for the CPU, so a feedback gap of some tens of ms is a
-# scheduling hiccup, not a dead drive. The stale budget is then at least this long in time.
-SIM_REALTIME_STALE_FLOOR_S = 0.05
+# scheduling hiccup, not a dead drive. The stale budget is then at least this long in time (50 ms
+# faulted twice in ~10 full test runs here, in a 1 s hold: the last drive's frames late 13 cycles in
+# a row; docs/performance.md, "Late feedback, analysed").
+SIM_REALTIME_STALE_FLOOR_S = 0.1
+# ... and the feedback window at least this share of the period: the frames that came too late in
+# those faults were the cycle's last, just after a window of half the period.
+SIM_REALTIME_FEEDBACK_FRACTION = 0.7
 
 
 # Realtime over a simulated transport: the plant (a Python process or thread) and the loop share the
@@ -98,6 +103,18 @@ def sim_realtime_stale_budget(cycles: int, rate_hz: float, interface: str, expli
     return floor, (
         f"stale-feedback budget {floor} cycles ({SIM_REALTIME_STALE_FLOOR_S * 1e3:g} ms) instead of "
         f"{cycles} on {interface} (set [loop] stale_budget_cycles to choose)"
+    )
+
+
+def sim_realtime_feedback_fraction(fraction: float, interface: str, explicit: bool) -> tuple[float, str | None]:
+    """The feedback window of a sim run: `[loop] feedback_fraction`, at least
+    SIM_REALTIME_FEEDBACK_FRACTION of the period for a realtime run over a non-kernel transport unless
+    the robot file sets it itself. Returns (fraction, a note for the start-up line or None)."""
+    if explicit or interface == "socketcan" or fraction >= SIM_REALTIME_FEEDBACK_FRACTION:
+        return fraction, None
+    return SIM_REALTIME_FEEDBACK_FRACTION, (
+        f"feedback window {SIM_REALTIME_FEEDBACK_FRACTION:g} of the period instead of {fraction:g} on {interface} "
+        "(set [loop] feedback_fraction to choose)"
     )
 
 

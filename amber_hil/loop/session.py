@@ -232,6 +232,7 @@ class Session:
             check_rate_fits_substep,
             plant_substep_s,
             sim_realtime_cpus,
+            sim_realtime_feedback_fraction,
             sim_realtime_rate,
             sim_realtime_rpdo_timeout,
             sim_realtime_stale_budget,
@@ -292,6 +293,11 @@ class Session:
                 cycles, note = sim_realtime_stale_budget(app.loop.stale_budget_cycles, app.rate_hz, interface, explicit)
                 if note is not None:
                     app = app.with_tables(loop=app.loop.updated(stale_budget_cycles=cycles))
+                    notes.append(note)
+                explicit = "feedback_fraction" in app.loop.model_fields_set
+                fraction, note = sim_realtime_feedback_fraction(app.loop.feedback_fraction, interface, explicit)
+                if note is not None:
+                    app = app.with_tables(loop=app.loop.updated(feedback_fraction=fraction))
                     notes.append(note)
                 loop_cpu, plant_cpu, note = sim_realtime_cpus(app.loop.cpu, app.loop.sim_plant_cpu)
                 if choice is not None and not choice.separate_process:  # the plant is a thread: a helper

@@ -238,15 +238,20 @@ def test_run_validates_the_whole_robot_file_before_opening_a_bus(tmp_path, capsy
 
 
 def test_realtime_sim_on_a_simulated_bus_gets_a_rate_and_stale_budget_the_host_can_carry():
-    from amber_hil.loop.preflight import sim_realtime_rate, sim_realtime_stale_budget
+    from amber_hil.loop.preflight import sim_realtime_feedback_fraction, sim_realtime_rate, sim_realtime_stale_budget
 
     rate, note = sim_realtime_rate(1000.0, "udp_multicast")
     assert rate == 250.0 and "--rate" in note and "1000" in note
     assert sim_realtime_rate(1000.0, "socketcan") == (1000.0, None)  # the robot PC / vcan keep the file's rate
     assert sim_realtime_rate(100.0, "virtual") == (100.0, None)
     cycles, note = sim_realtime_stale_budget(5, 200.0, "virtual", explicit=False)
-    assert cycles == 10 and "50 ms" in note and "stale_budget_cycles" in note
-    assert sim_realtime_stale_budget(5, 1000.0, "udp_multicast", explicit=False)[0] == 50
+    assert cycles == 20 and "100 ms" in note and "stale_budget_cycles" in note
+    assert sim_realtime_stale_budget(5, 1000.0, "udp_multicast", explicit=False)[0] == 100
     assert sim_realtime_stale_budget(5, 1000.0, "socketcan", explicit=False) == (5, None)
     assert sim_realtime_stale_budget(5, 1000.0, "virtual", explicit=True) == (5, None)  # the file's choice wins
     assert sim_realtime_stale_budget(20, 100.0, "virtual", explicit=False) == (20, None)
+    fraction, note = sim_realtime_feedback_fraction(0.5, "udp_multicast", explicit=False)
+    assert fraction == 0.7 and "feedback_fraction" in note and "0.5" in note
+    assert sim_realtime_feedback_fraction(0.5, "socketcan", explicit=False) == (0.5, None)
+    assert sim_realtime_feedback_fraction(0.5, "virtual", explicit=True) == (0.5, None)  # the file's choice wins
+    assert sim_realtime_feedback_fraction(0.8, "virtual", explicit=False) == (0.8, None)

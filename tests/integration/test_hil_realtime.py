@@ -298,11 +298,17 @@ def test_realtime_hold_with_the_default_robot_file_completes(tmp_path):
     )
     banner = r.stderr.splitlines()[0]
     assert "realtime at 250 Hz" in banner and "not the robot file's 1000 Hz" in banner, banner
-    assert "stale-feedback budget 13 cycles (50 ms)" in banner, banner
+    assert "stale-feedback budget 25 cycles (100 ms)" in banner, banner
+    assert "feedback window 0.7 of the period" in banner, banner
     # Pinning and SCHED_FIFO are read back from the kernel; as root (this machine) they must all hold.
     if os.geteuid() == 0 and len(os.sched_getaffinity(0)) >= 2:
         assert "loop thread real-time: SCHED_FIFO 80, mlockall, CPU " in r.stderr, r.stderr[:3000]
         assert "real-time: SCHED_FIFO 70, mlockall, CPU " in r.stderr and "not applied" not in r.stderr, r.stderr[:3000]
     s = json.loads(summary.read_text())
-    assert r.returncode == 0, (s["faults"], r.stderr[-2000:])
+    # On failure, what the loop and the plant saw (a fault here has so far been timing: say which).
+    seen = {k: s.get(k) for k in ("faults", "loop", "modes")} | {
+        "can": {k: v for k, v in s["can"].items() if k != "load_pct"},
+        "plant": {k: (s["plant"] or {}).get(k) for k in ("late_periods", "step_us_p50", "step_us_p99", "can")},
+    }
+    assert r.returncode == 0, (seen, r.stderr[-2000:])
     assert s["rate_hz"] == 250.0 and s["stopped_by"] == "completed" and s["quick_stop_confirmed"] is True
