@@ -173,7 +173,11 @@ class ActuatorBus:
         buses: Mapping[str, can.BusABC],
         clock: Callable[[], float] = time.monotonic,
         send_timeout_s: float = 0.001,
+        served_frames: bool = False,
     ) -> None:
+        """`served_frames`: honour the lockstep plant's served frame (drivers.lockstep), which closes a
+        cycle early. Only for the simulated plant in lockstep: on a robot, 0x7E8 is a stranger's frame
+        (counted unknown), else anyone on the bus could cut the feedback window short."""
         missing = [c.name for c in cfg.channels if c.name not in buses]
         if missing:
             raise ValueError(f"no open bus for channel(s) {', '.join(missing)}")
@@ -267,8 +271,9 @@ class ActuatorBus:
         self._sync_channels = tuple(k for k in range(len(self.channel_names)) if self._has_sync[k])
         self._served_missing = 0  # SYNC channels not yet served this cycle
         self._served = [False] * len(self.channel_names)
-        for k in self._sync_channels:
-            self._tables[k][lockstep.SERVED_ID] = (_SERVED, None, 0)
+        if served_frames:
+            for k in self._sync_channels:
+                self._tables[k][lockstep.SERVED_ID] = (_SERVED, None, 0)
         self.cycles = CycleCounters()
         self._fds = None
         if len(self._buses) > 1:

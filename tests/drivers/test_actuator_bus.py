@@ -28,7 +28,7 @@ _ns = itertools.count()
 COUNTS = 39113.9188
 
 
-def make(fd=True, mit_right_ankle=False):
+def make(fd=True, mit_right_ankle=False, served_frames=True):
     raw = copy.deepcopy(RAW)
     for c in raw["can"]["channels"]:
         c["interface"] = "virtual"
@@ -46,7 +46,7 @@ def make(fd=True, mit_right_ankle=False):
 
     dev = Responder(cfg, ns)
     buses = open_buses(cfg, "virtual", ns)
-    master = ActuatorBus(cfg, buses)
+    master = ActuatorBus(cfg, buses, served_frames=served_frames)
     return cfg, master, dev, buses
 
 
@@ -511,3 +511,19 @@ def test_a_spinning_master_takes_answers_that_come_later_and_closes_at_the_deadl
     fb = master.collect(time.monotonic() + 0.02)
     assert fb.fresh.tolist() == [True, True, False, True, True, True] and fb.stale_cycles[2] == 1
     assert master.cycles.deadline == 1
+
+
+def test_a_master_of_the_robot_ignores_served_frames_and_counts_them_unknown(rig):
+    """Only a master of the lockstep plant honours 0x7E8: on the robot anyone could send it to cut the
+    feedback window short, turning a late frame into a lost one."""
+    cfg, master, dev = _enabled(rig, served_frames=False)
+    unknown_before = sum(c.unknown for c in master.counters.values())
+    dev.silent = {4}
+    master.send_sync()
+    dev.service()
+    _served(dev, master)
+    fb = master.collect(time.monotonic() + 0.05)
+    assert fb.fresh.tolist() == [True, True, True, True, False, True]
+    assert master.cycles.served_short == 0 and master.cycles.deadline == 1  # the window ran to its end
+    assert {n: c.served for n, c in master.counters.items()} == {"can0": 0, "can1": 0}
+    assert sum(c.unknown for c in master.counters.values()) == unknown_before + 2

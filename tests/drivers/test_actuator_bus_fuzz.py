@@ -279,7 +279,7 @@ def _fuzz_master(fd: bool, data) -> None:
     master_buses = open_buses(cfg, "virtual", ns)
     wire = open_buses(cfg, "virtual", ns)
     clock = Clock()
-    master = ActuatorBus(cfg, master_buses, clock=clock)
+    master = ActuatorBus(cfg, master_buses, clock=clock, served_frames=True)
     oracle = Oracle(cfg)
     n = len(cfg.drives)
     rng = np.random.default_rng(data.draw(st.integers(0, 2**32 - 1)))

@@ -59,7 +59,7 @@ class Rig:
             c.name: open_bus(dataclasses.replace(c, name=links[c.name]), interface) for c in self.cfg.channels
         }
         self.plant = PlantProcess(self.robot, self.cfg, self.plant_buses, mode="lockstep", seed=3, **plant_kwargs)
-        self.master = ActuatorBus(self.cfg, self.master_buses)
+        self.master = ActuatorBus(self.cfg, self.master_buses, served_frames=True)
         self.squat = self.robot.squat_configuration()[3:].copy()
         self.zeros = np.zeros(len(self.squat))
         self.plant.start()
