@@ -76,7 +76,8 @@ def build_parts(
     from amber_hil.controller.smoothing import SetpointSmoother
     from amber_hil.drivers.actuator_bus import ActuatorBus
     from amber_hil.drivers.bus import open_buses
-    from amber_hil.loop.behaviour import Behaviour, HoldBehaviour, LimpBehaviour, Moves, WalkBehaviour
+    from amber_hil.loop.behaviour import Behaviour, HoldBehaviour, LimpBehaviour, WalkBehaviour
+    from amber_hil.loop.joint_moves import Moves
 
     robot = app.robot
     smoother = SetpointSmoother(app.smoothing, app.period_s)

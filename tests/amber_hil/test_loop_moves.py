@@ -6,7 +6,7 @@ import pytest
 from amber_hil.config import load_app_config
 from amber_hil.controller.smoothing import SetpointSmoother
 from amber_hil.controller.types import RobotState, Setpoints
-from amber_hil.loop.behaviour import Moves, blend_move
+from amber_hil.loop.joint_moves import Moves, blend_move
 
 
 @pytest.mark.parametrize("blend_s", [0.05, 0.1, 0.5])
