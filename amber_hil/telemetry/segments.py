@@ -1,10 +1,10 @@
 """The .rrd side of a recording: a folder of closed segments, so a killed run keeps all but its last moments.
 
 An .rrd file is readable (`rerun rrd verify`) only once its footer is written, which a SIGKILL never
-allows. So the recording is written as a sequence of files `DIR/0000.rrd`, `DIR/0001.rrd`, ...: each
-segment is its own `RecordingStream` on the run's one recording id, holds the static data (the URDF,
-series styles, state colours, the blueprint) so it opens alone, is written as `NNNN.rrd.part` and
-renamed to `NNNN.rrd` once its footer is on disk. The telemetry thread closes a segment every
+allows. So the recording is written as a sequence of files `DIR/0000.rrd`, `DIR/0001.rrd`, ...: one
+`RecordingStream` whose file sink is replaced at each rotation; each segment holds the static data
+(the URDF, series styles, state colours, the blueprint) so it opens alone, is written as
+`NNNN.rrd.part` and renamed to `NNNN.rrd` once its footer is on disk. The telemetry thread closes a segment every
 `segment_s` of wall time; a hard kill loses the open `.part` file only (docs/telemetry.md,
 "Crash safety"). `rerun DIR/*.rrd` opens the whole run as one recording.
 """
@@ -74,16 +74,23 @@ class SegmentedRecording:
     def open(self) -> None:
         check_folder(self.folder)
         self.folder.mkdir(parents=True, exist_ok=True)
+        # One stream for the whole recording; a segment is a sink. A RecordingStream per segment
+        # would leave two native threads behind for each (rerun 0.27: they outlive disconnect and
+        # the Python object), thousands in an hour's run.
+        self.stream = rr.RecordingStream(self.application_id, recording_id=self.recording_id)
         self._open_next()
 
     def _open_next(self) -> None:
+        """Point the stream at the next segment's file (finishing the previous one) and re-send the
+        static data there, so the segment opens alone."""
+        rec = self.stream
+        if rec is None:
+            raise RuntimeError("the recording is closed")
         part = self.folder / f"{self._index:04d}.rrd{PART_SUFFIX}"
         self._pause()
-        rec = rr.RecordingStream(self.application_id, recording_id=self.recording_id)
-        self._pause()
-        rec.set_sinks(rr.FileSink(str(part)))
+        rec.set_sinks(rr.FileSink(str(part)))  # drops the previous file sink: its footer is written
         self._on_open(rec)
-        self.stream, self._part = rec, part
+        self._part = part
         self._opened_at = time.monotonic()
         self._index += 1
         self.written = False
@@ -93,8 +100,18 @@ class SegmentedRecording:
         return self.written and time.monotonic() - self._opened_at >= self.segment_s
 
     def rotate(self) -> None:
-        self._close_current()
+        rec, previous = self.stream, self._part
+        if rec is None or previous is None:
+            return
+        self._pause()
+        rec.flush()  # everything logged so far into the segment that is closing
         self._open_next()
+        self._finish(previous)
+
+    def _finish(self, part: Path) -> None:
+        final = part.with_name(part.name[: -len(PART_SUFFIX)])
+        os.replace(part, final)
+        self.closed.append(final)
 
     def _close_current(self) -> None:
         rec, part = self.stream, self._part
@@ -105,9 +122,7 @@ class SegmentedRecording:
         rec.flush()
         self._pause()
         rec.disconnect()  # writes the footer and closes the file
-        final = part.with_name(part.name[: -len(PART_SUFFIX)])
-        os.replace(part, final)
-        self.closed.append(final)
+        self._finish(part)
 
     def close(self) -> list[Path]:
         """Close the open segment; returns every closed segment."""

@@ -357,3 +357,33 @@ def test_an_absent_viewer_does_not_break_the_run_or_the_file(robot, tmp_path):
     assert "flush to the viewer failed" in stats.error
     assert verify(path).returncode == 0
     assert temporal_rows(path)["qp/status"] == 200
+
+
+def test_segment_rotations_do_not_leave_threads_behind(tmp_path):
+    """Every rotation finishes a segment file; none leaves native threads behind (a RecordingStream per
+    segment would leave two each: a long run's recording would grow the process by thousands)."""
+    import os
+
+    import rerun as rr
+
+    from amber_hil.telemetry.rrd import verify
+    from amber_hil.telemetry.segments import SegmentedRecording
+
+    def threads() -> int:
+        return len(os.listdir("/proc/self/task"))
+
+    rec = SegmentedRecording(
+        tmp_path / "r", "amber_hil", "test", 1e-3, lambda s: s.log("note", rr.TextLog("hi"), static=True)
+    )
+    rec.open()
+    rec.stream.log("x", rr.Scalars([0.0]))
+    rec.rotate()  # the first rotation may start what the stream needs once
+    before = threads()
+    for k in range(20):
+        rec.stream.log("x", rr.Scalars([float(k)]))
+        rec.rotate()
+    grown = threads() - before
+    files = rec.close()
+    assert grown <= 2, f"{grown} threads more after 20 rotations"
+    assert len(files) == 22
+    assert verify(tmp_path / "r").returncode == 0
