@@ -59,3 +59,44 @@ def default_blueprint(joint_names: Sequence[str], torso_path: str) -> rrb.Bluepr
         rrb.TimePanel(state="collapsed", timeline="sim_time"),
         auto_views=False,
     )
+
+
+class BlueprintSender:
+    """Sends one layout to many streams (the recording's segments, a live viewer) through one
+    blueprint stream of its own.
+
+    `RecordingStream.send_blueprint` builds a new blueprint stream on every call, and rerun 0.41
+    leaves two native threads behind for each (after the stream is gone); a segment every 0.5 s
+    would grow a long run by thousands. This does what `rerun.sinks.send_blueprint` does with one
+    stream: a fresh memory sink, the layout logged into it, its storage sent. It uses rerun's
+    internals (`bindings.new_blueprint`, `Blueprint._log_to_stream`, `bindings.send_blueprint`;
+    pyproject pins rerun-sdk < 0.42); where they are missing it falls back to `send_blueprint`.
+    """
+
+    def __init__(self, application_id: str, blueprint: rrb.Blueprint) -> None:
+        self.blueprint = blueprint
+        self._stream = None
+        try:
+            from rerun import bindings
+            from rerun.recording_stream import RecordingStream
+
+            self._bindings = bindings
+            self._stream = RecordingStream._from_native(
+                bindings.new_blueprint(
+                    application_id=application_id, make_default=False, make_thread_default=False, default_enabled=True
+                )
+            )
+        except (ImportError, AttributeError, TypeError):
+            self._stream = None
+
+    def send(self, rec) -> None:
+        """The layout into `rec` (made active and default for its application)."""
+        s = self._stream
+        if s is None or not hasattr(self.blueprint, "_log_to_stream"):
+            rec.send_blueprint(self.blueprint, make_active=True, make_default=True)
+            return
+        memory = s.memory_recording()  # a new sink first: what is logged next is this send's alone
+        s.set_time("blueprint", sequence=0)
+        self.blueprint._log_to_stream(s)
+        s.flush()
+        self._bindings.send_blueprint(memory.storage, True, True, recording=rec.to_native())

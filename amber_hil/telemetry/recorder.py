@@ -26,7 +26,7 @@ import rerun as rr
 
 from amber_hil.robot.description import RobotDescription
 from amber_hil.telemetry import states
-from amber_hil.telemetry.blueprint import default_blueprint
+from amber_hil.telemetry.blueprint import BlueprintSender, default_blueprint
 from amber_hil.telemetry.quiet import AlwaysOpen, TelemetryGate
 from amber_hil.telemetry.ring import TelemetryBuffer
 from amber_hil.telemetry.robot3d import WORLD_FRAME, WORLD_PATH, RobotPose
@@ -194,6 +194,7 @@ class TelemetryRecorder:
         self.stats = TelemetryStats()
         self.pose = RobotPose(robot)
         self.blueprint = default_blueprint(robot.joint_names, self.pose.torso_path)
+        self._blueprint_sender = BlueprintSender(application_id, self.blueprint)
         self._events: collections.deque[tuple[float, str, str]] = collections.deque()
         self._static: list[tuple[str, tuple]] | None = None
         self._file: SegmentedRecording | None = None
@@ -477,7 +478,7 @@ class TelemetryRecorder:
         wait()
         self.pose.log_static(rec)
         wait()
-        rec.send_blueprint(self.blueprint, make_active=True, make_default=True)
+        self._blueprint_sender.send(rec)
 
     def _static_entities(self) -> list[tuple[str, tuple]]:
         out: list[tuple[str, tuple]] = []

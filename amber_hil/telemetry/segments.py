@@ -75,7 +75,7 @@ class SegmentedRecording:
         check_folder(self.folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         # One stream for the whole recording; a segment is a sink. A RecordingStream per segment
-        # would leave two native threads behind for each (rerun 0.27: they outlive disconnect and
+        # would leave two native threads behind for each (rerun 0.41: they outlive disconnect and
         # the Python object), thousands in an hour's run.
         self.stream = rr.RecordingStream(self.application_id, recording_id=self.recording_id)
         self._open_next()

@@ -359,31 +359,32 @@ def test_an_absent_viewer_does_not_break_the_run_or_the_file(robot, tmp_path):
     assert temporal_rows(path)["qp/status"] == 200
 
 
-def test_segment_rotations_do_not_leave_threads_behind(tmp_path):
-    """Every rotation finishes a segment file; none leaves native threads behind (a RecordingStream per
-    segment would leave two each: a long run's recording would grow the process by thousands)."""
+def test_segment_rotations_do_not_leave_threads_behind(robot, tmp_path):
+    """Every rotation finishes a segment file with the layout in it; none leaves native threads
+    behind (a RecordingStream, or rerun's send_blueprint, per segment would leave two each: a long
+    run's recording would grow the process by thousands)."""
     import os
-
-    import rerun as rr
-
-    from amber_hil.telemetry.rrd import verify
-    from amber_hil.telemetry.segments import SegmentedRecording
 
     def threads() -> int:
         return len(os.listdir("/proc/self/task"))
 
-    rec = SegmentedRecording(
-        tmp_path / "r", "amber_hil", "test", 1e-3, lambda s: s.log("note", rr.TextLog("hi"), static=True)
+    path = tmp_path / "run"
+    rec = TelemetryRecorder(
+        robot, TelemetrySinks(rrd=path), TelemetryConfig(block_rows=50, segment_s=0.02, max_latency_s=0.01)
     )
-    rec.open()
-    rec.stream.log("x", rr.Scalars([0.0]))
-    rec.rotate()  # the first rotation may start what the stream needs once
+    snap = rec.new_snapshot()
+    q0 = robot.squat_configuration()
     before = threads()
-    for k in range(20):
-        rec.stream.log("x", rr.Scalars([float(k)]))
-        rec.rotate()
+    rec.start()
+    for k in range(1200):
+        fill(snap, k, q0)
+        rec.record(snap)
+        if k % 100 == 99:
+            time.sleep(0.1)  # the telemetry thread drains and rotates
+    stats = rec.close()
     grown = threads() - before
-    files = rec.close()
-    assert grown <= 2, f"{grown} threads more after 20 rotations"
-    assert len(files) == 22
-    assert verify(tmp_path / "r").returncode == 0
+    assert len(stats.segments) >= 6
+    assert grown <= 8, f"{grown} threads more after {len(stats.segments)} segments"
+    assert verify(path).returncode == 0
+    for entities in blueprint_entities(path):
+        assert "/viewport" in entities
