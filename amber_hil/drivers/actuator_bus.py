@@ -174,19 +174,20 @@ class ActuatorBus:
         clock: Callable[[], float] = time.monotonic,
         send_timeout_s: float = 0.001,
         served_frames: bool = False,
+        spin_wait: bool = False,
     ) -> None:
         """`served_frames`: honour the lockstep plant's served frame (drivers.lockstep), which closes a
         cycle early. Only for the simulated plant in lockstep: on a robot, 0x7E8 is a stranger's frame
-        (counted unknown), else anyone on the bus could cut the feedback window short."""
+        (counted unknown), else anyone on the bus could cut the feedback window short.
+        `spin_wait`: busy-poll for the feedback instead of blocking; only for a loop on a CPU of its
+        own (it would starve whatever shares that CPU, a plant thread above all)."""
         missing = [c.name for c in cfg.channels if c.name not in buses]
         if missing:
             raise ValueError(f"no open bus for channel(s) {', '.join(missing)}")
         self.cfg = cfg
         self.clock = clock
         self.send_timeout_s = send_timeout_s
-        # Busy-poll for the feedback instead of blocking (only for a loop on a CPU of its own: it
-        # would starve whatever shares that CPU, a plant thread above all).
-        self.spin_wait = False
+        self.spin_wait = spin_wait
         self.channel_names = tuple(c.name for c in cfg.channels)
         self._buses = tuple(buses[n] for n in self.channel_names)
         self.counters = {n: ChannelCounters() for n in self.channel_names}

@@ -140,8 +140,12 @@ def build_parts(
             candump = CandumpWriter(options.candump, max_bytes=0 if max_mb is None else int(max_mb * 1e6))
             io_buses = candump.wrap(buses)
         # The served frame is the lockstep plant's (docs/plant.md, "Clock modes"), never a robot's.
-        bus = ActuatorBus(app.can, io_buses, served_frames=options.plant and options.mode == "lockstep")
-        bus.spin_wait = _spins(options, app, interface)
+        bus = ActuatorBus(
+            app.can,
+            io_buses,
+            served_frames=options.plant and options.mode == "lockstep",
+            spin_wait=_spins(options, app, interface),
+        )
         from amber_hil.drivers.drive_lifecycle import DriveLifecycle
         from amber_hil.drivers.drive_objects import drive_parameters
         from amber_hil.loop.observer import Observer
