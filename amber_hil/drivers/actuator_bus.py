@@ -9,8 +9,11 @@ CiA 402 goal, MIT commands whose replies are collected in the next cycle). No th
 per frame beyond python-can's own; a malformed or unknown frame never raises, it is counted.
 
 Feedback is checked before it is used (docs/drives.md, "Frames the master checks": `bad_statusword`,
-`position_jump`, `duplicate`); a rejected frame leaves the window open. A frame this master did not
-send (NMT, SYNC, drive command) sets `intrusion`; every EMCY is counted and kept in `emcy_log`.
+`position_jump`, `duplicate`); a rejected frame leaves the window open. A drive's complete answer that
+came after its window closed (counted `late`) stands in for the next cycle's if that one brings no
+frame of the drive: one period old, carried forward one period at its own velocity (`late_samples`).
+A frame this master did not send (NMT, SYNC, drive command) sets `intrusion`; every EMCY is counted
+and kept in `emcy_log`.
 """
 
 from __future__ import annotations
@@ -56,7 +59,9 @@ class ChannelCounters:
     `feedback`: frames taken (TPDOs, IMU, MIT replies), `heartbeat`: heartbeats. Every received frame
     that is not an error frame is in exactly one of these counters and `unknown`, `bad_length`,
     `late`, `echo`; the lockstep plant's served frames (drivers.lockstep) are the simulator's, not
-    the robot's traffic: counted apart in `served` / `served_stale`, not in `frames_rx`."""
+    the robot's traffic: counted apart in `served` / `served_stale`, not in `frames_rx`.
+    `late_samples` counts samples, not frames: cycles whose feedback of a drive was its late answer to
+    the SYNC before (module docstring)."""
 
     frames_tx: int = 0
     frames_rx: int = 0
@@ -78,6 +83,7 @@ class ChannelCounters:
     rx_errors: int = 0
     served: int = 0  # lockstep served frames of the latest cycle (drivers.lockstep; not in frames_rx)
     served_stale: int = 0  # served frames of an older cycle (the plant was later than the deadline)
+    late_samples: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -117,6 +123,10 @@ class _Drive:
         "received",
         "window",
         "complete_at",
+        "late_rx",
+        "late",
+        "late_at",
+        "late_ready",
         "state",
         "goal",
         "previous_cw",
@@ -141,6 +151,7 @@ class _Drive:
             self.scaling = mit.MitScaling.from_drive(cfg)
             self.full = 1
         self.rx = cia402.PdoValues()  # the accepted feedback (only checked values land here)
+        self.late_rx = cia402.PdoValues()  # the parts of an answer that came after the window closed
         self.tx = cia402.PdoValues()
         self.word_part = self.position_part = -1
         self.jump_counts_per_s = self.slack_counts = 0.0
@@ -156,6 +167,9 @@ class _Drive:
         self.received = 0
         self.window = False
         self.complete_at = float("nan")
+        self.late = 0  # parts in late_rx, since the window closed
+        self.late_at = float("nan")
+        self.late_ready = False  # late_rx holds a whole answer to the SYNC before this window's
         self.state = State.UNKNOWN
         self.goal = State.SWITCH_ON_DISABLED
         self.previous_cw = 0
@@ -472,6 +486,8 @@ class ActuatorBus:
         if not d.window:
             d.window = True
             d.received = 0
+            d.late_ready = d.late == d.full and d.cia
+            d.late = 0
             self._pending += 1
             if not d.cia:
                 self._mit_pending += 1
@@ -500,9 +516,25 @@ class ActuatorBus:
                     fb.torque[i] = s.motor_to_torque(d.mit_t)
                     fb.statusword[i] = cia402.encode_statusword(d.state) if d.state is not State.UNKNOWN else 0
                 fb.state[i] = d.state
+            elif d.late_ready and d.received == 0:
+                # Its answer to the SYNC before came after that window closed and none to this one
+                # (yet): a real measurement one period old beats a prediction from two periods ago.
+                r, s = d.late_rx, d.scaling
+                fb.fresh[i] = True
+                fb.stale_cycles[i] = 0
+                fb.stamp[i] = d.late_at
+                velocity = s.counts_to_velocity(r.velocity)
+                fb.position[i] = s.counts_to_position(r.position) + velocity * self._period
+                fb.velocity[i] = velocity
+                fb.torque[i] = s.permille_to_torque(r.torque)
+                fb.statusword[i] = r.word
+                d.state = cia402.decode_statusword(r.word)
+                fb.state[i] = d.state
+                self._counters[d.channel].late_samples += 1
             else:
                 fb.fresh[i] = False
                 fb.stale_cycles[i] += 1
+            d.late_ready = False
             d.window = False
         if self._imu is not None:
             fb.imu_fresh = self._imu_window and self._imu_done
@@ -581,6 +613,8 @@ class ActuatorBus:
                 c.bad_length += 1
             elif not d.window:
                 c.late += 1
+                if d.cia:
+                    self._take_late_tpdo(d, part, data)
             elif d.received & (1 << part):
                 c.duplicate += 1  # the cycle's first frame stays
             else:
@@ -729,6 +763,25 @@ class ActuatorBus:
         if d.received == d.full:
             d.complete_at = now
             self._pending -= 1
+
+    def _take_late_tpdo(self, d: _Drive, part: int, data) -> None:
+        """Keep a TPDO that came after its window closed, checked as `_take_tpdo` checks, against the
+        last accepted values (a late frame never becomes the reference the next window is checked by)."""
+        if d.late & (1 << part):
+            return  # the first stays, as in a window
+        late = d.late_rx
+        d.frames.decode_tpdo(part, data, late)
+        if part == d.word_part and not _STATE_CODED[late.word & 0x7F]:
+            return
+        now = self.clock()
+        if part == d.position_part and d.have_position:
+            dt = (self.feedback.cycle - d.position_cycle) * self._period
+            waited = now - d.position_time
+            if abs(late.position - d.rx.position) > d.jump_counts_per_s * max(waited, dt) + d.slack_counts:
+                return
+        d.late |= 1 << part
+        if d.late == d.full:
+            d.late_at = now
 
     def report(self) -> str:
         """One line per channel of counters (for logs and the end-of-run summary)."""

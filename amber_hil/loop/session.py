@@ -68,7 +68,7 @@ def _can_summary(
     )
     total = {
         k: sum(c[k] for c in counters.values())
-        for k in ("frames_tx", "frames_rx", "unknown", "bad_length", "late", "echo", *checked)
+        for k in ("frames_tx", "frames_rx", "unknown", "bad_length", "late", "late_samples", "echo", *checked)
     }
     loads = {load.channel.name: round(load.load_pct, 2) for load in layout_load(app.can)}
     out = {
@@ -76,6 +76,8 @@ def _can_summary(
         # Feedback windows (drive x cycle) that did not complete by their deadline: lost or late frames.
         "lost": summary.timing.stale_drive_samples,
         "late": total["late"],
+        # Of those, the drive x cycles whose feedback was the drive's late answer to the SYNC before.
+        "late_samples": total["late_samples"],
         "load_pct": loads,
         "load_note": "worst-case load of the configured layout (drivers.budget), not measured on this transport",
         # How each cycle's feedback window closed: complete, by the lockstep plant's served frames

@@ -329,7 +329,10 @@ def format_table(s: dict[str, Any]) -> str:
         ("ruckig filter", _filter_text(s)),
         ("can frames tx / rx / lost", f"{_fmt(can['frames_tx'])} / {_fmt(can['frames_rx'])} / {_fmt(can['lost'])}"),
         ("can unknown / bad length", f"{_fmt(can['unknown'])} / {_fmt(can['bad_length'])}"),
-        ("can duplicate / late", f"{_fmt(can.get('duplicate'))} / {_fmt(can.get('late'))}"),
+        (
+            "can duplicate / late / used late",
+            f"{_fmt(can.get('duplicate'))} / {_fmt(can.get('late'))} / {_fmt(can.get('late_samples'))}",
+        ),
         (
             "can bad statusword / position jump",
             f"{_fmt(can.get('bad_statusword'))} / {_fmt(can.get('position_jump'))}",

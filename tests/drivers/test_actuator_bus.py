@@ -134,6 +134,46 @@ def test_stale_drive_marked_and_late_frame_counted(rig):
     assert fb.position[4] != before
 
 
+def test_late_answer_stands_in_for_a_cycle_without_one(rig):
+    """A drive that answered SYNC k after the window closed and sends nothing for SYNC k + 1: its late
+    answer, carried one period forward at its own velocity, is cycle k + 1's feedback (fresh, not
+    stale); a cycle with neither is stale; a late answer whose position jumps is never used."""
+    cfg, master, dev, _ = rig()
+    master.enable()
+    dev.service()
+    for _ in range(4):
+        cycle(master, dev)
+    assert master.all_enabled
+    e = dev.drives[4]
+    s = cia402.Cia402Scaling.from_drive(cfg.drives[4])
+    dev.silent = {4}
+    fb = cycle(master, dev, wait_s=0.002)
+    assert not fb.fresh[4] and fb.stale_cycles[4] == 1
+    # The answer to that SYNC comes after its window: 40 counts further on, moving at 20,000 counts/s.
+    late = e["pos"] + 40
+    for m in e["frames"].tpdo_messages(cia402.PdoValues(e["sm"].statusword(), late, 20000, 0)):
+        dev.send("can1", m)
+    fb = cycle(master, dev, wait_s=0.002)  # and nothing for this SYNC (its setpoints move e["pos"])
+    c = master.counters["can1"]
+    assert c.late >= 1 and c.late_samples == 1
+    assert fb.fresh[4] and fb.stale_cycles[4] == 0
+    period = 1.0 / cfg.rate_hz
+    assert fb.position[4] == pytest.approx(s.counts_to_position(late) + s.counts_to_velocity(20000) * period)
+    assert fb.velocity[4] == pytest.approx(s.counts_to_velocity(20000))
+    # Nothing in time and nothing late: stale again, the late answer is not used twice.
+    fb = cycle(master, dev, wait_s=0.002)
+    assert not fb.fresh[4] and fb.stale_cycles[4] == 1 and c.late_samples == 1
+    # A late answer 1 rad away from the last accepted position is not a measurement: stale.
+    for m in e["frames"].tpdo_messages(cia402.PdoValues(e["sm"].statusword(), e["pos"] + int(COUNTS), 0, 0)):
+        dev.send("can1", m)
+    fb = cycle(master, dev, wait_s=0.002)
+    assert not fb.fresh[4] and fb.stale_cycles[4] == 2 and c.late_samples == 1
+    # The drive speaks again in its window: fresh, from its own frames.
+    dev.silent = set()
+    fb = cycle(master, dev)
+    assert fb.fresh[4] and fb.stale_cycles[4] == 0 and c.late_samples == 1
+
+
 def test_unknown_and_bad_length_counted_never_raised(rig):
     cfg, master, dev, _ = rig()
     master.enable()

@@ -104,19 +104,31 @@ class Oracle:
         self.cycle = 0
         self.fresh = [False] * n
         self.values = [None] * n  # the accepted (word, position, velocity, torque) of the last complete cycle
+        self.late = [False] * n  # that cycle's feedback was the drive's late answer to the SYNC before
+        # A drive's answer after its window: the plausible parts, and whether they made a whole one
+        # when the next window opened (the master uses it if that window brings nothing of the drive).
+        self.late_parts = [dict() for _ in range(n)]
+        self.late_filled = [0] * n
+        self.late_ready = [False] * n
 
     def open(self) -> None:
         self.window = True
         self.filled = [0] * len(self.filled)
         self.imu_done = False
+        for i, layout in self.layout.items():
+            self.late_ready[i] = self.late_filled[i] == (1 << len(layout.tpdo)) - 1
+            self.late_filled[i] = 0
 
     def close(self) -> None:
         for i, layout in self.layout.items():
             full = (1 << len(layout.tpdo)) - 1
             self.fresh[i] = self.filled[i] == full
-            if self.fresh[i]:
-                a = self.accepted[i]
+            self.late[i] = not self.fresh[i] and self.late_ready[i] and self.filled[i] == 0
+            if self.fresh[i] or self.late[i]:
+                a = self.accepted[i] if self.fresh[i] else self.late_parts[i]
                 self.values[i] = (a["word"], a["position"], a["velocity"], a["torque"])
+                self.fresh[i] = True
+            self.late_ready[i] = False
         self.window = False
         self.cycle += 1
 
@@ -164,25 +176,38 @@ class Oracle:
         if len(data) != frame.size:
             return "bad_length"
         if not self.window:
+            if not self.late_filled[i] & (1 << part) and self._plausible(i, values := self._values(frame, data), now):
+                self.late_parts[i].update(values)
+                self.late_filled[i] |= 1 << part
             return "late"
         if self.filled[i] & (1 << part):
             return "duplicate"
-        values = dict(zip((_slot(f) for f in frame.fields), frame.struct.unpack(data)))
+        values = self._values(frame, data)
         if "word" in values and not statusword_has_a_state(values["word"]):
             return "bad_statusword"
         if "position" in values:
-            ref = self.ref[i]
-            if ref is not None:
-                position, cycle, t = ref
-                dt = (self.cycle - cycle) * self.period
-                waited = now - t
-                allowed = self.jump_rate[i] * (waited if waited > dt else dt) + self.slack[i]
-                if abs(values["position"] - position) > allowed:
-                    return "position_jump"
+            if not self._plausible(i, values, now):
+                return "position_jump"
             self.ref[i] = (values["position"], self.cycle, now)
         self.accepted[i].update(values)
         self.filled[i] |= 1 << part
         return "feedback"
+
+    @staticmethod
+    def _values(frame, data: bytes) -> dict[str, int]:
+        return dict(zip((_slot(f) for f in frame.fields), frame.struct.unpack(data)))
+
+    def _plausible(self, i: int, values: dict[str, int], now: float) -> bool:
+        """The master's checks of a TPDO's statusword and position (against the last accepted one)."""
+        if "word" in values and not statusword_has_a_state(values["word"]):
+            return False
+        ref = self.ref[i]
+        if "position" not in values or ref is None:
+            return True
+        position, cycle, t = ref
+        dt = (self.cycle - cycle) * self.period
+        waited = now - t
+        return abs(values["position"] - position) <= self.jump_rate[i] * (waited if waited > dt else dt) + self.slack[i]
 
 
 def _slot(f: cia402.PdoField) -> str:
@@ -333,7 +358,9 @@ def _fuzz_master(fd: bool, data) -> None:
                     word, counts, velocity, torque = oracle.values[i]
                     s = cia402.Cia402Scaling.from_drive(cfg.drives[i])
                     assert int(fb.statusword[i]) == word and statusword_has_a_state(word)
-                    assert fb.position[i] == s.counts_to_position(counts)
+                    # a late answer is carried one period forward at its own velocity
+                    ahead = s.counts_to_velocity(velocity) * oracle.period if oracle.late[i] else 0.0
+                    assert fb.position[i] == s.counts_to_position(counts) + ahead
                     assert fb.velocity[i] == s.counts_to_velocity(velocity)
                     assert fb.torque[i] == s.permille_to_torque(torque)
         clock.t += oracle.period
