@@ -354,22 +354,32 @@ class PlantProcess:
             return
         now = time.perf_counter()
         self.held_wall_s = now - start
+        period = self.period
         # The period from SYNC k to k+1 is simulated half a period after SYNC k, so a SYNC never
         # waits behind a physics step: its answer (the state at SYNC k) is ready when it comes, and
         # the setpoints it commits act from SYNC k on, as a CiA 402 drive's synchronous RPDOs do.
-        deadline = now + SYNC_TO_STEP * self.period
+        # The step follows each period's SYNC as it came (a drive in cyclic synchronous mode locks
+        # its cycle to SYNC); a period without one, or a plant behind its steps, keeps the grid.
+        deadline = now + SYNC_TO_STEP * period
+        phased = True
         while not stop.is_set():
-            # Serve frames until this period's deadline, then simulate the period.
             while True:
-                remaining = deadline - time.perf_counter()
+                # Frames first, even with the step due: a waiting SYNC is answered before any step.
+                got, clocked = self._serve_waiting(until_first=False)
+                now = time.perf_counter()
+                if clocked and not phased:
+                    phased = True
+                    if now < deadline:
+                        deadline = now + SYNC_TO_STEP * period
+                remaining = deadline - now
                 if remaining <= 0:
                     break
-                got, _ = self._serve_waiting(until_first=False)
                 if not got:
                     self._wait_for_frames(min(remaining, _IDLE_WAIT_S))
             self._advance()
             self._housekeeping()
-            deadline += self.period
+            phased = False
+            deadline += period
             if time.perf_counter() > deadline:
                 self.late_periods += 1
             if self._finished():
