@@ -305,10 +305,22 @@ def test_realtime_hold_with_the_default_robot_file_completes(tmp_path):
         assert "loop thread real-time: SCHED_FIFO 80, mlockall, CPU " in r.stderr, r.stderr[:3000]
         assert "real-time: SCHED_FIFO 70, mlockall, CPU " in r.stderr and "not applied" not in r.stderr, r.stderr[:3000]
     s = json.loads(summary.read_text())
-    # On failure, what the loop and the plant saw (a fault here has so far been timing: say which).
-    seen = {k: s.get(k) for k in ("faults", "loop", "modes")} | {
-        "can": {k: v for k, v in s["can"].items() if k != "load_pct"},
-        "plant": {k: (s["plant"] or {}).get(k) for k in ("late_periods", "step_us_p50", "step_us_p99", "can")},
-    }
-    assert r.returncode == 0, (seen, r.stderr[-2000:])
+    # On failure, what the loop and the plant saw, short enough that pytest prints it whole (a fault
+    # here has so far been timing: say which frames were late or lost, on which channel).
+    loop, plant = s["loop"], s["plant"] or {}
+    seen = "; ".join(
+        [
+            f"faults {s['faults']}",
+            "loop " + " ".join(f"{k}={v}" for k, v in loop.items()),
+            "windows " + " ".join(f"{k}={v}" for k, v in s["can"]["feedback_windows"].items()),
+            *(
+                f"{name} rx={c['frames_rx']} feedback={c['feedback']} late={c['late']} "
+                f"late_samples={c['late_samples']} duplicate={c['duplicate']} rx_errors={c['rx_errors']}"
+                for name, c in s["can"]["channels"].items()
+            ),
+            "plant " + " ".join(f"{k}={plant.get(k)}" for k in ("late_periods", "step_us_p50", "step_us_p99")),
+            f"plant can {(plant.get('can') or {})}",
+        ]
+    )
+    assert r.returncode == 0, seen + "\n" + r.stderr[-1500:]
     assert s["rate_hz"] == 250.0 and s["stopped_by"] == "completed" and s["quick_stop_confirmed"] is True
