@@ -333,7 +333,17 @@ def test_connect_sink_streams_to_a_remote_viewer_server(robot, tmp_path):
             rec.record(snap)
         stats = rec.close()
         assert stats.error is None and stats.rows_logged == 300
-        time.sleep(0.5)
+        # The server writes what it receives as it comes: wait for it (not a fixed sleep, which a
+        # loaded machine outlasts), reading the file while it grows.
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                rows = entity_rows(saved) if saved.exists() else {}
+            except Exception:  # a chunk half written: read again
+                rows = {}
+            if rows.get("joints/right_ankle/torque/desired", 0) >= 300 or time.monotonic() > deadline:
+                break
+            time.sleep(0.2)
     finally:
         server.send_signal(signal.SIGINT)
         server.wait(20)
