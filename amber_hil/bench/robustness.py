@@ -5,7 +5,7 @@ with one change of the robot as built, for the unified and the sequential contro
 bisections find the largest push and mass error each survives. Walks run in `--jobs` worker
 processes here, or on the Dask cluster at `--cluster ADDRESS`.
 
---quick: the 13 cases marked quick (cases.quick_table), 4-step walks, no bisection: 26 walks. The
+--quick: the 14 cases marked quick (cases.quick_table), 4-step walks, no bisection: 28 walks. The
 full table: every case, 10-step walks, 4 bisection walks per search (10 searches per controller).
 --robustness-cases runs the rows named, without bisection unless --robustness-bisect is given.
 --robustness-suite unification: the cases where a limit binds (cases.unification_table; docs/paper.md

@@ -172,13 +172,12 @@ def table(timing: GaitTiming = PAPER_TIMING) -> list[Case]:
             (PlantChange("drives.imu_pitch_bias_rad", 0.01),),
             quick=True,
         ),
-        # Not in --quick: a lost frame stalls the lockstep plant (measured 159 s of wall time for 4.2 s
-        # simulated at 1 %), which alone would take a 4-step walk past the quick budget.
         Case(
             "loss_1pct",
             "frame loss 1 %",
             "link",
             (PlantChange("drives.tx_loss", 0.01), PlantChange("drives.rx_loss", 0.01)),
+            quick=True,
         ),
         Case(
             "loss_5pct",

@@ -68,7 +68,7 @@ def test_the_table_has_every_case_of_the_campaign_once():
     pushes = [c for c in table() if c.group == "push"]
     assert len(pushes) == 8 and sorted(c.push_ns for c in pushes) == [-PUSH_NS] * 4 + [PUSH_NS] * 4
     quick = quick_table()
-    assert {c.key for c in quick} < set(keys) and len(quick) == 13
+    assert {c.key for c in quick} < set(keys) and len(quick) == 14
 
 
 @pytest.mark.parametrize("case", table(), ids=lambda c: c.key)
