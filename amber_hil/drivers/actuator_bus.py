@@ -746,23 +746,26 @@ class ActuatorBus:
             return
         now = self.clock()
         if part == d.position_part:
-            cycle = self.feedback.cycle
-            if d.have_position:
-                dt = (cycle - d.position_cycle) * self._period
-                waited = now - d.position_time
-                if abs(rx.position - position) > d.jump_counts_per_s * (waited if waited > dt else dt) + d.slack_counts:
-                    c.position_jump += 1
-                    self.feedback.rejected[d.index] += 1
-                    rx.word, rx.position = word, position
-                    return
+            if d.have_position and self._jumps(d, rx.position, position, now):
+                c.position_jump += 1
+                self.feedback.rejected[d.index] += 1
+                rx.word, rx.position = word, position
+                return
             d.have_position = d.jump_counts_per_s > 0.0  # no speed bound given: never checked
-            d.position_cycle = cycle
+            d.position_cycle = self.feedback.cycle
             d.position_time = now
         c.feedback += 1
         d.received |= 1 << part
         if d.received == d.full:
             d.complete_at = now
             self._pending -= 1
+
+    def _jumps(self, d: _Drive, position: int, reference: int, now: float) -> bool:
+        """Whether `position` is further from the last accepted `reference` than the joint's speed
+        bound allows in the time since that was taken (the longer of wall time and cycles)."""
+        dt = (self.feedback.cycle - d.position_cycle) * self._period
+        waited = now - d.position_time
+        return abs(position - reference) > d.jump_counts_per_s * (waited if waited > dt else dt) + d.slack_counts
 
     def _take_late_tpdo(self, d: _Drive, part: int, data) -> None:
         """Keep a TPDO that came after its window closed, checked as `_take_tpdo` checks, against the
@@ -774,11 +777,8 @@ class ActuatorBus:
         if part == d.word_part and not _STATE_CODED[late.word & 0x7F]:
             return
         now = self.clock()
-        if part == d.position_part and d.have_position:
-            dt = (self.feedback.cycle - d.position_cycle) * self._period
-            waited = now - d.position_time
-            if abs(late.position - d.rx.position) > d.jump_counts_per_s * max(waited, dt) + d.slack_counts:
-                return
+        if part == d.position_part and d.have_position and self._jumps(d, late.position, d.rx.position, now):
+            return
         d.late |= 1 << part
         if d.late == d.full:
             d.late_at = now
