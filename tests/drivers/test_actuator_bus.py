@@ -108,13 +108,19 @@ def test_full_cycles_enable_and_track(rig, fd):
         assert c.frames_rx > 0 and c.frames_tx > 0
 
 
-def test_stale_drive_marked_and_late_frame_counted(rig):
+def _enabled_by_full_cycles(rig):
+    """The rig with every drive enabled through whole cycles (SYNC, RPDOs, every TPDO answered)."""
     cfg, master, dev, _ = rig()
     master.enable()
     dev.service()
     for _ in range(4):
         cycle(master, dev)
     assert master.all_enabled
+    return cfg, master, dev
+
+
+def test_stale_drive_marked_and_late_frame_counted(rig):
+    cfg, master, dev = _enabled_by_full_cycles(rig)
     dev.silent = {4}
     t0 = time.monotonic()
     fb = cycle(master, dev, wait_s=0.01)
@@ -138,12 +144,7 @@ def test_late_answer_stands_in_for_a_cycle_without_one(rig):
     """A drive that answered SYNC k after the window closed and sends nothing for SYNC k + 1: its late
     answer, carried one period forward at its own velocity, is cycle k + 1's feedback (fresh, not
     stale); a cycle with neither is stale; a late answer whose position jumps is never used."""
-    cfg, master, dev, _ = rig()
-    master.enable()
-    dev.service()
-    for _ in range(4):
-        cycle(master, dev)
-    assert master.all_enabled
+    cfg, master, dev = _enabled_by_full_cycles(rig)
     e = dev.drives[4]
     s = cia402.Cia402Scaling.from_drive(cfg.drives[4])
     dev.silent = {4}
