@@ -3,10 +3,11 @@
 AMBER 3 has no foot force sensors, so the loop estimates the contact the controller's support set
 follows. Ground forces F = (F_left, F_right) are the least-squares solution of the equation of
 motion (paper eq. 2) with the drives' measured torques and the QP's last predicted q̈; they also give
-the telemetry's measured ZMP. Kinematics decide most transitions (a sole's lowest point `height` and
-its vertical velocity `rising`, both relative to the other sole): a foot lifts off when it separates
-from a settled other sole or is unloaded and `lift_m` up, touches down when back within `touch_m` of
-the ground, at rest near it or loaded above `on_n`, and is never in contact above `max_height_m`.
+the telemetry's measured ZMP. The touchdown's load solves it with q̈ = 0 (`static_force`).
+Kinematics decide most transitions (a sole's lowest point `height` and its vertical velocity
+`rising`, both relative to the other sole): a foot lifts off when it separates from a settled other
+sole or is unloaded and `lift_m` up, touches down when back within `touch_m` of the ground, at rest
+near it or loaded above `on_n` and stopped, and is never in contact above `max_height_m`.
 The rules in full: docs/design.md §6, "The contact estimate".
 """
 
@@ -40,6 +41,7 @@ class ContactEstimator:
         rest_mps: float = 0.005,
         roll_radps: float = 0.05,
         separation_band_m: float = 1.0e-3,
+        loaded_landing_mps: float = 0.02,
     ) -> None:
         self.robot = robot
         self.model = robot.model
@@ -70,6 +72,11 @@ class ContactEstimator:
         # separation_band_m: ... and only once its lowest point is this far above the other sole's:
         # a foot sinking 0.1-0.4 mm into the compliant floor moves the other one "up" by as much.
         self.separation_band_m = separation_band_m
+        # loaded_landing_mps: a load seen by the torques lands a foot only once it has (nearly)
+        # stopped descending: a swing foot braking before its landing looks up to ~26 N loaded
+        # (its leg's inertia, absent from the quasi-static estimate) while still moving down at
+        # ~0.04 m/s; a foot held by the ground stops within a few ms.
+        self.loaded_landing_mps = loaded_landing_mps
         self.sole_roll_rate = np.zeros(2)  # sole pitch rate, rad/s
         self.sole = tuple(robot.sole_frame[s] for s in SIDES)
         self.edges = tuple((robot.toe_frame[s], robot.heel_frame[s]) for s in SIDES)
@@ -81,6 +88,7 @@ class ContactEstimator:
         self._rhs_f = np.zeros((nv, 1), order="F")
         self._btau = np.zeros(nv)
         self.force = np.zeros(6)  # (Fx, Fz, τy) left, right, world axes at the sole points
+        self.static_force = np.zeros(6)  # the same, from the quasi-static equation (q̈ = 0)
         self._legs_f = np.zeros((6, 6), order="F")
         self._legs_rhs = np.zeros((6, 1), order="F")
         self.contact = np.ones(2, dtype=bool)
@@ -91,12 +99,17 @@ class ContactEstimator:
         self.sole_x = np.zeros(2)
         self._was = np.ones(2, dtype=bool)
         self._both_down = self.settle_ticks  # updates in a row with both soles believed down
+        # How far each sole stood above the other's lowest point when both last came down: a foot
+        # on a higher floor (a step up) is that much "above" the other without leaving it, so the
+        # soles-apart rule counts only what it rises beyond that.
+        self._landed_above = np.zeros(2)
 
     def reset(self, contact: tuple[bool, bool] = (True, True)) -> None:
         """Start from the belief `contact` (left, right), as if it had held for a while."""
         self.contact[:] = contact
         self.force[:] = 0.0
         self._both_down = self.settle_ticks if all(contact) else 0
+        self._landed_above[:] = 0.0  # standing: both on one floor
 
     def legs_normal_force(self) -> float:
         """The feet's total normal force from the joint rows alone of the last update's equation of
@@ -130,26 +143,24 @@ class ContactEstimator:
             self.sole_roll_rate[i] = self._J6[4] @ v
         h = pin.nonLinearEffects(model, data, q, v)
         rhs = self._rhs
-        if qdd is not None:
-            rhs[:] = pin.crba(model, data, q) @ qdd
-            rhs += h
-        else:
-            rhs[:] = h
         self._btau[3:] = torque
+        # Touchdown's load: the quasi-static forces (h − Bτ alone). The QP's q̈ assumes its own
+        # support set, so with it a foot the QP believes swinging is "explained" unloaded even when
+        # the ground holds it (a foot landing early on a higher floor: ≈ 0 N against ≈ 100 N; with
+        # q̈ = 0 it reads 50-120 N, and a swinging leg's inertia stays within ±15 N).
+        rhs[:] = h
         rhs -= self._btau
-        # Least squares by LAPACK's QR (dgels) on preallocated Fortran copies: the solution
-        # np.linalg.lstsq (SVD) gives for this full-rank 9×6 system, at a fraction of its overhead.
-        self._JT_f[:] = self._JT
-        self._rhs_f[:, 0] = rhs
-        _, x, info = scipy.linalg.lapack.dgels(self._JT_f, self._rhs_f, overwrite_a=1, overwrite_b=1)
-        if info == 0:
-            self.force[:] = x[:6, 0]
-        else:  # rank-deficient (never seen on AMBER 3's legs): the minimum-norm solution, as before
-            self.force[:] = np.linalg.lstsq(self._JT, rhs, rcond=None)[0]
+        self._solve(rhs, self.static_force)
+        if qdd is not None:
+            rhs += pin.crba(model, data, q) @ qdd
+            self._solve(rhs, self.force)
+        else:
+            self.force[:] = self.static_force
         was = self._was
         was[:] = self.contact
         for i in (0, 1):
             fz = self.force[3 * i + 1]
+            fz_static = self.static_force[3 * i + 1]
             other = 1 - i
             ref, ref_rate = (self.sole_height[other], self.sole_rate[other]) if was[other] else (0.0, 0.0)
             height = self.low_height[i] - ref
@@ -167,9 +178,8 @@ class ContactEstimator:
                 # Touchdown: back at the ground (kinematics see the landing the tick it happens;
                 # the torques only once the controller has reacted to it) or loaded, and not leaving.
                 stopped_near = height < self.rest_band_m and abs(rising) < self.rest_mps
-                self.contact[i] = rising < self.separation_mps and (
-                    height < self.touch_m or stopped_near or fz > self.on_n
-                )
+                loaded = fz_static > self.on_n and rising > -self.loaded_landing_mps
+                self.contact[i] = rising < self.separation_mps and (height < self.touch_m or stopped_near or loaded)
         rolling = max(abs(self.sole_roll_rate[0]), abs(self.sole_roll_rate[1])) > self.roll_radps
         if self._both_down >= self.settle_ticks and self.contact[0] and self.contact[1] and not rolling:
             # Two flat soles on the ground do not move apart: the one rising relative to the other
@@ -185,11 +195,26 @@ class ContactEstimator:
             # lowest point, as before: that is when a swing foot lifts.
             other = 1 - riser
             ref = self.heel_height[other] if self._both_down < self.landing_ticks else self.low_height[other]
-            above = self.low_height[riser] - ref
+            above = self.low_height[riser] - ref - self._landed_above[riser]
             if abs(rising) > self.separation_mps and above > self.separation_band_m:
                 self.contact[riser] = False
-        self._both_down = self._both_down + 1 if self.contact[0] and self.contact[1] else 0
+        both = self.contact[0] and self.contact[1]
+        if both and self._both_down == 0:
+            self._landed_above[0] = max(0.0, self.low_height[0] - self.low_height[1])
+            self._landed_above[1] = max(0.0, self.low_height[1] - self.low_height[0])
+        self._both_down = self._both_down + 1 if both else 0
         return self.contact
+
+    def _solve(self, rhs: np.ndarray, out: np.ndarray) -> None:
+        # Least squares by LAPACK's QR (dgels) on preallocated Fortran copies: the solution
+        # np.linalg.lstsq (SVD) gives for this full-rank 9×6 system, at a fraction of its overhead.
+        self._JT_f[:] = self._JT
+        self._rhs_f[:, 0] = rhs
+        _, x, info = scipy.linalg.lapack.dgels(self._JT_f, self._rhs_f, overwrite_a=1, overwrite_b=1)
+        if info == 0:
+            out[:] = x[:6, 0]
+        else:  # rank-deficient (never seen on AMBER 3's legs): the minimum-norm solution
+            out[:] = np.linalg.lstsq(self._JT, rhs, rcond=None)[0]
 
     def zmp(self) -> float:
         """ZMP of the estimated forces (world x), NaN when no foot carries load."""

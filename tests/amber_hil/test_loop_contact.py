@@ -239,3 +239,62 @@ def test_a_landed_sole_tipping_toe_down_over_a_ledge_does_not_lift_the_trailing_
         True,
         False,
     )
+
+
+def right_stance_acceleration(q, torque):
+    """q̈ of the model standing on the right sole alone under `torque` (v = 0): what the QP predicts
+    in single support on the right, whatever holds the left foot."""
+    data = ROBOT.new_data()
+    M = pin.crba(ROBOT.model, data, q)
+    h = pin.rnea(ROBOT.model, data, q, V0, np.zeros(ROBOT.nv))
+    J = sole_jacobian(q, "right")
+    kkt = np.block([[M, -J.T], [J, np.zeros((3, 3))]])
+    return np.linalg.solve(kkt, np.r_[ROBOT.actuation @ torque - h, np.zeros(3)])[: ROBOT.nv]
+
+
+def test_a_swing_foot_held_by_a_raised_floor_is_seen_landing_by_its_load():
+    """The +1 cm step (docs/robustness.md, "Stepping up"): the swing foot lands early on the higher
+    floor, well above the stance sole, and stops there carrying load. With the QP's single-support
+    q̈ the equation of motion explains the torques without that foot (≈ 0 N: the estimate had
+    missed the landing); the quasi-static load sees it."""
+    est = ContactEstimator(ROBOT)
+    q = place_foot(Q0, "left", 8e-3, 0.0)  # resting on a floor 8 mm above the stance sole
+    tau = hold_torque(q)  # both legs carry the robot
+    qdd = right_stance_acceleration(q, tau)
+    est.reset((False, True))
+    est.update(q, V0, tau, qdd)
+    assert abs(est.force[1]) < est.off_n  # the QP's own acceleration makes the foot look free
+    assert est.static_force[1] > 100.0
+    assert tuple(est.contact) == (True, True)
+    # Still descending at a swing foot's speed, the same load is a leg braking, not a landing.
+    est.reset((False, True))
+    est.update(q, leg_rates(q, "left", [0.0, -0.04, 0.0]), tau, qdd)
+    assert tuple(est.contact) == (False, True)
+
+
+def test_soles_on_floors_of_different_heights_stay_down_until_one_really_rises():
+    """After a landing on a higher floor the landed sole stands ~8 mm above the trailing one. When the
+    trailing sole then sinks into the floor (the two moving apart at 0.02 m/s), the landed foot is
+    not "rising off" the other sole: its height counts from where both came down. Rising a further
+    1.5 mm, it has left."""
+    est = ContactEstimator(ROBOT)
+    q = place_foot(Q0, "left", 8e-3, 0.0)
+    tau = hold_torque(q)
+    est.reset((False, True))
+    est.update(q, V0, tau, None)
+    assert tuple(est.contact) == (True, True)  # landed (by its load)
+    sinking = leg_rates(q, "right", [0.0, -0.02, 0.0])
+    for _ in range(est.landing_ticks + 10):
+        est.update(q, sinking, tau, None)
+        assert tuple(est.contact) == (True, True)
+    q_up = place_foot(q, "left", 1.5e-3, 0.0)
+    est.update(q_up, leg_rates(q_up, "left", [0.0, 0.017, 0.0]), tau, None)
+    assert tuple(est.contact) == (False, True)
+    # On one floor the same relative motion lifts the higher sole at once (as before the landing
+    # offset): from a standing start, both soles level.
+    est.reset((True, True))
+    q_flat = place_foot(Q0, "left", 1.5e-3, 0.0)
+    assert belief(est, (True, True), q_flat, leg_rates(q_flat, "right", [0.0, -0.02, 0.0]), TAU0) == (
+        False,
+        True,
+    )
