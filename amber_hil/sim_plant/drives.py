@@ -446,7 +446,10 @@ class DriveBank:
         depth = st.feedback_delay_cycles + 1
         self._samples = [[(0, 0, 0)] * depth for _ in range(n)]
         self._imu_samples = [(0.0, 0.0)] * depth
-        self._sync_count = 0
+        # SYNCs answered per channel (None: all at once, lockstep): in realtime each channel's SYNC
+        # comes as its own frame, and a drive's delay ring and TPDO transmission type (CiA 301
+        # 0x1800 sub 2, every n-th SYNC) count the SYNCs of its own bus only.
+        self._sync_count: dict[str | None, int] = {}
         self.emcy_log: list[dict] = []
         self.events: list[dict] = []
         self.counters = {
@@ -589,8 +592,8 @@ class DriveBank:
         self.counters["syncs"] += 1
         st = self.settings
         depth = st.feedback_delay_cycles + 1
-        k = self._sync_count
-        self._sync_count += 1
+        k = self._sync_count.get(channel, 0)
+        self._sync_count[channel] = k + 1
         # ring of `depth` samples: this SYNC's goes to slot k, the one sent is from SYNC k - delay (the
         # first sample until there is one that old)
         now, then = k % depth, (k + 1) % depth if k >= depth - 1 else 0

@@ -182,6 +182,36 @@ def test_feedback_delay_sends_the_state_of_sync_k_minus_cycles(robot, can_config
     np.testing.assert_allclose(pitches[delay:], 0.001 * np.arange(10 - delay), atol=1e-6)
 
 
+def test_feedback_delay_counts_each_buss_own_syncs_when_they_come_one_channel_at_a_time(robot, can_config):
+    """In realtime each bus's SYNC is its own frame and the plant answers them one channel at a time:
+    a drive's delayed sample is still the state of its own bus's previous SYNC (a count shared by the
+    two buses had sent one bus the squat's first sample for ever)."""
+    b = Bench(robot, can_config, PlantDrives.ideal(feedback_delay_cycles=1))
+    channels = [c.name for c in can_config.channels]
+    assert len(channels) == 2
+    probes = {c: next(i for i, d in enumerate(can_config.drives) if d.channel == c) for c in channels}
+    sent = {c: [] for c in channels}
+    got = {c: [] for c in channels}
+    for k in range(6):
+        for i in probes.values():
+            b.q[3 + i] = 0.01 * k - 0.2 + 0.001 * i
+        b.bank.set_plant_state(b.q, b.v, 0.0, 0.0)
+        for c, i in probes.items():
+            d = can_config.drives[i]
+            s = b.bank.drives[i].scaling
+            frames: list = []
+            b.bank.commit(b.t, c)
+            b.bank.feedback(b.t, frames, c)
+            assert {ch for ch, _ in frames} == {c}
+            tpdo = next(m for _, m in frames if m.arbitration_id == cia402.TPDO1_BASE + d.node_id)
+            v = cia402.PdoValues()
+            cia402.Cia402Frames(d.node_id, True).decode_tpdo(0, tpdo.data, v)
+            got[c].append(v.position)
+            sent[c].append(s.position_to_counts(b.q[3 + i]))
+    for c in channels:
+        assert got[c][1:] == sent[c][:-1], c
+
+
 def test_imu_pitch_bias_is_added_to_every_pitch_the_imu_sends(robot, can_config):
     b = Bench(robot, can_config, PlantDrives.ideal(imu_pitch_bias_rad=0.01))
     pitches = []
