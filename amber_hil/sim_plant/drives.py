@@ -388,6 +388,10 @@ class DriveBank:
                 f"plant drives: joints {unknown} are not joints of the robot ({', '.join(robot.joint_names)})"
             )
         self.rng = np.random.default_rng(seed)
+        # Received frames are lost by a stream of their own bus: each bus is one FIFO, but the order
+        # in which the plant reads two buses' frames depends on thread timing, and one stream for
+        # both made a seed's losses depend on it.
+        self._rx_rng = {c.name: np.random.default_rng((seed, k + 1)) for k, c in enumerate(can_config.channels)}
         fd = {c.name: c.fd for c in can_config.channels}
         lim = robot.limits
         self.drives: list[Cia402Drive | MitDrive] = []
@@ -562,7 +566,7 @@ class DriveBank:
             self.counters["sdo"] += 1
             drive.objects.on_sdo_request(cob, msg.data, t)
             return "sdo"
-        if self.settings.rx_loss and self.rng.random() < self.settings.rx_loss:
+        if self.settings.rx_loss and self._rx_rng[channel].random() < self.settings.rx_loss:
             self.counters["rx_lost"] += 1
             return "lost"
         i = drive.index
