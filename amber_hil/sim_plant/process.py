@@ -232,7 +232,7 @@ class PlantProcess:
         self.bank.housekeeping(self.t, self._out)
         for c, msg in self._served.items():
             sent = sum(1 for channel, _ in self._out if channel == c)
-            lockstep_frame.pack_served(msg.data, self.cycles, sent)
+            lockstep_frame.pack_served(msg.data, self.cycles + 1, sent)
             self._out.append((c, msg))
         self._send()
 
@@ -278,9 +278,12 @@ class PlantProcess:
                     msg = self.buses[c].recv(timeout=0.0)
             ready = all(synced.values()) if sync_channels else (bank.mit and len(mit_seen) >= len(bank.mit))
             if ready:
+                # As a CiA 402 drive in synchronous mode: at the SYNC it applies the RPDOs received
+                # before it and answers with the state sampled at the SYNC; the period that follows
+                # is stepped after the answers are out, while the master computes its next setpoints.
                 bank.commit(self.t)
-                self._advance()
                 self._answer_cycle()
+                self._advance()
                 self.cycles_served = self.cycles
                 for c in synced:
                     synced[c] = False

@@ -61,7 +61,8 @@ def _torque_step(r, robot, joint, delta):
     before = r.master.fb[joint].torque
     target[joint] += delta
     r.master.cycle(target=target)  # the new target goes out after this SYNC's answers ...
-    r.master.cycle(target=robot.initial_pose_rad)  # ... is committed at this SYNC, answered 1 ms later
+    r.master.cycle(target=robot.initial_pose_rad)  # ... is committed at this SYNC and acts after it,
+    r.master.cycle(target=robot.initial_pose_rad)  # ... so this SYNC's answer, 1 ms later, shows it
     return r.master.scaling[joint].permille_to_torque(r.master.fb[joint].torque - before)
 
 
