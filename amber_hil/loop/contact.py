@@ -146,8 +146,9 @@ class ContactEstimator:
         self._btau[3:] = torque
         # Touchdown's load: the quasi-static forces (h − Bτ alone). The QP's q̈ assumes its own
         # support set, so with it a foot the QP believes swinging is "explained" unloaded even when
-        # the ground holds it (a foot landing early on a higher floor: ≈ 0 N against ≈ 100 N; with
-        # q̈ = 0 it reads 50-120 N, and a swinging leg's inertia stays within ±15 N).
+        # the ground holds it (a foot landing early on a higher floor: ≈ 0 N against 73-124 N; with
+        # q̈ = 0 it reads 47-130 N). What q̈ = 0 leaves out, the swinging leg's own inertia, is
+        # what `loaded_landing_mps` guards against.
         rhs[:] = h
         rhs -= self._btau
         self._solve(rhs, self.static_force)

@@ -232,6 +232,7 @@ class PlantProcess:
         self.bank.housekeeping(self.t, self._out)
         for c, msg in self._served.items():
             sent = sum(1 for channel, _ in self._out if channel == c)
+            # the SYNC count these answers belong to (the master's): the period is stepped after them
             lockstep_frame.pack_served(msg.data, self.cycles + 1, sent)
             self._out.append((c, msg))
         self._send()
