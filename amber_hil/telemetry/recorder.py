@@ -296,10 +296,8 @@ class TelemetryRecorder:
             stopping = self._stop.wait(self.config.poll_s)
             try:
                 last_sent = self._drain(final=stopping, last_sent=last_sent)
-                if not stopping and self._file is not None and self._file.due():
-                    t0 = time.perf_counter()
-                    self._file.rotate()
-                    self.stats.rotate_s.append(time.perf_counter() - t0)
+                if not stopping:
+                    self._rotate_if_due()
             except Exception as exc:  # telemetry must never take the loop down: report, keep draining
                 self.stats.error = f"{type(exc).__name__}: {exc}"
                 self.buffer.release(self.buffer.available())
@@ -321,9 +319,19 @@ class TelemetryRecorder:
                 self.stats.rows_logged += len(block)
                 self.stats.blocks += 1
             last_sent = time.monotonic()
+            if not final:
+                # Also between blocks: a thread that is behind (a loaded machine) drains for long,
+                # and the open segment must still close every segment_s.
+                self._rotate_if_due()
         if self.stats.error is None:
             self._log_events()
         return last_sent
+
+    def _rotate_if_due(self) -> None:
+        if self._file is not None and self._file.due():
+            t0 = time.perf_counter()
+            self._file.rotate()
+            self.stats.rotate_s.append(time.perf_counter() - t0)
 
     def _streams(self) -> list[rr.RecordingStream]:
         out = []

@@ -33,7 +33,7 @@ from amber_hil.telemetry.rrd import (  # noqa: E402
     temporal_rows,
     verify,
 )
-from amber_hil.telemetry.segments import RecordingFolderError, check_folder  # noqa: E402
+from amber_hil.telemetry.segments import RecordingFolderError, check_folder, segment_files  # noqa: E402
 from amber_hil.telemetry.snapshot import Snapshot, snapshot_dtype, snapshot_fields  # noqa: E402
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "telemetry.md"
@@ -386,11 +386,17 @@ def test_segment_rotations_do_not_leave_threads_behind(robot, tmp_path):
     q0 = robot.squat_configuration()
     before = threads()
     rec.start()
-    for k in range(1200):
-        fill(snap, k, q0)
-        rec.record(snap)
-        if k % 100 == 99:
-            time.sleep(0.1)  # the telemetry thread drains and rotates
+    # Rows at the loop's 1 kHz until six segments are closed: how long that takes depends on the
+    # machine's load (logging a 50-row block took 30-80 ms on a busy one), the deadline only on
+    # rotation going wrong.
+    deadline = time.monotonic() + 30.0
+    k = 0
+    while len(segment_files(path)) < 6 and time.monotonic() < deadline:
+        for _ in range(100):
+            fill(snap, k, q0)
+            rec.record(snap)
+            k += 1
+        time.sleep(0.1)  # the telemetry thread drains and rotates
     stats = rec.close()
     grown = threads() - before
     assert len(stats.segments) >= 6
