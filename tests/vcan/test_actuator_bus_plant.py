@@ -106,6 +106,16 @@ def rig(request):
 @pytest.mark.parametrize("layout", LAYOUTS, ids=list(LAYOUTS))
 def test_master_enables_the_emulated_drives_and_holds_the_squat(vcan_links, rig, layout):
     r = rig(robot_file(**LAYOUTS[layout]))
+    # The drives answer a SYNC with the joint state at it, and the plant then steps the period: keep
+    # the state each step starts from, the state of the SYNC just answered.
+    at_sync = []
+    step = r.plant._advance
+
+    def advance():
+        at_sync[:] = [r.plant.plant.q[3:].copy()]
+        step()
+
+    r.plant._advance = advance
     enable_cycles = r.enable()
     hold_cycles = 40
     fresh = imu_fresh = 0
@@ -114,15 +124,15 @@ def test_master_enables_the_emulated_drives_and_holds_the_squat(vcan_links, rig,
         fresh += fb.all_fresh
         imu_fresh += fb.imu_fresh
     position = fb.position.copy()
-    plant_q = r.plant.plant.q[3:].copy()
     summary = r.close()
+    plant_q = at_sync[0]
 
     assert summary["error"] is None, summary["error"]
     assert summary["cycles"] == enable_cycles + hold_cycles  # lockstep: exactly one period per SYNC pair
     assert (fresh, imu_fresh) == (hold_cycles, hold_cycles)
     assert all(s is State.OPERATION_ENABLED for s in r.master.states())
     assert set(summary["drive_states"].values()) == {State.OPERATION_ENABLED.name}, summary["drive_states"]
-    # The feedback the master decoded is the plant's joint state, to one encoder count.
+    # The feedback the master decoded is the plant's joint state at the last SYNC, to one encoder count.
     np.testing.assert_allclose(position, plant_q, atol=1.0 / 39113.9188)
     # Holding the squat target with the drives' own PD (kp 200 N*m/rad against gravity): the robot
     # stands, sagging by a few centiradians at most over these 0.04-0.18 s.
