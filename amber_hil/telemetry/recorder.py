@@ -296,8 +296,6 @@ class TelemetryRecorder:
             stopping = self._stop.wait(self.config.poll_s)
             try:
                 last_sent = self._drain(final=stopping, last_sent=last_sent)
-                if not stopping:
-                    self._rotate_if_due()
             except Exception as exc:  # telemetry must never take the loop down: report, keep draining
                 self.stats.error = f"{type(exc).__name__}: {exc}"
                 self.buffer.release(self.buffer.available())
@@ -307,6 +305,12 @@ class TelemetryRecorder:
     def _drain(self, final: bool, last_sent: float) -> float:
         cfg = self.config
         while True:
+            if not final and self._file is not None and self._file.due():
+                # Checked before every block, not only once the ring is empty: a thread that is
+                # behind (a loaded machine) drains for long, and the segment must still close.
+                t0 = time.perf_counter()
+                self._file.rotate()
+                self.stats.rotate_s.append(time.perf_counter() - t0)
             n = self.buffer.available()
             if n == 0 or (not final and n < cfg.block_rows and time.monotonic() - last_sent < cfg.max_latency_s):
                 break
@@ -319,19 +323,9 @@ class TelemetryRecorder:
                 self.stats.rows_logged += len(block)
                 self.stats.blocks += 1
             last_sent = time.monotonic()
-            if not final:
-                # Also between blocks: a thread that is behind (a loaded machine) drains for long,
-                # and the open segment must still close every segment_s.
-                self._rotate_if_due()
         if self.stats.error is None:
             self._log_events()
         return last_sent
-
-    def _rotate_if_due(self) -> None:
-        if self._file is not None and self._file.due():
-            t0 = time.perf_counter()
-            self._file.rotate()
-            self.stats.rotate_s.append(time.perf_counter() - t0)
 
     def _streams(self) -> list[rr.RecordingStream]:
         out = []
