@@ -8,6 +8,9 @@ For each transport a sender bus and a receiver bus on one channel (in this proce
 `MulticastBus` drops by source address. Reported per frame: the thread's CPU time of send, of
 receive, and of the sender's echo read (python-can: a decoded frame the actuator bus then
 discards; subclass: nothing comes out). What a lockstep cycle pays is about 15 frames of these.
+`udp_multicast_batch4`: the same for `MulticastBus.send_batch` of 4 frames in one datagram (a
+drive channel's RPDOs or TPDOs in one cycle), per frame: the send and the echo over 4, the receive
+of all 4 over 4.
 """
 
 from __future__ import annotations
@@ -69,11 +72,44 @@ def _measure(make, n: int) -> dict[str, float]:
     return {"send": send, "recv": recv, "echo": echo}
 
 
+def _measure_batch(n: int, size: int = 4) -> dict[str, np.ndarray]:
+    import can
+
+    from amber_hil.drivers.bus import udp_multicast_address
+    from amber_hil.drivers.transports import MulticastBus
+
+    group, port = udp_multicast_address("e", f"bench-transports-{os.getpid()}-e")
+    tx = MulticastBus(channel=group, port=port, fd=True, batches=True)
+    rx = MulticastBus(channel=group, port=port, fd=True)
+    msgs = [can.Message(arbitration_id=0x201 + i, data=bytearray(8), is_extended_id=False) for i in range(size)]
+    send, recv, echo = np.zeros(n), np.zeros(n), np.zeros(n)
+    clock = time.thread_time
+    try:
+        for k in range(n + 50):
+            c0 = clock()
+            tx.send_batch(msgs)
+            c1 = clock()
+            got = [rx.recv(1.0) for _ in range(size)]
+            c2 = clock()
+            tx.recv(0.0)
+            c3 = clock()
+            if any(g is None for g in got):
+                raise RuntimeError(f"MulticastBus: batch {k} not received whole")
+            if k >= 50:
+                send[k - 50], recv[k - 50], echo[k - 50] = (c1 - c0) / size, (c2 - c1) / size, (c3 - c2) / size
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+    return {"send": send, "recv": recv, "echo": echo}
+
+
 def run(args) -> dict[str, float]:
     n = 500 if getattr(args, "quick", False) else int(getattr(args, "transports_frames", 3000))
     out: dict[str, float] = {}
-    for name, make in _pairs():
-        r = _measure(make, n)
+    measured = [(name, lambda make=make: _measure(make, n)) for name, make in _pairs()]
+    measured.append(("udp_multicast_batch4", lambda: _measure_batch(n)))
+    for name, measure in measured:
+        r = measure()
         for part, v in r.items():
             out[f"{name}_{part}_cpu_us_p50"] = float(np.percentile(v, 50) * 1e6)
             out[f"{name}_{part}_cpu_us_p99"] = float(np.percentile(v, 99) * 1e6)

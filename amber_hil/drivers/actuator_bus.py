@@ -28,7 +28,7 @@ import numpy as np
 
 from amber_hil.drivers import cia402, lockstep, mit
 from amber_hil.drivers import imu as imu_codec
-from amber_hil.drivers.bus import echoes_own_frames
+from amber_hil.drivers.bus import FrameBatching, echoes_own_frames
 from amber_hil.drivers.cia402 import State
 from amber_hil.drivers.config import CanConfig
 from amber_hil.drivers.feedback import JointFeedback
@@ -206,6 +206,11 @@ class ActuatorBus:
         self._buses = tuple(buses[n] for n in self.channel_names)
         self.counters = {n: ChannelCounters() for n in self.channel_names}
         self._counters = tuple(self.counters[n] for n in self.channel_names)
+        # A cycle's RPDOs go out per bus in one transfer where the transport can carry several frames
+        # (the simulation's UDP bus); on CAN every frame is its own transfer anyway.
+        self._batching = tuple(isinstance(b, FrameBatching) for b in self._buses)
+        self._any_batching = any(self._batching)
+        self._staged: tuple[list[can.Message], ...] = tuple([] for _ in self._buses)
         index = {n: k for k, n in enumerate(self.channel_names)}
         self.feedback = JointFeedback(len(cfg.drives))
         self._period = 1.0 / cfg.rate_hz
@@ -441,11 +446,18 @@ class ActuatorBus:
                 d.previous_cw = cw
                 for msg in d.frames.rpdo_messages(tx):
                     self._expect_own(self._command_due, d.channel, COMMAND_ECHO_DUE_MAX)
-                    self._send(d.channel, msg)
+                    if self._batching[d.channel]:
+                        self._staged[d.channel].append(msg)
+                    else:
+                        self._send(d.channel, msg)
             else:
                 self._expect_own(self._command_due, d.channel, COMMAND_ECHO_DUE_MAX)
                 self._send(d.channel, self._mit_frame(d, position[i], velocity[i], torque_offset[i]))
                 self._open(d)
+        for k, staged in enumerate(self._staged):
+            if staged:
+                self._send_batch(k, staged)
+                staged.clear()
 
     def drain(self) -> int:
         """Take every frame already queued on every bus, without waiting. Returns how many."""
@@ -552,6 +564,17 @@ class ActuatorBus:
                 self._handle(0, msg)
             return
         if self._fds is not None:
+            if self._any_batching:
+                # the rest of a batch already read shows on no descriptor: take it before waiting
+                queued = False
+                for k, bus in enumerate(buses):
+                    if self._batching[k] and bus.frames_queued:
+                        msg = self._recv(k, bus, 0.0)
+                        if msg is not None:
+                            self._handle(k, msg)
+                        queued = True
+                if queued:
+                    return
             try:
                 readable, _, _ = select.select(list(self._fds), [], [], timeout)
             except (OSError, ValueError):
@@ -594,6 +617,14 @@ class ActuatorBus:
             self._counters[k].tx_errors += 1
             return
         self._counters[k].frames_tx += 1
+
+    def _send_batch(self, k: int, msgs: list[can.Message]) -> None:
+        try:
+            self._buses[k].send_batch(msgs, timeout=self.send_timeout_s)
+        except (can.CanError, OSError, ValueError):
+            self._counters[k].tx_errors += len(msgs)
+            return
+        self._counters[k].frames_tx += len(msgs)
 
     def _handle(self, k: int, msg: can.Message) -> None:
         c = self._counters[k]

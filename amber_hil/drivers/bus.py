@@ -17,7 +17,8 @@ from __future__ import annotations
 import socket
 import struct
 import zlib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from typing import Protocol, runtime_checkable
 
 import can
 from can import BusABC, CanProtocol
@@ -100,10 +101,13 @@ def udp_multicast_address(channel_name: str, namespace: str = "") -> tuple[str, 
     return f"{UDP_GROUP_PREFIX}{10 + h % 240}", UDP_PORT_BASE + (h >> 8) % 1000
 
 
-def open_bus(channel: ChannelConfig, interface: str | None = None, namespace: str = "") -> can.BusABC:
+def open_bus(
+    channel: ChannelConfig, interface: str | None = None, namespace: str = "", batches: bool = False
+) -> can.BusABC:
     """One python-can bus for a channel; `interface` overrides the configured one.
 
     `namespace` keeps separate runs apart on shared transports (virtual channel names, UDP groups).
+    `batches`: on udp_multicast, the peers read several frames per datagram (`transports.MulticastBus`).
     """
     kind = interface or channel.interface
     if kind not in INTERFACES:
@@ -121,10 +125,12 @@ def open_bus(channel: ChannelConfig, interface: str | None = None, namespace: st
             protocol=can.CanProtocol.CAN_FD if channel.fd else can.CanProtocol.CAN_20,
         )
     group, port = udp_multicast_address(channel.name, namespace)
-    return MulticastBus(channel=group, port=port, fd=channel.fd)
+    return MulticastBus(channel=group, port=port, fd=channel.fd, batches=batches)
 
 
-def open_buses(cfg: CanConfig, interface: str | None = None, namespace: str = "") -> dict[str, can.BusABC]:
+def open_buses(
+    cfg: CanConfig, interface: str | None = None, namespace: str = "", batches: bool = False
+) -> dict[str, can.BusABC]:
     """One bus per configured channel, by channel name. On any failure the ones opened are shut down."""
     if (interface or "") == "udp_multicast" or any(c.interface == "udp_multicast" for c in cfg.channels):
         addrs = {c.name: udp_multicast_address(c.name, namespace) for c in cfg.channels}
@@ -133,7 +139,7 @@ def open_buses(cfg: CanConfig, interface: str | None = None, namespace: str = ""
     buses: dict[str, can.BusABC] = {}
     try:
         for c in cfg.channels:
-            buses[c.name] = open_bus(c, interface, namespace)
+            buses[c.name] = open_bus(c, interface, namespace, batches)
     except Exception:
         close_buses(buses)
         raise
@@ -143,6 +149,23 @@ def open_buses(cfg: CanConfig, interface: str | None = None, namespace: str = ""
 def close_buses(buses: Mapping[str, can.BusABC]) -> None:
     for bus in buses.values():
         bus.shutdown()
+
+
+@runtime_checkable
+class FrameBatching(Protocol):
+    """A transport that carries several frames in one transfer (`drivers.transports.MulticastBus`:
+    one datagram instead of one per frame). Its `recv` then holds the rest of a batch where no
+    descriptor shows it: a caller that waits on `fileno()` looks at `frames_queued` first."""
+
+    @property
+    def frames_queued(self) -> int: ...
+
+    def send_batch(self, msgs: Sequence[can.Message], timeout: float | None = None) -> None: ...
+
+
+def frames_queued(bus: can.BusABC) -> int:
+    """Frames `bus.recv` will return without reading its descriptor (0 for a frame-per-read bus)."""
+    return bus.frames_queued if isinstance(bus, FrameBatching) else 0
 
 
 def echoes_own_frames(bus: can.BusABC) -> bool:

@@ -19,11 +19,13 @@ import importlib.util
 import re
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import can
+
+from amber_hil.drivers.bus import FrameBatching, frames_queued
 
 FORMATS = {
     ".log": "candump -L text",
@@ -83,6 +85,21 @@ class RecordingBus:
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._bus.send(msg, timeout=timeout)
         self._push(time.time(), self._channel, msg, False)
+
+    def send_batch(self, msgs: Sequence[can.Message], timeout: float | None = None) -> None:
+        """The wrapped bus's batch (every frame recorded), or frame by frame where it has none."""
+        if isinstance(self._bus, FrameBatching):
+            self._bus.send_batch(msgs, timeout=timeout)
+        else:
+            for msg in msgs:
+                self._bus.send(msg, timeout=timeout)
+        now = time.time()
+        for msg in msgs:
+            self._push(now, self._channel, msg, False)
+
+    @property
+    def frames_queued(self) -> int:
+        return frames_queued(self._bus)
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         msg = self._bus.recv(timeout)

@@ -111,7 +111,8 @@ def build_parts(
         )
     )
     try:
-        buses = open_buses(app.can, interface, namespace)
+        # a sim's own plant reads several frames per datagram on udp_multicast (drivers.transports)
+        buses = open_buses(app.can, interface, namespace, batches=options.plant)
     except (OSError, ImportError, can.CanError) as exc:
         kinds = interface or ", ".join(sorted({c.interface for c in app.can.channels}))
         raise BusOpenError(

@@ -152,6 +152,8 @@ class PlantProcess:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._out: list[tuple[str, can.Message]] = []
+        self._batching = {c: b for c, b in self.buses.items() if isinstance(b, bus_io.FrameBatching)}
+        self._batch: list[can.Message] = []
         fd = {c.name: c.fd for c in can_config.channels}
         self._served = {c: lockstep_frame.served_message(fd[c]) for c in self.bank.sync_channels}
         self._fds: list[int] = []
@@ -215,12 +217,26 @@ class PlantProcess:
 
     # ------------------------------------------------------------------------------ internals
     def _send(self) -> None:
-        for channel, msg in self._out:
+        out = self._out
+        if not out:
+            return
+        for channel, bus in self._batching.items():  # each bus's frames in one transfer, in order
+            frames = self._batch
+            frames.extend(msg for c, msg in out if c == channel)
+            if frames:
+                try:
+                    bus.send_batch(frames)
+                except can.CanError:
+                    self.tx_errors += len(frames)
+                frames.clear()
+        for channel, msg in out:
+            if channel in self._batching:
+                continue
             try:
                 self.buses[channel].send(msg)
             except can.CanError:
                 self.tx_errors += 1
-        self._out.clear()
+        out.clear()
 
     def _housekeeping(self) -> None:
         self.bank.housekeeping(self.t, self._out)
@@ -334,6 +350,8 @@ class PlantProcess:
         """Block until a frame is queued on a bus or `timeout` passed: a SYNC is answered when it
         comes, not at the end of a polling sleep. Buses without a descriptor are polled every 0.2 ms."""
         if self._fds:
+            if self._batching and any(b.frames_queued for b in self._batching.values()):
+                return  # the rest of a batch already read: no descriptor would show it
             try:
                 select.select(self._fds, [], [], timeout)
                 return

@@ -9,9 +9,11 @@ from amber_hil.drivers.cia402 import Event, State
 
 
 class Responder:
-    def __init__(self, cfg, namespace: str, start_counts=None):
+    def __init__(self, cfg, namespace: str, start_counts=None, interface="virtual", batch=False):
         self.cfg = cfg
-        self.buses = open_buses(cfg, "virtual", namespace)
+        self.buses = open_buses(cfg, interface, namespace)
+        # batch: what one service() sends on a bus goes out as one transfer (send_batch)
+        self.batch = {name: [] for name in self.buses} if batch else None
         self.names = [c.name for c in cfg.channels]
         self.drives = []
         for i, d in enumerate(cfg.drives):
@@ -40,7 +42,10 @@ class Responder:
         self.nmt_log: list[tuple[str, int, int]] = []  # (channel, command, node) as received
 
     def send(self, channel, msg):
-        self.buses[channel].send(msg)
+        if self.batch is not None:
+            self.batch[channel].append(msg)
+        else:
+            self.buses[channel].send(msg)
 
     def service(self, timeout=0.0):
         """Answer everything queued (or wait up to `timeout` for the first frame)."""
@@ -51,6 +56,10 @@ class Responder:
                 t = 0.0
                 self.handle(name, msg)
                 n += 1
+        for name, frames in (self.batch or {}).items():
+            if frames:
+                self.buses[name].send_batch(frames)
+                frames.clear()
         return n
 
     def handle(self, channel, msg):

@@ -418,6 +418,49 @@ def test_own_sync_and_nmt_echoed_by_udp_multicast_are_not_foreign():
             b.shutdown()
 
 
+def test_over_udp_multicast_a_cycle_travels_as_one_batch_per_bus_and_no_frame_waits_unseen():
+    """MulticastBus carries several frames per datagram; the rest of a batch is read without its
+    socket showing anything, so the master must not wait in select while frames are queued."""
+    from device_responder import Responder
+
+    cfg = parse_can_config(RAW)
+    ns = f"batch{time.monotonic_ns()}"
+    dev = Responder(cfg, ns, interface="udp_multicast", batch=True)  # answers in kind once it got a batch
+    buses = open_buses(cfg, "udp_multicast", ns, batches=True)
+    try:
+        master = ActuatorBus(cfg, buses)
+        master.enable()
+        dev.service(timeout=0.5)
+        for _ in range(6):
+            master.send_sync()
+            dev.service(timeout=0.5)  # every drive's TPDO and the IMU: one datagram per bus
+            t0 = time.monotonic()
+            fb = master.collect(t0 + 5.0)
+            assert time.monotonic() - t0 < 2.5, "collect waited for its deadline with the frames queued"
+            master.send_setpoints(fb.position.copy(), np.zeros(6), np.zeros(6))
+            dev.service(timeout=0.5)
+        assert master.all_enabled and fb.all_fresh and fb.imu_fresh
+        assert master.cycles.deadline == 0 and master.cycles.complete >= 6
+        # the next cycle's RPDOs, read on the drives' side: the first frame brings its bus's others
+        master.send_setpoints(fb.position.copy(), np.zeros(6), np.zeros(6))
+        for name, bus in dev.buses.items():
+            n = sum(
+                len(cia402.Cia402Frames(d.node_id, True).rpdo_messages(cia402.PdoValues()))
+                for d in cfg.drives
+                if d.channel == name
+            )
+            first = bus.recv(0.5)
+            assert first is not None and 0x200 < first.arbitration_id < 0x580
+            assert bus.frames_queued == n - 1, name
+        for name in master.channel_names:
+            c = master.counters[name]
+            assert c.tx_errors == c.unknown == c.late == 0, c.as_dict()
+    finally:
+        dev.shutdown()
+        for b in buses.values():
+            b.shutdown()
+
+
 def test_every_emcy_is_counted_logged_and_the_imu_s_too(rig):
     cfg, master, dev = _enabled(rig)
     imu_node = cfg.imu.node_id

@@ -86,6 +86,66 @@ def test_multicast_bus_drops_its_own_echo_and_interoperates_with_python_can(grou
             bus.shutdown()
 
 
+def test_a_batch_arrives_as_its_frames_in_order_and_waits_where_select_cannot_see_it(group):
+    address, port = group
+    a = MulticastBus(channel=address, port=port, fd=True, batches=True)
+    b = MulticastBus(channel=address, port=port, fd=True)
+    try:
+        sent = [frame(0x201 + i, bytes([i]) * (i + 1)) for i in range(3)] + [frame(0x80, b"")]
+        a.send_batch(sent)
+        for msg in sent:
+            msg.data[:] = b"\xff" * len(msg.data)  # refilled in place after sending: the batch has its copy
+        first = recv_until(b)
+        assert first is not None and b.frames_queued == 3
+        # the rest is decoded already: the socket is empty, so a select on it would wait for nothing
+        import select
+
+        assert select.select([b.fileno()], [], [], 0.05)[0] == []
+        rest = [b.recv(0.0) for _ in range(3)]
+        expect = [frame(0x201 + i, bytes([i]) * (i + 1)) for i in range(3)] + [frame(0x80, b"")]
+        assert all(same_frame(g, e) for g, e in zip([first, *rest], expect, strict=True))
+        assert len({m.timestamp for m in [first, *rest]}) == 1  # one transfer, one receive time
+        assert b.recv(0.05) is None and b.frames_queued == 0
+        assert a.recv(0.1) is None and a.echoes_dropped == 4  # its own batch came back undecoded, 4 frames
+    finally:
+        for bus in (a, b):
+            bus.shutdown()
+
+
+def test_a_bus_batches_only_for_peers_that_read_batches_and_answers_in_kind(group):
+    address, port = group
+    plant = MulticastBus(channel=address, port=port, fd=True)  # not told: its peers may be plain python-can
+    plain = HostUdpMulticastBus(channel=address, port=port, fd=True)
+    master = MulticastBus(channel=address, port=port, fd=True, batches=True)
+    try:
+        answers = [frame(0x181), frame(0x182)]
+        plant.send_batch(answers)  # no batch seen yet: frame by frame, which python-can reads
+        got = [recv_until(plain), recv_until(plain)]
+        assert all(g is not None and same_frame(g, e) for g, e in zip(got, answers, strict=True))
+        assert [recv_until(master), recv_until(master)] and master.frames_queued == 0
+        master.send_batch([frame(0x201), frame(0x202)])
+        assert recv_until(plant) is not None and plant.frames_queued == 1 and plant.batches
+        assert recv_until(plant) is not None
+        plant.send_batch(answers)  # it got a batch: it answers in one datagram
+        assert recv_until(master) is not None and master.frames_queued == 1
+    finally:
+        for bus in (plant, plain, master):
+            bus.shutdown()
+
+
+def test_a_batch_with_an_fd_frame_on_a_classic_bus_is_refused_whole(group):
+    address, port = group
+    a = MulticastBus(channel=address, port=port, fd=False, batches=True)
+    b = MulticastBus(channel=address, port=port, fd=False)
+    try:
+        with pytest.raises(can.CanOperationError, match="FD"):
+            a.send_batch([frame(0x201), frame(0x202, fd=True)])
+        assert b.recv(0.1) is None  # nothing of it was sent
+    finally:
+        for bus in (a, b):
+            bus.shutdown()
+
+
 def test_multicast_bus_refuses_fd_frames_on_a_classic_bus(group):
     address, port = group
     bus = MulticastBus(channel=address, port=port, fd=False)
@@ -107,6 +167,7 @@ def test_bench_transports_reports_each_transport():
     from amber_hil.bench import transports
 
     out = transports.run(argparse.Namespace(quick=True, transports_frames=100))
-    for name in ("virtual_python_can", "virtual_inprocess", "udp_python_can", "udp_multicast_bus"):
+    names = ("virtual_python_can", "virtual_inprocess", "udp_python_can", "udp_multicast_bus", "udp_multicast_batch4")
+    for name in names:
         for part in ("send", "recv", "echo"):
             assert out[f"{name}_{part}_cpu_us_p50"] >= 0.0
