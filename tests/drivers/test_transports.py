@@ -122,7 +122,7 @@ def test_a_bus_batches_only_for_peers_that_read_batches_and_answers_in_kind(grou
         plant.send_batch(answers)  # no batch seen yet: frame by frame, which python-can reads
         got = [recv_until(plain), recv_until(plain)]
         assert all(g is not None and same_frame(g, e) for g, e in zip(got, answers, strict=True))
-        assert [recv_until(master), recv_until(master)] and master.frames_queued == 0
+        assert all(recv_until(master) is not None for _ in answers) and master.frames_queued == 0
         master.send_batch([frame(0x201), frame(0x202)])
         assert recv_until(plant) is not None and plant.frames_queued == 1 and plant.batches
         assert recv_until(plant) is not None
