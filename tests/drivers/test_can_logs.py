@@ -198,3 +198,38 @@ def test_candump_paths_python_can_cannot_write_are_refused(tmp_path, name, max_m
 
     with pytest.raises(CandumpError, match=message):
         check_candump(tmp_path / name, max_mb)
+
+
+@pytest.mark.parametrize("batching_below", [True, False])
+def test_candump_records_every_frame_of_a_batch_whatever_carries_it(tmp_path, batching_below):
+    import os
+    import time
+
+    from amber_hil.drivers.bus import udp_multicast_address
+    from amber_hil.drivers.transports import InProcessBus, MulticastBus
+    from amber_hil.loop.candump import CandumpWriter, RecordingBus
+
+    tag = f"candump-batch-{os.getpid()}-{time.monotonic_ns()}"
+    if batching_below:  # the sim's udp_multicast: one datagram
+        group, port = udp_multicast_address("can0", tag)
+        inner, peer = (MulticastBus(channel=group, port=port, fd=True, batches=b) for b in (True, False))
+    else:  # a bus without batches (virtual here, SocketCAN on the robot): frame by frame
+        inner, peer = (InProcessBus(channel=tag, receive_own_messages=False) for _ in range(2))
+    writer = CandumpWriter(tmp_path / "run.log")
+    bus = RecordingBus(inner, "can0", writer)
+    try:
+        sent = [
+            can.Message(arbitration_id=0x201 + i, data=bytes([i] * 12), is_fd=True, is_extended_id=False)
+            for i in range(3)
+        ]
+        bus.send_batch(sent)
+        got = [peer.recv(1.0) for _ in sent]
+        assert [g.arbitration_id for g in got] == [0x201, 0x202, 0x203]
+        assert peer.recv(0.05) is None
+    finally:
+        writer.close()
+        inner.shutdown()
+        peer.shutdown()
+    assert writer.frames == 3
+    recorded = list(can.LogReader(str(tmp_path / "run.log")))
+    assert [m.arbitration_id for m in recorded] == [0x201, 0x202, 0x203] and not any(m.is_rx for m in recorded)
