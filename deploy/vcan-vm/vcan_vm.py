@@ -20,8 +20,11 @@ Sub-commands (exit status in brackets):
   run -- ARGS  boot the VM, bring up vcan0 and vcan1 (CAN FD MTU 72), run `python -m pytest ARGS`
              inside, print its output [the guest pytest's exit status; 90 the guest could not set up
              vcan; 91 the VM gave no result (crash or timeout); 2 host-side set-up error]
-  exec -- CMD  the same VM and links, but run CMD (the venv's bin first on PATH) instead of pytest,
-             e.g. `exec -- amber-hil bench budget --json /tmp/out/budget.json` [CMD's exit status]
+  exec -- CMD  the same VM and links, but run CMD (the venv's bin first on PATH) instead of pytest
+             [CMD's exit status]. The guest's root is read-only: CMD writes into --out. The 1 kHz
+             budget's guest stage wants links named as the robot file's channels:
+             `exec --out /tmp/b -- sh -c 'bash deploy/can-setup.sh --vcan can0 can1 &&
+             amber-hil bench budget --budget-out /tmp/b/budget.json'` (deploy/README.md)
 
 Environment: AMBER_HIL_VCAN_VM_CACHE (kernel cache, default ~/.cache/amber-hil/vcan-vm),
 AMBER_HIL_VENV (the venv whose python runs the guest tests, default: the running venv or <repo>/.venv),
@@ -419,9 +422,7 @@ def main(argv: list[str] | None = None) -> int:
         help="fetch the kernel the meta package names now, even if one is cached",
     )
     p_run = sub.add_parser("run", help="boot the VM and run `pytest ARGS` inside")
-    p_exec = sub.add_parser(
-        "exec", help="boot the VM and run COMMAND inside (e.g. `amber-hil bench budget`), vcan links up"
-    )
+    p_exec = sub.add_parser("exec", help="boot the VM and run COMMAND inside (vcan0/vcan1 up; it writes into --out)")
     for p in (p_run, p_exec):
         p.add_argument("--cwd", type=Path, default=REPO, help="guest working directory (default: the repo)")
         p.add_argument("--out", type=Path, help="folder shared with the guest (default: a new temp folder)")
