@@ -286,15 +286,13 @@ def _exit_with_parent() -> None:
 
 
 def handle(args: argparse.Namespace) -> int:
+    from amber_hil.loop.signals import stop_handler
     from amber_hil.sim_plant.process import PlantProcess, open_buses
 
     built = build(args)
     buses = open_buses(built["spec"], built["can"])
     stop = threading.Event()
-
-    def on_signal(signum, frame):  # noqa: ARG001 (signal handler signature)
-        stop.set()
-
+    on_signal = stop_handler(stop)  # a parent-death SIGTERM may come several times (loop.signals)
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     _exit_with_parent()
     try:

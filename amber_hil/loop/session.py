@@ -28,6 +28,7 @@ from amber_hil.loop.bus_select import BusChoice, select_bus, sim_namespace
 from amber_hil.loop.options import RunOptions
 from amber_hil.loop.progress import Progress, RunProgress
 from amber_hil.loop.runs import new_run_folder, prune_runs
+from amber_hil.loop.signals import stop_handler
 from amber_hil.loop.summary import RunSummary, format_table, write_summary
 
 RUNS_DIR = Path("runs")
@@ -359,10 +360,10 @@ class Session:
     def _signals(self, loop):
         """SIGINT/SIGTERM become a stop request for the whole run (start-up included); returns a restorer."""
 
-        def on_signal(signum, frame):  # noqa: ARG001
+        def note(signum: int) -> None:
             loop.stop_reason = signal.Signals(signum).name
-            self.stop_request.set()
 
+        on_signal = stop_handler(self.stop_request, note)  # takes no lock (loop.signals)
         if threading.current_thread() is not threading.main_thread():
             return lambda: None
         previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
