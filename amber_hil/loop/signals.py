@@ -3,10 +3,10 @@
 A Python signal handler runs in the main thread between two bytecodes of whatever it interrupted.
 `threading.Event.set()` takes the event's lock, so a handler that calls it deadlocks when the
 interrupted code holds that lock, or when a second signal arrives inside the first handler's
-`set()`. Both happen: a plant started by `amber-hil sim` gets its parent-death SIGTERM
-(PR_SET_PDEATHSIG) once per thread of the killed sim as it is handed from thread to thread, and
-such a plant was found blocked for ever in the nested `set()`. Here the handler only starts a thread
-that sets the event; that thread waits for the lock if the interrupted code holds it.
+`set()`: a plant started by `amber-hil sim` gets its parent-death SIGTERM (PR_SET_PDEATHSIG) once
+per thread of the killed sim, as Linux hands it from one dying thread to the next. Here the handler
+only starts a thread that sets the event; that thread waits for the lock if the interrupted code
+holds it.
 """
 
 from __future__ import annotations
