@@ -38,64 +38,45 @@ def _pairs():
     from amber_hil.drivers.transports import InProcessBus, MulticastBus
 
     tag = f"bench-transports-{os.getpid()}"
-    yield "virtual_python_can", lambda ch: can.Bus(interface="virtual", channel=f"{tag}-a", receive_own_messages=False)
-    yield "virtual_inprocess", lambda ch: InProcessBus(channel=f"{tag}-b", receive_own_messages=False)
+    yield (
+        "virtual_python_can",
+        1,
+        lambda ch: can.Bus(interface="virtual", channel=f"{tag}-a", receive_own_messages=False),
+    )
+    yield "virtual_inprocess", 1, lambda ch: InProcessBus(channel=f"{tag}-b", receive_own_messages=False)
     g1, p1 = udp_multicast_address("c", f"{tag}-c")
     g2, p2 = udp_multicast_address("d", f"{tag}-d")
-    yield "udp_python_can", lambda ch: HostUdpMulticastBus(channel=g1, port=p1, fd=True)
-    yield "udp_multicast_bus", lambda ch: MulticastBus(channel=g2, port=p2, fd=True)
+    g3, p3 = udp_multicast_address("e", f"{tag}-e")
+    yield "udp_python_can", 1, lambda ch: HostUdpMulticastBus(channel=g1, port=p1, fd=True)
+    yield "udp_multicast_bus", 1, lambda ch: MulticastBus(channel=g2, port=p2, fd=True)
+    # the sender (channel 0) told its peer reads batches: send_batch puts the 4 frames in one datagram
+    yield "udp_multicast_batch4", 4, lambda ch: MulticastBus(channel=g3, port=p3, fd=True, batches=ch == 0)
 
 
-def _measure(make, n: int) -> dict[str, float]:
+def _measure(make, n: int, size: int) -> dict[str, np.ndarray]:
+    """Per frame: CPU of sending `size` frames (one `send`, or one `send_batch` when size > 1), of
+    receiving them all, and of the sender's echo read, each over `size`."""
     import can
 
     tx, rx = make(0), make(1)
-    msg = can.Message(arbitration_id=0x201, data=bytearray(8), is_extended_id=False)
-    send, recv, echo = np.zeros(n), np.zeros(n), np.zeros(n)
-    clock = time.thread_time
-    try:
-        for k in range(n + 50):
-            c0 = clock()
-            tx.send(msg)
-            c1 = clock()
-            got = rx.recv(1.0)
-            c2 = clock()
-            tx.recv(0.0)  # the loopback copy is queued by the time the receiver has the frame
-            c3 = clock()
-            if got is None:
-                raise RuntimeError(f"{type(rx).__name__}: frame {k} not received")
-            if k >= 50:  # warm-up left out
-                send[k - 50], recv[k - 50], echo[k - 50] = c1 - c0, c2 - c1, c3 - c2
-    finally:
-        tx.shutdown()
-        rx.shutdown()
-    return {"send": send, "recv": recv, "echo": echo}
-
-
-def _measure_batch(n: int, size: int = 4) -> dict[str, np.ndarray]:
-    import can
-
-    from amber_hil.drivers.bus import udp_multicast_address
-    from amber_hil.drivers.transports import MulticastBus
-
-    group, port = udp_multicast_address("e", f"bench-transports-{os.getpid()}-e")
-    tx = MulticastBus(channel=group, port=port, fd=True, batches=True)
-    rx = MulticastBus(channel=group, port=port, fd=True)
     msgs = [can.Message(arbitration_id=0x201 + i, data=bytearray(8), is_extended_id=False) for i in range(size)]
     send, recv, echo = np.zeros(n), np.zeros(n), np.zeros(n)
     clock = time.thread_time
     try:
         for k in range(n + 50):
             c0 = clock()
-            tx.send_batch(msgs)
+            if size == 1:
+                tx.send(msgs[0])
+            else:
+                tx.send_batch(msgs)
             c1 = clock()
             got = [rx.recv(1.0) for _ in range(size)]
             c2 = clock()
-            tx.recv(0.0)
+            tx.recv(0.0)  # the loopback copy is queued by the time the receiver has the frame
             c3 = clock()
             if any(g is None for g in got):
-                raise RuntimeError(f"MulticastBus: batch {k} not received whole")
-            if k >= 50:
+                raise RuntimeError(f"{type(rx).__name__}: frame(s) {k} not received")
+            if k >= 50:  # warm-up left out
                 send[k - 50], recv[k - 50], echo[k - 50] = (c1 - c0) / size, (c2 - c1) / size, (c3 - c2) / size
     finally:
         tx.shutdown()
@@ -106,10 +87,8 @@ def _measure_batch(n: int, size: int = 4) -> dict[str, np.ndarray]:
 def run(args) -> dict[str, float]:
     n = 500 if getattr(args, "quick", False) else int(getattr(args, "transports_frames", 3000))
     out: dict[str, float] = {}
-    measured = [(name, lambda make=make: _measure(make, n)) for name, make in _pairs()]
-    measured.append(("udp_multicast_batch4", lambda: _measure_batch(n)))
-    for name, measure in measured:
-        r = measure()
+    for name, size, make in _pairs():
+        r = _measure(make, n, size)
         for part, v in r.items():
             out[f"{name}_{part}_cpu_us_p50"] = float(np.percentile(v, 50) * 1e6)
             out[f"{name}_{part}_cpu_us_p99"] = float(np.percentile(v, 99) * 1e6)
