@@ -16,6 +16,7 @@ from __future__ import annotations
 from amber_hil.controller.config import ControllerConfig
 from amber_hil.controller.unified import ClfQpController
 from amber_hil.robot.description import RobotDescription
+from amber_hil.robot.model_terms import ModelTermsPass
 
 
 class SequentialController(ClfQpController):
@@ -23,8 +24,8 @@ class SequentialController(ClfQpController):
     com_x_output = True
     with_mpc_block = False
 
-    def __init__(self, robot: RobotDescription, config: ControllerConfig) -> None:
-        super().__init__(robot, config)
+    def __init__(self, robot: RobotDescription, config: ControllerConfig, model: ModelTermsPass | None = None) -> None:
+        super().__init__(robot, config, model)
         self._mpc_run = 0
         self.com_acceleration_target = 0.0
 

@@ -37,7 +37,7 @@ from amber_hil.controller.outputs import (
 )
 from amber_hil.controller.types import ControlResult, RobotState
 from amber_hil.robot.description import SIDES, RobotDescription
-from amber_hil.robot.model_terms import ModelTerms, compute_terms
+from amber_hil.robot.model_terms import ModelTermsPass
 
 INF = math.inf
 
@@ -67,7 +67,7 @@ class ClfQpController:
     com_x_output = False
     with_mpc_block = True
 
-    def __init__(self, robot: RobotDescription, config: ControllerConfig) -> None:
+    def __init__(self, robot: RobotDescription, config: ControllerConfig, model: ModelTermsPass | None = None) -> None:
         self.robot = robot
         self.config = config
         self._heel_m, self._toe_m = robot.sole.heel_m, robot.sole.toe_m
@@ -75,8 +75,9 @@ class ClfQpController:
         self.dt = config.control_period_s
         self.z0 = config.mpc.z0
         self.g = config.mpc.g
-        self.data = robot.new_data()
-        self.terms = ModelTerms.empty(robot)
+        # The model at the tick's state; the loop shares it with its contact estimate (one pass a tick)
+        self.model = ModelTermsPass(robot) if model is None else model
+        self.terms = self.model.terms
         self.dyn = AffineDynamics(robot)
         self.outputs = WalkingOutputs(robot, self.z0, self.com_x_output)
         self.clf = RapidClf(
@@ -152,7 +153,7 @@ class ClfQpController:
     def reset(self, state: RobotState, t0: float | None = None) -> None:
         """Start the gait clock at t0 (default state.t) from a standing state; clear counters."""
         self.t0 = state.t if t0 is None else float(t0)
-        compute_terms(self.robot, self.data, state.q, state.v, self.terms)
+        self.model.at(state.q, state.v)
         left = self.terms.sole_pose["left"][0]
         right = self.terms.sole_pose["right"][0]
         self.schedule = GaitSchedule(
@@ -186,7 +187,7 @@ class ClfQpController:
         c.ticks += 1
         t = state.t - self.t0
         phase = self.schedule.phase(t)
-        compute_terms(self.robot, self.data, state.q, state.v, self.terms)
+        self.model.at(state.q, state.v)
         swing_side = self._domain(phase, state)
         contact_changed = bool(state.contact[0] != self._prev_contact[0] or state.contact[1] != self._prev_contact[1])
         self._impact_bookkeeping(state, t)

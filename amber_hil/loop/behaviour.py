@@ -37,6 +37,7 @@ if TYPE_CHECKING:
     from amber_hil.loop.settings import LoopSettings
     from amber_hil.loop.summary import RunSummary
     from amber_hil.robot.description import RobotDescription
+    from amber_hil.robot.model_terms import ModelTermsPass
 
 
 class ModeRequests(Protocol):
@@ -200,6 +201,7 @@ class WalkingController(Protocol):
     config: ControllerConfig
     schedule: GaitSchedule
     counters: Counters
+    model: ModelTermsPass
     faulted: bool
 
     def reset(self, state: RobotState, t0: float) -> None: ...
@@ -431,7 +433,7 @@ class WalkBehaviour:
         from amber_hil.controller import make_controller
 
         config = self.controller.config.with_gait(**params)
-        controller = make_controller(self.name, self.robot, config)
+        controller = make_controller(self.name, self.robot, config, self.controller.model)
         self.controller = controller
         self.steps_requested = config.gait.n_steps
         return config.gait.n_steps, gait_dict(config.gait)

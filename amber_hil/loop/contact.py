@@ -16,12 +16,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import pinocchio as pin
 import scipy.linalg.lapack
 
 from amber_hil.robot.description import SIDES, RobotDescription
-
-_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+from amber_hil.robot.model_terms import ModelTermsPass
 
 
 class ContactEstimator:
@@ -42,10 +40,11 @@ class ContactEstimator:
         roll_radps: float = 0.05,
         separation_band_m: float = 1.0e-3,
         loaded_landing_mps: float = 0.02,
+        model: ModelTermsPass | None = None,
     ) -> None:
         self.robot = robot
-        self.model = robot.model
-        self.data = robot.new_data()
+        # The model at the estimated state: the controller's pass when shared (one a tick for both)
+        self.model = ModelTermsPass(robot) if model is None else model
         self.on_n, self.off_n, self.max_height, self.lift_m = on_n, off_n, max_height_m, lift_m
         # touch_m: a few encoder counts of leg kinematics (1 count ≈ 2.6e-5 rad); the swing foot
         # lands at ≈ 0.02 m/s, so the landing is seen at most ~1 ms early.
@@ -81,7 +80,6 @@ class ContactEstimator:
         self.sole = tuple(robot.sole_frame[s] for s in SIDES)
         self.edges = tuple((robot.toe_frame[s], robot.heel_frame[s]) for s in SIDES)
         nv = robot.nv
-        self._J6 = np.zeros((6, nv))
         self._JT = np.zeros((nv, 6))  # [J_Lᵀ J_Rᵀ]
         self._rhs = np.zeros(nv)
         self._JT_f = np.zeros((nv, 6), order="F")
@@ -126,22 +124,21 @@ class ContactEstimator:
         return float(x[1, 0] + x[4, 0])
 
     def update(self, q: np.ndarray, v: np.ndarray, torque: np.ndarray, qdd: np.ndarray | None) -> np.ndarray:
-        model, data = self.model, self.data
-        pin.computeJointJacobians(model, data, q)
-        # Only the six frames used are placed (updateFramePlacement), each read once as a matrix.
-        for i, fid in enumerate(self.sole):
-            self._J6[:] = pin.getFrameJacobian(model, data, fid, _LWA)
-            self._JT[:, 3 * i : 3 * i + 3] = self._J6[0:5:2].T  # sagittal rows x, z, pitch
-            p = pin.updateFramePlacement(model, data, fid).homogeneous
-            self.sole_x[i], self.sole_height[i] = p[0, 3], p[2, 3]
+        model = self.model
+        terms = model.at(q, v)
+        for i, side in enumerate(SIDES):
+            J = terms.sole_jacobian[side]  # sagittal rows x, z, pitch
+            self._JT[:, 3 * i : 3 * i + 3] = J.T
+            pose = terms.sole_pose[side]
+            self.sole_x[i], self.sole_height[i] = pose[0], pose[1]
             toe, heel = self.edges[i]
-            z_toe = pin.updateFramePlacement(model, data, toe).homogeneous[2, 3]
-            z_heel = pin.updateFramePlacement(model, data, heel).homogeneous[2, 3]
-            self.low_height[i] = min(p[2, 3], z_toe, z_heel)
-            self.heel_height[i] = min(p[2, 3], z_heel)
-            self.sole_rate[i] = self._J6[2] @ v
-            self.sole_roll_rate[i] = self._J6[4] @ v
-        h = pin.nonLinearEffects(model, data, q, v)
+            z_toe = model.frame_height(toe)
+            z_heel = model.frame_height(heel)
+            self.low_height[i] = min(pose[1], z_toe, z_heel)
+            self.heel_height[i] = min(pose[1], z_heel)
+            self.sole_rate[i] = J[1] @ v
+            self.sole_roll_rate[i] = J[2] @ v
+        h = terms.H
         rhs = self._rhs
         self._btau[3:] = torque
         # Touchdown's load: the quasi-static forces (h − Bτ alone). The QP's q̈ assumes its own
@@ -153,7 +150,7 @@ class ContactEstimator:
         rhs -= self._btau
         self._solve(rhs, self.static_force)
         if qdd is not None:
-            rhs += pin.crba(model, data, q) @ qdd
+            rhs += terms.D @ qdd
             self._solve(rhs, self.force)
         else:
             self.force[:] = self.static_force

@@ -42,6 +42,7 @@ from amber_hil.loop.settings import LoopSettings
 from amber_hil.loop.stale_joints import StaleJointPredictor
 from amber_hil.loop.summary import RunSummary
 from amber_hil.robot.description import RobotDescription
+from amber_hil.robot.model_terms import ModelTermsPass
 
 if TYPE_CHECKING:
     from amber_hil.ops.commands import Command
@@ -69,6 +70,7 @@ class HilLoop:
         stop_request: threading.Event,
         wait_for_start: bool = False,  # STANDING waits for the operator's "start" before walking
         rt: RtSettings | None = None,
+        model: ModelTermsPass | None = None,  # shared with the walking controller: one model pass a tick
     ) -> None:
         self.robot = robot
         self.settings = settings
@@ -84,7 +86,7 @@ class HilLoop:
         self.rt = rt
         self.modes = ModeMachine()
         self.estimator = StateEstimator(robot)
-        self.contacts = ContactEstimator(robot, period_s=clock.period_s)
+        self.contacts = ContactEstimator(robot, period_s=clock.period_s, model=model)
         self.stale_joints = StaleJointPredictor(robot.n_joints, clock.period_s)
         self.safety = SafetyMonitor(robot, settings)
         self.falls = FallDetector(robot, settings, clock.period_s)

@@ -78,8 +78,10 @@ def build_parts(
     from amber_hil.drivers.bus import open_buses
     from amber_hil.loop.behaviour import Behaviour, HoldBehaviour, LimpBehaviour, WalkBehaviour
     from amber_hil.loop.joint_moves import Moves
+    from amber_hil.robot.model_terms import ModelTermsPass
 
     robot = app.robot
+    model = ModelTermsPass(robot)  # the contact estimate's and the controller's, once a tick
     smoother = SetpointSmoother(app.smoothing, app.period_s)
     moves = Moves(app.moves, robot)
     behaviour: Behaviour
@@ -89,7 +91,7 @@ def build_parts(
         behaviour = WalkBehaviour(
             options.controller,
             robot,
-            make_controller(options.controller, robot, app.controller_config()),
+            make_controller(options.controller, robot, app.controller_config(), model),
             SetpointConverter(robot, drive_gains(robot, app.file.drives), app.period_s, app.setpoints),
             smoother,
             app.loop,
@@ -166,6 +168,7 @@ def build_parts(
             stop_request,
             wait_for_start=ops is not None and not options.plant,
             rt=rt_settings(app.loop),
+            model=model,
         )
     except BaseException:
         Parts(loop=None, bus=None, buses=buses, candump=candump, telemetry=telemetry, ops=ops).close()

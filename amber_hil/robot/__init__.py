@@ -14,6 +14,7 @@ from amber_hil.robot.description import (
 )
 from amber_hil.robot.model_terms import (
     ModelTerms,
+    ModelTermsPass,
     compute_terms,
     constrained_dynamics,
     contact_jacobian,
@@ -28,6 +29,7 @@ __all__ = [
     "SoleGeometry",
     "build_robot",
     "ModelTerms",
+    "ModelTermsPass",
     "compute_terms",
     "constrained_dynamics",
     "contact_jacobian",

@@ -93,6 +93,33 @@ def compute_terms(robot: RobotDescription, data: pin.Data, q: np.ndarray, v: np.
     return out
 
 
+class ModelTermsPass:
+    """`ModelTerms` at the last (q, v) asked for, computed once per distinct (q, v).
+
+    The loop's contact estimate and the controller evaluate the model at the same estimated state
+    each tick; sharing one pass saves the second round of Pinocchio calls and their conversions.
+    `data` holds that evaluation's kinematics, so further frames can be placed from it.
+    """
+
+    def __init__(self, robot: RobotDescription) -> None:
+        self.robot = robot
+        self.data = robot.new_data()
+        self.terms = ModelTerms.empty(robot)
+        self._at = b""
+
+    def at(self, q: np.ndarray, v: np.ndarray) -> ModelTerms:
+        """The terms at (q, v): recomputed unless (q, v) equal, bit for bit, the last ones asked for."""
+        key = q.tobytes() + v.tobytes()  # exact: any change to either recomputes
+        if key != self._at:
+            compute_terms(self.robot, self.data, q, v, self.terms)
+            self._at = key
+        return self.terms
+
+    def frame_height(self, frame_id: int) -> float:
+        """World z of a frame at the last (q, v) evaluated (placed on demand: only the soles are)."""
+        return float(pin.updateFramePlacement(self.robot.model, self.data, frame_id).translation[2])
+
+
 _ZEROS: dict[int, np.ndarray] = {}
 
 

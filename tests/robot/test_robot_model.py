@@ -175,3 +175,27 @@ def test_a_urdf_that_does_not_fit_the_file_names_the_field(tmp_path):
     skewed.write_text(text.replace(toe, toe.replace("-0.0508", "-0.04"), 1))
     with pytest.raises(ConfigError, match="left sole is not flat"):
         build_robot(joints=joints, **{**values, "urdf": str(skewed)})
+
+
+def test_a_shared_model_pass_gives_the_terms_of_the_state_it_is_asked_about():
+    """The loop's contact estimate and the controller share one pass: whatever state it was asked
+    about before, and however the caller's arrays were changed in place, it answers for (q, v) now."""
+    from amber_hil.robot import ModelTermsPass
+
+    shared = ModelTermsPass(ROBOT)
+    q, v = random_state(np.random.default_rng(11))
+    q2, v2 = random_state(np.random.default_rng(12))
+    for qi, vi in ((q, v), (q2, v2), (q, v)):
+        got = shared.at(qi, vi)
+        _, want = terms_at(qi, vi)
+        np.testing.assert_array_equal(got.D, want.D)
+        np.testing.assert_array_equal(got.com_drift, want.com_drift)
+        np.testing.assert_array_equal(got.sole_jacobian["right"], want.sole_jacobian["right"])
+    v[4] += 0.5  # the same array, changed in place: a new state
+    _, want = terms_at(q, v)
+    np.testing.assert_array_equal(shared.at(q, v).H, want.H)
+    np.testing.assert_array_equal(shared.at(q, v).sole_drift["left"], want.sole_drift["left"])
+    toe = ROBOT.toe_frame["left"]
+    data = ROBOT.new_data()
+    pin.framesForwardKinematics(ROBOT.model, data, q)
+    assert shared.frame_height(toe) == pytest.approx(data.oMf[toe].translation[2], abs=1e-12)
