@@ -56,7 +56,9 @@ class OutputDisturbanceObserver:
         np.copyto(self.estimate, e, where=v)
         np.logical_not(rows, out=off)
         np.copyto(self.estimate, 0.0, where=off)
-        np.clip(self.estimate, -self.limit, self.limit, out=self.estimate)
+        # |d̂| ≤ limit: two ufuncs, the values of np.clip without its Python layer
+        np.maximum(self.estimate, -self.limit, out=self.estimate)
+        np.minimum(self.estimate, self.limit, out=self.estimate)
         self._dy_prev[:] = dy
 
     def correct(self, Lf2: np.ndarray) -> None:

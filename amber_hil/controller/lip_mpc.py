@@ -128,20 +128,36 @@ class LipMpc:
         H = 0.5 * (H + H.T)
         bridge_row = np.zeros(n)
         bridge_row[0] = p.lead
+        # What qp_blocks computes is linear in (x0, X_z^goal): A_zmp x0; f (eq. 21 plus the capture
+        # term); the terminal rows' right-hand sides for the "rest" goal (x_goal = X_z,N^goal,
+        # ẋ_goal = 0, so ξ_goal = s_goal = X_z,N^goal). One (2N + 2) × (3 + N) matrix gives them all.
+        last = np.zeros(n)
+        last[-1] = 1.0
+        f_x0 = 2.0 * p.w_zmp * self._Bz_T @ self.A_zmp + 2.0 * p.w_capture * np.outer(self.c_xi, self.a_xi)
+        f_goal = -2.0 * p.w_zmp * self._Bz_T - 2.0 * p.w_capture / lam_n * np.outer(self.c_xi, last)
+        self._affine = np.block(
+            [
+                [self.A_zmp, np.zeros((n, n))],
+                [f_x0, f_goal],
+                [-self.a_xi[None, :], last[None, :] / lam_n],
+                [-self.a_s[None, :], last[None, :]],
+            ]
+        )
+        self._x0_goal = np.zeros(3 + n)
+        self._affine_out = np.zeros(2 * n + 2)
         self.blocks = MpcBlocks(
             H=H,
-            f=np.zeros(n),
+            f=self._affine_out[n : 2 * n],
             G=self.B_zmp,
             lower=np.zeros(n),
             upper=np.zeros(n),
             T=np.vstack([self.c_xi, self.c_s]),
-            t_rhs=np.zeros(2),
+            t_rhs=self._affine_out[2 * n :],
             x_goal=np.zeros(2),
             bridge_row=bridge_row,
             bridge_const=np.zeros(1),
-            zmp_free=np.zeros(n),
+            zmp_free=self._affine_out[:n],
         )
-        self._err = np.zeros(n)
         self._tmp = np.zeros(n)
         # own QP for the standalone / sequential use: U only; rows = ZMP bounds (+ 2 terminal rows)
         self._solver = make_solver(solver, **solver_settings)
@@ -177,29 +193,22 @@ class LipMpc:
                 f"make it with schedule.new_horizon({p.n}, {p.dt})"
             )
         x0 = np.asarray(x0, dtype=float)
-        if x0.shape != (3,) or not all(map(math.isfinite, x0.tolist())):
+        if x0.shape != (3,) or not math.isfinite(sum(x0.tolist())):  # a NaN or ±inf makes the sum one
             raise ValueError(f"MPC state x0 must be finite (x_c, ẋ_c, x_z), got {x0!r}")
         goal = horizon.zmp_goal
-        np.dot(self.A_zmp, x0, out=b.zmp_free)
-        # eq. 21: f = 2ω2 B_zmpᵀ(A_zmp x0 − X_z^goal), plus the capture term 2w_c c_ξ (a_ξ·x0 − goal_N)
-        np.subtract(b.zmp_free, goal, out=self._err)
-        np.dot(self._Bz_T, self._err, out=b.f)
-        b.f *= 2.0 * p.w_zmp
-        a_xi_x0 = float(self.a_xi @ x0)
-        np.multiply(self.c_xi, 2.0 * p.w_capture * (a_xi_x0 - goal[-1] / self.unstable_gain), out=self._tmp)
-        b.f += self._tmp
+        xg = self._x0_goal
+        xg[:3] = x0
+        xg[3:] = goal
+        # zmp_free = A_zmp x0; eq. 21: f = 2ω2 B_zmpᵀ(A_zmp x0 − X_z^goal) + 2w_c c_ξ (a_ξ·x0 − goal_N);
+        # terminal rows: eq. 17–18, rule "rest": x_c,N = goal, ẋ_c,N = 0, written as the equivalent
+        # pair λ^(−N)(ξ_N − ξ_goal) = 0 and s_N − s_goal = 0 (an invertible recombination of the two
+        # rows, same solution set, well conditioned). All four in the one product of __init__.
+        np.dot(self._affine, xg, out=self._affine_out)
         # eq. 18: a − A_zmp x0 ≤ B_zmp U ≤ b − A_zmp x0
         np.subtract(horizon.a, b.zmp_free, out=b.lower)
         np.subtract(horizon.b, b.zmp_free, out=b.upper)
-        # eq. 17–18, rule "rest": x_c,N = goal, ẋ_c,N = 0, written as the equivalent pair
-        # λ^(−N)(ξ_N − ξ_goal) = 0 and s_N − s_goal = 0 (an invertible recombination of the two rows,
-        # same solution set, well conditioned), with ξ_goal = x_goal + ẋ_goal/ω, s_goal = x_goal − ẋ_goal/ω
         b.x_goal[0] = goal[-1]
         b.x_goal[1] = 0.0
-        xi_goal = b.x_goal[0] + b.x_goal[1] / self.omega
-        s_goal = b.x_goal[0] - b.x_goal[1] / self.omega
-        b.t_rhs[0] = xi_goal / self.unstable_gain - a_xi_x0
-        b.t_rhs[1] = s_goal - self.a_s @ x0
         b.bridge_const[0] = x0[2]
         return b
 

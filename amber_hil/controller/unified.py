@@ -130,8 +130,9 @@ class ClfQpController:
         self._tmp1212 = np.zeros((N_UBAR, N_UBAR))
         self._stance_force_lower = np.array([-INF, qp.min_normal_force, -INF])
         self._x0U = np.zeros(3 + self.N)
-        self._plan_com = np.hstack([self.mpc.A_com, self.mpc.B_com])
-        self._plan_zmp = np.hstack([self.mpc.A_zmp, self.mpc.B_zmp])
+        mpc = self.mpc
+        self._plan = np.block([[mpc.A_com, mpc.B_com], [mpc.A_zmp, mpc.B_zmp]])  # (x₀, U) → (X_c, X_z)
+        self._plan_out = np.zeros(2 * self.N)
         self._hN = np.zeros(self.N)
         self._hI = np.zeros(self.N, dtype=np.intp)
         self._hmask = np.zeros(self.N, dtype=bool)
@@ -365,10 +366,9 @@ class ClfQpController:
         np.clip(h.zmp_goal, h.a, h.b, out=h.zmp_goal)
 
     def _impact_bookkeeping(self, state: RobotState, t: float) -> None:
-        contact = state.contact
-        new = contact & ~self._prev_contact
+        contact, prev = state.contact, self._prev_contact
         v = self.terms.com_velocity[0]
-        if new.any():
+        if (contact[0] and not prev[0]) or (contact[1] and not prev[1]):  # a foot came down
             self.counters.touchdowns += 1
             self._impact_dv = v - self._prev_com_v
             self._impact_t = t
@@ -554,11 +554,12 @@ class ClfQpController:
         if out.com_plan.shape != (self.N,):
             out.com_plan = np.zeros(self.N)
             out.zmp_plan = np.zeros(self.N)
-        xU = self._x0U  # (x₀, U): X_c = [A_com B_com] (x₀, U), X_z likewise
+        xU = self._x0U  # (x₀, U): X_c = [A_com B_com] (x₀, U), X_z likewise, in one product
         xU[:3] = self.x0
         xU[3:] = self.U
-        np.dot(self._plan_com, xU, out=out.com_plan)
-        np.dot(self._plan_zmp, xU, out=out.zmp_plan)
+        np.dot(self._plan, xU, out=self._plan_out)
+        out.com_plan[:] = self._plan_out[: self.N]
+        out.zmp_plan[:] = self._plan_out[self.N :]
 
 
 class UnifiedController(ClfQpController):
