@@ -175,6 +175,14 @@ class ClfQp:
 
     def solve(self):
         """Update + warm solve; on success `self.x` (and the returned solution's x) is unscaled."""
+        if self.solver.scale_invariant:
+            # the scaling is for OSQP's tolerances; a backend it does not change gets the dense rows as they are
+            self.solver.update(P=self.Ppat.dense, q=self.q, A=self.Apat.dense, l=self.l, u=self.u)
+            sol = self.solver.solve()
+            if sol.solved:
+                np.copyto(self.x, sol.x)
+                sol.x = self.x
+            return sol
         np.multiply(self.q, self.scale, out=self._q_scaled)
         self.solver.update(P=self.Ppat.refresh(), q=self._q_scaled, A=self.Apat.refresh(), l=self.l, u=self.u)
         sol = self.solver.solve()
@@ -182,3 +190,11 @@ class ClfQp:
             np.multiply(sol.x, self.scale, out=self.x)
             sol.x = self.x
         return sol
+
+    def scaled_problem(self) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray]:
+        """P, q, A (scaled variables z̃ = z / scale) of the last solve and its scaled solution (NaN if
+        unsolved), whichever form the backend was given: for records and solver benchmarks."""
+        np.multiply(self.q, self.scale, out=self._q_scaled)
+        x = self.solver._x
+        scaled_x = x / self.scale if self.solver.scale_invariant else x.copy()
+        return self.Ppat.refresh(), self._q_scaled, self.Apat.refresh(), scaled_x

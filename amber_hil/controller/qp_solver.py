@@ -5,9 +5,11 @@
 The unified QP (paper eq. 22) and the MPC-QP (eq. 20) are set up once; every tick only the values
 change (`update`) and the backend re-solves warm (`solve`). The sparsity pattern of P and A is fixed
 at `setup` (csc with explicit structural entries, `.data` refilled in place); P is passed full and
-symmetric. A row with l > u makes `solve` report `solved=False` without calling the backend (both
-solvers would return a stale point marked solved, docs/design.md §8); whenever `solved` is False,
-`x` is NaN. `QpSolution.x` is a view into solver-owned storage, overwritten by the next `solve`.
+symmetric. `update` also takes P or A as a dense array of the full shape: only its entries on the
+setup pattern are read (the caller then needs no csc copy of a matrix it keeps dense). A row with
+l > u makes `solve` report `solved=False` without calling the backend (both solvers would return a
+stale point marked solved, docs/design.md §8); whenever `solved` is False, `x` is NaN.
+`QpSolution.x` is a view into solver-owned storage, overwritten by the next `solve`.
 """
 
 from __future__ import annotations
@@ -43,15 +45,18 @@ class QpSolver(Protocol):
     name: str
     n: int
     m: int
+    # True when a diagonal scaling of the variables does not change the problem the backend solves
+    # (DAQP's least-distance form); callers that scale for the backend's tolerances may then skip it.
+    scale_invariant: bool
 
     def setup(self, P: sp.csc_matrix, q: np.ndarray, A: sp.csc_matrix, l: np.ndarray, u: np.ndarray) -> None: ...
 
     def update(
         self,
         *,
-        P: sp.csc_matrix | None = None,
+        P: sp.csc_matrix | np.ndarray | None = None,
         q: np.ndarray | None = None,
-        A: sp.csc_matrix | None = None,
+        A: sp.csc_matrix | np.ndarray | None = None,
         l: np.ndarray | None = None,
         u: np.ndarray | None = None,
     ) -> None: ...
@@ -75,6 +80,7 @@ class _Base:
     """Shared bookkeeping: shapes, pattern checks, bounds storage, the l ≤ u guard."""
 
     name = "base"
+    scale_invariant = False
 
     def __init__(self) -> None:
         self.n = 0
@@ -107,6 +113,9 @@ class _Base:
         self._A_indptr, self._A_indices = A.indptr.copy(), A.indices.copy()
         self._P_src = (P.indptr, P.indices)
         self._A_src = (A.indptr, A.indices)
+        # row-major positions of the csc entries in a dense matrix, for dense updates
+        self._P_flat = (P.indices * n + np.repeat(np.arange(n), np.diff(P.indptr))).astype(np.intp)
+        self._A_flat = (A.indices * n + np.repeat(np.arange(n), np.diff(A.indptr))).astype(np.intp)
         self._q = q.copy()
         self._l = np.empty(m)
         self._u = np.empty(m)
@@ -135,6 +144,17 @@ class _Base:
         if src.shape != dst.shape:
             raise QpShapeError(f"{name} has shape {src.shape}, expected {dst.shape}")
         np.copyto(dst, src)
+
+    def _check_dense(self, name: str, M, shape: tuple[int, int]) -> bool:
+        """True if M is a dense update (a float64 array of `shape`); False for a csc one."""
+        if not isinstance(M, np.ndarray):
+            return False
+        if M.shape != shape or M.dtype != np.float64:
+            raise QpShapeError(
+                f"{name} must be a csc_matrix with the setup() pattern or a dense float64 array of "
+                f"shape {shape}, got a {M.dtype} array of shape {M.shape}"
+            )
+        return True
 
     def _check_pattern(self, name: str, M, indptr, indices, src, shape) -> None:
         if getattr(M, "indptr", None) is src[0] and getattr(M, "indices", None) is src[1] and M.shape == shape:
@@ -198,6 +218,7 @@ class OsqpSolver(_Base):
         rows = P.indices
         cols = np.repeat(np.arange(self.n), np.diff(P.indptr))
         self._p_upper = np.flatnonzero(rows <= cols)  # csc data positions of triu(P), in triu's order
+        self._p_upper_flat = self._P_flat[self._p_upper]  # ... and their row-major positions
         P_upper = sp.triu(P, format="csc")
         P_upper.sort_indices()
         self._px = np.empty(self._p_upper.size)
@@ -218,11 +239,17 @@ class OsqpSolver(_Base):
     def update(self, *, P=None, q=None, A=None, l=None, u=None) -> None:
         self._require_setup()
         if P is not None:
-            self._check_pattern("P", P, self._P_indptr, self._P_indices, self._P_src, (self.n, self.n))
-            np.take(P.data, self._p_upper, out=self._px)
+            if self._check_dense("P", P, (self.n, self.n)):
+                np.take(P, self._p_upper_flat, out=self._px)
+            else:
+                self._check_pattern("P", P, self._P_indptr, self._P_indices, self._P_src, (self.n, self.n))
+                np.take(P.data, self._p_upper, out=self._px)
         if A is not None:
-            self._check_pattern("A", A, self._A_indptr, self._A_indices, self._A_src, (self.m, self.n))
-            np.copyto(self._ax, A.data)
+            if self._check_dense("A", A, (self.m, self.n)):
+                np.take(A, self._A_flat, out=self._ax)
+            else:
+                self._check_pattern("A", A, self._A_indptr, self._A_indices, self._A_src, (self.m, self.n))
+                np.copyto(self._ax, A.data)
         if q is not None:
             self._copy_vec("q", q, self._q)
         self._store_bounds(l, u)
@@ -276,6 +303,7 @@ class DaqpSolver(_Base):
     """
 
     name = "daqp"
+    scale_invariant = True  # R⁻¹ absorbs a diagonal scaling S: (A S)(R S)⁻¹ = A R⁻¹, (S q)ᵀ(R S)⁻¹ = qᵀR⁻¹
     EXIT = {
         2: "solved (soft)",
         1: "solved",
@@ -299,14 +327,16 @@ class DaqpSolver(_Base):
     def setup(self, P, q, A, l, u) -> None:
         self._setup_common(P, q, A, l, u)
         n, m = self.n, self.m
-        pc = np.repeat(np.arange(n), np.diff(P.indptr))
-        ac = np.repeat(np.arange(n), np.diff(A.indptr))
-        self._p_flat = (P.indices * n + pc).astype(np.intp)  # dense row-major positions of csc entries
-        self._a_flat = (A.indices * n + ac).astype(np.intp)
+        self._p_flat, self._a_flat = self._P_flat, self._A_flat  # dense row-major positions of csc entries
         self._H = np.zeros((n, n))
         self._A = np.zeros((m, n))
         np.put(self._H, self._p_flat, P.data)
         np.put(self._A, self._a_flat, A.data)
+        # the setup pattern as 0/1 masks: a dense update is read on the pattern only
+        self._p_mask = np.zeros((n, n))
+        self._a_mask = np.zeros((m, n))
+        np.put(self._p_mask, self._p_flat, 1.0)
+        np.put(self._a_mask, self._a_flat, 1.0)
         self._eq = np.empty(m, dtype=bool)
         self._eq_key = b""
         self._sense = np.zeros(m, dtype=np.int32)
@@ -319,19 +349,21 @@ class DaqpSolver(_Base):
         # per block: its csc data ranges in P and A (column-major: a column range is one slice)
         self._p_span = [(int(P.indptr[a]), int(P.indptr[b])) for a, b, _ in self._blocks]
         self._a_span = [(int(A.indptr[a]), int(A.indptr[b])) for a, b, _ in self._blocks]
-        # the values each block was last built from, as bytes: comparing bytes is ~20× cheaper than
-        # np.array_equal on these sizes, and exact (a change is any change)
-        self._p_seen = [P.data[s:e].tobytes() for s, e in self._p_span]
-        self._a_seen = [A.data[s:e].tobytes() for s, e in self._a_span]
+        # the values each block was last built from, as (dense?, bytes): comparing bytes is ~20×
+        # cheaper than np.array_equal on these sizes, and exact (a change is any change); the flag
+        # keeps a csc and a dense update of the same values from being taken for each other
+        self._p_seen = [(False, P.data[s:e].tobytes()) for s, e in self._p_span]
+        self._a_seen = [(False, A.data[s:e].tobytes()) for s, e in self._a_span]
         self._chol = [np.zeros((b - a, b - a), order="F") if dense else np.zeros(b - a) for a, b, dense in self._blocks]
         self._Rinv = np.zeros((n, n))  # block diagonal R⁻¹
         self._AR = np.zeros((m, n))  # A R⁻¹, what DAQP sees as its A
         self._qR = np.zeros(n)  # R⁻ᵀq
         self._w = np.zeros(n)
-        self._bad_block = np.zeros(len(self._blocks), dtype=bool)
+        self._bad_block = [False] * len(self._blocks)  # a list: any() on three flags, no numpy call
         for k in range(len(self._blocks)):
             self._factor(k)
             self._a_columns(k)
+        self._not_definite = any(self._bad_block)
         # A block that is not positive definite yet (the unified QP's ū block is zero until the first
         # tick fills it) is not an error here: solve reports it until an update makes it definite.
         np.dot(self._q, self._Rinv, out=self._qR)
@@ -387,38 +419,59 @@ class DaqpSolver(_Base):
 
     def update(self, *, P=None, q=None, A=None, l=None, u=None) -> None:
         self._require_setup()
-        if P is not None:
+        dense_p = P is not None and self._check_dense("P", P, (self.n, self.n))
+        dense_a = A is not None and self._check_dense("A", A, (self.m, self.n))
+        if P is not None and not dense_p:
             self._check_pattern("P", P, self._P_indptr, self._P_indices, self._P_src, (self.n, self.n))
-        if A is not None:
+        if A is not None and not dense_a:
             self._check_pattern("A", A, self._A_indptr, self._A_indices, self._A_src, (self.m, self.n))
         if q is not None:
             self._copy_vec("q", q, self._q)
         self._store_bounds(l, u)
         refactored = False
         new_a = False
-        for k in range(len(self._blocks)):
+        for k, (a, b, square) in enumerate(self._blocks):
             new_h = False
             if P is not None:
-                ps, pe = self._p_span[k]
-                data = P.data[ps:pe]
-                seen = data.tobytes()
+                if dense_p:
+                    block = P[a:b, a:b] if square else P.diagonal()[a:b]
+                    seen = (True, block.tobytes())
+                else:
+                    ps, pe = self._p_span[k]
+                    block = P.data[ps:pe]
+                    seen = (False, block.tobytes())
                 if seen != self._p_seen[k]:
                     self._p_seen[k] = seen
-                    np.put(self._H, self._p_flat[ps:pe], data)
+                    if not dense_p:
+                        np.put(self._H, self._p_flat[ps:pe], block)
+                    elif square:
+                        np.multiply(block, self._p_mask[a:b, a:b], out=self._H[a:b, a:b])
+                    else:
+                        diagonal = slice(a * (self.n + 1), b * (self.n + 1), self.n + 1)
+                        self._H.reshape(-1)[diagonal] = block * self._p_mask.reshape(-1)[diagonal]
                     self._factor(k)
                     new_h = refactored = True
             new_cols = new_h
             if A is not None:
-                as_, ae = self._a_span[k]
-                data = A.data[as_:ae]
-                seen = data.tobytes()
+                if dense_a:
+                    block = A[:, a:b]
+                    seen = (True, block.tobytes())
+                else:
+                    as_, ae = self._a_span[k]
+                    block = A.data[as_:ae]
+                    seen = (False, block.tobytes())
                 if seen != self._a_seen[k]:
                     self._a_seen[k] = seen
-                    np.put(self._A, self._a_flat[as_:ae], data)
+                    if dense_a:
+                        np.multiply(block, self._a_mask[:, a:b], out=self._A[:, a:b])
+                    else:
+                        np.put(self._A, self._a_flat[as_:ae], block)
                     new_cols = True
             if new_cols:
                 self._a_columns(k)
                 new_a = True
+        if refactored:
+            self._not_definite = any(self._bad_block)
         if refactored or q is not None:
             np.dot(self._q, self._Rinv, out=self._qR)
         bounds = l is not None or u is not None
@@ -440,7 +493,7 @@ class DaqpSolver(_Base):
     def solve(self) -> QpSolution:
         self._require_setup()
         t0 = time.perf_counter()
-        if self._bad_block.any():
+        if self._not_definite:
             return self._fail("nonconvex (P is not positive definite)", 0, t0)
         if self._inconsistent_bounds():
             return self._fail("primal infeasible (l > u)", 0, t0)

@@ -491,7 +491,7 @@ class ClfQpController:
         """Copies of the primary QP of this tick as the solver saw it (scaled variables z̃ = z / scale:
         ½z̃ᵀPz̃ + qᵀz̃, l ≤ Az̃ ≤ u) and its scaled solution, for records and solver benchmarks."""
         P = self.problem
-        Pm, Am = P.Ppat.csc, P.Apat.csc
+        Pm, q, Am, x = P.scaled_problem()
         return {
             "P_data": Pm.data.copy(),
             "P_indices": Pm.indices.copy(),
@@ -500,10 +500,10 @@ class ClfQpController:
             "A_indices": Am.indices.copy(),
             "A_indptr": Am.indptr.copy(),
             "shape": np.array([P.m, P.n]),
-            "q": P._q_scaled.copy(),
+            "q": q.copy(),
             "l": P.l.copy(),
             "u": P.u.copy(),
-            "x": P.solver._x.copy(),
+            "x": x,
             "scale": P.scale.copy(),
         }
 

@@ -167,11 +167,42 @@ def test_bad_shape_or_pattern_in_update_raises_and_changes_nothing(name):
     A_other.eliminate_zeros()
     with pytest.raises(QpShapeError, match="pattern"):
         s.update(A=A_other)
-    with pytest.raises(QpShapeError, match="csc"):
-        s.update(P=P.toarray())
+    with pytest.raises(QpShapeError, match="csc_matrix with the setup.. pattern or a dense float64"):
+        s.update(P=P.toarray().astype(np.float32))
+    with pytest.raises(QpShapeError, match=r"shape \(6, 6\)"):
+        s.update(P=np.eye(7))
     with pytest.raises(QpShapeError, match="shape"):
         s.update(A=sp.csc_matrix(np.ones((3, 6))))
     np.testing.assert_allclose(s.solve().x, x_before, atol=1e-8)
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+def test_a_dense_update_solves_what_the_same_csc_update_solves(name, reference_qp):
+    """Only the setup pattern's entries of a dense P or A are read, and mixing dense and csc updates
+    never reuses a factorisation built from other values."""
+    rng = np.random.default_rng(9)
+    P, q, A, l, u = small_qp(rng)
+    s = make_solver(name, **TIGHT[name])
+    s.setup(P, q, A, l, u)
+    s.solve()
+    for k in range(4):
+        P2 = P.copy()
+        P2.data *= 1.0 + 0.3 * k
+        A2 = A.copy()
+        A2.data[:12] += 0.05 * rng.normal(size=12)
+        Pd, Ad = P2.toarray(), A2.toarray()
+        Ad[6, 1] = 50.0  # off the pattern (x0's box row): read, it would bind and move the solution
+        x_ref, status = reference_qp(P2, q, A2, l, u)
+        assert status == "Solved"
+        if k % 2:
+            s.update(P=Pd, A=Ad)
+        else:
+            s.update(P=P2, A=A2)
+        np.testing.assert_allclose(s.solve().x, x_ref, atol=1e-6)
+    # back to the setup values, once dense after a csc update of other values
+    s.update(P=P.toarray(), A=A.toarray())
+    x_ref, _ = reference_qp(P, q, A, l, u)
+    np.testing.assert_allclose(s.solve().x, x_ref, atol=1e-6)
 
 
 def test_setup_rejects_upper_triangular_P_and_unknown_names():
