@@ -21,9 +21,7 @@ import pinocchio as pin
 
 from amber_hil.controller.types import RobotState
 from amber_hil.robot.description import N_BASE, SIDES, RobotDescription
-from amber_hil.robot.model_terms import frame_pitch
-
-_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+from amber_hil.robot.model_terms import ModelTermsPass, frame_pitch
 
 
 class EstimatorError(ValueError):
@@ -67,13 +65,13 @@ RELEVEL_RATE_M_S = 0.05
 class StateEstimator:
     """Encoders + IMU pitch + stance feet → `RobotState` (q, v in model order), filled in place."""
 
-    def __init__(self, robot: RobotDescription) -> None:
+    def __init__(self, robot: RobotDescription, model: ModelTermsPass | None = None) -> None:
         self.robot = robot
-        self._model = robot.model
-        self._data = robot.new_data()
-        self._sole = tuple(robot.sole_frame[s] for s in SIDES)
-        self._q_fk = np.zeros(robot.nq)  # (0, 0, pitch, joints): the base-free kinematics
-        self._v_rest = np.zeros(robot.nv - 2)  # (pitch rate, joint rates)
+        # The kinematics with the base at x = z = 0 at rest: the loop shares this pass with its contact
+        # estimate and the controller, which then evaluate nothing again (robot.model_terms)
+        self._pass = ModelTermsPass(robot) if model is None else model
+        self._q_fk = np.zeros(robot.nq)  # (0, 0, pitch, joints)
+        self._v_fk = np.zeros(robot.nv)  # (0, 0, pitch rate, joint rates)
         self._offset = np.zeros((2, 2))  # per side: s = sole (x, z) relative to the base (x, z)
         self._rate = np.zeros((2, 2))  # per side: −J_rest q̇_rest = base (ẋ, ż) if that foot is at rest
         self.sole_pitch = np.zeros(2)  # per side: the sole's world pitch (0 = flat), from the joints and the IMU
@@ -86,8 +84,9 @@ class StateEstimator:
         self._stepped = [False, False]  # per side: anchored off z = 0 at its touchdown, being relevelled
         # The IMU is fixed on the torso: its pitch is the base pitch q[2] plus a mounting constant.
         q0 = np.zeros(robot.nq)
-        pin.framesForwardKinematics(self._model, self._data, q0)
-        self._imu_offset = frame_pitch(self._data, robot.imu_frame)
+        data = robot.new_data()
+        pin.framesForwardKinematics(robot.model, data, q0)
+        self._imu_offset = frame_pitch(data, robot.imu_frame)
         self._imu_mount = self._imu_offset
         # Level calibration: the IMU's pitch bias (mounting error, sensor offset) from the first
         # LEVEL_CALIBRATION_S of standing on both feet, when the soles are flat on flat ground.
@@ -185,25 +184,20 @@ class StateEstimator:
         self, pitch: float, joints: np.ndarray, joint_rates: np.ndarray, pitch_rate: float, velocities: bool
     ) -> None:
         """Sole offsets s (and, if asked, the at-rest base rates) at x = z = 0 for both feet."""
-        q = self._q_fk
+        q, v = self._q_fk, self._v_fk
         q[2] = pitch
         q[N_BASE:] = joints
-        model, data = self._model, self._data
-        if velocities:
-            pin.computeJointJacobians(model, data, q)  # runs the forward kinematics too
-            self._v_rest[0] = pitch_rate
-            self._v_rest[1:] = joint_rates
-        else:
-            pin.forwardKinematics(model, data, q)
-        for i, fid in enumerate(self._sole):
-            M = pin.updateFramePlacement(model, data, fid).homogeneous  # only the soles are placed
-            self._offset[i, 0], self._offset[i, 1] = M[0, 3], M[2, 3]
-            self.sole_pitch[i] = math.atan2(M[0, 2], M[0, 0])  # frame_pitch of the same rotation
+        v[2] = pitch_rate
+        v[N_BASE:] = joint_rates
+        terms = self._pass.at(q, v)
+        for i, side in enumerate(SIDES):
+            pose = terms.sole_pose[side]
+            self._offset[i, 0], self._offset[i, 1] = pose[0], pose[1]
+            self.sole_pitch[i] = pose[2]
             if velocities:
-                J = pin.getFrameJacobian(model, data, fid, _LWA)
                 # Base columns of the x, z rows are the identity (PX, PZ in world axes), so the sole
                 # at rest (eq. 11) gives the base rate directly.
-                np.dot(J[0:3:2, 2:], self._v_rest, out=self._rate[i])
+                np.dot(terms.sole_jacobian[side][0:2, 2:], v[2:], out=self._rate[i])
                 np.negative(self._rate[i], out=self._rate[i])
 
     def _level(self, t: float, flags: tuple[bool, bool]) -> None:

@@ -70,7 +70,7 @@ class HilLoop:
         stop_request: threading.Event,
         wait_for_start: bool = False,  # STANDING waits for the operator's "start" before walking
         rt: RtSettings | None = None,
-        model: ModelTermsPass | None = None,  # shared with the walking controller: one model pass a tick
+        model: ModelTermsPass | None = None,  # the walking controller's, shared
     ) -> None:
         self.robot = robot
         self.settings = settings
@@ -85,7 +85,9 @@ class HilLoop:
         self.stop_reason = "signal"
         self.rt = rt
         self.modes = ModeMachine()
-        self.estimator = StateEstimator(robot)
+        # one model evaluation a tick for the state estimate, the contact estimate and the controller
+        model = ModelTermsPass(robot) if model is None else model
+        self.estimator = StateEstimator(robot, model)
         self.contacts = ContactEstimator(robot, period_s=clock.period_s, model=model)
         self.stale_joints = StaleJointPredictor(robot.n_joints, clock.period_s)
         self.safety = SafetyMonitor(robot, settings)

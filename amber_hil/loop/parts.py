@@ -81,7 +81,7 @@ def build_parts(
     from amber_hil.robot.model_terms import ModelTermsPass
 
     robot = app.robot
-    model = ModelTermsPass(robot)  # the contact estimate's and the controller's, once a tick
+    model = ModelTermsPass(robot)  # the loop's estimators' and the controller's: once a tick
     smoother = SetpointSmoother(app.smoothing, app.period_s)
     moves = Moves(app.moves, robot)
     behaviour: Behaviour

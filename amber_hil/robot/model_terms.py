@@ -94,30 +94,59 @@ def compute_terms(robot: RobotDescription, data: pin.Data, q: np.ndarray, v: np.
 
 
 class ModelTermsPass:
-    """`ModelTerms` at the last (q, v) asked for, computed once per distinct (q, v).
+    """`ModelTerms` at (q, v), with one Pinocchio evaluation per distinct pitch, joints and their rates.
 
-    The loop's contact estimate and the controller evaluate the model at the same estimated state
-    each tick; sharing one pass saves the second round of Pinocchio calls and their conversions.
-    `data` holds that evaluation's kinematics, so further frames can be placed from it.
+    The base's x and z are prismatic joints along world axes at the root of a planar robot under
+    uniform gravity, so D, H, the Jacobians and the drifts J̇q̇ do not depend on where the base is
+    or how fast it translates (D and the Jacobians' base columns are constant in x, z; the Coriolis
+    terms of ẋ, ż cancel; tested). The pass evaluates the model at x = z = ẋ = ż = 0 and shifts only
+    the COM, its velocity and the sole poses. So the loop's state estimate (which needs the soles
+    relative to the base), its contact estimate and the controller (world frame) share one
+    evaluation a tick. `terms` is filled in place; its matrices are the evaluation's own arrays.
     """
 
     def __init__(self, robot: RobotDescription) -> None:
         self.robot = robot
         self.data = robot.new_data()
-        self.terms = ModelTerms.empty(robot)
-        self._at = b""
+        self._local = ModelTerms.empty(robot)  # at x = z = ẋ = ż = 0
+        local = self._local
+        self.terms = ModelTerms(
+            D=local.D,
+            H=local.H,
+            sole_jacobian=local.sole_jacobian,
+            sole_drift=local.sole_drift,
+            sole_pose={s: np.zeros(3) for s in robot.sole_frame},
+            com=np.zeros(2),
+            com_velocity=np.zeros(2),
+            com_jacobian=local.com_jacobian,
+            com_drift=local.com_drift,
+        )
+        self._q = np.zeros(robot.nq)
+        self._v = np.zeros(robot.nv)
+        self._evaluated = b""
+        self._base_z = 0.0
 
     def at(self, q: np.ndarray, v: np.ndarray) -> ModelTerms:
-        """The terms at (q, v): recomputed unless (q, v) equal, bit for bit, the last ones asked for."""
-        key = q.tobytes() + v.tobytes()  # exact: any change to either recomputes
-        if key != self._at:
-            compute_terms(self.robot, self.data, q, v, self.terms)
-            self._at = key
-        return self.terms
+        """The terms at (q, v); Pinocchio runs only if pitch, joints or their rates changed, bit for bit."""
+        key = q[2:].tobytes() + v[2:].tobytes()
+        if key != self._evaluated:
+            self._q[2:] = q[2:]
+            self._v[2:] = v[2:]
+            compute_terms(self.robot, self.data, self._q, self._v, self._local)
+            self._evaluated = key
+        x, z, vx, vz = float(q[0]), float(q[1]), float(v[0]), float(v[1])
+        local, out = self._local, self.terms
+        for side, pose in out.sole_pose.items():
+            p = local.sole_pose[side]
+            pose[0], pose[1], pose[2] = p[0] + x, p[1] + z, p[2]
+        out.com[0], out.com[1] = local.com[0] + x, local.com[1] + z
+        out.com_velocity[0], out.com_velocity[1] = local.com_velocity[0] + vx, local.com_velocity[1] + vz
+        self._base_z = z
+        return out
 
     def frame_height(self, frame_id: int) -> float:
-        """World z of a frame at the last (q, v) evaluated (placed on demand: only the soles are)."""
-        return float(pin.updateFramePlacement(self.robot.model, self.data, frame_id).translation[2])
+        """World z of a frame at the last (q, v) (placed on demand: of the frames only the soles are)."""
+        return float(pin.updateFramePlacement(self.robot.model, self.data, frame_id).translation[2]) + self._base_z
 
 
 _ZEROS: dict[int, np.ndarray] = {}

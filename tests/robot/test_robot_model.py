@@ -178,23 +178,39 @@ def test_a_urdf_that_does_not_fit_the_file_names_the_field(tmp_path):
 
 
 def test_a_shared_model_pass_gives_the_terms_of_the_state_it_is_asked_about():
-    """The loop's contact estimate and the controller share one pass: whatever state it was asked
-    about before, and however the caller's arrays were changed in place, it answers for (q, v) now."""
+    """The loop's estimators and the controller share one pass, which evaluates the model with the
+    base at x = z = 0 at rest and shifts it: the terms must be those of the state itself, wherever
+    the base is and however fast it translates (planar robot, uniform gravity), whatever state the
+    pass was asked about before, and however the caller's arrays were changed in place."""
     from amber_hil.robot import ModelTermsPass
 
     shared = ModelTermsPass(ROBOT)
-    q, v = random_state(np.random.default_rng(11))
-    q2, v2 = random_state(np.random.default_rng(12))
-    for qi, vi in ((q, v), (q2, v2), (q, v)):
-        got = shared.at(qi, vi)
-        _, want = terms_at(qi, vi)
-        np.testing.assert_array_equal(got.D, want.D)
-        np.testing.assert_array_equal(got.com_drift, want.com_drift)
-        np.testing.assert_array_equal(got.sole_jacobian["right"], want.sole_jacobian["right"])
+    rng = np.random.default_rng(11)
+    states = []
+    for _ in range(3):
+        q, v = random_state(rng)
+        q[:2] += rng.uniform(-2.0, 2.0, 2)  # the base anywhere, translating at up to 1.5 m/s
+        v[:2] = rng.uniform(-1.5, 1.5, 2)
+        states.append((q, v))
+    states.append((states[0][0].copy(), states[0][1].copy()))
+    states[-1][0][:2] += 0.3  # only the base moved: no new evaluation needed, still the right terms
+    states[-1][1][:2] -= 0.2
+
+    def check(got, q, v):
+        _, want = terms_at(q, v)
+        for field in ("D", "H", "com", "com_velocity", "com_jacobian", "com_drift"):
+            np.testing.assert_allclose(getattr(got, field), getattr(want, field), rtol=1e-12, atol=1e-12, err_msg=field)
+        for side in ("left", "right"):
+            for field in ("sole_jacobian", "sole_drift", "sole_pose"):
+                np.testing.assert_allclose(
+                    getattr(got, field)[side], getattr(want, field)[side], rtol=1e-12, atol=1e-12, err_msg=field
+                )
+
+    for q, v in states:
+        check(shared.at(q, v), q, v)
+    q, v = states[1]
     v[4] += 0.5  # the same array, changed in place: a new state
-    _, want = terms_at(q, v)
-    np.testing.assert_array_equal(shared.at(q, v).H, want.H)
-    np.testing.assert_array_equal(shared.at(q, v).sole_drift["left"], want.sole_drift["left"])
+    check(shared.at(q, v), q, v)
     toe = ROBOT.toe_frame["left"]
     data = ROBOT.new_data()
     pin.framesForwardKinematics(ROBOT.model, data, q)
