@@ -103,7 +103,8 @@ class SetpointConverter:
         np.greater(values, upper, out=self._clamped_v)
         np.logical_or(self._clamped, self._clamped_v, out=self._clamped)
         np.add(counts, self._clamped, out=counts)
-        np.clip(values, lower, upper, out=values)
+        np.maximum(values, lower, out=values)  # np.clip's values without its Python layer
+        np.minimum(values, upper, out=values)
 
     def convert(self, state: RobotState, result: ControlResult, out: Setpoints) -> Setpoints:
         """Fill `out` from the measured state and the QP's u* (result.torque), q̈* (result.acceleration)."""

@@ -104,15 +104,19 @@ class SetpointSmoother:
             self.passed += 1
             inp = self._input
             inp.current_position = setpoints.position
-            inp.current_velocity = np.clip(self._step_v, self._v_min, self._v_max, out=self._step_v)
-            inp.current_acceleration = np.clip(self._step_a, self._a_min, self._a_max, out=self._step_a)
+            # bounds by np.maximum/np.minimum: np.clip's values, without its Python layer (every tick)
+            np.maximum(self._step_v, self._v_min, out=self._step_v)
+            inp.current_velocity = np.minimum(self._step_v, self._v_max, out=self._step_v)
+            np.maximum(self._step_a, self._a_min, out=self._step_a)
+            inp.current_acceleration = np.minimum(self._step_a, self._a_max, out=self._step_a)
             self._follow_target(setpoints.position)
         else:
             self._replan(setpoints)
         self._record_output(setpoints.position)
         np.greater(np.abs(setpoints.velocity, out=self._speed), self._v_max, out=self._clipped)
         np.add(self.velocity_clip_counts, self._clipped, out=self.velocity_clip_counts)
-        np.clip(setpoints.velocity, self._v_min, self._v_max, out=setpoints.velocity)
+        np.maximum(setpoints.velocity, self._v_min, out=setpoints.velocity)
+        np.minimum(setpoints.velocity, self._v_max, out=setpoints.velocity)
         return setpoints
 
     def _within_limits(self, position: np.ndarray) -> bool:
@@ -150,10 +154,12 @@ class SetpointSmoother:
         dt = self.period
         np.subtract(position, self._last_target_p, out=self._target_v)
         np.divide(self._target_v, dt, out=self._target_v)
-        np.clip(self._target_v, self._v_min, self._v_max, out=self._target_v)
+        np.maximum(self._target_v, self._v_min, out=self._target_v)
+        np.minimum(self._target_v, self._v_max, out=self._target_v)
         np.subtract(self._target_v, self._last_target_v, out=self._target_a)
         np.divide(self._target_a, dt, out=self._target_a)
-        np.clip(self._target_a, self._a_min, self._a_max, out=self._target_a)
+        np.maximum(self._target_a, self._a_min, out=self._target_a)
+        np.minimum(self._target_a, self._a_max, out=self._target_a)
         np.copyto(self._last_target_p, position)
         np.copyto(self._last_target_v, self._target_v)
 

@@ -363,7 +363,8 @@ class ClfQpController:
         tmp *= 0.5
         np.copyto(h.zmp_goal, tmp, where=mask)
         # goals inside the (raised) bounds, so the terminal "rest" goal (eq. 17) stays reachable
-        np.clip(h.zmp_goal, h.a, h.b, out=h.zmp_goal)
+        np.maximum(h.zmp_goal, h.a, out=h.zmp_goal)
+        np.minimum(h.zmp_goal, h.b, out=h.zmp_goal)
 
     def _impact_bookkeeping(self, state: RobotState, t: float) -> None:
         contact, prev = state.contact, self._prev_contact
