@@ -22,7 +22,6 @@ from typing import Protocol
 import daqp
 import numpy as np
 import osqp
-import scipy.linalg.lapack
 import scipy.sparse as sp
 
 INFINITY = 1e30  # both solvers' "no bound" value; ±inf from callers is clipped to it
@@ -283,27 +282,24 @@ class OsqpSolver(_Base):
 
 
 class DaqpSolver(_Base):
-    """DAQP 0.11 behind QpSolver, given the problem in the least-distance form DAQP solves.
+    """DAQP 0.11 behind QpSolver: dense H and A, kept in the daqp.Model's workspace across solves.
 
-    DAQP factors H = RᵀR itself and works on w = R x: min ½‖w‖² + (R⁻ᵀq)ᵀw, l ≤ (A R⁻¹) w ≤ u. Its
-    update redoes that factorisation and the product A R⁻¹ for the whole problem whenever H or A
-    changes. Here it is done instead, block by block: the pattern of P splits into independent
-    diagonal blocks (index ranges no entry of P couples), and a block's R⁻¹ (LAPACK dpotrf + dtrtri)
-    and its columns of A R⁻¹ are recomputed only when that block's values or those columns of A
-    changed. In the unified QP only the 12×12 ū block and the ū columns change per tick; the plan's
-    30×30 block, δ and the MPC columns are constant. DAQP then gets H = I (its diagonal path: no
-    factorisation) and the same least-distance problem it would have built, so the solution is the
-    same to rounding (measured on a 43×59 walk QP: 1e-13; DAQP's update 27 → 6 µs).
+    DAQP factors H = RᵀR and solves the least-distance problem in w = R x; `update` hands it only
+    what changed (H when P is given, A when A is given), and it refactors then. Factoring here
+    instead, block by block (the plan's constant 30×30 block once), was measured slower in Python
+    than DAQP's own factorisation of the whole 43×43 H (docs/performance.md, "The controller's tick").
+    DAQP solves a positive semidefinite H; an indefinite one makes its update fail, and `solve`
+    then reports "nonconvex" without calling it (its solve would return NaN marked optimal).
 
-    The daqp.Model keeps its workspace across solves and, when `sense` is not passed to update,
-    starts from the previous active set (a warm start). Equalities use sense flag 5. After a failed
-    solve the active set is reset to the equalities only (a cold start), as a bad active set would
-    otherwise seed the next tick. A returned "optimal" point is also checked against l ≤ A x ≤ u
-    (one dense mat-vec, original variables) so a solver slip can never be reported as solved.
+    The model keeps the previous active set when `sense` is not passed to update (a warm start).
+    Equalities use sense flag 5. After a failed solve the active set is reset to the equalities
+    only (a cold start), as a bad active set would otherwise seed the next tick. A returned
+    "optimal" point is also checked against l ≤ A x ≤ u (one dense mat-vec) so a solver slip can
+    never be reported as solved.
     """
 
     name = "daqp"
-    scale_invariant = True  # R⁻¹ absorbs a diagonal scaling S: (A S)(R S)⁻¹ = A R⁻¹, (S q)ᵀ(R S)⁻¹ = qᵀR⁻¹
+    scale_invariant = True  # its least-distance form absorbs a diagonal scaling S: (A S)(R S)⁻¹ = A R⁻¹
     EXIT = {
         2: "solved (soft)",
         1: "solved",
@@ -327,16 +323,15 @@ class DaqpSolver(_Base):
     def setup(self, P, q, A, l, u) -> None:
         self._setup_common(P, q, A, l, u)
         n, m = self.n, self.m
-        self._p_flat, self._a_flat = self._P_flat, self._A_flat  # dense row-major positions of csc entries
         self._H = np.zeros((n, n))
         self._A = np.zeros((m, n))
-        np.put(self._H, self._p_flat, P.data)
-        np.put(self._A, self._a_flat, A.data)
+        np.put(self._H, self._P_flat, P.data)
+        np.put(self._A, self._A_flat, A.data)
         # the setup pattern as 0/1 masks: a dense update is read on the pattern only
         self._p_mask = np.zeros((n, n))
         self._a_mask = np.zeros((m, n))
-        np.put(self._p_mask, self._p_flat, 1.0)
-        np.put(self._a_mask, self._a_flat, 1.0)
+        np.put(self._p_mask, self._P_flat, 1.0)
+        np.put(self._a_mask, self._A_flat, 1.0)
         self._eq = np.empty(m, dtype=bool)
         self._eq_key = b""
         self._sense = np.zeros(m, dtype=np.int32)
@@ -345,66 +340,17 @@ class DaqpSolver(_Base):
         self._viol2 = np.empty(m)
         if self._inconsistent_bounds():
             raise QpShapeError(f"setup bounds have l > u on rows {np.flatnonzero(self._bad).tolist()}")
-        self._blocks = _hessian_blocks(P)
-        # per block: its csc data ranges in P and A (column-major: a column range is one slice)
-        self._p_span = [(int(P.indptr[a]), int(P.indptr[b])) for a, b, _ in self._blocks]
-        self._a_span = [(int(A.indptr[a]), int(A.indptr[b])) for a, b, _ in self._blocks]
-        # the values each block was last built from, as (dense?, bytes): comparing bytes is ~20×
-        # cheaper than np.array_equal on these sizes, and exact (a change is any change); the flag
-        # keeps a csc and a dense update of the same values from being taken for each other
-        self._p_seen = [(False, P.data[s:e].tobytes()) for s, e in self._p_span]
-        self._a_seen = [(False, A.data[s:e].tobytes()) for s, e in self._a_span]
-        self._chol = [np.zeros((b - a, b - a), order="F") if dense else np.zeros(b - a) for a, b, dense in self._blocks]
-        self._Rinv = np.zeros((n, n))  # block diagonal R⁻¹
-        self._AR = np.zeros((m, n))  # A R⁻¹, what DAQP sees as its A
-        self._qR = np.zeros(n)  # R⁻ᵀq
-        self._w = np.zeros(n)
-        self._bad_block = [False] * len(self._blocks)  # a list: any() on three flags, no numpy call
-        for k in range(len(self._blocks)):
-            self._factor(k)
-            self._a_columns(k)
-        self._not_definite = any(self._bad_block)
-        # A block that is not positive definite yet (the unified QP's ū block is zero until the first
-        # tick fills it) is not an error here: solve reports it until an update makes it definite.
-        np.dot(self._q, self._Rinv, out=self._qR)
         self._refresh_sense()
         self._model = daqp.Model()
         self._model.settings = self.settings
-        flag, _ = self._model.setup(np.eye(n), self._qR, self._AR, self._u, self._l, self._sense)
-        if flag < 0:
+        flag, _ = self._model.setup(self._H, self._q, self._A, self._u, self._l, self._sense)
+        # An indefinite P (setup's values may be placeholders, e.g. the unified QP's ū block before
+        # its first tick) is reported by solve until an update makes it definite.
+        self._not_definite = flag == -5
+        if flag < 0 and not self._not_definite:
             raise QpShapeError(f"daqp setup failed: {self.EXIT.get(flag, flag)}")
         self._cold = False
         self._is_setup = True
-
-    def _factor(self, k: int) -> None:
-        """R⁻¹ of block k from the current H (upper Cholesky factor, inverted in place)."""
-        a, b, dense = self._blocks[k]
-        scratch = self._chol[k]
-        self._bad_block[k] = False
-        if dense:
-            scratch[:] = self._H[a:b, a:b]
-            c, info = scipy.linalg.lapack.dpotrf(scratch, lower=0, clean=1, overwrite_a=1)
-            if info == 0:
-                c, info = scipy.linalg.lapack.dtrtri(c, lower=0, overwrite_c=1)
-            if info != 0:
-                self._bad_block[k] = True
-                return
-            self._Rinv[a:b, a:b] = c
-        else:  # a run of 1×1 blocks: R⁻¹ = 1/√h on the diagonal
-            np.copyto(scratch, self._H.diagonal()[a:b])
-            if not (scratch > 0).all():
-                self._bad_block[k] = True
-                return
-            np.sqrt(scratch, out=scratch)
-            np.divide(1.0, scratch, out=scratch)
-            self._Rinv.reshape(-1)[a * (self.n + 1) : b * (self.n + 1) : self.n + 1] = scratch
-
-    def _a_columns(self, k: int) -> None:
-        a, b, dense = self._blocks[k]
-        if dense:
-            np.matmul(self._A[:, a:b], self._Rinv[a:b, a:b], out=self._AR[:, a:b])
-        else:
-            np.multiply(self._A[:, a:b], self._chol[k], out=self._AR[:, a:b])
 
     def _refresh_sense(self) -> bool:
         """Equality flags from l == u; returns True if the set of equality rows changed."""
@@ -419,61 +365,21 @@ class DaqpSolver(_Base):
 
     def update(self, *, P=None, q=None, A=None, l=None, u=None) -> None:
         self._require_setup()
-        dense_p = P is not None and self._check_dense("P", P, (self.n, self.n))
-        dense_a = A is not None and self._check_dense("A", A, (self.m, self.n))
-        if P is not None and not dense_p:
-            self._check_pattern("P", P, self._P_indptr, self._P_indices, self._P_src, (self.n, self.n))
-        if A is not None and not dense_a:
-            self._check_pattern("A", A, self._A_indptr, self._A_indices, self._A_src, (self.m, self.n))
+        if P is not None:
+            if self._check_dense("P", P, (self.n, self.n)):
+                np.multiply(P, self._p_mask, out=self._H)
+            else:
+                self._check_pattern("P", P, self._P_indptr, self._P_indices, self._P_src, (self.n, self.n))
+                np.put(self._H, self._P_flat, P.data)
+        if A is not None:
+            if self._check_dense("A", A, (self.m, self.n)):
+                np.multiply(A, self._a_mask, out=self._A)
+            else:
+                self._check_pattern("A", A, self._A_indptr, self._A_indices, self._A_src, (self.m, self.n))
+                np.put(self._A, self._A_flat, A.data)
         if q is not None:
             self._copy_vec("q", q, self._q)
         self._store_bounds(l, u)
-        refactored = False
-        new_a = False
-        for k, (a, b, square) in enumerate(self._blocks):
-            new_h = False
-            if P is not None:
-                if dense_p:
-                    block = P[a:b, a:b] if square else P.diagonal()[a:b]
-                    seen = (True, block.tobytes())
-                else:
-                    ps, pe = self._p_span[k]
-                    block = P.data[ps:pe]
-                    seen = (False, block.tobytes())
-                if seen != self._p_seen[k]:
-                    self._p_seen[k] = seen
-                    if not dense_p:
-                        np.put(self._H, self._p_flat[ps:pe], block)
-                    elif square:
-                        np.multiply(block, self._p_mask[a:b, a:b], out=self._H[a:b, a:b])
-                    else:
-                        diagonal = slice(a * (self.n + 1), b * (self.n + 1), self.n + 1)
-                        self._H.reshape(-1)[diagonal] = block * self._p_mask.reshape(-1)[diagonal]
-                    self._factor(k)
-                    new_h = refactored = True
-            new_cols = new_h
-            if A is not None:
-                if dense_a:
-                    block = A[:, a:b]
-                    seen = (True, block.tobytes())
-                else:
-                    as_, ae = self._a_span[k]
-                    block = A.data[as_:ae]
-                    seen = (False, block.tobytes())
-                if seen != self._a_seen[k]:
-                    self._a_seen[k] = seen
-                    if dense_a:
-                        np.multiply(block, self._a_mask[:, a:b], out=self._A[:, a:b])
-                    else:
-                        np.put(self._A, self._a_flat[as_:ae], block)
-                    new_cols = True
-            if new_cols:
-                self._a_columns(k)
-                new_a = True
-        if refactored:
-            self._not_definite = any(self._bad_block)
-        if refactored or q is not None:
-            np.dot(self._q, self._Rinv, out=self._qR)
         bounds = l is not None or u is not None
         sense = None
         if bounds and self._refresh_sense():
@@ -482,28 +388,30 @@ class DaqpSolver(_Base):
             self._refresh_sense()
             sense = self._sense
             self._cold = False
-        self._model.update(
-            f=self._qR if (refactored or q is not None) else None,
-            A=self._AR if new_a else None,
+        flag = self._model.update(
+            H=self._H if P is not None else None,
+            f=self._q if q is not None else None,
+            A=self._A if A is not None else None,
             bupper=self._u if bounds else None,
             blower=self._l if bounds else None,
             sense=sense,
         )
+        if P is not None:
+            self._not_definite = flag == -5
 
     def solve(self) -> QpSolution:
         self._require_setup()
         t0 = time.perf_counter()
         if self._not_definite:
-            return self._fail("nonconvex (P is not positive definite)", 0, t0)
+            return self._fail("nonconvex (P is not positive semidefinite)", 0, t0)
         if self._inconsistent_bounds():
             return self._fail("primal infeasible (l > u)", 0, t0)
-        w, _, flag, info = self._model.solve()
+        x, _, flag, info = self._model.solve()
         iters = int(info["iterations"])
         if flag != 1:
             self._cold = True
             return self._fail(self.EXIT.get(flag, f"daqp exit {flag}"), iters, t0)
-        np.dot(self._Rinv, w, out=self._w)  # x = R⁻¹ w
-        np.dot(self._A, self._w, out=self._ax)
+        np.dot(self._A, x, out=self._ax)
         worst = 0.0
         if self.m:
             np.subtract(self._l, self._ax, out=self._viol)
@@ -513,28 +421,8 @@ class DaqpSolver(_Base):
         if not math.isfinite(worst) or worst > self.check_tol:
             self._cold = True
             return self._fail(f"solution violates l <= A x <= u by {worst:.2e}", iters, t0)
-        np.copyto(self._x, self._w)
+        np.copyto(self._x, x)
         return QpSolution(self._x, "solved", True, iters, time.perf_counter() - t0)
-
-
-def _hessian_blocks(P: sp.csc_matrix) -> list[tuple[int, int, bool]]:
-    """P's independent diagonal blocks as (start, stop, dense) index ranges; consecutive 1×1 blocks
-    are merged into one range with dense False (a diagonal run)."""
-    n = P.shape[0]
-    last_row = np.arange(n)
-    for j in range(n):
-        rows = P.indices[P.indptr[j] : P.indptr[j + 1]]
-        if rows.size:
-            last_row[j] = max(j, int(rows.max()))
-    reach = np.maximum.accumulate(last_row)
-    cuts = [0, *(j for j in range(1, n) if reach[j - 1] < j), n]
-    blocks: list[tuple[int, int, bool]] = []
-    for a, b in zip(cuts[:-1], cuts[1:]):
-        if b - a == 1 and blocks and not blocks[-1][2]:
-            blocks[-1] = (blocks[-1][0], b, False)
-        else:
-            blocks.append((a, b, b - a > 1))
-    return blocks
 
 
 _BACKENDS = {"osqp": OsqpSolver, "daqp": DaqpSolver}
