@@ -17,6 +17,7 @@ import json
 import math
 import os
 import platform
+import time
 from collections.abc import Iterable, Mapping, Sequence
 from types import ModuleType
 from typing import Any
@@ -24,14 +25,33 @@ from typing import Any
 _GROUPED = ("_p50", "_median", "_p99", "_max", "_mean")
 
 
-def machine() -> dict[str, Any]:
-    """The facts a timing needs next to it."""
-    return {
+def machine(reference_ms: Sequence[float] = ()) -> dict[str, Any]:
+    """The facts a timing needs next to it; `reference_ms`: `host_reference_ms()` taken around the runs."""
+    info: dict[str, Any] = {
         "cpu_count": os.cpu_count(),
         "platform": platform.platform(),
         "machine": platform.machine(),
         "python": platform.python_version(),
     }
+    if reference_ms:
+        info["host_reference_ms"] = [round(r, 1) for r in reference_ms]
+    return info
+
+
+def host_reference_ms(runs: int = 3) -> float:
+    """Median wall time of a fixed pure-Python workload (10⁶ integer additions), ms.
+
+    A shared host's speed changes severalfold between hours; the same code's figures measured at
+    different times compare only through this reference, taken before and after the runs.
+    """
+    times = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        total = 0
+        for i in range(1_000_000):
+            total += i
+        times.append((time.perf_counter() - t0) * 1e3)
+    return sorted(times)[runs // 2]
 
 
 def percentiles_us(samples_s: Sequence[float], prefix: str) -> dict[str, float]:
@@ -72,8 +92,10 @@ def _fmt(value: float | None) -> str:
 
 def format_table(results: Mapping[str, Mapping[str, float]], info: Mapping[str, Any]) -> str:
     """One row per metric; `<stem>_p50/_median/_p99/_max/_mean` share a row (columns p50, p99, max, mean)."""
+    ref = info.get("host_reference_ms")
+    speed = f"; host reference {' → '.join(f'{r:.0f}' for r in ref)} ms (host_reference_ms)" if ref else ""
     lines = [
-        f"machine: {info['cpu_count']} CPUs, {info['platform']}, Python {info['python']}",
+        f"machine: {info['cpu_count']} CPUs, {info['platform']}, Python {info['python']}{speed}",
         "",
     ]
     header = ("benchmark", "metric", "p50", "p99", "max", "mean", "value")
@@ -114,9 +136,15 @@ def print_results(
         print(modules[name].format_result(results[name]))
 
 
-def write_json(path: str, results: Mapping[str, Mapping[str, float]], errors: Mapping[str, str]) -> None:
+def write_json(
+    path: str,
+    results: Mapping[str, Mapping[str, float]],
+    errors: Mapping[str, str],
+    info: Mapping[str, Any] | None = None,
+) -> None:
     with open(path, "w", encoding="utf-8") as f:
-        json.dump({"machine": machine(), "results": results, "errors": dict(errors)}, f, indent=2)
+        facts = machine() if info is None else dict(info)
+        json.dump({"machine": facts, "results": results, "errors": dict(errors)}, f, indent=2)
         f.write("\n")
 
 
@@ -132,15 +160,18 @@ def main(module: ModuleType, argv: Iterable[str] | None = None) -> int:
     if hasattr(module, "add_arguments"):
         module.add_arguments(parser.add_argument_group(module.NAME))
     args = parser.parse_args(None if argv is None else list(argv))
+    before = host_reference_ms()
     results = {module.NAME: check_result(module.NAME, module.run(args))}
-    print_results(results, {module.NAME: module}, machine())
+    info = machine((before, host_reference_ms()))
+    print_results(results, {module.NAME: module}, info)
     if args.json:
-        write_json(args.json, results, {})
+        write_json(args.json, results, {}, info)
     return 0
 
 
 __all__ = [
     "machine",
+    "host_reference_ms",
     "percentiles_us",
     "check_result",
     "format_table",

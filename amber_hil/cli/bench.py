@@ -16,7 +16,7 @@ import traceback
 from types import ModuleType
 
 import amber_hil.bench as bench_pkg
-from amber_hil.bench import add_common_arguments, check_result, machine, print_results, write_json
+from amber_hil.bench import add_common_arguments, check_result, host_reference_ms, machine, print_results, write_json
 
 
 class BenchError(ValueError):
@@ -86,6 +86,7 @@ def handle(args: argparse.Namespace) -> int:
         )
     results: dict[str, dict[str, float]] = {}
     errors: dict[str, str] = {} if opts.names else dict(broken)
+    before = host_reference_ms()  # the host's speed around the runs: figures of other hours compare through it
     for name in names:
         print(f"running {name} ...", file=sys.stderr, flush=True)
         try:
@@ -93,11 +94,12 @@ def handle(args: argparse.Namespace) -> int:
         except Exception as exc:  # report and go on: one broken benchmark must not hide the others
             errors[name] = f"{type(exc).__name__}: {exc}"
             traceback.print_exc(file=sys.stderr)
-    print_results(results, modules, machine())
+    info = machine((before, host_reference_ms()))
+    print_results(results, modules, info)
     for name, err in errors.items():
         print(f"FAILED {name}: {err}")
     if opts.json:
-        write_json(opts.json, results, errors)
+        write_json(opts.json, results, errors, info)
     return 1 if errors else 0
 
 
