@@ -11,7 +11,8 @@ per frame beyond python-can's own; a malformed or unknown frame never raises, it
 Feedback is checked before it is used (docs/drives.md, "Frames the master checks": `bad_statusword`,
 `position_jump`, `duplicate`); a rejected frame leaves the window open. A drive's complete answer that
 came after its window closed (counted `late`) stands in for the next cycle's if that one brings no
-frame of the drive: one period old, carried forward one period at its own velocity (`late_samples`).
+frame of the drive: one period old, carried forward one period at its own velocity (`late_samples`);
+the IMU's late frame likewise, its pitch carried forward at its rate.
 A frame this master did not send (NMT, SYNC, drive command) sets `intrusion`; every EMCY is counted
 and kept in `emcy_log`.
 """
@@ -60,8 +61,8 @@ class ChannelCounters:
     that is not an error frame is in exactly one of these counters and `unknown`, `bad_length`,
     `late`, `echo`; the lockstep plant's served frames (drivers.lockstep) are the simulator's, not
     the robot's traffic: counted apart in `served` / `served_stale`, not in `frames_rx`.
-    `late_samples` counts samples, not frames: cycles whose feedback of a drive was its late answer to
-    the SYNC before (module docstring)."""
+    `late_samples` counts samples, not frames: cycles whose feedback of a drive (or the IMU) was its
+    late answer to the SYNC before (module docstring)."""
 
     frames_tx: int = 0
     frames_rx: int = 0
@@ -245,6 +246,8 @@ class ActuatorBus:
         self._imu = None
         self._imu_window = False
         self._imu_done = False
+        self._imu_late: tuple[float, float, float] | None = None  # (pitch, rate, stamp) after its window
+        self._imu_late_ready: tuple[float, float, float] | None = None  # ... of the SYNC before this window's
         if cfg.imu is not None:
             k = index[cfg.imu.channel]
             self._imu = (k, imu_codec.imu_cob_id(cfg.imu.node_id))
@@ -383,6 +386,7 @@ class ActuatorBus:
                 self._open(d)
         if self._imu is not None and not self._imu_window:
             self._imu_window, self._imu_done = True, False
+            self._imu_late_ready, self._imu_late = self._imu_late, None
             self._pending += 1
         if self._sync_channels:
             self._syncs += 1
@@ -550,6 +554,14 @@ class ActuatorBus:
             d.window = False
         if self._imu is not None:
             fb.imu_fresh = self._imu_window and self._imu_done
+            late = self._imu_late_ready
+            if not fb.imu_fresh and late is not None:
+                # as a drive's: its answer to the SYNC before, one period old, beats the frozen one
+                pitch, rate, stamp = late
+                fb.imu_pitch, fb.imu_rate, fb.imu_stamp = pitch + rate * self._period, rate, stamp
+                fb.imu_fresh = True
+                self._counters[self._imu[0]].late_samples += 1
+            self._imu_late_ready = None
             self._imu_window = False
         self._pending = 0
         self._mit_pending = 0
@@ -673,6 +685,8 @@ class ActuatorBus:
                 c.bad_length += 1
             elif not self._imu_window:
                 c.late += 1
+                if self._imu_late is None:  # the first one after the window, as in time
+                    self._imu_late = (*imu_codec.unpack_imu(data), self.clock())
             elif self._imu_done:
                 c.duplicate += 1
             else:

@@ -39,7 +39,7 @@ from amber_hil.loop.observer import MODE_NAMES, Observer
 from amber_hil.loop.rt import RtSettings, apply_realtime, release_realtime
 from amber_hil.loop.safety import SafetyMonitor
 from amber_hil.loop.settings import LoopSettings
-from amber_hil.loop.stale_joints import StaleJointPredictor
+from amber_hil.loop.stale_joints import StaleImuPredictor, StaleJointPredictor
 from amber_hil.loop.summary import RunSummary
 from amber_hil.robot.description import RobotDescription
 from amber_hil.robot.model_terms import ModelTermsPass
@@ -90,6 +90,7 @@ class HilLoop:
         self.estimator = StateEstimator(robot, model)
         self.contacts = ContactEstimator(robot, period_s=clock.period_s, model=model)
         self.stale_joints = StaleJointPredictor(robot.n_joints, clock.period_s)
+        self.stale_imu = StaleImuPredictor(clock.period_s)
         self.safety = SafetyMonitor(robot, settings)
         self.falls = FallDetector(robot, settings, clock.period_s)
         self.state = RobotState()
@@ -246,9 +247,11 @@ class HilLoop:
         # A drive whose frame was lost this cycle is predicted, not taken at its frozen last angle.
         joints = self.stale_joints
         joints.update(fb.position, fb.velocity, fb.fresh)
+        imu = self.stale_imu
+        imu.update(fb.imu_pitch, fb.imu_rate, fb.imu_fresh)
         if not self.estimator.levelled:  # level the IMU only on loaded feet (estimator._level)
             self.estimator.level_gate = self.ground_load >= self.settings.stand_load_fraction
-        self.estimator.update(t, joints.position, joints.velocity, fb.imu_pitch, fb.imu_rate, before, self.state)
+        self.estimator.update(t, joints.position, joints.velocity, imu.pitch, imu.rate, before, self.state)
         if not self.drives.seen_feedback:
             return  # nothing measured yet: the estimate is the reset pose
         self.contacts.update(self.state.q, self.state.v, fb.torque, b.acceleration())
@@ -306,6 +309,7 @@ class HilLoop:
         s.steps_seen, s.steps_planned = steps.seen, steps.planned
         s.stopped_by = self.stopped_by
         s.extra["stale_joint_cycles_predicted"] = self.stale_joints.predicted_count
+        s.extra["stale_imu_cycles_predicted"] = self.stale_imu.predicted_count
         s.extra["imu_pitch_bias_rad"] = self.estimator.imu_bias
         s.timing.overruns = self.clock.overruns
         s.timing.skipped_periods = self.clock.skipped_periods

@@ -1,4 +1,5 @@
-"""Joints whose feedback frame was lost this cycle: predicted, not fed to the estimate as they were.
+"""Joints (and the IMU's pitch) whose feedback frame was lost this cycle: predicted, not fed to the
+estimate as they were.
 
 A drive whose TPDO is lost still runs: it keeps tracking its last target. The master's copy of its
 position then lags the joint by v·dt per lost cycle, and an estimate, contact belief and QP fed that
@@ -48,3 +49,33 @@ class StaleJointPredictor:
         np.copyto(self.position, position, where=fresh)
         np.copyto(self.velocity, velocity, where=fresh)
         self.predicted_count += int(np.count_nonzero(self.predicted))
+
+
+class StaleImuPredictor:
+    """The IMU's pitch and rate for this cycle: as measured, or carried forward at the last rate.
+
+    The torso keeps rotating while a frame is lost; the frozen pitch would lag it by rate·dt per lost
+    cycle (the base estimate by that times the leg length). Python floats: two numbers, no arrays.
+    """
+
+    def __init__(self, period_s: float) -> None:
+        if not period_s > 0:
+            raise ValueError(f"period_s must be > 0 s, got {period_s}")
+        self.dt = float(period_s)
+        self.pitch = 0.0
+        self.rate = 0.0
+        self.predicted_count = 0  # cycles predicted so far
+        self._have = False
+
+    def reset(self) -> None:
+        self._have = False
+        self.predicted_count = 0
+
+    def update(self, pitch: float, rate: float, fresh: bool) -> None:
+        """Take this cycle's IMU feedback (`fresh`: its frame arrived for this cycle)."""
+        if fresh or not self._have:
+            self.pitch, self.rate = float(pitch), float(rate)
+            self._have = self._have or fresh
+            return
+        self.pitch += self.rate * self.dt
+        self.predicted_count += 1

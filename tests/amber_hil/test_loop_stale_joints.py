@@ -1,8 +1,9 @@
-"""A joint whose frame is lost is carried forward at its last velocity, not frozen."""
+"""A joint (or the IMU's pitch) whose frame is lost is carried forward at its last rate, not frozen."""
 
 import numpy as np
+import pytest
 
-from amber_hil.loop.stale_joints import StaleJointPredictor
+from amber_hil.loop.stale_joints import StaleImuPredictor, StaleJointPredictor
 
 DT = 1e-3
 
@@ -49,3 +50,19 @@ def test_before_the_first_complete_cycle_nothing_is_predicted():
     p.update(np.array([1.0, 0.0]), np.array([5.0, 5.0]), np.array([True, False]))
     p.update(np.array([1.0, 2.0]), np.array([5.0, 5.0]), np.array([True, False]))
     assert p.position.tolist() == [1.0, 2.0] and p.predicted_count == 0
+
+
+def test_a_lost_imu_frame_carries_the_pitch_forward_at_its_rate():
+    """The torso pitching at 0.4 rad/s: three lost IMU frames cost 1.2 mrad frozen, nothing predicted;
+    before the first frame nothing is predicted."""
+    p = StaleImuPredictor(DT)
+    p.update(0.0, 0.0, False)
+    assert (p.pitch, p.predicted_count) == (0.0, 0)
+    rate = 0.4
+    p.update(0.01, rate, True)
+    for k in range(1, 4):
+        p.update(0.01, rate, False)  # what the master still holds: the last frame
+        assert p.pitch == pytest.approx(0.01 + rate * DT * k, abs=1e-15)
+    assert p.predicted_count == 3 and p.rate == rate
+    p.update(0.0125, rate, True)
+    assert p.pitch == 0.0125

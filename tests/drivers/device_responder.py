@@ -37,6 +37,7 @@ class Responder:
         self.imu = imu.ImuFrames(cfg.imu.node_id, cfg.channel(cfg.imu.channel).fd) if cfg.imu else None
         self.imu_pitch, self.imu_rate = 0.05, -0.2
         self.silent: set[int] = set()  # drives that do not answer
+        self.imu_silent = False  # the IMU does not answer a SYNC
         self.targets: dict[int, tuple] = {}
         self.controlwords: dict[int, list[int]] = {}
         self.nmt_log: list[tuple[str, int, int]] = []  # (channel, command, node) as received
@@ -82,7 +83,7 @@ class Responder:
                 vals = cia402.PdoValues(e["sm"].statusword(), e["pos"], e["vel"], e["tq"])
                 for m in e["frames"].tpdo_messages(vals):
                     self.send(channel, m)
-            if self.imu is not None and self.cfg.imu.channel == channel:
+            if self.imu is not None and self.cfg.imu.channel == channel and not self.imu_silent:
                 self.send(channel, self.imu.encode(self.imu_pitch, self.imu_rate))
             return
         for i, e in enumerate(self.drives):

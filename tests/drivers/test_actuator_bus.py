@@ -175,6 +175,28 @@ def test_late_answer_stands_in_for_a_cycle_without_one(rig):
     assert fb.fresh[4] and fb.stale_cycles[4] == 0 and c.late_samples == 1
 
 
+def test_a_late_imu_frame_stands_in_for_a_cycle_without_one(rig):
+    """As a drive's: the IMU's answer to SYNC k after the window closed is cycle k + 1's pitch,
+    carried one period forward at its rate, when nothing comes for SYNC k + 1; used once."""
+    cfg, master, dev = _enabled_by_full_cycles(rig)
+    channel = cfg.imu.channel
+    dev.imu_silent = True
+    fb = cycle(master, dev, wait_s=0.002)
+    assert not fb.imu_fresh
+    dev.send(channel, dev.imu.encode(0.07, 0.5))  # the answer to that SYNC, after its window
+    fb = cycle(master, dev, wait_s=0.002)  # and nothing for this SYNC
+    c = master.counters[channel]
+    assert c.late >= 1 and c.late_samples == 1
+    assert fb.imu_fresh
+    assert fb.imu_pitch == pytest.approx(0.07 + 0.5 / cfg.rate_hz, abs=1e-4)  # the frame's resolution
+    assert fb.imu_rate == pytest.approx(0.5, abs=1e-3)
+    fb = cycle(master, dev, wait_s=0.002)
+    assert not fb.imu_fresh and c.late_samples == 1
+    dev.imu_silent = False
+    fb = cycle(master, dev)
+    assert fb.imu_fresh and fb.imu_pitch == pytest.approx(0.05, abs=1e-4)
+
+
 def test_unknown_and_bad_length_counted_never_raised(rig):
     cfg, master, dev, _ = rig()
     master.enable()
