@@ -65,11 +65,11 @@ RELEVEL_RATE_M_S = 0.05
 class StateEstimator:
     """Encoders + IMU pitch + stance feet → `RobotState` (q, v in model order), filled in place."""
 
-    def __init__(self, robot: RobotDescription, model: ModelTermsPass | None = None) -> None:
+    def __init__(self, robot: RobotDescription, model_pass: ModelTermsPass | None = None) -> None:
         self.robot = robot
         # The kinematics with the base at x = z = 0 at rest: the loop shares this pass with its contact
         # estimate and the controller, which then evaluate nothing again (robot.model_terms)
-        self._pass = ModelTermsPass(robot) if model is None else model
+        self._pass = ModelTermsPass(robot) if model_pass is None else model_pass
         self._q_fk = np.zeros(robot.nq)  # (0, 0, pitch, joints)
         self._v_fk = np.zeros(robot.nv)  # (0, 0, pitch rate, joint rates)
         self._offset = np.zeros((2, 2))  # per side: s = sole (x, z) relative to the base (x, z)

@@ -9,11 +9,11 @@ from __future__ import annotations
 CONTROLLERS = ("unified", "sequential")
 
 
-def make_controller(name: str, robot, config=None, model=None):
+def make_controller(name: str, robot, config=None, model_pass=None):
     """A controller by name ("unified" | "sequential"): reset(state, t0), step(state, out), .counters.
 
-    `model` (robot.model_terms.ModelTermsPass) is shared with whoever else evaluates the model at
-    the same state each tick (the loop's contact estimate); None: the controller's own.
+    `model_pass` (robot.model_terms.ModelTermsPass) is shared with whoever else evaluates the model at
+    the same state each tick (the loop's estimators); None: the controller's own.
     """
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}: choose one of {CONTROLLERS}")
@@ -23,7 +23,7 @@ def make_controller(name: str, robot, config=None, model=None):
     if name == "unified":
         from amber_hil.controller.unified import UnifiedController
 
-        return UnifiedController(robot, config, model)
+        return UnifiedController(robot, config, model_pass)
     from amber_hil.controller.sequential import SequentialController
 
-    return SequentialController(robot, config, model)
+    return SequentialController(robot, config, model_pass)

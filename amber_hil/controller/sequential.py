@@ -24,8 +24,10 @@ class SequentialController(ClfQpController):
     com_x_output = True
     with_mpc_block = False
 
-    def __init__(self, robot: RobotDescription, config: ControllerConfig, model: ModelTermsPass | None = None) -> None:
-        super().__init__(robot, config, model)
+    def __init__(
+        self, robot: RobotDescription, config: ControllerConfig, model_pass: ModelTermsPass | None = None
+    ) -> None:
+        super().__init__(robot, config, model_pass)
         self._mpc_run = 0
         self.com_acceleration_target = 0.0
 

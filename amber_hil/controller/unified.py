@@ -67,7 +67,9 @@ class ClfQpController:
     com_x_output = False
     with_mpc_block = True
 
-    def __init__(self, robot: RobotDescription, config: ControllerConfig, model: ModelTermsPass | None = None) -> None:
+    def __init__(
+        self, robot: RobotDescription, config: ControllerConfig, model_pass: ModelTermsPass | None = None
+    ) -> None:
         self.robot = robot
         self.config = config
         self._heel_m, self._toe_m = robot.sole.heel_m, robot.sole.toe_m
@@ -75,9 +77,9 @@ class ClfQpController:
         self.dt = config.control_period_s
         self.z0 = config.mpc.z0
         self.g = config.mpc.g
-        # The model at the tick's state; the loop shares it with its contact estimate (one pass a tick)
-        self.model = ModelTermsPass(robot) if model is None else model
-        self.terms = self.model.terms
+        # The model at the tick's state; the loop shares the pass with its estimators (one a tick)
+        self.model_pass = ModelTermsPass(robot) if model_pass is None else model_pass
+        self.terms = self.model_pass.terms
         self.dyn = AffineDynamics(robot)
         self.outputs = WalkingOutputs(robot, self.z0, self.com_x_output)
         self.clf = RapidClf(
@@ -154,7 +156,7 @@ class ClfQpController:
     def reset(self, state: RobotState, t0: float | None = None) -> None:
         """Start the gait clock at t0 (default state.t) from a standing state; clear counters."""
         self.t0 = state.t if t0 is None else float(t0)
-        self.model.at(state.q, state.v)
+        self.model_pass.at(state.q, state.v)
         left = self.terms.sole_pose["left"][0]
         right = self.terms.sole_pose["right"][0]
         self.schedule = GaitSchedule(
@@ -188,7 +190,7 @@ class ClfQpController:
         c.ticks += 1
         t = state.t - self.t0
         phase = self.schedule.phase(t)
-        self.model.at(state.q, state.v)
+        self.model_pass.at(state.q, state.v)
         swing_side = self._domain(phase, state)
         contact_changed = bool(state.contact[0] != self._prev_contact[0] or state.contact[1] != self._prev_contact[1])
         self._impact_bookkeeping(state, t)

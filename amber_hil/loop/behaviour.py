@@ -201,7 +201,7 @@ class WalkingController(Protocol):
     config: ControllerConfig
     schedule: GaitSchedule
     counters: Counters
-    model: ModelTermsPass
+    model_pass: ModelTermsPass
     faulted: bool
 
     def reset(self, state: RobotState, t0: float) -> None: ...
@@ -433,7 +433,7 @@ class WalkBehaviour:
         from amber_hil.controller import make_controller
 
         config = self.controller.config.with_gait(**params)
-        controller = make_controller(self.name, self.robot, config, self.controller.model)
+        controller = make_controller(self.name, self.robot, config, self.controller.model_pass)
         self.controller = controller
         self.steps_requested = config.gait.n_steps
         return config.gait.n_steps, gait_dict(config.gait)

@@ -40,11 +40,11 @@ class ContactEstimator:
         roll_radps: float = 0.05,
         separation_band_m: float = 1.0e-3,
         loaded_landing_mps: float = 0.02,
-        model: ModelTermsPass | None = None,
+        model_pass: ModelTermsPass | None = None,
     ) -> None:
         self.robot = robot
-        # The model at the estimated state: the controller's pass when shared (one a tick for both)
-        self.model = ModelTermsPass(robot) if model is None else model
+        # The model at the estimated state: the loop's pass, shared with the controller (one a tick)
+        self.model_pass = ModelTermsPass(robot) if model_pass is None else model_pass
         self.on_n, self.off_n, self.max_height, self.lift_m = on_n, off_n, max_height_m, lift_m
         # touch_m: a few encoder counts of leg kinematics (1 count ≈ 2.6e-5 rad); the swing foot
         # lands at ≈ 0.02 m/s, so the landing is seen at most ~1 ms early.
@@ -77,7 +77,6 @@ class ContactEstimator:
         # ~0.04 m/s; a foot held by the ground stops within a few ms.
         self.loaded_landing_mps = loaded_landing_mps
         self.sole_roll_rate = np.zeros(2)  # sole pitch rate, rad/s
-        self.sole = tuple(robot.sole_frame[s] for s in SIDES)
         self.edges = tuple((robot.toe_frame[s], robot.heel_frame[s]) for s in SIDES)
         nv = robot.nv
         self._JT = np.zeros((nv, 6))  # [J_Lᵀ J_Rᵀ]
@@ -124,7 +123,7 @@ class ContactEstimator:
         return float(x[1, 0] + x[4, 0])
 
     def update(self, q: np.ndarray, v: np.ndarray, torque: np.ndarray, qdd: np.ndarray | None) -> np.ndarray:
-        model = self.model
+        model = self.model_pass
         terms = model.at(q, v)
         for i, side in enumerate(SIDES):
             J = terms.sole_jacobian[side]  # sagittal rows x, z, pitch

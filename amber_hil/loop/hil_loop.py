@@ -70,7 +70,7 @@ class HilLoop:
         stop_request: threading.Event,
         wait_for_start: bool = False,  # STANDING waits for the operator's "start" before walking
         rt: RtSettings | None = None,
-        model: ModelTermsPass | None = None,  # the walking controller's, shared
+        model_pass: ModelTermsPass | None = None,  # the walking controller's, shared
     ) -> None:
         self.robot = robot
         self.settings = settings
@@ -86,9 +86,9 @@ class HilLoop:
         self.rt = rt
         self.modes = ModeMachine()
         # one model evaluation a tick for the state estimate, the contact estimate and the controller
-        model = ModelTermsPass(robot) if model is None else model
-        self.estimator = StateEstimator(robot, model)
-        self.contacts = ContactEstimator(robot, period_s=clock.period_s, model=model)
+        model_pass = ModelTermsPass(robot) if model_pass is None else model_pass
+        self.estimator = StateEstimator(robot, model_pass)
+        self.contacts = ContactEstimator(robot, period_s=clock.period_s, model_pass=model_pass)
         self.stale_joints = StaleJointPredictor(robot.n_joints, clock.period_s)
         self.stale_imu = StaleImuPredictor(clock.period_s)
         self.safety = SafetyMonitor(robot, settings)

@@ -81,7 +81,7 @@ def build_parts(
     from amber_hil.robot.model_terms import ModelTermsPass
 
     robot = app.robot
-    model = ModelTermsPass(robot)  # the loop's estimators' and the controller's: once a tick
+    model_pass = ModelTermsPass(robot)  # the loop's estimators' and the controller's: once a tick
     smoother = SetpointSmoother(app.smoothing, app.period_s)
     moves = Moves(app.moves, robot)
     behaviour: Behaviour
@@ -91,7 +91,7 @@ def build_parts(
         behaviour = WalkBehaviour(
             options.controller,
             robot,
-            make_controller(options.controller, robot, app.controller_config(), model),
+            make_controller(options.controller, robot, app.controller_config(), model_pass),
             SetpointConverter(robot, drive_gains(robot, app.file.drives), app.period_s, app.setpoints),
             smoother,
             app.loop,
@@ -168,7 +168,7 @@ def build_parts(
             stop_request,
             wait_for_start=ops is not None and not options.plant,
             rt=rt_settings(app.loop),
-            model=model,
+            model_pass=model_pass,
         )
     except BaseException:
         Parts(loop=None, bus=None, buses=buses, candump=candump, telemetry=telemetry, ops=ops).close()
