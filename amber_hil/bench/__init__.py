@@ -41,8 +41,8 @@ def machine(reference_ms: Sequence[float] = ()) -> dict[str, Any]:
 def host_reference_ms(runs: int = 3) -> float:
     """Median wall time of a fixed pure-Python workload (10⁶ integer additions), ms.
 
-    A shared host's speed changes severalfold between hours; the same code's figures measured at
-    different times compare only through this reference, taken before and after the runs.
+    A shared host's speed changes severalfold between hours: taken before and after the runs, it
+    brackets the interpreter's speed then (not cache or memory contention; docs/performance.md).
     """
     times = []
     for _ in range(runs):

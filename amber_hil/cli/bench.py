@@ -86,7 +86,7 @@ def handle(args: argparse.Namespace) -> int:
         )
     results: dict[str, dict[str, float]] = {}
     errors: dict[str, str] = {} if opts.names else dict(broken)
-    before = host_reference_ms()  # the host's speed around the runs: figures of other hours compare through it
+    before = host_reference_ms()  # the interpreter's speed around the runs (a shared host's changes by hours)
     for name in names:
         print(f"running {name} ...", file=sys.stderr, flush=True)
         try:

@@ -286,8 +286,9 @@ class DaqpSolver(_Base):
 
     DAQP factors H = RᵀR and solves the least-distance problem in w = R x; `update` hands it only
     what changed (H when P is given, A when A is given), and it refactors then. Factoring here
-    instead, block by block (the plan's constant 30×30 block once), was measured slower in Python
-    than DAQP's own factorisation of the whole 43×43 H (docs/performance.md, "The controller's tick").
+    instead, block by block (the plan's constant 30×30 block once), was measured no faster in
+    Python than DAQP's own factorisation of the whole 43×43 H (docs/performance.md, "One model
+    evaluation a tick").
     DAQP solves a positive semidefinite H; an indefinite one makes its update fail, and `solve`
     then reports "nonconvex" without calling it (its solve would return NaN marked optimal).
 

@@ -205,6 +205,25 @@ def test_a_dense_update_solves_what_the_same_csc_update_solves(name, reference_q
     np.testing.assert_allclose(s.solve().x, x_ref, atol=1e-6)
 
 
+def test_daqp_reports_an_indefinite_P_as_nonconvex_and_recovers_when_it_is_definite_again():
+    """DAQP's own solve after an update with an indefinite H returns NaN marked optimal: the wrapper
+    must report it unsolved, and solve again once P is positive definite."""
+    rng = np.random.default_rng(5)
+    P, q, A, l, u = small_qp(rng)
+    s = make_solver("daqp")
+    s.setup(P, q, A, l, u)
+    x_good = s.solve().x.copy()
+    bad = P.copy()
+    bad.data[:] = -bad.data
+    s.update(P=bad)
+    sol = s.solve()
+    assert not sol.solved and "nonconvex" in sol.status and np.isnan(sol.x).all()
+    s.update(P=P)
+    sol = s.solve()
+    assert sol.solved
+    np.testing.assert_allclose(sol.x, x_good, atol=1e-8)
+
+
 def test_setup_rejects_upper_triangular_P_and_unknown_names():
     P = sp.csc_matrix(np.array([[2.0, 1.0], [0.0, 2.0]]))
     A = sp.csc_matrix(np.eye(2))
