@@ -67,10 +67,6 @@ class StaleImuPredictor:
         self.predicted_count = 0  # cycles predicted so far
         self._have = False
 
-    def reset(self) -> None:
-        self._have = False
-        self.predicted_count = 0
-
     def update(self, pitch: float, rate: float, fresh: bool) -> None:
         """Take this cycle's IMU feedback (`fresh`: its frame arrived for this cycle)."""
         if fresh or not self._have:
