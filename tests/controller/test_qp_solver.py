@@ -40,6 +40,16 @@ def small_qp(rng):
     return P, q, A, l, u
 
 
+def perturbed(P, A, rng, factor):
+    """P scaled by `factor` (stays PD and symmetric) and A with its first 12 entries nudged: new
+    values, the same pattern."""
+    P2 = P.copy()
+    P2.data *= factor
+    A2 = A.copy()
+    A2.data[:12] += 0.05 * rng.normal(size=12)
+    return P2, A2
+
+
 def explicit_zero_pattern_ok(P):
     return P.nnz == 36 and P.has_canonical_format
 
@@ -71,10 +81,7 @@ def test_value_updates_without_setup_track_clarabel(name, reference_qp):
     s.setup(P, q, A, l, u)
     s.solve()
     for k in range(6):
-        P2 = P.copy()
-        P2.data *= 1.0 + 0.2 * k  # same pattern, new values (stays PD and symmetric)
-        A2 = A.copy()
-        A2.data[: 2 * 6] += 0.05 * rng.normal(size=2 * 6)  # perturb some entries
+        P2, A2 = perturbed(P, A, rng, 1.0 + 0.2 * k)
         q2 = rng.normal(size=6)
         l2, u2 = l.copy(), u.copy()
         l2[:2] = u2[:2] = A2[:2].toarray() @ (0.2 * rng.normal(size=6))
@@ -186,10 +193,7 @@ def test_a_dense_update_solves_what_the_same_csc_update_solves(name, reference_q
     s.setup(P, q, A, l, u)
     s.solve()
     for k in range(4):
-        P2 = P.copy()
-        P2.data *= 1.0 + 0.3 * k
-        A2 = A.copy()
-        A2.data[:12] += 0.05 * rng.normal(size=12)
+        P2, A2 = perturbed(P, A, rng, 1.0 + 0.3 * k)
         Pd, Ad = P2.toarray(), A2.toarray()
         Ad[6, 1] = 50.0  # off the pattern (x0's box row): read, it would bind and move the solution
         x_ref, status = reference_qp(P2, q, A2, l, u)
